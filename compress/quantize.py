@@ -1,0 +1,56 @@
+r"""Quantization of the L layers.
+
+A stored layer ``q`` (integers in [0, qmax], qmax = 2^bits − 1) decodes as
+``x = offset + scale · q / qmax``; ``L_range[k, s] = (offset, scale)``.
+
+- ``layer`` (default): every layer (component k, subset s) gets its own range
+  [min, max], so all 2^bits levels cover the values that occur.
+- ``seed``: the thesis' scheme, kept as the baseline: L = [m | U] with unit
+  columns U scaled by 10 and clamped to [−1, 1], the mean clamped to [0, 1],
+  and Σ folded into R = [1; Σ Vᵀ] (one global range for all layers).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+QUANT_MODES = ("layer", "seed")
+
+
+def quantize_layers(x: np.ndarray, bits: int, ranges: np.ndarray | None = None):
+    """Quantize (K, N) float layers. Returns q (K, N) uint8/uint16 and ranges (K, 2) float32.
+
+    ranges: optional fixed (K, 2) (offset, scale); default per-layer [min, max].
+    Values outside a fixed range are clamped.
+    """
+    qmax = (1 << bits) - 1
+    x = np.asarray(x, dtype=np.float64)
+    if ranges is None:
+        lo, hi = x.min(axis=1), x.max(axis=1)
+        ranges = np.stack([lo, hi - lo], axis=1)
+    ranges = np.asarray(ranges, dtype=np.float32)
+    off, scale = ranges[:, :1].astype(np.float64), ranges[:, 1:].astype(np.float64)
+    safe = np.where(scale > 0, scale, 1.0)
+    q = np.rint((x - off) / safe * qmax)
+    q = np.where(scale > 0, np.clip(q, 0, qmax), 0)
+    return q.astype(np.uint8 if bits == 8 else np.uint16), ranges
+
+
+def dequantize_layers(q: np.ndarray, ranges: np.ndarray, bits: int) -> np.ndarray:
+    """(K, N) float32 values of quantized layers (the decoders' formula)."""
+    qmax = np.float32((1 << bits) - 1)
+    r = np.asarray(ranges, dtype=np.float32)
+    return r[:, :1] + r[:, 1:] * (np.asarray(q, dtype=np.float32) / qmax)
+
+
+def split_seed(mean: np.ndarray, us: np.ndarray, vt: np.ndarray):
+    """Re-split L = [m | UΣ], R = [1; Vᵀ] as the seed stores it: L = [m | U], R = [1; ΣVᵀ]."""
+    sigma = np.linalg.norm(us, axis=0)
+    safe = np.where(sigma > 0, sigma, 1.0)
+    return us / safe, vt * sigma[:, None]
+
+
+def seed_ranges(n_layers: int) -> np.ndarray:
+    """Fixed ranges of the seed: mean in [0, 1], components 10·U in [−1, 1]."""
+    r = np.tile(np.array([[-0.1, 0.2]], dtype=np.float32), (n_layers, 1))
+    r[0] = (0.0, 1.0)
+    return r

@@ -1,0 +1,65 @@
+r"""Error report of a packed BTF against its raw data.
+
+For each view v (subset s) with raw block ``A_v`` (H·W × Lt·3), decoded
+layers ``L̂_s`` (H·W × C+1) and weights ``R_v`` (C+1 × Lt·3), the squared error
+of the prefix of the first k components follows from Gram matrices without
+forming any reconstruction:
+
+.. math::
+
+    \|A - L̂_{:k} R_{:k}\|^2 = \|A\|^2 - 2 \sum_{j \le k} X_{jj}
+        + \sum_{i, j \le k} (L̂^\top L̂)_{ij} (R R^\top)_{ij},
+    \qquad X = L̂^\top A R^\top .
+
+PSNR uses the largest raw value as the peak: ``20 log10(peak / RMSE)``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def prefix_sq_errors(a: np.ndarray, lhat: np.ndarray, r: np.ndarray, gl: np.ndarray | None = None):
+    """(C+1,) squared errors of prefixes 0..C (0 = mean only) for one block.
+
+    a: (N, M) raw; lhat: (N, C+1) decoded layers; r: (C+1, M) weights;
+    gl: optional precomputed lhatᵀ lhat.
+    """
+    a = a.astype(np.float64, copy=False)
+    r = r.astype(np.float64)
+    lhat = lhat.astype(np.float64, copy=False)
+    gl = lhat.T @ lhat if gl is None else gl
+    x = lhat.T @ (a @ r.T)
+    quad = gl * (r @ r.T)
+    cum_cross = np.cumsum(np.diag(x))
+    cum_quad = np.array([quad[: k + 1, : k + 1].sum() for k in range(len(r))])
+    return np.maximum(float(np.sum(a * a)) - 2 * cum_cross + cum_quad, 0.0)
+
+
+def summarize(sq: np.ndarray, count: int, sum_sq: float, peak: float) -> list[dict]:
+    """Prefix table: RMSE, relative RMSE (% of the raw RMS value) and PSNR (dB)."""
+    rms = math.sqrt(sum_sq / count)
+    rows = []
+    for k, e in enumerate(sq):
+        rmse = math.sqrt(e / count)
+        rows.append({
+            "components": k,
+            "rmse": rmse,
+            "rel_rmse_pct": 100.0 * rmse / rms if rms > 0 else 0.0,
+            "psnr_db": 20 * math.log10(peak / rmse) if rmse > 0 and peak > 0 else math.inf,
+        })
+    return rows
+
+
+def format_report(rep: dict) -> str:
+    """Human-readable lines of a stored error report."""
+    lines = [f"{'components':>10} {'RMSE':>11} {'rel. RMSE':>10} {'PSNR':>9}"]
+    for row in rep["prefix"]:
+        lines.append(f"{row['components']:>10} {row['rmse']:>11.3e} {row['rel_rmse_pct']:>9.2f}% "
+                     f"{row['psnr_db']:>7.2f}dB")
+    b = rep["bytes"]
+    lines.append(f"payload {b['payload'] / 1e6:.3f} MB (L {b['L'] / 1e6:.3f}, R {b['R'] / 1e6:.3f}, "
+                 f"tables {b['tables'] / 1e6:.3f}); ratio {rep['ratio_float32']:.1f}:1 vs float32 raw, "
+                 f"{rep['ratio_uint8']:.1f}:1 vs 8-bit raw")
+    return "\n".join(lines)

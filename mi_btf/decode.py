@@ -1,0 +1,107 @@
+r"""Reference decoders in numpy: the ground truth every other decoder is tested against.
+
+A packed BTF reconstructs the image of measured view v and light l as
+
+.. math::
+
+    \hat A(x, v, l, c) = \sum_{k=0}^{C} \big(o_{k,s} + d_{k,s}\, q_k(x) / q_{max}\big)\, R_{k, v, l, c},
+    \qquad s = \mathrm{subset}(v),
+
+where ``q`` are the stored layers, ``(o, d)`` their ranges and ``R[0] = 1``.
+At arbitrary directions the 3 × 3 (view, light) pairs of the Hatka–Haindl
+triangles are blended with weights ``w_view[a] · w_light[b]``, and texels are
+filtered bilinearly with wrap-around (texel centres at ``(i + ½) / W``).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .interp import lookup
+
+
+def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
+    """Texel rows, columns (N, K) int64 and weights (N, K) float64 for uv (N, 2).
+
+    ``u`` runs along columns (x), ``v`` along rows (y); both wrap with period 1.
+    ``filter`` is 'bilinear' (K = 4) or 'nearest' (K = 1).
+    """
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if filter == "nearest":
+        c = np.floor(uv[:, 0] * width).astype(np.int64) % width
+        r = np.floor(uv[:, 1] * height).astype(np.int64) % height
+        return r[:, None], c[:, None], np.ones((len(uv), 1))
+    if filter != "bilinear":
+        raise ValueError(f"filter must be 'bilinear' or 'nearest', not {filter!r}")
+    x = uv[:, 0] * width - 0.5
+    y = uv[:, 1] * height - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = x - x0, y - y0
+    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    cols = np.stack([x0, x0 + 1, x0, x0 + 1], axis=1) % width
+    rows = np.stack([y0, y0, y0 + 1, y0 + 1], axis=1) % height
+    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    return rows, cols, wts
+
+
+def interpolate(fetch, view_tri, light_tri, uv, view, light, height, width, filter="bilinear"):
+    """(N, 3) float64 Hatka–Haindl blend of ``fetch`` over 3 × 3 (view, light) pairs.
+
+    fetch(v, l, rows, cols, wts) -> (N, 3) returns the spatially filtered value
+    at measured view indices v (N,) and light indices l (N,).
+    view, light: (N, 3) directions in the local frame (towards camera / light).
+    """
+    vi, wv = lookup(view_tri, view)
+    li, wl = lookup(light_tri, light)
+    rows, cols, wts = texel_taps(uv, height, width, filter)
+    out = np.zeros((len(vi), 3))
+    for a in range(3):
+        for b in range(3):
+            w = wv[:, a] * wl[:, b]
+            out += w[:, None] * fetch(vi[:, a], li[:, b], rows, cols, wts)
+    return out
+
+
+def packed_fetch(p, components: int | None = None):
+    """A ``fetch`` for :func:`interpolate` reading a :class:`~mi_btf.packed.PackedBTF`."""
+    lay = p.layers(components).astype(np.float64)        # (k+1, S, H, W)
+    r = np.asarray(p.R[: lay.shape[0]], dtype=np.float64)  # (k+1, V, Lt, 3)
+    sub = np.asarray(p.view_subset)
+
+    def fetch(v, l, rows, cols, wts):
+        s = sub[v]
+        tex = np.einsum("knj,nj->kn", lay[:, s[:, None], rows, cols], wts)   # (k+1, N)
+        return np.einsum("kn,knc->nc", tex, r[:, v, l, :])
+
+    return fetch
+
+
+def raw_fetch(raw):
+    """A ``fetch`` for :func:`interpolate` reading a :class:`~mi_btf.raw.RawBTF`."""
+    vals = raw.values
+
+    def fetch(v, l, rows, cols, wts):
+        out = np.zeros((len(v), 3))
+        for j in range(rows.shape[1]):
+            out += wts[:, j, None] * np.asarray(vals[v, l, rows[:, j], cols[:, j]], dtype=np.float64)
+        return out
+
+    return fetch
+
+
+def decode(p, uv, view, light, components=None, filter="bilinear") -> np.ndarray:
+    """(N, 3) decoded values of packed BTF p at uv (N, 2) and directions (N, 3)."""
+    h, w = p.L.shape[2:]
+    return interpolate(packed_fetch(p, components), p.view_tri, p.light_tri, uv, view, light, h, w, filter)
+
+
+def decode_raw(raw, view_tri, light_tri, uv, view, light, filter="bilinear") -> np.ndarray:
+    """(N, 3) raw BTF values with the same interpolation as :func:`decode`."""
+    _, _, h, w = raw.shape
+    return interpolate(raw_fetch(raw), view_tri, light_tri, uv, view, light, h, w, filter)
+
+
+def decode_image(p, view: int, light: int, components=None) -> np.ndarray:
+    """(H, W, 3) float32 image of measured view and light indices."""
+    lay = p.layers(components)[:, int(p.view_subset[view])]                 # (k+1, H, W)
+    r = np.asarray(p.R[: lay.shape[0], view, light, :], dtype=np.float32)   # (k+1, 3)
+    return np.einsum("khw,kc->hwc", lay, r)

@@ -1,0 +1,274 @@
+"""The packed BTF file (``.btfz``): a safetensors container in GPU texture layout.
+
+See ``docs/format.md`` for the normative description. In short, with C
+components, S view subsets, V views, Lt lights and an H × W texel grid:
+
+========================  =========  ================  ==========================================
+tensor                    dtype      shape             meaning
+========================  =========  ================  ==========================================
+``L``                     u8 / u16   (C+1, S, H, W)    quantized layers [mean | UΣ], component-major
+``L_range``               f32        (C+1, S, 2)       (offset, scale): x = offset + scale·q/qmax
+``R``                     f16        (C+1, V, Lt, 3)   [1; Vᵀ] per view, light and RGB channel
+``view_subset``           i32        (V,)              subset holding each view
+``view_dirs``             f32        (V, 3)            measured view directions
+``light_dirs``            f32        (Lt, 3)           measured light directions
+``{view,light}_planes``   f32        (T, 3, 3)         triangle edge normals (Hatka–Haindl)
+``{view,light}_index``    i32        (T, 3)            measured direction of each vertex
+``{view,light}_adj``      i32        (T, 3)            neighbour across each edge, -1 none
+``{view,light}_grid``     i32        (G, G)            triangle at each parabolic-map cell
+========================  =========  ================  ==========================================
+"""
+from __future__ import annotations
+
+import json
+import math
+import mmap
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_path
+from .interp import Triangulation
+from .raw import COLOUR_SPACE, CONVENTION, FormatError
+
+FORMAT = "mi-btf"
+VERSION = 1
+SUFFIX = ".btfz"
+MAX_HEADER = 16 << 20            # bytes of JSON header a reader accepts
+_ST_DTYPES = {"U8": np.uint8, "U16": np.uint16, "I32": np.int32, "F16": np.float16, "F32": np.float32}
+_NP_TO_ST = {np.dtype(v).newbyteorder("<"): k for k, v in _ST_DTYPES.items()}
+TABLES = ("planes", "index", "adj", "grid")
+
+
+@dataclass
+class PackedBTF:
+    """An opened, validated packed BTF. Arrays are read-only memory maps.
+
+    L: (C+1, S, H, W) uint8 or uint16; L_range: (C+1, S, 2) float32;
+    R: (C+1, V, Lt, 3) float16; view_subset: (V,) int32;
+    view_dirs, light_dirs: (N, 3) float32; view_tri, light_tri: Triangulation
+    (without ``verts``); meta: the metadata dict; offsets: tensor name ->
+    (begin, end) absolute byte range in the file.
+    """
+
+    L: np.ndarray
+    L_range: np.ndarray
+    R: np.ndarray
+    view_subset: np.ndarray
+    view_dirs: np.ndarray
+    light_dirs: np.ndarray
+    view_tri: Triangulation
+    light_tri: Triangulation
+    meta: dict
+    offsets: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def components(self) -> int:
+        return int(self.L.shape[0]) - 1
+
+    @property
+    def qmax(self) -> int:
+        return (1 << int(self.meta["bits"])) - 1
+
+    def layers(self, components: int | None = None) -> np.ndarray:
+        """(k+1, S, H, W) float32 dequantized layers [mean | first k components]."""
+        k = self.components if components is None else int(components)
+        q = np.asarray(self.L[: k + 1], dtype=np.float32)
+        rng = np.asarray(self.L_range[: k + 1], dtype=np.float32)
+        return rng[:, :, 0, None, None] + rng[:, :, 1, None, None] * (q / np.float32(self.qmax))
+
+    def component_range(self, k: int) -> tuple[int, int]:
+        """Absolute byte range of layer k (0 = mean) of every subset in the file."""
+        begin, end = self.offsets["L"]
+        step = (end - begin) // self.L.shape[0]
+        return begin + k * step, begin + (k + 1) * step
+
+    def header_bytes(self) -> int:
+        """Bytes before the first tensor (8-byte length + JSON header)."""
+        return min(b for b, _ in self.offsets.values())
+
+
+def tables_of(prefix: str, tri: Triangulation) -> dict[str, np.ndarray]:
+    return {f"{prefix}_{t}": getattr(tri, t) for t in TABLES}
+
+
+def write_packed(path, tensors: dict[str, np.ndarray], meta: dict) -> Path:
+    """Write tensors + metadata as a safetensors file, atomically.
+
+    The result is re-opened with :func:`read_packed` before it is renamed into
+    place, so a file that would not validate is never written.
+    """
+    from safetensors.numpy import save_file
+
+    path = Path(path)
+    arrays = {k: np.ascontiguousarray(v) for k, v in tensors.items()}
+    with atomic_path(path) as tmp:
+        save_file(arrays, str(tmp), metadata={"mi_btf": json.dumps(meta, sort_keys=True)})
+        read_packed(tmp, _name=path)
+    return path
+
+
+def _fail(path, what):
+    raise FormatError(path, what)
+
+
+def _int_field(path, meta, key, lo, hi):
+    v = meta.get(key)
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        _fail(path, f"metadata field '{key}' is {v!r}; expected an integer in [{lo}, {hi}]")
+    return v
+
+
+def read_header(path, _name=None) -> tuple[dict, dict, int]:
+    """Parse and check the safetensors header of `path` against its size.
+
+    Returns (tensor entries, metadata dict, data start offset). Nothing is
+    allocated from what the header claims before it is checked against the file.
+    """
+    name = _name or path
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            _fail(name, f"truncated: {size} bytes, not even a header length")
+        n = int.from_bytes(head, "little")
+        if n > MAX_HEADER or n > size - 8:
+            _fail(name, f"header length {n} exceeds the file ({size} bytes) or the limit {MAX_HEADER}")
+        raw = f.read(n)
+    try:
+        header = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        _fail(name, f"header is not valid JSON ({e.__class__.__name__}: {e})")
+    if not isinstance(header, dict):
+        _fail(name, "header is not a JSON object")
+    md = header.pop("__metadata__", None)
+    if not isinstance(md, dict) or not isinstance(md.get("mi_btf"), str):
+        _fail(name, "no '__metadata__.mi_btf' entry: not a mi-btf packed file")
+    try:
+        meta = json.loads(md["mi_btf"])
+    except json.JSONDecodeError as e:
+        _fail(name, f"metadata 'mi_btf' is not valid JSON ({e})")
+    if not isinstance(meta, dict):
+        _fail(name, "metadata 'mi_btf' is not a JSON object")
+    start = 8 + n
+    data = size - start
+    spans = []
+    for key, ent in header.items():
+        if not isinstance(ent, dict) or set(ent) != {"dtype", "shape", "data_offsets"}:
+            _fail(name, f"tensor '{key}': entry must have dtype, shape and data_offsets")
+        dt, shape, off = ent["dtype"], ent["shape"], ent["data_offsets"]
+        if dt not in _ST_DTYPES:
+            _fail(name, f"tensor '{key}': dtype {dt!r} is not one of {sorted(_ST_DTYPES)}")
+        if (not isinstance(shape, list) or len(shape) > 8
+                or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 1 << 40 for s in shape)):
+            _fail(name, f"tensor '{key}': shape {shape!r} is not a list of sizes")
+        if (not isinstance(off, list) or len(off) != 2
+                or not all(isinstance(o, int) and not isinstance(o, bool) for o in off)
+                or not 0 <= off[0] <= off[1] <= data):
+            _fail(name, f"tensor '{key}': data_offsets {off!r} lie outside the {data} data bytes of the file")
+        need = math.prod(shape) * np.dtype(_ST_DTYPES[dt]).itemsize
+        if off[1] - off[0] != need:
+            _fail(name, f"tensor '{key}': shape {shape} of {dt} needs {need} bytes, "
+                        f"data_offsets give {off[1] - off[0]}")
+        spans.append((off[0], off[1], key))
+    spans.sort()
+    for (b0, e0, k0), (b1, e1, k1) in zip(spans, spans[1:]):
+        if b1 < e0:
+            _fail(name, f"tensors '{k0}' and '{k1}' overlap")
+    return header, meta, start
+
+
+def read_packed(path, _name=None) -> PackedBTF:
+    """Open and fully validate a packed BTF file (see ``docs/format.md``)."""
+    path = Path(path)
+    name = Path(_name) if _name else path
+    if not path.is_file():
+        raise FormatError(name, "no such file")
+    header, meta, start = read_header(path, name)
+
+    if meta.get("format") != FORMAT:
+        _fail(name, f"metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("version") != VERSION:
+        _fail(name, f"metadata field 'version' is {meta.get('version')!r}; this reader reads version {VERSION}")
+    if meta.get("convention") != CONVENTION:
+        _fail(name, f"metadata field 'convention' is {meta.get('convention')!r}, expected {CONVENTION!r}")
+    if meta.get("colour_space") != COLOUR_SPACE:
+        _fail(name, f"metadata field 'colour_space' is {meta.get('colour_space')!r}, expected {COLOUR_SPACE!r}")
+    if meta.get("bits") not in (8, 16):
+        _fail(name, f"metadata field 'bits' is {meta.get('bits')!r}, expected 8 or 16")
+    h = _int_field(name, meta, "height", 1, 1 << 15)
+    w = _int_field(name, meta, "width", 1, 1 << 15)
+    v = _int_field(name, meta, "views", 3, 1 << 16)
+    lt = _int_field(name, meta, "lights", 3, 1 << 16)
+    c = _int_field(name, meta, "components", 0, 4096)
+    s = _int_field(name, meta, "subsets", 1, v)
+    _int_field(name, meta, "subset_size", 1, v)
+
+    ldt = "U8" if meta["bits"] == 8 else "U16"
+    expect = {
+        "L": (ldt, [c + 1, s, h, w]),
+        "L_range": ("F32", [c + 1, s, 2]),
+        "R": ("F16", [c + 1, v, lt, 3]),
+        "view_subset": ("I32", [v]),
+        "view_dirs": ("F32", [v, 3]),
+        "light_dirs": ("F32", [lt, 3]),
+    }
+    for pre in ("view", "light"):
+        t = header.get(f"{pre}_planes", {}).get("shape", [None])[0]
+        g = header.get(f"{pre}_grid", {}).get("shape", [None])[0]
+        if not isinstance(t, int) or not isinstance(g, int) or not (1 <= t <= 1 << 20 and 1 <= g <= 4096):
+            _fail(name, f"tensors '{pre}_planes' / '{pre}_grid' missing or of bad shape")
+        expect.update({f"{pre}_planes": ("F32", [t, 3, 3]), f"{pre}_index": ("I32", [t, 3]),
+                       f"{pre}_adj": ("I32", [t, 3]), f"{pre}_grid": ("I32", [g, g])})
+    for key, (dt, shape) in expect.items():
+        ent = header.get(key)
+        if ent is None:
+            _fail(name, f"tensor '{key}' is missing")
+        if ent["dtype"] != dt or ent["shape"] != shape:
+            _fail(name, f"tensor '{key}' is {ent['dtype']}{ent['shape']}, expected {dt}{shape} "
+                        f"from the metadata")
+    extra = sorted(set(header) - set(expect))
+    if extra:
+        _fail(name, f"unknown tensors {extra}")
+
+    with open(path, "rb") as f:
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    arr, offsets = {}, {}
+    for key, ent in header.items():
+        b, e = ent["data_offsets"]
+        offsets[key] = (start + b, start + e)
+        dt = np.dtype(_ST_DTYPES[ent["dtype"]]).newbyteorder("<")
+        arr[key] = np.frombuffer(mm, dtype=dt, count=math.prod(ent["shape"]), offset=start + b).reshape(ent["shape"])
+
+    for key in ("L_range", "R", "view_dirs", "light_dirs", "view_planes", "light_planes"):
+        if not np.all(np.isfinite(arr[key])):
+            _fail(name, f"tensor '{key}' has non-finite values")
+    if np.any(arr["L_range"][..., 1] < 0):
+        _fail(name, "tensor 'L_range' has a negative scale")
+    sub = arr["view_subset"]
+    if sub.min() < 0 or sub.max() >= s or len(np.unique(sub)) != s:
+        _fail(name, f"tensor 'view_subset' must map views onto all of 0..{s - 1}")
+    for key, n_dirs in (("view", v), ("light", lt)):
+        d = arr[f"{key}_dirs"].astype(np.float64)
+        if np.abs(np.linalg.norm(d, axis=1) - 1).max() > 1e-3 or d[:, 2].min() <= 0:
+            _fail(name, f"tensor '{key}_dirs' must hold unit vectors above the horizon")
+        t = arr[f"{key}_planes"].shape[0]
+        idx, adj, grid = arr[f"{key}_index"], arr[f"{key}_adj"], arr[f"{key}_grid"]
+        if idx.min() < 0 or idx.max() >= n_dirs:
+            _fail(name, f"tensor '{key}_index' refers to directions outside 0..{n_dirs - 1}")
+        if adj.min() < -1 or adj.max() >= t:
+            _fail(name, f"tensor '{key}_adj' refers to triangles outside -1..{t - 1}")
+        if grid.min() < 0 or grid.max() >= t:
+            _fail(name, f"tensor '{key}_grid' refers to triangles outside 0..{t - 1}")
+
+    def tri(pre):
+        return Triangulation(planes=arr[f"{pre}_planes"], index=arr[f"{pre}_index"],
+                             adj=arr[f"{pre}_adj"], grid=arr[f"{pre}_grid"], verts=None)
+
+    return PackedBTF(L=arr["L"], L_range=arr["L_range"], R=arr["R"], view_subset=sub,
+                     view_dirs=arr["view_dirs"], light_dirs=arr["light_dirs"],
+                     view_tri=tri("view"), light_tri=tri("light"), meta=meta,
+                     offsets=offsets, path=name)

@@ -1,0 +1,184 @@
+"""Raw (uncompressed) BTFs: the data model and its memory-mappable layout.
+
+A raw BTF is a folder holding
+
+- ``values.npy``: (V, Lt, H, W, 3) little-endian float32, linear RGB; entry
+  ``[v, l, y, x]`` is the texel in row y (texture v) and column x (texture u)
+  seen from view direction v under light direction l;
+- ``btf.json``: the direction tables and metadata (see ``docs/format.md``).
+
+Values follow the *measured convention*: apparent BRDF × cos θ_light, i.e. the
+radiance leaving the texel under a directional light of unit irradiance at
+normal incidence. ``values.npy`` is opened memory-mapped, so BTFs larger than
+RAM are processed view by view.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import sampling
+from .atomic import atomic_path
+
+RAW_FORMAT = "mi-btf-raw"
+RAW_VERSION = 1
+CONVENTION = "brdf_cos_light"
+COLOUR_SPACE = "linear_srgb"
+
+
+class FormatError(ValueError):
+    """A file that is not what it claims to be; the message names file and field."""
+
+    def __init__(self, path, what: str):
+        super().__init__(f"{path}: {what}")
+        self.path = str(path)
+
+
+@dataclass
+class RawBTF:
+    """An opened raw BTF.
+
+    values: (V, Lt, H, W, 3) float32, possibly a read-only memory map.
+    view_dirs: (V, 3) float32 unit vectors, local frame.
+    light_dirs: (Lt, 3) float32 unit vectors, local frame.
+    meta: dict, the rest of ``btf.json`` (sampling names, source, ...).
+    """
+
+    values: np.ndarray
+    view_dirs: np.ndarray
+    light_dirs: np.ndarray
+    meta: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        v, l, h, w, _ = self.values.shape
+        return v, l, h, w
+
+    def view_block(self, v: int) -> np.ndarray:
+        """(H·W, Lt·3) float32: all lights of view v in the per-texel
+        arrangement (columns ordered light-major, then RGB)."""
+        _, lt, h, w, _ = self.values.shape
+        blk = np.asarray(self.values[v], dtype=np.float32)          # (Lt, H, W, 3)
+        return np.ascontiguousarray(blk.transpose(1, 2, 0, 3).reshape(h * w, lt * 3))
+
+
+def _meta_json(view_dirs, light_dirs, h, w, meta) -> dict:
+    out = {
+        "format": RAW_FORMAT,
+        "version": RAW_VERSION,
+        "shape": [len(view_dirs), len(light_dirs), h, w, 3],
+        "dtype": "float32",
+        "convention": CONVENTION,
+        "colour_space": COLOUR_SPACE,
+        "sampling": {
+            "views": sampling.identify(view_dirs) or "custom",
+            "lights": sampling.identify(light_dirs) or "custom",
+        },
+        "view_dirs": np.asarray(view_dirs, dtype=np.float64).round(8).tolist(),
+        "light_dirs": np.asarray(light_dirs, dtype=np.float64).round(8).tolist(),
+    }
+    out.update({k: v for k, v in (meta or {}).items() if k not in out})
+    return out
+
+
+class RawWriter:
+    """Context manager that creates a raw BTF folder atomically.
+
+    ``values`` is a writable (V, Lt, H, W, 3) float32 memory map; fill it, and
+    on a clean exit the folder is renamed into place.
+    """
+
+    def __init__(self, path, view_dirs, light_dirs, height: int, width: int, meta=None):
+        self.path = Path(path)
+        self.view_dirs = sampling.check_directions(view_dirs, "view directions")
+        self.light_dirs = sampling.check_directions(light_dirs, "light directions")
+        self.h, self.w = int(height), int(width)
+        self.meta = dict(meta or {})
+        self._ctx = None
+
+    def __enter__(self):
+        self._ctx = atomic_path(self.path, directory=True)
+        self._tmp = self._ctx.__enter__()
+        shape = (len(self.view_dirs), len(self.light_dirs), self.h, self.w, 3)
+        self.values = np.lib.format.open_memmap(self._tmp / "values.npy", mode="w+",
+                                                dtype="<f4", shape=shape)
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.values.flush()
+            del self.values
+            doc = _meta_json(self.view_dirs, self.light_dirs, self.h, self.w, self.meta)
+            (self._tmp / "btf.json").write_text(json.dumps(doc, indent=1))
+        else:
+            self.values = None
+        return self._ctx.__exit__(exc_type, exc, tb)
+
+
+def write_raw(path, values, view_dirs, light_dirs, meta=None) -> Path:
+    """Write (V, Lt, H, W, 3) values as a raw BTF folder at `path`."""
+    values = np.asarray(values)
+    v, l, h, w, c = values.shape
+    if (v, l, c) != (len(view_dirs), len(light_dirs), 3):
+        raise ValueError(f"values shape {values.shape} does not match {len(view_dirs)} views, "
+                         f"{len(light_dirs)} lights, RGB")
+    with RawWriter(path, view_dirs, light_dirs, h, w, meta) as wr:
+        for i in range(v):
+            wr.values[i] = values[i]
+    return Path(path)
+
+
+def open_raw(path, mmap: bool = True) -> RawBTF:
+    """Open and validate a raw BTF folder; values are memory-mapped read-only."""
+    path = Path(path)
+    jpath, npath = path / "btf.json", path / "values.npy"
+    if not path.is_dir():
+        raise FormatError(path, "not a raw BTF folder (expected btf.json and values.npy inside)")
+    for p in (jpath, npath):
+        if not p.is_file():
+            raise FormatError(p, "missing")
+    if jpath.stat().st_size > 64 << 20:
+        raise FormatError(jpath, "implausibly large (> 64 MiB)")
+    try:
+        doc = json.loads(jpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FormatError(jpath, f"not valid JSON ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != RAW_FORMAT:
+        raise FormatError(jpath, f"field 'format' must be {RAW_FORMAT!r}")
+    if doc.get("version") != RAW_VERSION:
+        raise FormatError(jpath, f"field 'version' is {doc.get('version')!r}; this reader knows {RAW_VERSION}")
+    if doc.get("convention") != CONVENTION:
+        raise FormatError(jpath, f"field 'convention' must be {CONVENTION!r}")
+    try:
+        vd = sampling.check_directions(doc.get("view_dirs"), "view_dirs")
+        ld = sampling.check_directions(doc.get("light_dirs"), "light_dirs")
+    except (ValueError, TypeError) as e:
+        raise FormatError(jpath, f"field {e}") from None
+    shape = doc.get("shape")
+    if (not isinstance(shape, list) or len(shape) != 5 or not all(isinstance(s, int) and s > 0 for s in shape)
+            or shape[4] != 3 or shape[0] != len(vd) or shape[1] != len(ld)):
+        raise FormatError(jpath, f"field 'shape' {shape!r} must be [V, Lt, H, W, 3] matching "
+                                 f"{len(vd)} view_dirs and {len(ld)} light_dirs")
+    with open(npath, "rb") as f:
+        try:
+            major, minor = np.lib.format.read_magic(f)
+            hdr = (np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0)(f)
+        except ValueError as e:
+            raise FormatError(npath, f"not a .npy file ({e})") from None
+        offset = f.tell()
+    nshape, fortran, dtype = hdr
+    if list(nshape) != shape or fortran or dtype != np.dtype("<f4"):
+        raise FormatError(npath, f"array is {dtype}{list(nshape)}{' (Fortran order)' if fortran else ''}; "
+                                 f"btf.json says <f4{shape}")
+    need = offset + math.prod(shape) * 4
+    have = npath.stat().st_size
+    if have != need:
+        raise FormatError(npath, f"file is {have} bytes, the header needs {need} (truncated or padded)")
+    values = np.load(npath, mmap_mode="r" if mmap else None)
+    meta = {k: v for k, v in doc.items() if k not in ("view_dirs", "light_dirs")}
+    return RawBTF(values=values, view_dirs=vd, light_dirs=ld, meta=meta, path=path)
