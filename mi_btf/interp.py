@@ -27,7 +27,8 @@ exactly when P lies in the triangle's cone.
 Locating the triangle needs no search: a grid over the parabolic map
 ``(x, y) / (1 + z)`` of the hemisphere stores the triangle that contains each
 cell centre; from there a visibility walk moves across the edge with the most
-negative ``s_i``, for at most :data:`WALK_STEPS` steps. This module is the
+negative ``s_i``, for at most :data:`WALK_STEPS` steps (near a vertex shared by
+many triangles the walk circles it, so a few queries need 3–5 steps). This module is the
 reference that the drjit and GLSL decoders follow line by line.
 """
 from __future__ import annotations
@@ -37,8 +38,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import ConvexHull
 
-#: Steps of the visibility walk from the grid's triangle (fixed, no search).
-WALK_STEPS = 4
+#: Most steps of the visibility walk from the grid's triangle. A walk stops as
+#: soon as the query is inside; over 3·10⁵ random queries the built-in
+#: samplings need at most 5 steps, 99 % need at most 1.
+WALK_STEPS = 8
 #: Cells per side of the parabolic-map grid.
 GRID_SIZE = 64
 
@@ -109,25 +112,35 @@ def triangulate(dirs, grid_size: int = GRID_SIZE) -> Triangulation:
 
     pts = check_directions(dirs).astype(np.float64)
     n = len(pts)
-    # Border of the cap: vertices that share a hull facet with the south pole.
-    south = ConvexHull(np.vstack([pts, [[0.0, 0.0, -1.0]]]))
-    border = np.unique(south.simplices[np.any(south.simplices == n, axis=1)])
-    border = border[border != n]
+    # The cap: hull facets of the measured directions that the south pole does
+    # not see; the facets through the south pole name the border edges.
+    hull = ConvexHull(np.vstack([pts, [[0.0, 0.0, -1.0]]]))
+    through_s = np.any(hull.simplices == n, axis=1)
+    cap = hull.simplices[~through_s]
+    if not np.all(np.isin(np.arange(n), cap)):
+        raise ValueError("triangulation failed: some measured directions are not hull vertices")
+    rim = np.sort(hull.simplices[through_s], axis=1)[:, :2]     # border edges (the south pole is id n)
+    border = np.unique(rim)
     horizon = pts[border].copy()
     horizon[:, 2] = 0.0
     horizon /= np.linalg.norm(horizon, axis=1, keepdims=True)
+    h_of = {int(b): n + i for i, b in enumerate(border)}
+    # Skirt: each border edge (a, b) and the horizon copies (ha, hb) below it
+    # span exactly the directions between the meridians of a and b under the
+    # border arc; the quad is split into two triangles.
+    skirt = [t for a_, b_ in rim for t in ((a_, b_, h_of[b_]), (a_, h_of[b_], h_of[a_]))]
     allp = np.vstack([pts, horizon])
     to_measured = np.concatenate([np.arange(n), border])
-
-    hull = ConvexHull(allp)
-    keep = hull.equations[:, 2] > 1e-6          # drop the flat bottom (z = 0) facets
-    simp = hull.simplices[keep].copy()
-    if not np.all(np.isin(np.arange(n), simp)):
-        raise ValueError("triangulation failed: some measured directions are not hull vertices")
+    simp = np.vstack([cap, np.asarray(skirt, dtype=cap.dtype)])
     v = allp[simp]
     flip = np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])) < 0
     simp[flip] = simp[flip][:, [0, 2, 1]]
     v = allp[simp]
+    zen = _edge_normals(allp[cap]) @ np.array([0.0, 0.0, 1.0])
+    zen = np.where(np.einsum("ij,ij->i", allp[cap][:, 0], np.cross(allp[cap][:, 1], allp[cap][:, 2]))[:, None] < 0,
+                   -zen, zen)
+    if not np.any(zen.min(axis=1) >= -1e-9):
+        raise ValueError("the measured directions must surround the surface normal (z axis)")
 
     t_count = len(simp)
     adj = np.full((t_count, 3), -1, dtype=np.int64)
@@ -142,12 +155,7 @@ def triangulate(dirs, grid_size: int = GRID_SIZE) -> Triangulation:
                 edges[e] = (t, i)
 
     planes = _edge_normals(v)
-    g = (np.arange(grid_size) + 0.5) / grid_size
-    gu, gv = np.meshgrid(g, g)                   # row = y, column = x
-    centres = from_parabolic(np.stack([gu.ravel(), gv.ravel()], axis=1))
-    s = np.einsum("nk,tik->nti", centres, planes)  # (cells, T, 3)
-    grid = np.argmax(s.min(axis=2), axis=1).reshape(grid_size, grid_size)
-
+    grid = _build_grid(planes, grid_size)
     return Triangulation(
         planes=planes.astype(np.float32),
         index=to_measured[simp].astype(np.int32),
@@ -155,6 +163,29 @@ def triangulate(dirs, grid_size: int = GRID_SIZE) -> Triangulation:
         grid=grid.astype(np.int32),
         verts=v.astype(np.float32),
     )
+
+
+def _walk(planes, adj, t, d, steps):
+    """Visibility walk from triangles t (N,) towards directions d (N, 3);
+    returns the final triangles and the number of steps each one moved."""
+    moved = np.zeros(len(t), dtype=np.int64)
+    for _ in range(steps):
+        s = np.einsum("nk,nik->ni", d, planes[t])
+        worst = np.argmin(s, axis=1)
+        nxt = adj[t, worst]
+        move = (s[np.arange(len(t)), worst] < 0.0) & (nxt >= 0)
+        t = np.where(move, nxt, t)
+        moved += move
+    return t, moved
+
+
+def _build_grid(planes, g: int) -> np.ndarray:
+    """(g, g) triangle containing the centre of each parabolic-map cell."""
+    c = (np.arange(g) + 0.5) / g
+    cu, cv = np.meshgrid(c, c)                                   # row = y, column = x
+    centres = from_parabolic(np.stack([cu.ravel(), cv.ravel()], axis=1))
+    s = np.einsum("nk,tik->nti", centres, planes)
+    return np.argmax(s.min(axis=2), axis=1).reshape(g, g)
 
 
 def grid_cell(grid_size: int, d) -> tuple[np.ndarray, np.ndarray]:
@@ -170,14 +201,7 @@ def locate(tri: Triangulation, d) -> np.ndarray:
     d = np.asarray(d, dtype=np.float64).reshape(-1, 3)
     row, col = grid_cell(tri.grid.shape[0], d)
     t = tri.grid[row, col].astype(np.int64)
-    planes = tri.planes.astype(np.float64)
-    for _ in range(WALK_STEPS):
-        s = np.einsum("nk,nik->ni", d, planes[t])
-        worst = np.argmin(s, axis=1)
-        nxt = tri.adj[t, worst]
-        move = (s[np.arange(len(t)), worst] < 0.0) & (nxt >= 0)
-        t = np.where(move, nxt, t)
-    return t
+    return _walk(tri.planes.astype(np.float64), tri.adj, t, d, WALK_STEPS)[0]
 
 
 def hh_weights(tri: Triangulation, t, d) -> np.ndarray:

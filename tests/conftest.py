@@ -1,0 +1,25 @@
+import numpy as np
+import pytest
+
+from mi_btf import raw as rawm
+from mi_btf import sampling
+
+
+def low_rank_values(rank: int, views: int, lights: int, h: int, w: int, seed: int = 0) -> np.ndarray:
+    """(V, Lt, H, W, 3) float32 BTF of exact rank `rank + 1` in the per-texel arrangement."""
+    rng = np.random.default_rng(seed)
+    u = rng.random((rank + 1, h * w))
+    r = rng.random((rank + 1, views, lights, 3)) / (rank + 1)
+    return np.einsum("kx,kvlc->vlxc", u, r).reshape(views, lights, h, w, 3).astype(np.float32)
+
+
+@pytest.fixture(scope="session")
+def ubo():
+    return sampling.directions("ubo2003")
+
+
+@pytest.fixture(scope="session")
+def low_rank_raw(tmp_path_factory, ubo):
+    path = tmp_path_factory.mktemp("raw") / "lowrank.raw"
+    rawm.write_raw(path, low_rank_values(3, 81, 81, 12, 10), ubo, ubo, meta={"source": {"kind": "test"}})
+    return path

@@ -1,0 +1,127 @@
+import numpy as np
+import pytest
+
+from mi_btf import interp, sampling
+
+
+@pytest.fixture(scope="module", params=["ubo2003", "ubo2014", "random"])
+def tri_dirs(request):
+    if request.param == "random":
+        rng = np.random.default_rng(3)
+        d = rng.normal(size=(60, 3))
+        d[:, 2] = np.abs(d[:, 2]) + 0.2
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d = d.astype(np.float32)
+    else:
+        d = sampling.directions(request.param)
+    return interp.triangulate(d), d
+
+
+def hemisphere(n, seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 3))
+    q[:, 2] = np.abs(q[:, 2])
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def test_sampling_counts():
+    assert sampling.directions("ubo2003").shape == (81, 3)
+    assert sampling.directions("ubo2014").shape == (151, 3)
+    th, ph = sampling.dirs_to_angles(sampling.directions("ubo2003"))
+    assert sorted(set(np.round(th).astype(int))) == [0, 15, 30, 45, 60, 75]
+    assert np.sum(np.round(th) == 75) == 24 and ph[np.round(th) == 75].min() == pytest.approx(0, abs=1e-4)
+
+
+def test_located_triangle_contains_query(tri_dirs):
+    tri, _ = tri_dirs
+    q = hemisphere(100_000)
+    t = interp.locate(tri, q)
+    s = np.einsum("nk,nik->ni", q, tri.planes[t].astype(np.float64))
+    assert s.min() > -1e-6          # inside (or on an edge of) the cone of its triangle
+
+
+def test_weights_against_determinant_formula(tri_dirs):
+    tri, _ = tri_dirs
+    q = hemisphere(2000, 1)
+    t = interp.locate(tri, q)
+    w = interp.hh_weights(tri, t, q)
+    v = tri.verts[t].astype(np.float64)
+    det = lambda a, b, c: np.abs(np.einsum("ni,ni->n", a, np.cross(b, c)))
+    ref = np.stack([det(q, v[:, 1], v[:, 2]), det(v[:, 0], q, v[:, 2]), det(v[:, 0], v[:, 1], q)], axis=1)
+    ref /= ref.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(w, ref, atol=1e-6)
+    assert w.min() >= 0
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+    # the weights reproduce the query on the triangle's plane (barycentric of the central projection)
+    x = np.einsum("ni,nij->nj", w, v)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    np.testing.assert_allclose(x, q, atol=1e-5)
+
+
+def test_measured_directions_exact(tri_dirs):
+    tri, d = tri_dirs
+    idx, w = interp.lookup(tri, d)
+    top = np.argmax(w, axis=1)
+    assert np.array_equal(idx[np.arange(len(d)), top], np.arange(len(d)))
+    assert np.abs(w.max(axis=1) - 1).max() < 1e-5     # float32 edge normals
+
+
+def test_continuous_across_every_edge(tri_dirs):
+    """Probe both sides of every interior edge: the blended weights per measured
+    direction must agree to first order in the offset."""
+    tri, d = tri_dirs
+    n_dirs = len(d)
+    eps = 1e-6
+    worst = 0.0
+    for t in range(tri.n_triangles):
+        for i in range(3):
+            if tri.adj[t, i] < 0:
+                continue
+            a, b = tri.verts[t, (i + 1) % 3].astype(np.float64), tri.verts[t, (i + 2) % 3].astype(np.float64)
+            for f in (0.25, 0.5, 0.75):
+                m = (1 - f) * a + f * b
+                m /= np.linalg.norm(m)
+                nrm = tri.planes[t, i].astype(np.float64)
+                nrm /= np.linalg.norm(nrm)
+                sides = np.stack([m + eps * nrm, m - eps * nrm])
+                sides /= np.linalg.norm(sides, axis=1, keepdims=True)
+                idx, w = interp.lookup(tri, sides)
+                dense = np.zeros((2, n_dirs))
+                np.add.at(dense, (np.repeat([0, 1], 3), idx.ravel()), w.ravel())
+                worst = max(worst, np.abs(dense[0] - dense[1]).max())
+    assert worst < 1e-4
+
+
+def test_below_horizon_extension_is_continuous(tri_dirs):
+    tri, d = tri_dirs
+    phi = np.linspace(0, 2 * np.pi, 721)
+    dense = []
+    for theta in np.radians([80.0, 89.9, 90.0, 95.0]):
+        q = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.full_like(phi, np.cos(theta))], 1)
+        idx, w = interp.lookup(tri, q)
+        m = np.zeros((len(q), len(d)))
+        np.add.at(m, (np.repeat(np.arange(len(q)), 3), idx.ravel()), w.ravel())
+        dense.append(m)
+        # continuous in azimuth
+        assert np.abs(np.diff(m, axis=0)).sum(axis=1).max() < 0.2
+    # below the horizon equals at the horizon
+    np.testing.assert_allclose(dense[2], dense[3], atol=1e-9)
+    np.testing.assert_allclose(dense[1], dense[2], atol=5e-3)
+
+
+def test_walk_is_rarely_long(tri_dirs):
+    tri, _ = tri_dirs
+    q = hemisphere(20000, 5)
+    row, col = interp.grid_cell(tri.grid.shape[0], q)
+    t = tri.grid[row, col]
+    s = np.einsum("nk,nik->ni", q, tri.planes[t].astype(np.float64))
+    assert np.mean(s.min(axis=1) >= 0) > 0.8      # most queries need no step at all
+    _, moved = interp._walk(tri.planes.astype(np.float64), tri.adj, t.astype(np.int64), q, interp.WALK_STEPS)
+    assert moved.max() <= interp.WALK_STEPS - 2  # margin left
+
+
+def test_rejects_bad_directions():
+    with pytest.raises(ValueError, match="horizon"):
+        interp.triangulate(np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0], [0.6, 0.0, 0.8]]))
+    with pytest.raises(ValueError, match="surround"):
+        interp.triangulate(np.array([[0.6, 0, 0.8], [0.6, 0.1, 0.7937], [0.5, 0.3, 0.8124]]))

@@ -1,0 +1,236 @@
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from compress.encoder import compress, compress_file
+from mi_btf import decode, packed, raw as rawm
+from mi_btf.raw import FormatError
+
+from conftest import low_rank_values
+
+
+@pytest.fixture(scope="module")
+def packed_path(tmp_path_factory, low_rank_raw):
+    out = tmp_path_factory.mktemp("p") / "lr.btfz"
+    compress_file(low_rank_raw, out, subset_size=3, components=3, bits=16, progress=False)
+    return out
+
+
+def test_raw_round_trip(tmp_path, ubo):
+    vals = low_rank_values(2, 81, 81, 4, 6, seed=4)
+    rawm.write_raw(tmp_path / "x.raw", vals, ubo, ubo)
+    r = rawm.open_raw(tmp_path / "x.raw")
+    assert np.array_equal(np.asarray(r.values), vals)
+    assert r.meta["sampling"] == {"views": "ubo2003", "lights": "ubo2003"}
+    blk = r.view_block(7)
+    assert blk.shape == (24, 243) and blk[5, 3 * 10 + 2] == vals[7, 10, 0, 5, 2]
+
+
+def test_file_round_trip_bit_exact(tmp_path, low_rank_raw):
+    raw = rawm.open_raw(low_rank_raw)
+    tensors, meta = compress(raw, subset_size=5, components=2, progress=False)
+    packed.write_packed(tmp_path / "a.btfz", tensors, meta)
+    p = packed.read_packed(tmp_path / "a.btfz")
+    for k, v in tensors.items():
+        got = {"L": p.L, "L_range": p.L_range, "R": p.R, "view_subset": p.view_subset,
+               "view_dirs": p.view_dirs, "light_dirs": p.light_dirs}.get(k)
+        if got is None:
+            pre, tab = k.split("_", 1)
+            got = getattr(getattr(p, f"{pre}_tri"), tab)
+        assert got.dtype == v.dtype and np.array_equal(got, v), k
+    assert p.meta == json.loads(json.dumps(meta, sort_keys=True))
+    # the safetensors library reads the same tensors
+    from safetensors.numpy import load_file
+    ref = load_file(str(tmp_path / "a.btfz"))
+    assert set(ref) == set(tensors) and all(np.array_equal(ref[k], tensors[k]) for k in ref)
+    # component k of every subset is one contiguous byte range of the file
+    data = (tmp_path / "a.btfz").read_bytes()
+    for k in range(3):
+        b, e = p.component_range(k)
+        assert data[b:e] == np.ascontiguousarray(tensors["L"][k]).tobytes()
+
+
+def test_exact_at_full_rank(low_rank_raw):
+    """A rank-4 BTF compressed with C = 4 is reproduced up to quantization."""
+    raw = rawm.open_raw(low_rank_raw)
+    vals = np.asarray(raw.values)
+    for bits, tol in ((16, 2e-4), (8, 2e-2)):
+        tensors, meta = compress(raw, subset_size=81, components=4, bits=bits, progress=False)
+        p = _as_packed(tensors, meta)
+        err = max(np.abs(decode.decode_image(p, v, l) - vals[v, l]).max() for v in (0, 40, 80) for l in (0, 33))
+        assert err < tol * vals.max(), (bits, err)
+        assert meta["error_report"]["rel_rmse_pct"] < (0.01 if bits == 16 else 1.0)
+
+
+def _as_packed(tensors, meta, tmp=[]):
+    import tempfile, os
+    d = tempfile.mkdtemp()
+    packed.write_packed(os.path.join(d, "t.btfz"), tensors, meta)
+    return packed.read_packed(os.path.join(d, "t.btfz"))
+
+
+def test_error_report_matches_direct_decode(packed_path, low_rank_raw):
+    p = packed.read_packed(packed_path)
+    vals = np.asarray(rawm.open_raw(low_rank_raw).values)
+    rep = p.meta["error_report"]
+    for k in (0, 1, 3):
+        full = np.stack([np.stack([decode.decode_image(p, v, l, components=k) for l in range(81)]) for v in range(81)])
+        rmse = np.sqrt(np.mean((full.astype(np.float64) - vals) ** 2))
+        assert rep["prefix"][k]["rmse"] == pytest.approx(rmse, rel=1e-4)
+    assert rep["ratio_float32"] == pytest.approx(vals.size * 4 / rep["bytes"]["payload"])
+
+
+def test_error_falls_monotonically_with_components(tmp_path, ubo):
+    rng = np.random.default_rng(9)
+    vals = (low_rank_values(12, 81, 81, 8, 8, seed=2) + 0.01 * rng.random((81, 81, 8, 8, 3))).astype(np.float32)
+    rawm.write_raw(tmp_path / "n.raw", vals, ubo, ubo)
+    raw = rawm.open_raw(tmp_path / "n.raw")
+    for method in ("exact", "randomized"):
+        _, meta = compress(raw, subset_size=3, components=10, bits=16, method=method, progress=False)
+        e = [r["rmse"] for r in meta["error_report"]["prefix"]]
+        assert all(b < a for a, b in zip(e, e[1:])), (method, e)
+
+
+def test_randomized_matches_exact(low_rank_raw, tmp_path, ubo):
+    rng = np.random.default_rng(1)
+    vals = (low_rank_values(6, 81, 81, 8, 8, seed=5) + 0.005 * rng.random((81, 81, 8, 8, 3))).astype(np.float32)
+    rawm.write_raw(tmp_path / "m.raw", vals, ubo, ubo)
+    raw = rawm.open_raw(tmp_path / "m.raw")
+    e = {m: compress(raw, subset_size=81, components=5, bits=16, method=m, progress=False)[1]["error_report"]["rmse"]
+         for m in ("exact", "randomized")}
+    assert e["randomized"] == pytest.approx(e["exact"], rel=0.02)
+
+
+def test_per_layer_ranges_beat_seed_quantization(tmp_path, ubo):
+    """At a realistic texel count (64², unit columns of U ~ 1/64) the seed's
+    fixed x10 mapping uses few of the 256 levels; per-layer ranges use all."""
+    d = ubo[:19]                                  # θ <= 30°: small, but surrounds the normal
+    rawm.write_raw(tmp_path / "q.raw", low_rank_values(3, 19, 19, 64, 64, seed=8), d, d)
+    raw = rawm.open_raw(tmp_path / "q.raw")
+    e = {q: compress(raw, subset_size=3, components=4, bits=8, quant=q, progress=False)[1]["error_report"]["rmse"]
+         for q in ("layer", "seed")}
+    assert e["layer"] < 0.5 * e["seed"]
+
+
+def test_decode_at_measured_directions_and_bilinear(packed_path):
+    p = packed.read_packed(packed_path)
+    h, w = p.L.shape[2:]
+    rng = np.random.default_rng(0)
+    v, l = rng.integers(0, 81, 50), rng.integers(0, 81, 50)
+    y, x = rng.integers(0, h, 50), rng.integers(0, w, 50)
+    uv = np.stack([(x + 0.5) / w, (y + 0.5) / h], 1)
+    got = decode.decode(p, uv, p.view_dirs[v], p.light_dirs[l])
+    ref = np.stack([decode.decode_image(p, vi, li)[yi, xi] for vi, li, yi, xi in zip(v, l, y, x)])
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6)
+    # halfway between texel centres (with wrap-around) is the mean of the two
+    uv2 = np.stack([np.full(50, 0.0), (y + 0.5) / h], 1)
+    img = [decode.decode_image(p, vi, li) for vi, li in zip(v, l)]
+    ref2 = np.stack([(im[yi, 0] + im[yi, w - 1]) / 2 for im, yi in zip(img, y)])
+    np.testing.assert_allclose(decode.decode(p, uv2, p.view_dirs[v], p.light_dirs[l]), ref2, rtol=1e-5, atol=1e-6)
+
+
+# --- bad files ------------------------------------------------------------------------------
+
+def _rewrite_header(src, dst, edit):
+    data = src.read_bytes()
+    n = struct.unpack("<Q", data[:8])[0]
+    hdr = json.loads(data[8:8 + n])
+    edit(hdr)
+    new = json.dumps(hdr).encode()
+    dst.write_bytes(struct.pack("<Q", len(new)) + new + data[8 + n:])
+
+
+def test_truncated_file(tmp_path, packed_path):
+    data = packed_path.read_bytes()
+    for cut in (4, 100, len(data) - 10):
+        bad = tmp_path / "cut.btfz"
+        bad.write_bytes(data[:cut])
+        with pytest.raises(FormatError, match="cut.btfz"):
+            packed.read_packed(bad)
+
+
+def test_wrong_shape_in_header(tmp_path, packed_path):
+    def edit(h):
+        h["R"]["shape"][2] = 80
+        b, e = h["R"]["data_offsets"]
+        h["R"]["data_offsets"] = [b, b + (e - b) // 81 * 80]
+    _rewrite_header(packed_path, tmp_path / "shape.btfz", edit)
+    with pytest.raises(FormatError, match=r"shape.btfz: tensor 'R'"):
+        packed.read_packed(tmp_path / "shape.btfz")
+
+
+def test_huge_claims_do_not_allocate(tmp_path, packed_path):
+    import resource
+    def edit(h):
+        h["L"]["shape"] = [1 << 20, 1 << 10, 1 << 10, 1 << 10]
+        h["L"]["data_offsets"] = [0, 1 << 60]
+    _rewrite_header(packed_path, tmp_path / "huge.btfz", edit)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(FormatError, match=r"huge.btfz: tensor 'L': data_offsets"):
+        packed.read_packed(tmp_path / "huge.btfz")
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000   # KiB
+    # a header length claiming more than the file
+    data = packed_path.read_bytes()
+    (tmp_path / "len.btfz").write_bytes(struct.pack("<Q", 1 << 62) + data[8:])
+    with pytest.raises(FormatError, match="header length"):
+        packed.read_packed(tmp_path / "len.btfz")
+
+
+def test_semantic_checks(tmp_path, packed_path):
+    def meta_edit(key, value):
+        def edit(h):
+            m = json.loads(h["__metadata__"]["mi_btf"])
+            m[key] = value
+            h["__metadata__"]["mi_btf"] = json.dumps(m)
+        return edit
+    for key, value, pattern in (("version", 2, "version"), ("components", 5, "tensor 'L'"),
+                                ("bits", 12, "bits"), ("convention", "brdf", "convention")):
+        _rewrite_header(packed_path, tmp_path / "m.btfz", meta_edit(key, value))
+        with pytest.raises(FormatError, match=pattern):
+            packed.read_packed(tmp_path / "m.btfz")
+    # non-finite values in R
+    data = bytearray(packed_path.read_bytes())
+    p = packed.read_packed(packed_path)
+    b, _ = p.offsets["R"]
+    data[b:b + 2] = np.array([np.inf], dtype="<f2").tobytes()
+    (tmp_path / "inf.btfz").write_bytes(bytes(data))
+    with pytest.raises(FormatError, match="'R' has non-finite"):
+        packed.read_packed(tmp_path / "inf.btfz")
+
+
+def test_failed_write_keeps_old_file(tmp_path, packed_path, low_rank_raw):
+    out = tmp_path / "keep.btfz"
+    out.write_bytes(packed_path.read_bytes())
+    raw = rawm.open_raw(low_rank_raw)
+    tensors, meta = compress(raw, subset_size=3, components=1, progress=False)
+    tensors["view_subset"] = tensors["view_subset"] + 100            # invalid
+    with pytest.raises(FormatError):
+        packed.write_packed(out, tensors, meta)
+    assert out.read_bytes() == packed_path.read_bytes()
+    assert [f.name for f in tmp_path.iterdir()] == ["keep.btfz"]
+
+
+def test_bad_raw_files(tmp_path, low_rank_raw, ubo):
+    import shutil
+    bad = tmp_path / "bad.raw"
+    shutil.copytree(low_rank_raw, bad)
+    with open(bad / "values.npy", "r+b") as f:
+        f.truncate(1000)
+    with pytest.raises(FormatError, match="values.npy: file is 1000 bytes"):
+        rawm.open_raw(bad)
+    (bad / "btf.json").write_text("{not json")
+    with pytest.raises(FormatError, match="btf.json: not valid JSON"):
+        rawm.open_raw(bad)
+
+
+def test_cli_compress_and_info(tmp_path, low_rank_raw, capsys):
+    from mi_btf.cli import main
+    out = tmp_path / "c.btfz"
+    assert main(["compress", str(low_rank_raw), "-o", str(out), "--subset", "all", "-C", "2", "-q"]) == 0
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "PSNR" in text and "ratio" in text and "subset_size: 81" in text
+    assert main(["info", str(tmp_path / "missing.btfz")]) == 2
+    assert "missing.btfz: no such file" in capsys.readouterr().err
