@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 #: Modules with an ``add_commands(subparsers)`` function, in --help order.
-COMMAND_MODULES = []
+COMMAND_MODULES = ["mi_btf.synth"]
 
 
 def _subset(text: str):

@@ -23,3 +23,18 @@ def low_rank_raw(tmp_path_factory, ubo):
     path = tmp_path_factory.mktemp("raw") / "lowrank.raw"
     rawm.write_raw(path, low_rank_values(3, 81, 81, 12, 10), ubo, ubo, meta={"source": {"kind": "test"}})
     return path
+
+
+@pytest.fixture(scope="session")
+def variant():
+    from mi_btf.env import set_variant
+    return set_variant()
+
+
+@pytest.fixture(scope="session")
+def cloth_raw(tmp_path_factory, variant):
+    """The cloth sample material at 16² texels, 81 x 81 directions (about 3 s)."""
+    from mi_btf.synth.render import synth_raw
+    path = tmp_path_factory.mktemp("synth") / "cloth16.raw"
+    synth_raw("cloth", path, res=16, spp=4, seed=1, mesh_res=64, progress=False)
+    return path

@@ -1,0 +1,40 @@
+"""Sample materials: tileable microgeometry rendered into raw BTFs (ground truth at any direction)."""
+from __future__ import annotations
+
+from .materials import MATERIALS, Material, get, tile_mesh
+
+__all__ = ["MATERIALS", "Material", "get", "tile_mesh", "add_commands"]
+
+
+def cmd_synth(a):
+    if a.list or not a.name:
+        for m in MATERIALS.values():
+            print(f"{m.name:<10} {m.summary}")
+        return
+    if not a.output:
+        raise ValueError("synth: -o/--output RAW is required")
+    from ..env import set_variant
+    from .render import synth_raw
+
+    set_variant(a.variant)
+    get(a.name)
+    secs = synth_raw(a.name, a.output, res=a.res, spp=a.spp, seed=a.seed, sampling_name=a.sampling,
+                     mesh_res=a.mesh_res, progress=not a.quiet)
+    print(f"wrote {a.output}: {a.name}, {a.sampling} views x lights, {a.res}x{a.res} texels, "
+          f"{a.spp} spp, {secs:.1f} s")
+
+
+def add_commands(sub):
+    p = sub.add_parser("synth", help="render a built-in sample material into a raw BTF")
+    p.add_argument("name", nargs="?", help="material name (see --list)")
+    p.add_argument("-o", "--output", help="raw BTF folder to write")
+    p.add_argument("--list", action="store_true", help="list the built-in materials")
+    p.add_argument("--res", type=int, choices=(16, 32, 64, 128, 256), default=64, help="texels per side (default 64)")
+    p.add_argument("--spp", type=int, default=4, help="stratified samples per texel (default 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sampling", choices=("ubo2003", "ubo2014"), default="ubo2003",
+                   help="view and light directions (default ubo2003: 81 x 81)")
+    p.add_argument("--mesh-res", type=int, default=128, help="microgeometry vertices per tile side")
+    p.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if usable, else llvm_ad_rgb)")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_synth)

@@ -1,0 +1,308 @@
+"""Rectified BTF rendering of a sample material's microgeometry (a Dr.Jit wavefront).
+
+For a view direction ω_v and a texel (i, j) of an H × W grid over the unit tile,
+``spp`` stratified rays start above the point x = ((i, j) + ξ) / (W, H) of the
+reference plane z = 0 and travel along −ω_v; they hit the periodic
+microgeometry at p. For every light direction ω_l the stored value is
+
+    L(p, ω_v; ω_l) = f(p, ω_v, ω_l) · cos θ_l(p) · V(p, ω_l)
+                   + (1/N) Σ_s  w_s · f(q_s, −d_s, ω_l) · cos θ_l(q_s) · V(q_s, ω_l),
+
+the radiance under a directional light of unit irradiance at normal incidence
+(apparent BRDF × cos θ_light, the measured convention), with one bounce of
+interreflection: d_s is sampled from the BSDF at p with weight w_s = f cos / pdf
+and q_s is the next hit. Rays that leave the 3 × 3 tile patch are wrapped back
+into the central tile (the tile is periodic), so grazing rays see an endless
+surface. All lights of a view share one batch of primary rays; lanes are
+light-major over Morton-ordered texels, so each light's shadow rays are coherent.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .materials import MAX_HEIGHT, Material, colour_texture, get, tile_mesh
+
+TOP = MAX_HEIGHT + 0.01          #: height where primary rays start and shadow rays end (tile units)
+EPS = 2e-5                       #: offset of secondary ray origins along the geometric normal
+MAX_LANES = 1 << 22              #: lanes per light batch (bounds memory at large resolutions)
+WRAP_STEPS = 6                   #: tile wraps for a grazing bounce ray before it counts as escaped
+
+
+@dataclass
+class SynthScene:
+    """A loaded microgeometry: the Mitsuba scene, its material, mesh resolution."""
+
+    scene: object
+    material: Material
+    mesh_res: int
+    white: bool
+
+
+def build_scene(material: Material | str, mesh_res: int = 128, seed: int = 0, white: bool = False) -> SynthScene:
+    """Load the 3 × 3-tile microgeometry of `material` as an in-memory Mitsuba scene
+    (current variant must be a JIT one)."""
+    import mitsuba as mi
+
+    if isinstance(material, str):
+        material = get(material)
+    v, f, uv, col = tile_mesh(material, mesh_res, copies=1, seed=seed)
+    props = mi.Properties()
+    refl = {"type": "rgb", "value": 1.0} if white else colour_texture(col)
+    props["bsdf"] = mi.load_dict(material.bsdf(refl))
+    mesh = mi.Mesh(material.name, len(v), len(f), props=props,
+                   has_vertex_normals=False, has_vertex_texcoords=True)
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float(v.ravel())
+    p["faces"] = mi.UInt32(f.ravel())
+    p["vertex_texcoords"] = mi.Float(uv.ravel())
+    p.update()
+    scene = mi.load_dict({"type": "scene", "tile": mesh})
+    return SynthScene(scene, material, mesh_res, white)
+
+
+def morton_order(h: int, w: int) -> np.ndarray:
+    """(H·W,) int64: flat texel indices (row-major) in Morton (Z-curve) order."""
+    def spread(x):
+        x = x.astype(np.uint64)
+        out = np.zeros_like(x)
+        for b in range(16):
+            out |= ((x >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
+        return out
+    y, x = np.divmod(np.arange(h * w), w)
+    return np.argsort(spread(x) | (spread(y) << np.uint64(1)), kind="stable")
+
+
+def _stratified(n_texels: int, spp: int, rng) -> np.ndarray:
+    """(n_texels, spp, 2) jitter in [0, 1)², one sample per cell of a √spp grid
+    (random in the cell; plain random when spp is not a square)."""
+    k = int(round(np.sqrt(spp)))
+    u = rng.random((n_texels, spp, 2))
+    if k * k == spp:
+        cy, cx = np.divmod(np.arange(spp), k)
+        u = (u + np.stack([cx, cy], -1)) / k
+    return u
+
+
+def _wrap(p):
+    """Move a point into the central tile (x, y in [0, 1)); z unchanged."""
+    import drjit as dr
+    import mitsuba as mi
+    return mi.Point3f(p.x - dr.floor(p.x), p.y - dr.floor(p.y), p.z)
+
+
+def _rgb(x) -> np.ndarray:
+    """(n, 3) float32 numpy copy of a width-n Dr.Jit colour."""
+    return np.asarray(x.numpy(), np.float32).reshape(3, -1).T
+
+
+def _trace_periodic(scene, o, d, active):
+    """First hit of the ray (o, d) on the periodic surface, wrapping into the central
+    tile whenever the ray would leave the 3 × 3 patch. Returns (si, hit)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    lat = dr.maximum(dr.maximum(dr.abs(d.x), dr.abs(d.y)), 1e-6)
+    up = d.z > 0
+    hit = mi.Bool(False)
+    si = dr.zeros(mi.SurfaceInteraction3f, dr.width(o))
+    for _ in range(WRAP_STEPS):
+        if not dr.any(active & ~hit):
+            break
+        o = _wrap(o)
+        t_side = 0.999 / lat
+        t_top = dr.select(up, (TOP - o.z) / dr.maximum(d.z, 1e-6), dr.inf)
+        tmax = dr.minimum(t_side, t_top)
+        ray = mi.Ray3f(o, d, tmax)
+        s = scene.ray_intersect(ray, active & ~hit)
+        new = active & ~hit & s.is_valid()
+        si = dr.select(new, s, si)
+        hit = hit | new
+        # continue from the side exit unless the ray left through the top
+        active = active & ~(up & (t_top <= t_side))
+        o = o + d * tmax
+        dr.eval(si, hit, o, active)
+    return si, hit
+
+
+def _primary(scene, view_dir, h: int, w: int, spp: int, rng):
+    """Hit points of the rectified rays of one view, Morton texel order, `spp`
+    consecutive samples per texel. Returns (si, valid) of width H·W·spp."""
+    import drjit as dr
+    import mitsuba as mi
+
+    order = morton_order(h, w)
+    y, x = np.divmod(order, w)
+    jit = _stratified(len(order), spp, rng)
+    px = ((x[:, None] + jit[..., 0]) / w).ravel()
+    py = ((y[:, None] + jit[..., 1]) / h).ravel()
+    wv = mi.Vector3f(dr.opaque(mi.Float, float(view_dir[0])), dr.opaque(mi.Float, float(view_dir[1])),
+                     dr.opaque(mi.Float, float(view_dir[2])))
+    t = TOP / wv.z
+    o = _wrap(mi.Point3f(mi.Float(px) + wv.x * t, mi.Float(py) + wv.y * t, TOP))
+    d = -wv
+    si = scene.ray_intersect(mi.Ray3f(o, d))
+    for k in range(3):                        # about 1e-5 of rays slip through shared edges
+        miss = ~si.is_valid()
+        if not dr.any(miss):
+            break
+        nudge = 1e-5 * (k + 1)
+        s2 = scene.ray_intersect(mi.Ray3f(o + mi.Vector3f(nudge, 0.7 * nudge, 0), d), miss)
+        si = dr.select(miss, s2, si)
+    dr.eval(si)
+    return si, si.is_valid()
+
+
+def _direct_all_lights(scene, si, valid, lights, weight=None):
+    """Σ over the samples of f·cos·V for every light: (Lt, n, 3) float32 numpy,
+    lanes light-major. `weight` (Spectrum, width n) multiplies each sample."""
+    import drjit as dr
+    import mitsuba as mi
+
+    n = dr.width(si.p)
+    lt = len(lights)
+    per = max(1, MAX_LANES // max(n, 1))
+    out = np.empty((lt, n, 3), np.float32)
+    ctx = mi.BSDFContext()
+    dr.eval(si, valid)
+    for a in range(0, lt, per):
+        b = min(lt, a + per)
+        m = b - a
+        lane = dr.arange(mi.UInt32, m * n)
+        src = lane % n
+        li = lane // n
+        s = dr.gather(mi.SurfaceInteraction3f, si, src)
+        ok = dr.gather(mi.Bool, valid, src)
+        ld = mi.Vector3f(dr.gather(mi.Float, mi.Float(lights[a:b, 0]), li),
+                         dr.gather(mi.Float, mi.Float(lights[a:b, 1]), li),
+                         dr.gather(mi.Float, mi.Float(lights[a:b, 2]), li))
+        ok &= dr.dot(s.n, ld) > 0                 # geometric normal must face the light
+        o = _wrap(s.p) + s.n * EPS
+        tmax = (TOP - o.z) / ld.z
+        ok &= ~scene.ray_test(mi.Ray3f(o, ld, tmax), ok)
+        bsdf = s.bsdf()
+        val = bsdf.eval(ctx, s, s.to_local(ld), ok)
+        if weight is not None:
+            val *= dr.gather(mi.Spectrum, weight, src)
+        val = dr.select(ok, val, 0.0)
+        out[a:b] = _rgb(val).reshape(m, n, 3)
+    return out
+
+
+def render_view(ss: SynthScene, view_dir, light_dirs, res: int = 64, spp: int = 4, seed: int = 0,
+                bounce: bool = True) -> np.ndarray:
+    """(Lt, H, W, 3) float32: the rectified images of one view under every light.
+
+    view_dir: (3,) unit vector, local frame; light_dirs: (Lt, 3) unit vectors with z > 0.
+    Deterministic for (seed, view_dir).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    view_dir = np.asarray(view_dir, np.float64)
+    lights = np.asarray(light_dirs, np.float32).reshape(-1, 3)
+    h = w = int(res)
+    key = np.frombuffer(np.round(view_dir, 6).astype(np.float64).tobytes(), np.uint32)
+    rng = np.random.default_rng([seed, *key.tolist()])
+    spp = 1 if ss.material.flat else spp
+    si, valid = _primary(ss.scene, view_dir, h, w, spp, rng)
+    acc = _direct_all_lights(ss.scene, si, valid, lights)
+    if bounce and not ss.material.flat:
+        n = dr.width(si.p)
+        bsdf = si.bsdf()
+        u = rng.random((3, n)).astype(np.float32)
+        bs, wgt = bsdf.sample(mi.BSDFContext(), si, mi.Float(u[0]), mi.Point2f(mi.Float(u[1]), mi.Float(u[2])), valid)
+        d = si.to_world(bs.wo)
+        ok = valid & (bs.pdf > 0) & (dr.dot(si.n, d) > 0)
+        o = _wrap(si.p) + si.n * EPS
+        si2, hit = _trace_periodic(ss.scene, o, d, ok)
+        wgt = dr.select(hit, wgt, 0.0)
+        dr.eval(si2, hit, wgt)
+        acc += _direct_all_lights(ss.scene, si2, hit, lights, weight=wgt)
+    img = acc.reshape(len(lights), h * w, spp, 3).mean(axis=2)
+    out = np.empty_like(img)
+    out[:, morton_order(h, w)] = img
+    return out.reshape(len(lights), h, w, 3)
+
+
+def render_furnace(ss: SynthScene, view_dir, res: int = 32, spp: int = 16, seed: int = 0) -> np.ndarray:
+    """(H, W, 3): rectified radiance of the material under a uniform environment of
+    radiance 1, with up to two scattering events (direct + one bounce). For an
+    energy-conserving material built with ``white=True`` no texel exceeds 1."""
+    import drjit as dr
+    import mitsuba as mi
+
+    h = w = int(res)
+    rng = np.random.default_rng([seed, 7])
+    si, valid = _primary(ss.scene, np.asarray(view_dir, np.float64), h, w, spp, rng)
+    n = dr.width(si.p)
+    total = mi.Spectrum(0.0)
+    throughput = dr.select(valid, mi.Spectrum(1.0), 0.0)
+    alive = mi.Bool(valid)
+    for _ in range(2):
+        bsdf = si.bsdf()
+        u = rng.random((3, n)).astype(np.float32)
+        bs, wgt = bsdf.sample(mi.BSDFContext(), si, mi.Float(u[0]), mi.Point2f(mi.Float(u[1]), mi.Float(u[2])), alive)
+        d = si.to_world(bs.wo)
+        alive = alive & (bs.pdf > 0) & (dr.dot(si.n, d) > 0)
+        throughput = dr.select(alive, throughput * wgt, 0.0)
+        o = _wrap(si.p) + si.n * EPS
+        si, hit = _trace_periodic(ss.scene, o, d, alive)
+        total += dr.select(alive & ~hit, throughput, 0.0)      # escaped: sees the unit sky
+        alive = alive & hit
+        dr.eval(si, alive, throughput, total)
+    img = _rgb(total).reshape(h * w, spp, 3).mean(axis=1)
+    out = np.empty_like(img)
+    out[morton_order(h, w)] = img
+    return out.reshape(h, w, 3)
+
+
+def render_btf(material: Material | str, view_dirs, light_dirs, res: int = 64, spp: int = 4, seed: int = 0,
+               mesh_res: int = 128, out=None, progress: bool = False) -> np.ndarray:
+    """(V, Lt, H, W, 3) float32 rectified BTF of a sample material at any directions.
+
+    `out`: optional preallocated (e.g. memory-mapped) array to fill view by view.
+    """
+    from tqdm import tqdm
+
+    ss = build_scene(material, mesh_res, seed)
+    view_dirs = np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    light_dirs = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    if out is None:
+        out = np.empty((len(view_dirs), len(light_dirs), res, res, 3), np.float32)
+    for v in tqdm(range(len(view_dirs)), desc=f"synth {ss.material.name}", unit="view", disable=not progress):
+        out[v] = render_view(ss, view_dirs[v], light_dirs, res, spp, seed)
+    return out
+
+
+def render_pairs(material: Material | str, view_dirs, light_dirs, res: int = 64, spp: int = 4, seed: int = 0,
+                 mesh_res: int = 128) -> np.ndarray:
+    """(P, H, W, 3) ground truth at P arbitrary (view, light) pairs (grouped by view)."""
+    ss = build_scene(material, mesh_res, seed)
+    view_dirs = np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    light_dirs = np.asarray(light_dirs, np.float64).reshape(-1, 3)
+    out = np.empty((len(view_dirs), res, res, 3), np.float32)
+    keys = [tuple(np.round(v, 9)) for v in view_dirs]
+    for key in dict.fromkeys(keys):
+        idx = [i for i, k in enumerate(keys) if k == key]
+        out[idx] = render_view(ss, view_dirs[idx[0]], light_dirs[idx], res, spp, seed)
+    return out
+
+
+def synth_raw(name: str, path, res: int = 64, spp: int = 4, seed: int = 0, sampling_name: str = "ubo2003",
+              mesh_res: int = 128, progress: bool = True):
+    """Render sample material `name` at a built-in sampling into a raw BTF folder."""
+    import drjit as dr
+    from .. import sampling
+    from ..raw import RawWriter
+
+    dirs = sampling.directions(sampling_name)
+    meta = {"source": f"mi-btf synth {name} (res {res}, spp {spp}, seed {seed}, mesh {mesh_res})",
+            "material": name}
+    t0 = time.perf_counter()
+    with RawWriter(path, dirs, dirs, res, res, meta) as wr:
+        render_btf(name, dirs, dirs, res, spp, seed, mesh_res, out=wr.values, progress=progress)
+    dr.sync_thread()
+    return time.perf_counter() - t0
