@@ -5,3 +5,9 @@ Data flow: raw BTF (:mod:`mi_btf.raw`) → :mod:`compress` → packed file
 the WebGL viewer).
 """
 __version__ = "0.1.0"
+
+
+def register():
+    """Register the ``btf`` BSDF for the current Mitsuba variant (see :mod:`mi_btf.bsdf`)."""
+    from .bsdf import register as _register
+    return _register()

@@ -38,3 +38,36 @@ def cloth_raw(tmp_path_factory, variant):
     path = tmp_path_factory.mktemp("synth") / "cloth16.raw"
     synth_raw("cloth", path, res=16, spp=4, seed=1, mesh_res=64, progress=False)
     return path
+
+
+@pytest.fixture(scope="session")
+def cloth_btfz(tmp_path_factory, cloth_raw):
+    """cloth_raw compressed with the defaults (subsets of 3 views, C = 8, 8-bit)."""
+    from compress import compress_file
+    path = tmp_path_factory.mktemp("packed") / "cloth16.btfz"
+    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8)
+    return path
+
+
+def random_queries(n: int, seed: int = 0, grazing: float = 0.05):
+    """uv (n, 2) in [-1, 2)², and view / light (n, 3) upper-hemisphere unit vectors."""
+    rng = np.random.default_rng(seed)
+
+    def dirs():
+        d = rng.normal(size=(n, 3))
+        d[:, 2] = np.abs(d[:, 2]) + grazing
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    return rng.random((n, 2)) * 3 - 1, dirs(), dirs()
+
+
+def mi_eval(bsdf, uv, wi, wo):
+    """(n, 3) numpy: bsdf.eval at local directions (float32 queries)."""
+    import drjit as dr
+    import mitsuba as mi
+    n = len(uv)
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi = mi.Vector3f(*np.asarray(wi, np.float32).T)
+    si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    return np.asarray(bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*np.asarray(wo, np.float32).T)).numpy()).T

@@ -299,8 +299,8 @@ def synth_raw(name: str, path, res: int = 64, spp: int = 4, seed: int = 0, sampl
     from ..raw import RawWriter
 
     dirs = sampling.directions(sampling_name)
-    meta = {"source": f"mi-btf synth {name} (res {res}, spp {spp}, seed {seed}, mesh {mesh_res})",
-            "material": name}
+    meta = {"source": {"kind": "mi-btf synth", "material": name, "res": res, "spp": spp, "seed": seed,
+                       "mesh_res": mesh_res}, "material": name}
     t0 = time.perf_counter()
     with RawWriter(path, dirs, dirs, res, res, meta) as wr:
         render_btf(name, dirs, dirs, res, spp, seed, mesh_res, out=wr.values, progress=progress)

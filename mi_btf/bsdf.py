@@ -1,0 +1,224 @@
+r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
+
+.. code-block:: xml
+
+    <bsdf type="btf">
+        <string name="filename" value="cloth.btfz"/>      <!-- resolved like meshes -->
+        <transform name="to_uv"><scale x="4" y="4"/></transform>
+        <float name="scale" value="1"/>
+        <integer name="components" value="8"/>           <!-- first k; default all -->
+        <string name="filter" value="bilinear"/>          <!-- or nearest -->
+        <string name="raw" value="cloth.raw"/>            <!-- instead of filename -->
+    </bsdf>
+
+Convention: files store :math:`A(x, \omega_v, \omega_l) = f_{app} \cos\theta_l`
+(radiance under a directional light of unit irradiance at normal incidence).
+Mitsuba's ``eval(si, wo)`` returns :math:`f \cos\theta_o` with ``si.wi``
+towards the camera and ``wo`` towards the light, so
+
+.. math::  \mathrm{eval}(x, \omega_i, \omega_o) = \mathrm{scale} \cdot A(x_{uv}, \omega_i, \omega_o),
+
+evaluated in the texture frame (the local frame rotated so that x follows
+the texture u axis after ``to_uv``). Sampling is cosine-weighted with
+``weight = eval / pdf``.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .env import BackendError
+
+_CACHE: dict = {}          # (kind, path, mtime, size, variant, precision) -> device data
+_CLASSES: dict = {}        # variant -> class
+
+
+def clear_cache():
+    """Forget uploaded files (e.g. after rewriting one in place with the same mtime)."""
+    _CACHE.clear()
+
+
+def _stat_key(kind, path, *extra):
+    import mitsuba as mi
+    st = os.stat(path)
+    return (kind, str(Path(path).resolve()), st.st_mtime_ns, st.st_size, mi.variant(), *extra)
+
+
+def load_packed(path, precision="auto"):
+    """Device data of a packed file, read once per file and variant."""
+    from .drdecode import packed_to_device
+    from .packed import read_packed
+    key = _stat_key("packed", path, precision)
+    if key not in _CACHE:
+        _CACHE[key] = packed_to_device(read_packed(path), precision)
+    return _CACHE[key]
+
+
+def load_raw(path):
+    """Device data of a raw BTF folder (float32) with its triangulations."""
+    from .drdecode import raw_to_device
+    from .interp import triangulate
+    from .raw import open_raw
+    key = _stat_key("raw", Path(path) / "values.npy")
+    if key not in _CACHE:
+        raw = open_raw(path)
+        _CACHE[key] = raw_to_device(raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs))
+    return _CACHE[key]
+
+
+def uv_frame(matrix) -> tuple[float, float, float]:
+    """(e_x, e_y, handedness) of the texture-u axis in the local (s, t) frame for a
+    uv transform with linear part A (2 × 2): e ∝ A⁻¹ (1, 0)ᵀ, handedness = sign det A."""
+    a = np.asarray(matrix, dtype=np.float64)
+    lin = a[:2, :2]
+    det = float(np.linalg.det(lin))
+    if abs(det) < 1e-12:
+        raise ValueError("btf: to_uv is singular")
+    e = np.linalg.solve(lin, [1.0, 0.0])
+    e /= np.linalg.norm(e)
+    return float(e[0]), float(e[1]), float(np.sign(det))
+
+
+def _uv_matrix(t) -> np.ndarray:
+    """3 × 3 uv matrix from a Mitsuba 3×3 or 4×4 transform (x, y and translation)."""
+    m = np.array(t.matrix, dtype=np.float64)
+    if m.shape == (4, 4):
+        m = m[np.ix_([0, 1, 3], [0, 1, 3])]
+    return m
+
+
+def _make_class():
+    import drjit as dr
+    import mitsuba as mi
+
+    from . import drdecode
+
+    class BTFBSDF(mi.BSDF):
+        """Measured BTF, Hatka–Haindl interpolated, PCA-decoded in Dr.Jit."""
+
+        def __init__(self, props):
+            mi.BSDF.__init__(self, props)
+            fname = props.get("filename", None)
+            rawname = props.get("raw", None)
+            if (fname is None) == (rawname is None):
+                raise ValueError("btf: give exactly one of 'filename' (packed .btfz) or 'raw' (raw BTF folder)")
+            self.filter = props.get("filter", "bilinear")
+            if self.filter not in ("bilinear", "nearest"):
+                raise ValueError(f"btf: filter must be 'bilinear' or 'nearest', not {self.filter!r}")
+            self.precision = props.get("precision", "auto")
+            resolve = mi.file_resolver().resolve
+            if fname is not None:
+                self.path = str(resolve(str(fname)))
+                if not os.path.isfile(self.path):
+                    raise FileNotFoundError(f"btf: packed file {fname!r} not found (resolved to {self.path})")
+                data = load_packed(self.path, self.precision)
+                self.raw = None
+                self.L, self.R = data.L, data.R
+                self._subset, self._view, self._light = data.subset, data.view, data.light
+                c = data.shape[0]
+                k = props.get("components", c)
+                if not 0 <= int(k) <= c:
+                    raise ValueError(f"btf: components = {k}, the file has {c}")
+                self.components = int(k)
+            else:
+                self.path = str(resolve(str(rawname)))
+                self.raw = load_raw(self.path)
+                self.components = None
+            self.scale = mi.Float(float(props.get("scale", 1.0)))
+            self.to_uv = _uv_matrix(props.get("to_uv", mi.ScalarTransform4f()))
+            self._set_uv(self.to_uv)
+            flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
+            self.m_components = [flags]
+            self.m_flags = flags
+
+        def _set_uv(self, m):
+            ex, ey, hand = uv_frame(m)
+            op = lambda x: dr.opaque(mi.Float, x)
+            self._uv_lin = [op(m[0, 0]), op(m[0, 1]), op(m[1, 0]), op(m[1, 1])]
+            self._uv_off = [op(m[0, 2]), op(m[1, 2])]
+            self._frame = (op(ex), op(ey), op(hand))
+
+        def _texture_frame(self, d):
+            ex, ey, hand = self._frame
+            x = d.x * ex + d.y * ey
+            y = hand * (d.y * ex - d.x * ey)
+            return mi.Vector3f(x, y, d.z)
+
+        def _uv(self, si):
+            a, b, c, d = self._uv_lin
+            return mi.Point2f(a * si.uv.x + b * si.uv.y + self._uv_off[0],
+                              c * si.uv.x + d * si.uv.y + self._uv_off[1])
+
+        def _value(self, si, wo, active):
+            wv = self._texture_frame(si.wi)
+            wl = self._texture_frame(wo)
+            uv = self._uv(si)
+            active = active & (si.wi.z > 0) & (wo.z > 0)
+            if self.raw is not None:
+                val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active)
+            else:
+                data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
+                val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active)
+            return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
+
+        def eval(self, ctx, si, wo, active=True):
+            return self._value(si, wo, active)
+
+        def pdf(self, ctx, si, wo, active=True):
+            ok = active & (si.wi.z > 0) & (wo.z > 0)
+            return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
+
+        def eval_pdf(self, ctx, si, wo, active=True):
+            return self._value(si, wo, active), self.pdf(ctx, si, wo, active)
+
+        def sample(self, ctx, si, sample1, sample2, active=True):
+            wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)
+            active = active & (si.wi.z > 0) & (pdf > 0)
+            bs = dr.zeros(mi.BSDFSample3f)
+            bs.wo = wo
+            bs.pdf = dr.select(active, pdf, 0.0)
+            bs.eta = 1.0
+            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.DiffuseReflection)
+            bs.sampled_component = 0
+            value = self._value(si, wo, active)
+            return bs, dr.select(active, value / dr.maximum(pdf, 1e-20), 0.0)
+
+        def traverse(self, callback):
+            flags = mi.ParamFlags.Differentiable
+            if self.raw is None:
+                callback.put("L", self.L, flags)
+                callback.put("R", self.R, flags)
+            callback.put("scale", self.scale, flags)
+
+        def parameters_changed(self, keys=[]):
+            if self.raw is None:
+                k1, s, h, w = self.L.shape
+                kr, v, lt, ch = self.R.shape
+                if kr != k1 or ch != 3 or v != dr.width(self._subset):
+                    raise ValueError(f"btf: L {tuple(self.L.shape)} and R {tuple(self.R.shape)} do not agree")
+                self.components = min(self.components, k1 - 1)
+
+        def to_string(self):
+            src = f"raw={self.path!r}" if self.raw is not None else f"filename={self.path!r}, components={self.components}"
+            return f"BTF[{src}, filter={self.filter!r}]"
+
+    return BTFBSDF
+
+
+def register():
+    """Register the ``btf`` BSDF plugin for the current Mitsuba variant."""
+    import mitsuba as mi
+    variant = mi.variant()
+    if variant is None:
+        raise BackendError("mi_btf.register(): no Mitsuba variant is set; call mi.set_variant('llvm_ad_rgb') "
+                           "(or mi_btf.env.set_variant()) first")
+    if not (variant.startswith("llvm") or variant.startswith("cuda")):
+        raise BackendError(f"the btf BSDF needs a JIT variant (llvm_ad_rgb or cuda_ad_rgb), not {variant!r}")
+    if variant not in _CLASSES:
+        _CLASSES[variant] = _make_class()
+        cls = _CLASSES[variant]
+        mi.register_bsdf("btf", lambda props: cls(props))
+    return _CLASSES[variant]

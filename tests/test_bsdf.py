@@ -1,0 +1,227 @@
+"""The Mitsuba ``btf`` BSDF against the numpy reference decoder and analytic cases."""
+import numpy as np
+import pytest
+
+from conftest import mi_eval, random_queries
+from mi_btf.decode import decode, decode_raw, interpolate
+from mi_btf.interp import triangulate
+from mi_btf.packed import read_packed
+from mi_btf.raw import open_raw
+
+
+@pytest.fixture(scope="module")
+def mi(variant):
+    import mitsuba
+    import mi_btf
+    mi_btf.register()
+    return mitsuba
+
+
+def _f32(*a):
+    return [np.asarray(x, np.float32).astype(np.float64) for x in a]
+
+
+def _scene_bsdf(mi, **kw):
+    scene = mi.load_dict({"type": "scene", "plane": {"type": "rectangle", "bsdf": {"type": "btf", **kw}}})
+    return scene.shapes()[0].bsdf()
+
+
+def test_parity_single_precision(mi, cloth_btfz):
+    """eval through Mitsuba == numpy reference (clamped at 0) within 1e-5 relative."""
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single")
+    uv, wi, wo = _f32(*random_queries(400, seed=1))
+    got = mi_eval(bsdf, uv, wi, wo)
+    ref = np.maximum(decode(read_packed(cloth_btfz), uv, wi, wo), 0)
+    assert np.all(np.abs(got - ref) <= 1e-5 * np.abs(ref) + 2e-7)
+
+
+def test_parity_half_precision(mi, cloth_btfz):
+    """Default storage keeps 8-bit files' layers as float16: the error stays within the
+    float16 rounding of each term, Σ_k |L_k| |R_k| · 2^-11."""
+    p = read_packed(cloth_btfz)
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz))
+    uv, wi, wo = _f32(*random_queries(400, seed=2))
+    got = mi_eval(bsdf, uv, wi, wo)
+    ref = np.maximum(decode(p, uv, wi, wo), 0)
+    lay = np.abs(p.layers()).astype(np.float64)
+    r_abs = np.abs(np.asarray(p.R, np.float64))
+    sub = np.asarray(p.view_subset)
+
+    def abs_fetch(v, l, rows, cols, wts):       # the reference sum with every term made positive
+        return np.einsum("knj,nj,knc->nc", lay[:, sub[v][:, None], rows, cols], wts, r_abs[:, v, l, :])
+
+    bound = interpolate(abs_fetch, p.view_tri, p.light_tri, uv, wi, wo, *p.L.shape[2:]) * 2.0 ** -11
+    assert np.all(np.abs(got - ref) <= bound + 1e-7)
+    assert np.abs(got - ref).max() > 0                   # it is float16, not float32
+
+
+def test_raw_mode_matches_reference(mi, cloth_raw):
+    raw = open_raw(cloth_raw)
+    bsdf = _scene_bsdf(mi, raw=str(cloth_raw))
+    uv, wi, wo = _f32(*random_queries(300, seed=3))
+    got = mi_eval(bsdf, uv, wi, wo)
+    ref = decode_raw(raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs), uv, wi, wo)
+    assert np.all(np.abs(got - ref) <= 1e-5 * np.abs(ref) + 2e-7)
+
+
+def test_components_and_filter(mi, cloth_btfz):
+    p = read_packed(cloth_btfz)
+    uv, wi, wo = _f32(*random_queries(200, seed=4))
+    for k, filt in ((0, "bilinear"), (3, "nearest")):
+        bsdf = _scene_bsdf(mi, filename=str(cloth_btfz), components=k, filter=filt, precision="single")
+        ref = np.maximum(decode(p, uv, wi, wo, components=k, filter=filt), 0)
+        assert np.all(np.abs(mi_eval(bsdf, uv, wi, wo) - ref) <= 1e-5 * np.abs(ref) + 2e-7)
+
+
+def test_below_horizon_and_back_faces_are_black(mi, cloth_btfz):
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz))
+    uv, wi, wo = random_queries(50, seed=5)
+    assert np.all(mi_eval(bsdf, uv, wi, wo * [1, 1, -1]) == 0)
+    assert np.all(mi_eval(bsdf, uv, wi * [1, 1, -1], wo) == 0)
+
+
+def test_to_uv_rotation_rotates_appearance(mi, cloth_btfz):
+    """to_uv = rotate 90°: eval(uv, wi, wo) == eval_identity(A uv, T wi, T wo) with the
+    texture u axis A⁻¹ e_x = -y, i.e. T(x, y, z) = (-y, x, z)."""
+    rot = _scene_bsdf(mi, filename=str(cloth_btfz), to_uv=mi.ScalarTransform4f().rotate([0, 0, 1], 90),
+                      precision="single")
+    ident = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single")
+    uv, wi, wo = _f32(*random_queries(300, seed=6))
+    T = lambda d: np.stack([-d[:, 1], d[:, 0], d[:, 2]], 1)
+    auv = np.stack([-uv[:, 1], uv[:, 0]], 1)
+    a = mi_eval(rot, uv, wi, wo)
+    b = mi_eval(ident, auv, T(wi), T(wo))
+    assert np.allclose(a, b, rtol=1e-4, atol=1e-6)
+    c = mi_eval(ident, auv, wi, wo)                          # without rotating the directions
+    assert np.abs(a - c).mean() > 0.05 * np.abs(a).mean()   # the cloth is anisotropic
+
+
+def _plane(mi, uv, bsdf: dict):
+    """Unit square in z = 0 as two triangles, with the given corner uv (4, 2)."""
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    m = mi.Mesh("plane", 4, 2, props=props, has_vertex_texcoords=True)
+    p = mi.traverse(m)
+    p["vertex_positions"] = mi.Float(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32).ravel())
+    p["faces"] = mi.UInt32(np.array([[0, 1, 2], [0, 2, 3]], np.uint32).ravel())
+    p["vertex_texcoords"] = mi.Float(np.asarray(uv, np.float32).ravel())
+    p.update()
+    return mi.load_dict({"type": "scene", "plane": m})
+
+
+def test_uses_texture_u_direction_of_the_mesh(mi, cloth_btfz):
+    """A plane whose u runs along -y (triangle edges still along x and y): the local
+    frame must follow dp/du, so world directions rotated by R give the values of the
+    texture-frame directions."""
+    bsdf = {"type": "btf", "filename": str(cloth_btfz), "precision": "single"}
+    ident = _scene_bsdf(mi, **bsdf)
+    corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+    n = 200
+    xy = np.random.default_rng(7).random((n, 2)) * 0.8 + 0.1
+    _, wi, wo = random_queries(n, seed=8)
+    for uv, R in ((corners, np.eye(3)),
+                  (np.stack([1 - corners[:, 1], corners[:, 0]], 1),          # u = 1 - y, v = x
+                   np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]]))):          # local (x, y) -> world (y, -x)
+        scene = _plane(mi, uv, bsdf)
+        wiw, wow = wi @ R.T, wo @ R.T
+        o = np.c_[xy, np.zeros(n)] + wiw
+        si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*o.T.astype(np.float32)),
+                                          mi.Vector3f(*(-wiw).T.astype(np.float32))))
+        got = np.asarray(si.bsdf().eval(mi.BSDFContext(), si,
+                                        si.to_local(mi.Vector3f(*wow.T.astype(np.float32)))).numpy()).T
+        ref = mi_eval(ident, si.uv.numpy().T, wi, wo)
+        assert np.allclose(got, ref, rtol=2e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("theta", [0.0, 40.0, 70.0])
+def test_chi2_sampling(mi, cloth_btfz, theta):
+    from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
+    t = np.radians(theta)
+    wi = [float(np.sin(t) * np.cos(0.3)), float(np.sin(t) * np.sin(0.3)), float(np.cos(t))]
+    sample, pdf = BSDFAdapter("btf", {"type": "btf", "filename": str(cloth_btfz)}, wi=wi, uv=[0.3, 0.6])
+    chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf, sample_dim=3,
+                         sample_count=200_000, res=32)
+    assert chi2.run(), chi2.messages
+
+
+def test_weight_is_eval_over_pdf(mi, cloth_btfz):
+    import drjit as dr
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz))
+    n = 1000
+    uv, wi, _ = random_queries(n, seed=9)
+    rng = np.random.default_rng(10)
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi = mi.Vector3f(*wi.T.astype(np.float32))
+    si.uv = mi.Point2f(*uv.T.astype(np.float32))
+    ctx = mi.BSDFContext()
+    s2 = rng.random((2, n)).astype(np.float32)
+    bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)), mi.Point2f(*s2))
+    val, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
+    w, val, pdf, spdf = (np.asarray(x.numpy()) for x in (w, val, pdf, bs.pdf))
+    assert np.allclose(pdf, spdf, rtol=1e-6)
+    assert np.allclose(w, val / pdf, rtol=1e-6, atol=0)
+    assert np.allclose(bsdf.pdf(ctx, si, bs.wo).numpy(), np.asarray(bs.wo.z) / np.pi, rtol=1e-5)
+
+
+def test_traverse_update_and_gradient(mi, cloth_btfz):
+    """scale, L and R are parameters: updating scale rescales eval, and the gradient of
+    a loss w.r.t. L matches the finite difference (eval is linear in L)."""
+    import drjit as dr
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single")
+    uv, wi, wo = random_queries(64, seed=11)
+    base = mi_eval(bsdf, uv, wi, wo)
+    params = mi.traverse(bsdf)
+    assert {"L", "R", "scale"} <= set(params.keys())
+    params["scale"] = 2.0
+    params.update()
+    assert np.allclose(mi_eval(bsdf, uv, wi, wo), 2 * base, rtol=1e-6)
+    params["scale"] = 1.0
+    params.update()
+
+    L = params["L"]
+    dr.enable_grad(L)
+    params.update()
+    loss = dr.sum(dr.sum(mi.Color3f(*mi_eval_dr(mi, bsdf, uv, wi, wo))))
+    dr.backward(loss)
+    g = dr.grad(L).numpy().ravel()
+    assert np.abs(g).max() > 0
+    i = int(np.argmax(np.abs(g)))
+    bump = L.numpy().ravel().copy()
+    bump[i] += 0.5
+    params["L"] = mi.TensorXf(bump.reshape(L.shape))
+    params.update()
+    fd = (mi_eval(bsdf, uv, wi, wo).sum() - base.sum()) / 0.5
+    assert fd == pytest.approx(g[i], rel=1e-3)
+
+
+def mi_eval_dr(mi, bsdf, uv, wi, wo):
+    import drjit as dr
+    n = len(uv)
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi = mi.Vector3f(*np.asarray(wi, np.float32).T)
+    si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
+    return bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*np.asarray(wo, np.float32).T))
+
+
+def test_register_needs_jit_variant():
+    import subprocess, sys
+    code = ("import mitsuba as mi, mi_btf\n"
+            "try:\n mi_btf.register()\nexcept Exception as e: print('A', e)\n"
+            "mi.set_variant('scalar_rgb')\n"
+            "try:\n mi_btf.register()\nexcept Exception as e: print('B', e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout
+    assert "A mi_btf.register(): no Mitsuba variant is set" in out
+    assert "B the btf BSDF needs a JIT variant" in out
+
+
+def test_bad_parameters(mi, cloth_btfz, tmp_path):
+    with pytest.raises(Exception, match="exactly one of"):
+        mi.load_dict({"type": "btf"})
+    with pytest.raises(Exception, match="not found"):
+        mi.load_dict({"type": "btf", "filename": str(tmp_path / "missing.btfz")})
+    with pytest.raises(Exception, match="components = 99"):
+        mi.load_dict({"type": "btf", "filename": str(cloth_btfz), "components": 99})
+    bad = tmp_path / "bad.btfz"
+    bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}")
+    with pytest.raises(Exception, match="bad.btfz"):
+        mi.load_dict({"type": "btf", "filename": str(bad)})
