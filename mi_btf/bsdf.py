@@ -8,7 +8,8 @@ r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
         <float name="scale" value="1"/>
         <integer name="components" value="8"/>           <!-- first k; default all -->
         <string name="filter" value="bilinear"/>          <!-- or nearest -->
-        <string name="raw" value="cloth.raw"/>            <!-- instead of filename -->
+        <string name="raw" value="cloth.raw"/>            <!-- instead of filename; a raw
+                                                              folder given as filename works too -->
     </bsdf>
 
 Convention: files store :math:`A(x, \omega_v, \omega_l) = f_{app} \cos\theta_l`
@@ -102,13 +103,15 @@ def _make_class():
             mi.BSDF.__init__(self, props)
             fname = props.get("filename", None)
             rawname = props.get("raw", None)
+            resolve = mi.file_resolver().resolve
+            if fname is not None and os.path.isdir(str(resolve(str(fname)))):
+                fname, rawname = None, fname              # a raw BTF folder given as filename
             if (fname is None) == (rawname is None):
                 raise ValueError("btf: give exactly one of 'filename' (packed .btfz) or 'raw' (raw BTF folder)")
             self.filter = props.get("filter", "bilinear")
             if self.filter not in ("bilinear", "nearest"):
                 raise ValueError(f"btf: filter must be 'bilinear' or 'nearest', not {self.filter!r}")
             self.precision = props.get("precision", "auto")
-            resolve = mi.file_resolver().resolve
             if fname is not None:
                 self.path = str(resolve(str(fname)))
                 if not os.path.isfile(self.path):

@@ -41,14 +41,18 @@ class SynthScene:
     white: bool
 
 
-def build_scene(material: Material | str, mesh_res: int = 128, seed: int = 0, white: bool = False) -> SynthScene:
-    """Load the 3 × 3-tile microgeometry of `material` as an in-memory Mitsuba scene
-    (current variant must be a JIT one)."""
+def microgeometry_mesh(material: Material | str, mesh_res: int = 128, copies: int = 1, seed: int = 0,
+                       white: bool = False, to_world=None):
+    """The material's microgeometry over (2·copies + 1)² tiles as a Mitsuba mesh with
+    its BSDF (``white``: every albedo 1). `to_world`: optional (4, 4) matrix."""
     import mitsuba as mi
 
     if isinstance(material, str):
         material = get(material)
-    v, f, uv, col = tile_mesh(material, mesh_res, copies=1, seed=seed)
+    v, f, uv, col = tile_mesh(material, mesh_res, copies=copies, seed=seed)
+    if to_world is not None:
+        m = np.asarray(to_world, np.float64)
+        v = (v @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
     props = mi.Properties()
     refl = {"type": "rgb", "value": 1.0} if white else colour_texture(col)
     props["bsdf"] = mi.load_dict(material.bsdf(refl))
@@ -59,6 +63,17 @@ def build_scene(material: Material | str, mesh_res: int = 128, seed: int = 0, wh
     p["faces"] = mi.UInt32(f.ravel())
     p["vertex_texcoords"] = mi.Float(uv.ravel())
     p.update()
+    return mesh
+
+
+def build_scene(material: Material | str, mesh_res: int = 128, seed: int = 0, white: bool = False) -> SynthScene:
+    """Load the 3 × 3-tile microgeometry of `material` as an in-memory Mitsuba scene
+    (current variant must be a JIT one)."""
+    import mitsuba as mi
+
+    if isinstance(material, str):
+        material = get(material)
+    mesh = microgeometry_mesh(material, mesh_res, 1, seed, white)
     scene = mi.load_dict({"type": "scene", "tile": mesh})
     return SynthScene(scene, material, mesh_res, white)
 

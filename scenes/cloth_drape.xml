@@ -1,0 +1,49 @@
+<!-- A BTF cloth draped over a sphere on a floor, environment map plus a directional sun.
+     mi-btf render scenes/cloth_drape.xml -D btf=materials/cloth.btfz -o renders/drape.exr -->
+<scene version="3.0.0">
+    <default name="btf" value="materials/cloth.btfz"/>
+    <default name="spp" value="64"/>
+    <default name="res" value="320"/>
+    <default name="tiles" value="8"/>
+
+    <integrator type="path"><integer name="max_depth" value="4"/></integrator>
+
+    <sensor type="perspective">
+        <float name="fov" value="34"/>
+        <transform name="to_world"><lookat origin="2.3, -3.1, 1.7" target="0, 0, -0.25" up="0, 0, 1"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm">
+            <integer name="width" value="$res"/><integer name="height" value="$res"/>
+            <rfilter type="gaussian"/>
+        </film>
+    </sensor>
+
+    <emitter type="envmap">
+        <string name="filename" value="sky.exr"/>
+        <float name="scale" value="0.6"/>
+        <transform name="to_world"><rotate x="1" angle="90"/></transform>
+    </emitter>
+    <emitter type="directional">
+        <vector name="direction" value="-0.5, 0.7, -0.75"/>
+        <rgb name="irradiance" value="3.0"/>
+    </emitter>
+
+    <shape type="ply" id="cloth">
+        <string name="filename" value="meshes/cloth.ply"/>
+        <boolean name="face_normals" value="false"/>
+        <bsdf type="twosided">
+            <bsdf type="btf">
+                <string name="filename" value="$btf"/>
+                <transform name="to_uv"><scale value="$tiles"/></transform>
+            </bsdf>
+        </bsdf>
+    </shape>
+    <shape type="sphere">
+        <float name="radius" value="0.57"/>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.4"/></bsdf>
+    </shape>
+    <shape type="rectangle">
+        <transform name="to_world"><scale value="6"/><translate z="-1.2"/></transform>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.35, 0.33, 0.3"/></bsdf>
+    </shape>
+</scene>

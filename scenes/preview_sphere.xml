@@ -1,0 +1,39 @@
+<!-- Material preview: a BTF on a UV sphere, environment map plus a directional sun.
+     mi-btf render scenes/preview_sphere.xml -D btf=materials/cloth.btfz -o renders/sphere.exr -->
+<scene version="3.0.0">
+    <default name="btf" value="materials/cloth.btfz"/>
+    <default name="spp" value="64"/>
+    <default name="res" value="320"/>
+    <default name="tiles" value="6"/>
+
+    <integrator type="path"><integer name="max_depth" value="3"/></integrator>
+
+    <sensor type="perspective">
+        <float name="fov" value="28"/>
+        <transform name="to_world"><lookat origin="0.2, -4.6, 1.9" target="0, 0, 0" up="0, 0, 1"/></transform>
+        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <film type="hdrfilm">
+            <integer name="width" value="$res"/><integer name="height" value="$res"/>
+            <rfilter type="gaussian"/>
+        </film>
+    </sensor>
+
+    <emitter type="envmap">
+        <string name="filename" value="sky.exr"/>
+        <float name="scale" value="0.6"/>
+        <transform name="to_world"><rotate x="1" angle="90"/></transform>
+    </emitter>
+    <emitter type="directional">
+        <vector name="direction" value="0.55, 0.6, -0.6"/>
+        <rgb name="irradiance" value="3.0"/>
+    </emitter>
+
+    <shape type="ply">
+        <string name="filename" value="meshes/sphere.ply"/>
+        <boolean name="face_normals" value="false"/>
+        <bsdf type="btf">
+            <string name="filename" value="$btf"/>
+            <transform name="to_uv"><scale x="2" y="1"/><scale value="$tiles"/></transform>
+        </bsdf>
+    </shape>
+</scene>

@@ -1,0 +1,93 @@
+"""Rendering with the btf BSDF: analytic Lambert plane, scene files, comparison renders."""
+import json
+
+import numpy as np
+import pytest
+
+from mi_btf import sampling
+
+
+@pytest.fixture(scope="module")
+def lambert_btfz(tmp_path_factory, variant):
+    from compress import compress_file
+    from mi_btf.synth.render import synth_raw
+    d = tmp_path_factory.mktemp("lambert")
+    synth_raw("lambert", d / "lambert.raw", res=8, spp=1, progress=False)
+    meta = compress_file(d / "lambert.raw", d / "lambert.btfz", subset_size=3, components=2, bits=8)
+    return d / "lambert.btfz", meta
+
+
+def _plane_scene(mi, btf, light_dir, view_dir, irradiance=2.0):
+    """Rectangle with the BTF, a directional light towards -light_dir, an orthographic
+    camera looking along -view_dir."""
+    view_dir = np.asarray(view_dir, float)
+    up = [0, 0, 1] if abs(view_dir[2]) < 0.99 else [0, 1, 0]
+    return mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": 2},
+        "sensor": {"type": "orthographic",
+                   "to_world": mi.ScalarTransform4f().look_at(origin=(3 * view_dir).tolist(), target=[0, 0, 0], up=up)
+                   @ mi.ScalarTransform4f().scale([0.5, 0.5, 1]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": 4}},
+        "light": {"type": "directional", "direction": (-np.asarray(light_dir, float)).tolist(),
+                  "irradiance": {"type": "rgb", "value": irradiance}},
+        "card": {"type": "rectangle", "bsdf": {"type": "btf", "filename": str(btf)}},
+    })
+
+
+@pytest.mark.parametrize("light_deg,tol", [((45.0, 0.0), 0.005), ((37.0, 20.0), 0.02)])
+def test_lambert_plane_render_is_analytic(variant, lambert_btfz, light_deg, tol):
+    """ρ/π · E · cos θ_light on a rendered plane; at a measured light within the
+    quantization error (0.5 %), between measured lights within the interpolation error (2 %)."""
+    import mitsuba as mi
+    import mi_btf
+    mi_btf.register()
+    btf, meta = lambert_btfz
+    light = sampling.angles_to_dirs(np.array([light_deg[0]]), np.array([light_deg[1]]))[0]
+    view = sampling.angles_to_dirs(np.array([30.0]), np.array([200.0]))[0]
+    img = np.asarray(mi.render(_plane_scene(mi, btf, light, view), spp=4).numpy())[..., :3]
+    expected = 0.5 / np.pi * 2.0 * light[2]
+    assert np.abs(img / expected - 1).max() < tol
+    assert meta["error_report"]["prefix"][-1]["rel_rmse_pct"] < 0.5
+
+
+def test_scene_files_load_and_render(variant, tmp_path):
+    """Each XML scene in scenes/ loads with a packed file given by a path relative to
+    the scene file and renders."""
+    import shutil
+    from pathlib import Path
+    from compress import compress_file
+    from mi_btf.imageio import read_exr
+    from mi_btf.render import load_scene, render, save
+    from mi_btf.synth.render import synth_raw
+    root = tmp_path / "scenes"
+    shutil.copytree(Path(__file__).resolve().parent.parent / "scenes", root,
+                    ignore=shutil.ignore_patterns("materials"))
+    synth_raw("lambert", tmp_path / "l.raw", res=8, spp=1, progress=False)
+    compress_file(tmp_path / "l.raw", root / "materials" / "flat.btfz", components=1)
+    xmls = sorted(root.glob("*.xml"))
+    assert len(xmls) >= 3
+    for xml in xmls:
+        scene = load_scene(xml, btf="materials/flat.btfz", res=24)
+        img = render(scene, 4, progress=False)
+        assert img.shape == (24, 24, 3) and np.isfinite(img).all() and img.mean() > 0.01
+    exr, png = save(img, tmp_path / "out.exr")
+    assert np.allclose(read_exr(exr), img)
+    assert png.stat().st_size > 0
+
+
+def test_compare_writes_images_and_metrics(variant, cloth_raw, cloth_btfz, tmp_path):
+    from mi_btf.render import compare
+    from pathlib import Path
+    scene = Path(__file__).resolve().parent.parent / "scenes" / "sample_card.xml"
+    res = compare(scene, cloth_btfz, cloth_raw, "cloth", tmp_path, spp=4, gt_spp=8, tiles=3,
+                  progress=False)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(saved["metrics"]) == {"compressed_vs_ground_truth", "raw_vs_ground_truth", "compressed_vs_raw"}
+    for name in ("compressed", "raw", "ground_truth", "diff_compressed_vs_raw"):
+        assert (tmp_path / f"{name}.png").is_file()
+    m = res["metrics"]
+    # compression error is far below the representation error of a BTF at 16² texels
+    assert m["compressed_vs_raw"]["rmse"] < m["raw_vs_ground_truth"]["rmse"]
+    assert m["raw_vs_ground_truth"]["psnr_db"] > 10
