@@ -36,7 +36,7 @@ fi
 stamp=$VENV/.mi-btf-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     "$VENV/bin/python" -m pip install -q --upgrade pip
-    "$VENV/bin/python" -m pip install -q -e ".[test,web]"
+    "$VENV/bin/python" -m pip install -q -e ".[test,web,bench]"
     touch "$stamp"
 fi
 export PATH=$VENV/bin:$PATH

@@ -6,7 +6,7 @@ r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
         <string name="filename" value="cloth.btfz"/>      <!-- resolved like meshes -->
         <transform name="to_uv"><scale x="4" y="4"/></transform>
         <float name="scale" value="1"/>
-        <integer name="components" value="8"/>           <!-- first k; default all -->
+        <integer name="components" value="8"/>           <!-- first k; default (-1) all -->
         <string name="filter" value="bilinear"/>          <!-- or nearest -->
         <string name="raw" value="cloth.raw"/>            <!-- instead of filename; a raw
                                                               folder given as filename works too -->
@@ -48,12 +48,14 @@ def _stat_key(kind, path, *extra):
 
 
 def load_packed(path, precision="auto"):
-    """Device data of a packed file, read once per file and variant."""
-    from .drdecode import packed_to_device
+    """Device data of a packed file and its render-time word copy, read once per file
+    and variant: (:class:`~mi_btf.drdecode.Packed`, :class:`~mi_btf.drdecode.Words`)."""
+    from .drdecode import packed_to_device, words_of
     from .packed import read_packed
     key = _stat_key("packed", path, precision)
     if key not in _CACHE:
-        _CACHE[key] = packed_to_device(read_packed(path), precision)
+        data = packed_to_device(read_packed(path), precision)
+        _CACHE[key] = (data, words_of(data))
     return _CACHE[key]
 
 
@@ -112,16 +114,17 @@ def _make_class():
             if self.filter not in ("bilinear", "nearest"):
                 raise ValueError(f"btf: filter must be 'bilinear' or 'nearest', not {self.filter!r}")
             self.precision = props.get("precision", "auto")
+            requested = props.get("components", -1)       # raw mode: always all the data
             if fname is not None:
                 self.path = str(resolve(str(fname)))
                 if not os.path.isfile(self.path):
                     raise FileNotFoundError(f"btf: packed file {fname!r} not found (resolved to {self.path})")
-                data = load_packed(self.path, self.precision)
+                data, self._words = load_packed(self.path, self.precision)
                 self.raw = None
                 self.L, self.R = data.L, data.R
                 self._subset, self._view, self._light = data.subset, data.view, data.light
                 c = data.shape[0]
-                k = props.get("components", c)
+                k = c if int(requested) < 0 else requested
                 if not 0 <= int(k) <= c:
                     raise ValueError(f"btf: components = {k}, the file has {c}")
                 self.components = int(k)
@@ -163,7 +166,11 @@ def _make_class():
                 val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active)
             else:
                 data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
-                val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active)
+                if self._words is None:           # L or R carry gradients: decode the tensors
+                    val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active)
+                else:
+                    val = drdecode.decode_words(data, self._words, uv, wv, wl, self.components, self.filter,
+                                                active)
             return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
 
         def eval(self, ctx, si, wo, active=True):
@@ -198,11 +205,16 @@ def _make_class():
 
         def parameters_changed(self, keys=[]):
             if self.raw is None:
-                k1, s, h, w = self.L.shape
-                kr, v, lt, ch = self.R.shape
+                s, h, w, k1 = self.L.shape
+                v, lt, kr, ch = self.R.shape
                 if kr != k1 or ch != 3 or v != dr.width(self._subset):
                     raise ValueError(f"btf: L {tuple(self.L.shape)} and R {tuple(self.R.shape)} do not agree")
                 self.components = min(self.components, k1 - 1)
+                if dr.grad_enabled(self.L) or dr.grad_enabled(self.R):
+                    self._words = None
+                elif "L" in keys or "R" in keys or self._words is None:
+                    data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
+                    self._words = drdecode.words_of(data)
 
         def to_string(self):
             src = f"raw={self.path!r}" if self.raw is not None else f"filename={self.path!r}, components={self.components}"

@@ -144,10 +144,13 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
 
 @dataclass
 class Packed:
-    """Decoded packed BTF data on the device.
+    """Decoded packed BTF data on the device, in the layout that keeps each lookup's
+    data together (the file is component-major for streaming; here the C+1 values of
+    one texel, or of one (view, light) pair, are adjacent: 2.7x faster decoding at
+    C = 8 than the file layout, measured on random directions).
 
-    L: TensorXf16 or TensorXf (C+1, S, H, W), dequantized layers;
-    R: TensorXf16 (C+1, V, Lt, 3); subset: UInt32 (V,).
+    L: TensorXf16 or TensorXf (S, H, W, C+1), dequantized layers;
+    R: TensorXf16 (V, Lt, C+1, 3); subset: UInt32 (V,).
     """
 
     L: object
@@ -158,8 +161,8 @@ class Packed:
 
     @property
     def shape(self):
-        k1, s, h, w = self.L.shape
-        _, v, lt, _ = self.R.shape
+        s, h, w, k1 = self.L.shape
+        v, lt, _, _ = self.R.shape
         return k1 - 1, s, h, w, v, lt
 
 
@@ -174,10 +177,10 @@ def packed_to_device(p, precision: str = "auto") -> Packed:
         precision = "half" if int(p.meta["bits"]) <= 8 else "single"
     if precision not in ("half", "single"):
         raise ValueError(f"precision must be 'auto', 'half' or 'single', not {precision!r}")
-    lay = p.layers()
-    mod = dr.cuda.ad if mi.variant().startswith("cuda") else dr.llvm.ad
+    lay = np.ascontiguousarray(p.layers().transpose(1, 2, 3, 0))             # (S, H, W, C+1)
+    mod = _jit_module()
     L = mod.TensorXf16(lay.astype(np.float16)) if precision == "half" else mi.TensorXf(lay)
-    R = mod.TensorXf16(np.ascontiguousarray(p.R, np.float16))
+    R = mod.TensorXf16(np.ascontiguousarray(np.asarray(p.R, np.float16).transpose(1, 2, 0, 3)))
     return Packed(L, R, mi.UInt32(np.asarray(p.view_subset, np.uint32)),
                   Tables.from_numpy(p.view_tri), Tables.from_numpy(p.light_tri))
 
@@ -202,19 +205,116 @@ def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str 
     taps, twts = texel_taps(uv, h, w, filter)
     Lf, Rf = data.L.array, data.R.array
     out = mi.Color3f(0.0)
+    kf = c + 1                                       # stride: components stored per texel / pair
     for a in range(3):
         sub = dr.gather(mi.UInt32, data.subset, vi[a], active)
-        lay = []
-        for k in range(k1):
-            base = (k * s_count + sub) * (h * w)
-            lay.append(sum(tw * _gather_f(Lf, base + t, active) for t, tw in zip(taps, twts)))
+        rows = [(sub * (h * w) + t) * kf for t in taps]
+        lay = [sum(tw * _gather_f(Lf, r + k, active) for r, tw in zip(rows, twts)) for k in range(k1)]
         for b in range(3):
             acc = mi.Color3f(0.0)
-            rb = (vi[a] * lt + li[b]) * 3
+            rb = (vi[a] * lt + li[b]) * (kf * 3)
             for k in range(k1):
-                ri = k * (v_count * lt * 3) + rb
+                ri = rb + 3 * k
                 acc += lay[k] * mi.Color3f(_gather_f(Rf, ri, active), _gather_f(Rf, ri + 1, active),
                                            _gather_f(Rf, ri + 2, active))
+            out += (wvt[a] * wlt[b]) * acc
+    return out
+
+
+def _half_bits_to_float(h):
+    """Float from the IEEE half bits in the low 16 bits of a UInt32 (finite values,
+    exact; denormals are built from their mantissa since kernels flush float32
+    denormals to zero)."""
+    import drjit as dr
+    import mitsuba as mi
+    mag = h & 0x7FFF
+    normal = dr.reinterpret_array(mi.Float, (mag << 13) + ((127 - 15) << 23))
+    f = dr.select(mag < 0x400, mi.Float(mag) * 5.9604644775390625e-08, normal)    # 2^-24
+    return dr.select((h & 0x8000) != 0, -f, f)
+
+
+@dataclass
+class Words:
+    """Render-time copy of :class:`Packed` with each texel's (or pair's) values packed
+    four float16 (or two float32) to a 64-bit word, so one gather fetches several
+    components: L (S·H·W·PL,) and R (V·Lt·PR,) UInt64. Not differentiable; rebuilt
+    from the tensors whenever they change."""
+
+    L: object
+    R: object
+    l_half: bool
+    pl: int
+    pr: int
+
+
+def _pack_words(a: np.ndarray, per_item: int):
+    """(N, per_item) float16/float32 -> (N·words,) uint64, zero padded."""
+    item = a.dtype.itemsize
+    slots = 8 // item
+    words = -(-per_item // slots)
+    pad = np.zeros((a.shape[0], words * slots), a.dtype)
+    pad[:, :per_item] = a
+    return pad.view(np.uint64).ravel(), words
+
+
+def words_of(data: Packed) -> Words:
+    """Pack the L and R tensors of `data` into 64-bit words (host round trip)."""
+    import mitsuba as mi
+    mod = _jit_module()
+    c, s, h, w, v, lt = data.shape
+    lay = np.asarray(data.L.numpy())
+    l_half = lay.dtype == np.float16
+    lw, pl = _pack_words(lay.reshape(s * h * w, c + 1), c + 1)
+    rw, pr = _pack_words(np.asarray(data.R.numpy(), np.float32).reshape(v * lt, 3 * (c + 1)), 3 * (c + 1))
+    return Words(mod.UInt64(lw), mod.UInt64(rw), bool(l_half), pl, pr)
+
+
+def _jit_module():
+    import drjit as dr
+    import mitsuba as mi
+    return dr.cuda.ad if mi.variant().startswith("cuda") else dr.llvm.ad
+
+
+def _unpack(word, half: bool, count: int):
+    """The first `count` floats of a UInt64 word (float16 x 4 or float32 x 2)."""
+    import drjit as dr
+    import mitsuba as mi
+    if half:
+        return [_half_bits_to_float(mi.UInt32((word >> (16 * i)) & 0xFFFF)) for i in range(count)]
+    return [dr.reinterpret_array(mi.Float, mi.UInt32((word >> (32 * i)) & 0xFFFFFFFF)) for i in range(count)]
+
+
+def decode_words(data: Packed, words: Words, uv, wv, wl, components: int | None = None, filter: str = "bilinear",
+                 active=True):
+    """:func:`decode` from the 64-bit word copy (same arithmetic, fewer gathers)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    c, s_count, h, w, v_count, lt = data.shape
+    k1 = (c if components is None else min(int(components), c)) + 1
+    vi, wvt = lookup(data.view, wv, active)
+    li, wlt = lookup(data.light, wl, active)
+    taps, twts = texel_taps(uv, h, w, filter)
+    per_l = 4 if words.l_half else 2
+    out = mi.Color3f(0.0)
+    for a in range(3):
+        sub = dr.gather(mi.UInt32, data.subset, vi[a], active)
+        lay = [0.0] * k1
+        for t, tw in zip(taps, twts):
+            base = (sub * (h * w) + t) * words.pl
+            for j in range(-(-k1 // per_l)):
+                vals = _unpack(dr.gather(mi.UInt64, words.L, base + j, active), words.l_half,
+                               min(per_l, k1 - j * per_l))
+                for i, x in enumerate(vals):
+                    lay[j * per_l + i] = lay[j * per_l + i] + tw * x
+        for b in range(3):
+            base = (vi[a] * lt + li[b]) * words.pr
+            r = []
+            for j in range(-(-3 * k1 // 2)):
+                r += _unpack(dr.gather(mi.UInt64, words.R, base + j, active), False, min(2, 3 * k1 - 2 * j))
+            acc = mi.Color3f(0.0)
+            for k in range(k1):
+                acc += lay[k] * mi.Color3f(r[3 * k], r[3 * k + 1], r[3 * k + 2])
             out += (wvt[a] * wlt[b]) * acc
     return out
 

@@ -6,6 +6,7 @@
     <default name="res" value="256"/>
     <default name="tiles" value="5"/>
     <default name="max_depth" value="2"/>
+    <default name="components" value="-1"/>
 
     <integrator type="path"><integer name="max_depth" value="$max_depth"/></integrator>
 
@@ -32,6 +33,7 @@
     <shape type="rectangle" id="card">
         <bsdf type="btf">
             <string name="filename" value="$btf"/>
+            <integer name="components" value="$components"/>
             <transform name="to_uv"><scale value="$tiles"/></transform>
         </bsdf>
     </shape>

@@ -1,0 +1,52 @@
+"""Shared helpers of the benchmarks: cached sample BTFs, subprocess peak memory, tables."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CACHE = ROOT / "out" / "bench"
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def sample_raw(material: str = "cloth", res: int = 64) -> Path:
+    """A synthesised raw BTF, rendered once and cached under out/bench/."""
+    path = CACHE / f"{material}{res}.raw"
+    if not (path / "btf.json").is_file():
+        from mi_btf.env import set_variant
+        from mi_btf.synth.render import synth_raw
+        set_variant()
+        synth_raw(material, path, res=res, spp=4, progress=True)
+    return path
+
+
+PEAK = "import resource; _peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024\n"
+
+
+def run_measured(code: str) -> dict:
+    """Run Python `code` in a fresh interpreter, so its memory peak is its own. The code
+    may call ``_peak()`` (peak resident MB so far) and must print one JSON object as its
+    last line."""
+    out = subprocess.run([sys.executable, "-c", PEAK + code], capture_output=True, text=True, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    if out.returncode:
+        raise RuntimeError(out.stderr)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def table(rows: list[dict], cols: list[tuple[str, str, str]]) -> str:
+    """Markdown table; cols = (key, header, format)."""
+    head = "| " + " | ".join(h for _, h, _ in cols) + " |"
+    sep = "|" + "|".join("---" for _ in cols) + "|"
+    body = ["| " + " | ".join(("" if r.get(k) is None else format(r[k], f)) for k, _, f in cols) + " |" for r in rows]
+    return "\n".join([head, sep, *body])
+
+
+def save(name: str, rows: list[dict], text: str):
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=1))
+    (RESULTS / f"{name}.md").write_text(text + "\n")
+    print(text)

@@ -1,0 +1,80 @@
+"""Rendering cost of the btf BSDF against Mitsuba's principled BSDF with a bitmap base colour.
+
+The same scene (scenes/preview_sphere.xml: sphere, environment map, sun), the same
+resolution and spp; each BSDF in its own interpreter. Reported: the warm render time
+(second render, kernels cached), the first render (with tracing and compilation), the
+kernel compile time from Dr.Jit's kernel history, and the peak resident memory.
+Usage: python benchmarks/render_bench.py [--spp 32] [--res 256]
+"""
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, run_measured, sample_raw, save, table  # noqa: E402
+
+CODE = """
+import json, time
+import numpy as np
+from mi_btf.env import set_variant
+v = set_variant()
+import drjit as dr, mitsuba as mi
+import mi_btf
+mi_btf.register()
+from mi_btf.packed import read_packed
+kind, btf, spp, res = {kind!r}, {btf!r}, {spp}, {res}
+params = dict(btf=btf, res=str(res), spp=str(spp))
+scene = mi.load_file({scene!r}, **params)
+if kind == "principled":
+    # same scene, the sphere's BSDF swapped for principled with the BTF's mean colour as a bitmap
+    p = read_packed(btf)
+    from mi_btf.decode import decode_image
+    albedo = np.clip(decode_image(p, 0, 0) * np.pi, 0, 1).astype(np.float32)   # head-on view and light
+    tex = {{"type": "bitmap", "bitmap": mi.Bitmap(albedo, mi.Bitmap.PixelFormat.RGB),
+           "raw": True, "to_uv": mi.ScalarTransform4f().scale([12, 6, 1])}}
+    bsdf = mi.load_dict({{"type": "principled", "base_color": tex, "roughness": 0.6}})
+    d = {{"type": "scene", "integrator": scene.integrator(), "sensor": scene.sensors()[0]}}
+    d.update({{f"e{{i}}": e for i, e in enumerate(scene.emitters())}})
+    d["sphere"] = {{"type": "ply", "filename": {mesh!r}, "face_normals": False, "bsdf": bsdf}}
+    scene = mi.load_dict(d)
+dr.set_flag(dr.JitFlag.KernelHistory, True)
+t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=0); dr.eval(img); dr.sync_thread()
+first = time.perf_counter() - t
+hist = dr.kernel_history()
+compile_ms = sum(k.get("codegen_time", 0) + k.get("backend_time", 0) for k in hist)
+t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=1); dr.eval(img); dr.sync_thread()
+warm = time.perf_counter() - t
+print(json.dumps({{"first_s": first, "warm_s": warm, "compile_s": compile_ms / 1e3, "peak_rss_mb": _peak(),
+                   "variant": v, "mean": float(np.asarray(img).mean())}}))
+"""
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--spp", type=int, default=32)
+    ap.add_argument("--res", type=int, default=256)
+    a, _ = ap.parse_known_args()
+    raw = sample_raw("cloth", 64)
+    btf = raw.with_suffix(".btfz")
+    if not btf.is_file():
+        from compress import compress_file
+        compress_file(raw, btf, progress=False)
+    rows = []
+    for kind in ("principled", "btf"):
+        r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
+                                     scene=str(ROOT / "scenes" / "preview_sphere.xml"),
+                                     mesh=str(ROOT / "scenes" / "meshes" / "sphere.ply")))
+        r["bsdf"] = kind
+        rows.append(r)
+        print(f"  {kind}: warm {r['warm_s']:.2f} s, first {r['first_s']:.2f} s", file=sys.stderr)
+    for r in rows:
+        r["ratio"] = r["warm_s"] / rows[0]["warm_s"]
+    text = (f"scenes/preview_sphere.xml at {a.res}², {a.spp} spp, path tracer depth 3, {rows[0]['variant']}:\n\n"
+            + table(rows, [("bsdf", "BSDF", "s"), ("warm_s", "render (s)", ".2f"), ("ratio", "time / principled", ".2f"),
+                           ("first_s", "first render (s)", ".2f"), ("compile_s", "kernel compile (s)", ".2f"),
+                           ("peak_rss_mb", "peak RSS (MB)", ".0f")]))
+    save("render", rows, text)
+
+
+if __name__ == "__main__":
+    main()
