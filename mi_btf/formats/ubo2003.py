@@ -1,0 +1,148 @@
+"""Bonn UBO2003 / ATRIUM image zips: one 8-bit JPEG per (view, light) pair.
+
+Entry names carry the angles in degrees, e.g. ``00008 tl000 pl000 tv030 pv030.jpg``
+(θ and φ of the light, then of the view); folders inside the zip are ignored.
+Pixels are gamma-encoded: value = scale · (byte / 255) ^ gamma (gamma 2.2 by default).
+Images are read one view at a time, so a zip larger than memory converts with
+bounded memory.
+"""
+from __future__ import annotations
+
+import io
+import json
+import re
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ..raw import FormatError, RawWriter, open_raw
+from ..sampling import angles_to_dirs, dirs_to_angles
+
+NAME = re.compile(r"tl(\d{1,3}(?:\.\d+)?)\s*pl(\d{1,3}(?:\.\d+)?)\s*tv(\d{1,3}(?:\.\d+)?)\s*pv(\d{1,3}(?:\.\d+)?)"
+                  r"\.(?:jpe?g|png|bmp)$", re.IGNORECASE)
+MAX_ENTRIES = 1 << 20
+SIDECAR = "mi-btf.json"
+
+
+def _scan(path: Path, zf: zipfile.ZipFile):
+    """{(tv, pv): {(tl, pl): entry name}} of the image entries."""
+    grid: dict = {}
+    infos = zf.infolist()
+    if len(infos) > MAX_ENTRIES:
+        raise FormatError(path, f"{len(infos)} entries, more than a BTF zip holds")
+    for info in infos:
+        m = NAME.search(Path(info.filename).name)
+        if not m or info.is_dir():
+            continue
+        tl, pl, tv, pv = (float(x) for x in m.groups())
+        key_l = (tl, pl % 360.0)
+        cell = grid.setdefault((tv, pv % 360.0), {})
+        if key_l in cell:
+            raise FormatError(path, f"two images for view (θ {tv:g}, φ {pv:g}) light (θ {tl:g}, φ {pl:g}): "
+                                    f"{cell[key_l]!r} and {info.filename!r}")
+        cell[key_l] = info.filename
+    if not grid:
+        raise FormatError(path, "no images named like '... tl000 pl000 tv030 pv030.jpg'")
+    return grid
+
+
+def _decode(path, zf, name, gamma, order, shape=None):
+    from PIL import Image
+    try:
+        with zf.open(name) as f:
+            img = Image.open(io.BytesIO(f.read()))
+            img.load()
+    except Exception as e:           # PIL raises many types for broken images
+        raise FormatError(path, f"entry {name!r} is not a readable image ({e})") from None
+    a = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
+    if shape is not None and a.shape[:2] != shape:
+        raise FormatError(path, f"entry {name!r} is {a.shape[1]}x{a.shape[0]}, the others {shape[1]}x{shape[0]}")
+    if order == "bgr":
+        a = a[..., ::-1]
+    return a ** gamma
+
+
+def read_ubo2003(path, out, gamma: float = 2.2, order: str = "rgb", scale: float | None = None,
+                 progress: bool = True):
+    """Convert a UBO2003/ATRIUM zip into a raw BTF folder `out`; returns its path.
+
+    ``order``: channel order of the JPEGs ('rgb' or 'bgr'); ``scale``: value of a
+    white pixel (default: the zip's mi-btf.json sidecar, else 1).
+    """
+    from tqdm import tqdm
+    path = Path(path)
+    if order not in ("rgb", "bgr"):
+        raise ValueError(f"channel order must be 'rgb' or 'bgr', not {order!r}")
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as e:
+        raise FormatError(path, f"not a zip file ({e})") from None
+    with zf:
+        grid = _scan(path, zf)
+        views = sorted(grid)
+        lights = sorted(set().union(*[set(c) for c in grid.values()]))
+        for v in views:
+            missing = [l for l in lights if l not in grid[v]]
+            if missing:
+                tl, pl = missing[0]
+                raise FormatError(path, f"{len(missing)} image(s) missing for view (θ {v[0]:g}, φ {v[1]:g}), "
+                                        f"e.g. light (θ {tl:g}, φ {pl:g})")
+        if scale is None:
+            scale = 1.0
+            if SIDECAR in zf.namelist():
+                try:
+                    scale = float(json.loads(zf.read(SIDECAR))["scale"])
+                except (ValueError, KeyError, TypeError):
+                    raise FormatError(path, f"entry {SIDECAR!r} has no numeric 'scale'") from None
+        first = _decode(path, zf, grid[views[0]][lights[0]], gamma, order)
+        h, w = first.shape[:2]
+        vd = angles_to_dirs(np.array([v[0] for v in views]), np.array([v[1] for v in views]))
+        ld = angles_to_dirs(np.array([l[0] for l in lights]), np.array([l[1] for l in lights]))
+        meta = {"source": {"kind": "ubo2003-zip", "file": path.name, "gamma": gamma, "order": order,
+                           "scale": scale}}
+        with RawWriter(out, vd, ld, h, w, meta) as wr:
+            for i, v in enumerate(tqdm(views, desc=f"import {path.name}", unit="view", disable=not progress)):
+                for j, l in enumerate(lights):
+                    wr.values[i, j] = scale * _decode(path, zf, grid[v][l], gamma, order, (h, w))
+    return Path(out)
+
+
+def _deg(x: float) -> str:
+    """Angle for an entry name: 3 digits, with one decimal only where needed (23.5)."""
+    r = round(float(x), 1)
+    return f"{r:03.0f}" if abs(r - round(r)) < 1e-6 else f"{r:05.1f}"
+
+
+def write_ubo2003(raw_path, out, gamma: float = 2.2, order: str = "rgb", scale: float | None = None,
+                  quality: int = 100, progress: bool = True) -> Path:
+    """Export a raw BTF folder as a UBO2003-style zip of JPEGs (written atomically).
+
+    Values are divided by ``scale`` (default: the largest value, so nothing clips),
+    gamma encoded and rounded to 8 bits; the scale goes into ``mi-btf.json``.
+    """
+    from PIL import Image
+    from tqdm import tqdm
+    from ..atomic import atomic_path
+
+    raw = open_raw(raw_path)
+    if scale is None:
+        scale = max(float(np.max(raw.values[v])) for v in range(raw.shape[0])) or 1.0
+    tv, pv = dirs_to_angles(raw.view_dirs)
+    tl, pl = dirs_to_angles(raw.light_dirs)
+    with atomic_path(out) as tmp:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+            zf.writestr(SIDECAR, json.dumps({"scale": scale, "gamma": gamma, "order": order}))
+            n = 0
+            for v in tqdm(range(raw.shape[0]), desc=f"export {Path(out).name}", unit="view", disable=not progress):
+                for l in range(raw.shape[1]):
+                    a = np.clip(np.asarray(raw.values[v, l], np.float64) / scale, 0, 1) ** (1 / gamma)
+                    if order == "bgr":
+                        a = a[..., ::-1]
+                    buf = io.BytesIO()
+                    Image.fromarray((a * 255 + 0.5).astype(np.uint8)).save(buf, "JPEG", quality=quality, subsampling=0)   # 4:4:4
+                    name = (f"{n:05d} tl{_deg(tl[l])} pl{_deg(pl[l] % 360)} "
+                            f"tv{_deg(tv[v])} pv{_deg(pv[v] % 360)}.jpg")
+                    zf.writestr(name, buf.getvalue())
+                    n += 1
+    return Path(out)

@@ -1,0 +1,132 @@
+"""Bonn formats: round trips through our writers and readers, and bad files."""
+import zipfile
+
+import numpy as np
+import pytest
+
+from conftest import low_rank_values
+from mi_btf import raw as rawm
+from mi_btf import sampling
+from mi_btf.formats import detect, import_btf, read_bonn_btf, read_ubo2003, write_bonn_btf, write_ubo2003
+from mi_btf.formats.bonn_btf import read_header
+from mi_btf.raw import FormatError
+
+
+@pytest.fixture(scope="module")
+def small_raw(tmp_path_factory, ubo):
+    path = tmp_path_factory.mktemp("fmt") / "small.raw"
+    vals = low_rank_values(2, 81, 81, 6, 5, seed=3) * 0.8 + 0.01
+    rawm.write_raw(path, vals, ubo, ubo)
+    return path
+
+
+def test_ubo2003_round_trip(small_raw, tmp_path):
+    """zip of 6561 JPEGs: same directions; values within the 8-bit JPEG error."""
+    src = rawm.open_raw(small_raw)
+    z = write_ubo2003(small_raw, tmp_path / "m.zip", progress=False)
+    with zipfile.ZipFile(z) as zf:
+        names = [n for n in zf.namelist() if n.endswith(".jpg")]
+    assert len(names) == 6561
+    assert any(n.endswith(" tl015 pl060 tv030 pv330.jpg") for n in names)
+    back = rawm.open_raw(read_ubo2003(z, tmp_path / "back.raw", progress=False))
+    assert back.shape == src.shape
+    assert np.allclose(back.view_dirs, src.view_dirs, atol=1e-5)
+    assert np.allclose(back.light_dirs, src.light_dirs, atol=1e-5)
+    err = np.abs(np.asarray(back.values) - src.values)
+    peak = float(src.values.max())
+    assert err.mean() < 0.01 * peak and err.max() < 0.06 * peak
+
+
+def test_ubo2003_bgr_order(small_raw, tmp_path):
+    z = write_ubo2003(small_raw, tmp_path / "bgr.zip", order="bgr", progress=False)
+    good = rawm.open_raw(read_ubo2003(z, tmp_path / "good.raw", order="bgr", progress=False))
+    swapped = rawm.open_raw(read_ubo2003(z, tmp_path / "swap.raw", order="rgb", progress=False))
+    assert np.allclose(np.asarray(swapped.values)[..., ::-1], good.values)
+    assert not np.allclose(swapped.values, good.values, atol=1e-2)
+
+
+def test_ubo2003_bad_files(small_raw, tmp_path):
+    z = write_ubo2003(small_raw, tmp_path / "m.zip", progress=False)
+    cut = tmp_path / "missing.zip"
+    with zipfile.ZipFile(z) as src, zipfile.ZipFile(cut, "w") as dst:
+        for n in src.namelist():
+            if "tl075 pl345 tv045 pv020" not in n:
+                dst.writestr(n, src.read(n))
+    with pytest.raises(FormatError, match=r"missing.zip: 1 image\(s\) missing for view \(θ 45, φ 20\)"):
+        read_ubo2003(cut, tmp_path / "x.raw", progress=False)
+    assert not (tmp_path / "x.raw").exists()
+    broken = tmp_path / "broken.zip"
+    with zipfile.ZipFile(z) as src, zipfile.ZipFile(broken, "w") as dst:
+        for n in src.namelist():
+            dst.writestr(n, b"not a jpeg" if "tl000 pl000 tv000" in n else src.read(n))
+    with pytest.raises(FormatError, match="broken.zip: entry .* is not a readable image"):
+        read_ubo2003(broken, tmp_path / "y.raw", progress=False)
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"PK\x03\x04 garbage")
+    with pytest.raises(FormatError, match="junk.zip: not a zip file"):
+        read_ubo2003(junk, tmp_path / "z.raw", progress=False)
+
+
+@pytest.mark.parametrize("model,size", [(0, 4), (11, 8), (0, 2)])
+def test_dfmf_round_trip(tmp_path, ubo, model, size):
+    """Write DFMF with full rank, read back value by value (float16 factors: 1e-3)."""
+    vals = low_rank_values(2, 81, 81, 6, 5, seed=4) + 0.05
+    src = rawm.write_raw(tmp_path / "s.raw", vals, ubo, ubo)
+    btf = write_bonn_btf(src, tmp_path / "s.btf", components=30, colour_model=model, scalar_size=size,
+                         progress=False)
+    hd = read_header(btf)
+    assert hd["signature"] == "!DFMF08FCR" and hd["colour_model"] == model
+    back = rawm.open_raw(read_bonn_btf(btf, tmp_path / "b.raw", progress=False))
+    assert np.allclose(back.view_dirs, ubo, atol=1e-6) and np.allclose(back.light_dirs, ubo, atol=1e-6)
+    rel = np.abs(np.asarray(back.values) - vals).max() / vals.max()
+    assert rel < (2e-3 if size == 2 else 1e-5)
+    assert detect(btf) == "dfmf"
+    assert np.array_equal(np.asarray(rawm.open_raw(import_btf(btf, tmp_path / "c.raw", progress=False)).values),
+                          back.values)
+
+
+def test_dfmf_ubo2014_sampling_without_cosine(tmp_path):
+    """151 x 151 UBO2014 directions; a file whose data lacks the cosine gets it on import."""
+    d = sampling.directions("ubo2014")
+    vals = np.ones((151, 151, 2, 2, 3), np.float32) * 0.3
+    src = rawm.write_raw(tmp_path / "u.raw", vals, d, d)
+    btf = write_bonn_btf(src, tmp_path / "u.btf", components=1, scalar_size=4, progress=False)
+    data = bytearray(btf.read_bytes())
+    # cosine flag: after signature (10), size, version, 3 x 80 strings, ppmm, 3 floats
+    at = 10 + 4 + 4 + 240 + 4 + 12
+    assert data[at:at + 4] == b"\x01\x00\x00\x00"
+    data[at:at + 4] = b"\x00\x00\x00\x00"
+    (tmp_path / "nocos.btf").write_bytes(bytes(data))
+    back = rawm.open_raw(read_bonn_btf(tmp_path / "nocos.btf", tmp_path / "b.raw", progress=False))
+    assert back.meta["sampling"]["views"] == "ubo2014"
+    assert np.allclose(back.values[:, :, 0, 0, 0], 0.3 * d[None, :, 2], rtol=1e-5)
+
+
+def test_dfmf_bad_files(tmp_path, small_raw):
+    btf = write_bonn_btf(small_raw, tmp_path / "g.btf", components=4, scalar_size=4, progress=False)
+    data = btf.read_bytes()
+    cases = {
+        "sig.btf": (b"!XXXX08FCR" + data[10:], "signature"),
+        "trunc.btf": (data[:-100], "truncated"),
+        "short.btf": (data[:300], "truncated"),
+        "extra.btf": (data + b"\0" * 8, "bytes after the last factor"),
+    }
+    # a view count claiming 2^31 views must fail on the count, not allocate
+    at = 10 + int.from_bytes(data[10:14], "little")
+    cases["huge.btf"] = (data[:at] + (1 << 31).to_bytes(4, "little") + data[at + 4:], "view count")
+    for name, (blob, msg) in cases.items():
+        (tmp_path / name).write_bytes(blob)
+        with pytest.raises(FormatError, match=f"{name}: .*{msg}"):
+            read_bonn_btf(tmp_path / name, tmp_path / "o.raw", progress=False)
+        assert not (tmp_path / "o.raw").exists()
+    (tmp_path / "fmf.btf").write_bytes(b"!FMF12FCER" + b"\0" * 100)
+    with pytest.raises(FormatError, match="not supported"):
+        detect(tmp_path / "fmf.btf")
+
+
+def test_import_export_cli(small_raw, tmp_path, capsys):
+    from mi_btf.cli import main
+    assert main(["export", str(small_raw), "--to", "dfmf", "-o", str(tmp_path / "c.btf"), "-C", "8", "-q"]) == 0
+    assert main(["import", str(tmp_path / "c.btf"), "-o", str(tmp_path / "c.raw"), "-q"]) == 0
+    assert "81 views x 81 lights" in capsys.readouterr().out
+    assert main(["import", str(tmp_path / "nope.btf"), "-o", str(tmp_path / "n.raw")]) == 2
