@@ -46,7 +46,15 @@ def table(rows: list[dict], cols: list[tuple[str, str, str]]) -> str:
 
 
 def save(name: str, rows: list[dict], text: str):
+    """Write results/NAME.{json,md} and the table into README.md between
+    ``<!-- results:NAME -->`` and ``<!-- /results -->``."""
+    import re
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=1))
     (RESULTS / f"{name}.md").write_text(text + "\n")
+    readme = ROOT / "README.md"
+    doc = readme.read_text()
+    pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results -->)", re.S)
+    if pat.search(doc):
+        readme.write_text(pat.sub(lambda m: m.group(1) + text + "\n" + m.group(2), doc))
     print(text)

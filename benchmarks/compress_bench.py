@@ -77,7 +77,7 @@ def main():
         curves.append((size, r["curve"]))
         print(f"  curve: subsets of {size}, C = {c}: {r['seconds']:.1f} s", file=sys.stderr)
     plot = plot_curves(curves, rows[0], raw_bytes, f"{a.material} {a.res}²")
-    text += f"\n\nPSNR against file size for several subset sizes: [{plot.name}](../../renders/{plot.name})"
+    text += f"\n\nPSNR against file size for several subset sizes: [{plot.name}](renders/{plot.name})"
     save(f"compress_{a.material}{a.res}", rows, text)
 
 

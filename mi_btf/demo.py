@@ -35,7 +35,7 @@ def material_mosaic(out, res: int = 64, spp: int = 4, names=None, pairs=None) ->
     return write_png(out, srgb(np.kron(mosaic, np.ones((2, 2, 1)))))
 
 
-def progressive_strip(scene_path, btf, out, ks=(0, 1, 2, 4, 8), spp=32, res=192, progress=True) -> Path:
+def progressive_strip(scene_path, btf, out, ks=(0, 1, 2, 4, 8), spp=16, res=160, progress=True) -> Path:
     """PNG strip of the card scene rendered with the first k components, with labels."""
     from PIL import Image, ImageDraw
     from .imageio import srgb
@@ -105,7 +105,8 @@ def run_demo(material="cloth", out="out/demo", res=64, spp=32, components=8, sub
 
     t0 = time.perf_counter()
     print("[5/5] progressive quality strip")
-    strip = progressive_strip(SCENES / "sample_card.xml", btf, out / "progressive.png", spp=spp, progress=progress)
+    strip = progressive_strip(SCENES / "sample_card.xml", btf, out / "progressive.png", spp=max(spp // 2, 4),
+                              progress=progress)
     t["progressive"] = time.perf_counter() - t0
 
     if gallery:

@@ -8,6 +8,7 @@ already holds one bounce of interreflection).
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 
@@ -119,7 +120,8 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
     for name, img in renders.items():
         save(img, out_dir / name, exposure)
     refs = [r for r in ("ground_truth", "raw") if r in renders]
-    result = {"scene": str(scene_path), "btf": str(btf), "raw": str(raw) if raw else None,
+    rel = lambda p: os.path.relpath(p) if p else None
+    result = {"scene": rel(scene_path), "btf": rel(btf), "raw": rel(raw),
               "material": material, "spp": spp, "seconds": seconds, "metrics": {}}
     for ref in refs:
         for test in renders:
