@@ -9,7 +9,7 @@ from pathlib import Path
 
 
 #: Modules with an ``add_commands(subparsers)`` function, in --help order.
-COMMAND_MODULES = ["mi_btf.demo", "mi_btf.synth", "mi_btf.formats", "mi_btf.render"]
+COMMAND_MODULES = ["mi_btf.demo", "mi_btf.synth", "mi_btf.formats", "mi_btf.render", "mi_btf.server"]
 
 
 def _subset(text: str):

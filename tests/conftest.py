@@ -45,7 +45,7 @@ def cloth_btfz(tmp_path_factory, cloth_raw):
     """cloth_raw compressed with the defaults (subsets of 3 views, C = 8, 8-bit)."""
     from compress import compress_file
     path = tmp_path_factory.mktemp("packed") / "cloth16.btfz"
-    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8)
+    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False)
     return path
 
 

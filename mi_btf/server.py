@@ -1,0 +1,239 @@
+"""``mi-btf serve``: the WebGL viewer and a WebSocket stream of packed BTF files.
+
+One aiohttp process serves
+
+- ``/`` and ``/web/NAME``: the viewer page and its files (``mi_btf/web``, listed at start);
+- ``/meshes/NAME.glb``: the plane, sphere and cloth meshes (built at start with trimesh);
+- ``/materials``: JSON list of the materials it was started with;
+- ``/btf/NAME``: a packed file in one piece;
+- ``/ws``: the stream (protocol in ``docs/streaming.md``).
+
+Materials are addressed by name only (the file stem); client-supplied paths never
+reach the file system. Each connection is served by its own task with a bounded
+send (a stalled client times out and is closed, costing nothing but its socket).
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+WEB = Path(__file__).resolve().parent / "web"
+SEND_TIMEOUT = 20.0          #: seconds a single frame may take to leave before the client is dropped
+MAX_REQUEST = 4096           #: bytes of a client message
+TAG_TABLES = b"TABL"
+TAG_LAYER = b"LAYR"
+log = logging.getLogger("mi_btf.server")
+try:
+    from aiohttp.web import AppKey
+    MATERIALS = AppKey("materials", dict)
+except ImportError:                  # aiohttp < 3.9
+    MATERIALS = "materials"
+
+
+@dataclass
+class Material:
+    """A packed file being served: its name, path, metadata and byte ranges."""
+
+    name: str
+    path: Path
+    meta: dict
+    tensors: dict            # name -> {"dtype", "shape", "offset" (in the tables blob), "bytes"}
+    small: list              # [(begin, end)] absolute file ranges of the non-L tensors, in blob order
+    layers: list             # [(begin, end)] absolute file range of layer k (all subsets)
+    size: int
+
+    def header(self) -> dict:
+        small_bytes = sum(e - b for b, e in self.small)
+        return {"op": "header", "material": self.name, "meta": self.meta, "tensors": self.tensors,
+                "file_bytes": self.size, "tables_bytes": small_bytes,
+                "layer_bytes": [e - b for b, e in self.layers], "components": len(self.layers) - 1}
+
+
+def load_material(path) -> Material:
+    """Validate a packed file and index its byte ranges (nothing is decoded)."""
+    from .packed import _NP_TO_ST, read_packed
+    p = read_packed(path)
+    st = lambda a: _NP_TO_ST[a.dtype.newbyteorder("<")]
+    path = Path(path)
+    order = sorted((k for k in p.offsets if k != "L"), key=lambda k: p.offsets[k][0])
+    tensors, small, off = {}, [], 0
+    arrays = {"L_range": p.L_range, "R": p.R, "view_subset": p.view_subset, "view_dirs": p.view_dirs,
+              "light_dirs": p.light_dirs}
+    for pre, tri in (("view", p.view_tri), ("light", p.light_tri)):
+        arrays.update({f"{pre}_planes": tri.planes, f"{pre}_index": tri.index, f"{pre}_adj": tri.adj,
+                       f"{pre}_grid": tri.grid})
+    for k in order:
+        b, e = p.offsets[k]
+        a = arrays[k]
+        tensors[k] = {"dtype": st(a), "shape": list(a.shape), "offset": off, "bytes": e - b}
+        small.append((b, e))
+        off += e - b
+    tensors["L"] = {"dtype": st(p.L), "shape": list(p.L.shape)}
+    layers = [p.component_range(k) for k in range(p.components + 1)]
+    return Material(path.stem, path, p.meta, tensors, small, layers, path.stat().st_size)
+
+
+def _read(path: Path, ranges) -> bytes:
+    with open(path, "rb") as f:
+        out = []
+        for b, e in ranges:
+            f.seek(b)
+            out.append(f.read(e - b))
+    return b"".join(out)
+
+
+def frame(tag: bytes, index: int, payload: bytes) -> bytes:
+    """Binary message: 4-byte tag, u32 little-endian index, payload."""
+    return tag + struct.pack("<I", index) + payload
+
+
+def parse_request(text: str, materials: dict) -> tuple[Material, int, int, bool]:
+    """Validate an ``open`` request; returns (material, first, last, with_tables)."""
+    try:
+        req = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise ValueError("request is not JSON")
+    if not isinstance(req, dict) or req.get("op") != "open":
+        raise ValueError("expected {\"op\": \"open\", \"material\": NAME, ...}")
+    name = req.get("material")
+    if not isinstance(name, str) or name not in materials:
+        raise ValueError(f"unknown material {name!r}; this server has {sorted(materials)}")
+    m = materials[name]
+    c = len(m.layers) - 1
+    first, last = req.get("from", 0), req.get("to", c)
+    if not all(isinstance(x, int) and not isinstance(x, bool) for x in (first, last)) or not 0 <= first <= last <= c:
+        raise ValueError(f"component range must satisfy 0 <= from <= to <= {c}")
+    tables = req.get("tables", first == 0)
+    if not isinstance(tables, bool):
+        raise ValueError("'tables' must be true or false")
+    return m, first, last, tables
+
+
+async def _send(ws, data, timeout):
+    if isinstance(data, bytes):
+        await asyncio.wait_for(ws.send_bytes(data), timeout)
+    else:
+        await asyncio.wait_for(ws.send_str(json.dumps(data)), timeout)
+
+
+async def stream(ws, m: Material, first: int, last: int, tables: bool, timeout: float = SEND_TIMEOUT) -> int:
+    """Send the header, optionally the tables blob, then layers first..last; returns bytes sent."""
+    sent = 0
+    await _send(ws, m.header(), timeout)
+    if tables:
+        blob = await asyncio.to_thread(_read, m.path, m.small)
+        await _send(ws, frame(TAG_TABLES, 0, blob), timeout)
+        sent += len(blob)
+    for k in range(first, last + 1):
+        data = await asyncio.to_thread(_read, m.path, [m.layers[k]])
+        await _send(ws, frame(TAG_LAYER, k, data), timeout)
+        sent += len(data)
+    await _send(ws, {"op": "done", "material": m.name, "from": first, "to": last, "bytes": sent}, timeout)
+    return sent
+
+
+def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
+    """The aiohttp application serving the packed files `paths`."""
+    from aiohttp import WSMsgType, web
+
+    materials: dict[str, Material] = {}
+    for p in paths:
+        m = load_material(p)
+        if m.name in materials:
+            raise ValueError(f"two files named {m.name!r}: {materials[m.name].path} and {p}")
+        materials[m.name] = m
+    web_files = {f.name: f for f in WEB.iterdir() if f.is_file()}
+    meshes = _meshes()
+
+    async def index(request):
+        return web.FileResponse(WEB / "index.html")
+
+    async def static(request):
+        f = web_files.get(request.match_info["name"])
+        if f is None:
+            raise web.HTTPNotFound(text="not a viewer file")
+        types = {".js": "text/javascript", ".glsl": "text/plain", ".html": "text/html", ".css": "text/css"}
+        return web.FileResponse(f, headers={"Content-Type": types.get(f.suffix, "application/octet-stream")})
+
+    async def mesh(request):
+        data = meshes.get(request.match_info["name"])
+        if data is None:
+            raise web.HTTPNotFound(text="no such mesh")
+        return web.Response(body=data, content_type="model/gltf-binary")
+
+    async def listing(request):
+        return web.json_response([{"name": m.name, "bytes": m.size, "components": len(m.layers) - 1,
+                                   "width": m.meta["width"], "height": m.meta["height"],
+                                   "source": m.meta.get("source", {})} for m in materials.values()])
+
+    async def whole(request):
+        m = materials.get(request.match_info["name"])
+        if m is None:
+            raise web.HTTPNotFound(text="unknown material")
+        return web.FileResponse(m.path, headers={"Content-Type": "application/octet-stream"})
+
+    async def socket(request):
+        ws = web.WebSocketResponse(compress=deflate, max_msg_size=MAX_REQUEST, heartbeat=30)
+        await ws.prepare(request)
+        try:
+            async for msg in ws:
+                if msg.type == WSMsgType.TEXT:
+                    try:
+                        m, first, last, tables = parse_request(msg.data, materials)
+                    except ValueError as e:
+                        await _send(ws, {"op": "error", "message": str(e)}, send_timeout)
+                        continue
+                    await stream(ws, m, first, last, tables, send_timeout)
+                elif msg.type == WSMsgType.BINARY:
+                    await _send(ws, {"op": "error", "message": "binary requests are not understood"}, send_timeout)
+                elif msg.type == WSMsgType.ERROR:
+                    break
+        except (asyncio.TimeoutError, ConnectionResetError, RuntimeError) as e:
+            log.info("dropping a client: %s", e.__class__.__name__)
+        finally:
+            await ws.close()
+        return ws
+
+    app = web.Application(client_max_size=MAX_REQUEST)
+    app.add_routes([web.get("/", index), web.get("/web/{name}", static), web.get("/meshes/{name}.glb", mesh),
+                    web.get("/materials", listing), web.get("/btf/{name}", whole), web.get("/ws", socket)])
+    app[MATERIALS] = materials
+    return app
+
+
+def _meshes() -> dict[str, bytes]:
+    """GLB bytes of the viewer's meshes (positions, normals, uv)."""
+    import numpy as np
+    import trimesh
+    from . import meshes as M
+    out = {}
+    for name, (v, f, uv) in {"plane": M.plane(2.0, 1), "sphere": M.uv_sphere(1.0, 96, 48),
+                             "cloth": M.draped_cloth()}.items():
+        mesh = trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f), process=False)
+        mesh.visual = trimesh.visual.TextureVisuals(uv=np.asarray(uv, np.float64))
+        out[name] = trimesh.exchange.gltf.export_glb(trimesh.Scene(mesh), include_normals=True)
+    return out
+
+
+def serve(paths, host: str = "127.0.0.1", port: int = 8000, deflate: bool = True):
+    from aiohttp import web
+    app = make_app(paths, deflate)
+    print(f"serving {', '.join(app[MATERIALS])} at http://{host}:{port}/  (Ctrl-C stops)")
+    web.run_app(app, host=host, port=port, print=None)
+
+
+def cmd_serve(a):
+    serve(a.files, a.host, a.port, not a.no_deflate)
+
+
+def add_commands(sub):
+    p = sub.add_parser("serve", help="serve the WebGL viewer and stream packed files over a WebSocket")
+    p.add_argument("files", nargs="+", help="packed .btfz files (served by file stem)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--no-deflate", action="store_true", help="turn off permessage-deflate")
+    p.set_defaults(func=cmd_serve)

@@ -1,0 +1,191 @@
+"""The stream server: byte-exact streams to many clients, hostile clients, only named files."""
+import asyncio
+import json
+import struct
+
+import pytest
+
+aiohttp = pytest.importorskip("aiohttp")
+from aiohttp.test_utils import TestClient, TestServer  # noqa: E402
+
+from mi_btf.packed import read_packed  # noqa: E402
+from mi_btf.server import load_material, make_app  # noqa: E402
+
+
+def run(coro):
+    return asyncio.new_event_loop().run_until_complete(coro)
+
+
+async def _client(app):
+    c = TestClient(TestServer(app))
+    await c.start_server()
+    return c
+
+
+async def receive_all(ws):
+    """(header, tables bytes, {k: layer bytes}, done) of one stream."""
+    header, tables, layers = None, None, {}
+    async for msg in ws:
+        if msg.type == aiohttp.WSMsgType.TEXT:
+            m = json.loads(msg.data)
+            if m["op"] == "header":
+                header = m
+            elif m["op"] == "done":
+                return header, tables, layers, m
+            elif m["op"] == "error":
+                return m, None, None, None
+        else:
+            tag, k = msg.data[:4], struct.unpack("<I", msg.data[4:8])[0]
+            if tag == b"TABL":
+                tables = msg.data[8:]
+            else:
+                layers[k] = msg.data[8:]
+    return header, tables, layers, None
+
+
+def expected(path):
+    m = load_material(path)
+    data = path.read_bytes()
+    return b"".join(data[b:e] for b, e in m.small), [data[b:e] for b, e in m.layers]
+
+
+def test_twenty_clients_get_the_file_ranges(cloth_btfz):
+    tables_ref, layers_ref = expected(cloth_btfz)
+
+    async def main():
+        c = await _client(make_app([cloth_btfz]))
+        try:
+            async def one():
+                async with c.ws_connect("/ws") as ws:
+                    await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+                    return await receive_all(ws)
+            return await asyncio.gather(*[one() for _ in range(20)])
+        finally:
+            await c.close()
+
+    results = run(main())
+    for header, tables, layers, done in results:
+        assert header["components"] == len(layers_ref) - 1
+        assert tables == tables_ref
+        assert [layers[k] for k in sorted(layers)] == layers_ref
+        assert done["bytes"] == len(tables_ref) + sum(map(len, layers_ref))
+    # the header's tensor table describes the blob exactly
+    p = read_packed(cloth_btfz)
+    off = header["tensors"]["R"]["offset"]
+    assert tables[off:off + p.R.nbytes] == p.R.tobytes()
+
+
+def test_resume_a_component_range(cloth_btfz):
+    _, layers_ref = expected(cloth_btfz)
+
+    async def main():
+        c = await _client(make_app([cloth_btfz]))
+        try:
+            async with c.ws_connect("/ws") as ws:
+                await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem, "from": 3, "to": 5}))
+                return await receive_all(ws)
+        finally:
+            await c.close()
+
+    header, tables, layers, done = run(main())
+    assert tables is None and sorted(layers) == [3, 4, 5]
+    assert all(layers[k] == layers_ref[k] for k in layers)
+
+
+def test_hostile_clients_do_not_disturb_others(cloth_btfz):
+    tables_ref, layers_ref = expected(cloth_btfz)
+
+    async def main():
+        c = await _client(make_app([cloth_btfz]))
+        try:
+            async def vanisher():
+                ws = await c.ws_connect("/ws")
+                await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+                await ws.receive()
+                await ws.close()                                  # gone mid-stream
+
+            async def garbage():
+                async with c.ws_connect("/ws") as ws:
+                    replies = []
+                    for junk in ("{not json", json.dumps({"op": "open", "material": "../../etc/passwd"}),
+                                 json.dumps({"op": "open", "material": cloth_btfz.stem, "from": 7, "to": 2}),
+                                 json.dumps([1, 2]), "x" * 3000):
+                        await ws.send_str(junk)
+                        replies.append(json.loads((await ws.receive()).data))
+                    await ws.send_bytes(b"\x00\x01garbage")
+                    replies.append(json.loads((await ws.receive()).data))
+                    # still usable afterwards
+                    await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem, "from": 1, "to": 1}))
+                    rest = await receive_all(ws)
+                    return replies, rest
+
+            async def good():
+                async with c.ws_connect("/ws") as ws:
+                    await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+                    return await receive_all(ws)
+
+            out = await asyncio.gather(vanisher(), garbage(), good(), vanisher(), good())
+            return out
+        finally:
+            await c.close()
+
+    _, (replies, rest), g1, _, g2 = run(main())
+    assert all(r["op"] == "error" for r in replies)
+    assert "unknown material '../../etc/passwd'" in replies[1]["message"]
+    assert "0 <= from <= to" in replies[2]["message"]
+    assert rest[2] == {1: layers_ref[1]}
+    for header, tables, layers, done in (g1, g2):
+        assert tables == tables_ref and [layers[k] for k in sorted(layers)] == layers_ref
+
+
+def test_stalled_client_is_dropped(cloth_btfz):
+    """A client that never reads: the server's bounded send times out and closes it,
+    while another client streams normally."""
+    tables_ref, layers_ref = expected(cloth_btfz)
+
+    async def main():
+        c = await _client(make_app([cloth_btfz], send_timeout=0.5))
+        try:
+            stalled = await c.ws_connect("/ws", max_msg_size=0)
+            for _ in range(8):
+                await stalled.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+            async with c.ws_connect("/ws") as ws:
+                await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+                res = await receive_all(ws)
+            await stalled.close()
+            return res
+        finally:
+            await c.close()
+
+    header, tables, layers, done = run(main())
+    assert tables == tables_ref and len(layers) == len(layers_ref)
+
+
+def test_http_serves_only_what_it_was_given(cloth_btfz):
+    async def main():
+        c = await _client(make_app([cloth_btfz]))
+        try:
+            out = {}
+            for url in ("/", "/web/viewer.js", "/web/btf.frag.glsl", "/web/..%2F..%2Fpacked.py",
+                        "/web/../server.py", "/btf/" + cloth_btfz.stem, "/btf/..%2Fcloth16", "/meshes/sphere.glb",
+                        "/meshes/../x.glb", "/materials"):
+                r = await c.get(url)
+                out[url] = (r.status, await r.read())
+            return out
+        finally:
+            await c.close()
+
+    out = run(main())
+    assert out["/"][0] == 200 and b"viewer.js" in out["/"][1]
+    assert out["/web/viewer.js"][0] == 200 and out["/web/btf.frag.glsl"][0] == 200
+    assert out["/btf/" + cloth_btfz.stem][1] == cloth_btfz.read_bytes()
+    assert out["/meshes/sphere.glb"][1][:4] == b"glTF"
+    assert json.loads(out["/materials"][1])[0]["name"] == cloth_btfz.stem
+    for bad in ("/web/..%2F..%2Fpacked.py", "/web/../server.py", "/btf/..%2Fcloth16", "/meshes/../x.glb"):
+        assert out[bad][0] == 404, bad
+
+
+def test_serve_binds_localhost_by_default():
+    from mi_btf.cli import build_parser
+    a = build_parser().parse_args(["serve", "x.btfz"])
+    assert a.host == "127.0.0.1"
