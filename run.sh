@@ -27,6 +27,12 @@ if [ -z "${DRJIT_LIBLLVM_PATH:-}" ] && ! /sbin/ldconfig -p 2>/dev/null | grep -E
     apt_install libllvm19
 fi
 
+# The WebGL tests and the stream benchmark drive Debian's Chromium (Playwright cannot download one here).
+if [ ! -x /usr/bin/chromium ] && { [ "${1:-demo}" = test ] || [ "${1:-demo}" = bench ]; }; then
+    echo "mi-btf: installing chromium (for the WebGL tests)" >&2
+    apt_install chromium
+fi
+
 if ! "$PY" -c 'import sys; assert sys.version_info >= (3, 11)' 2>/dev/null; then
     echo "mi-btf: Python >= 3.11 is required ($PY is $("$PY" --version 2>&1))" >&2; exit 1
 fi

@@ -42,15 +42,16 @@ class Material:
     path: Path
     meta: dict
     tensors: dict            # name -> {"dtype", "shape", "offset" (in the tables blob), "bytes"}
-    small: list              # [(begin, end)] absolute file ranges of the non-L tensors, in blob order
-    layers: list             # [(begin, end)] absolute file range of layer k (all subsets)
+    small: list              # [(begin, end)] absolute file ranges of the tables blob, in blob order
+    layers: list             # per component k: [(begin, end) of L[k], (begin, end) of R[k]]
     size: int
 
     def header(self) -> dict:
         small_bytes = sum(e - b for b, e in self.small)
         return {"op": "header", "material": self.name, "meta": self.meta, "tensors": self.tensors,
                 "file_bytes": self.size, "tables_bytes": small_bytes,
-                "layer_bytes": [e - b for b, e in self.layers], "components": len(self.layers) - 1}
+                "layer_bytes": [sum(e - b for b, e in r) for r in self.layers],
+                "L_layer_bytes": self.layers[0][0][1] - self.layers[0][0][0], "components": len(self.layers) - 1}
 
 
 def load_material(path) -> Material:
@@ -59,9 +60,9 @@ def load_material(path) -> Material:
     p = read_packed(path)
     st = lambda a: _NP_TO_ST[a.dtype.newbyteorder("<")]
     path = Path(path)
-    order = sorted((k for k in p.offsets if k != "L"), key=lambda k: p.offsets[k][0])
+    order = sorted((k for k in p.offsets if k not in ("L", "R")), key=lambda k: p.offsets[k][0])
     tensors, small, off = {}, [], 0
-    arrays = {"L_range": p.L_range, "R": p.R, "view_subset": p.view_subset, "view_dirs": p.view_dirs,
+    arrays = {"L_range": p.L_range, "view_subset": p.view_subset, "view_dirs": p.view_dirs,
               "light_dirs": p.light_dirs}
     for pre, tri in (("view", p.view_tri), ("light", p.light_tri)):
         arrays.update({f"{pre}_planes": tri.planes, f"{pre}_index": tri.index, f"{pre}_adj": tri.adj,
@@ -73,7 +74,10 @@ def load_material(path) -> Material:
         small.append((b, e))
         off += e - b
     tensors["L"] = {"dtype": st(p.L), "shape": list(p.L.shape)}
-    layers = [p.component_range(k) for k in range(p.components + 1)]
+    tensors["R"] = {"dtype": st(p.R), "shape": list(p.R.shape)}
+    r0, r1 = p.offsets["R"]
+    rk = (r1 - r0) // (p.components + 1)                 # R is component-major too
+    layers = [[p.component_range(k), (r0 + k * rk, r0 + (k + 1) * rk)] for k in range(p.components + 1)]
     return Material(path.stem, path, p.meta, tensors, small, layers, path.stat().st_size)
 
 
@@ -87,7 +91,8 @@ def _read(path: Path, ranges) -> bytes:
 
 
 def frame(tag: bytes, index: int, payload: bytes) -> bytes:
-    """Binary message: 4-byte tag, u32 little-endian index, payload."""
+    """Binary message: 4-byte tag, u32 little-endian index, payload (for ``LAYR``
+    frames: L[k] of every subset, then R[k])."""
     return tag + struct.pack("<I", index) + payload
 
 
@@ -129,7 +134,7 @@ async def stream(ws, m: Material, first: int, last: int, tables: bool, timeout: 
         await _send(ws, frame(TAG_TABLES, 0, blob), timeout)
         sent += len(blob)
     for k in range(first, last + 1):
-        data = await asyncio.to_thread(_read, m.path, [m.layers[k]])
+        data = await asyncio.to_thread(_read, m.path, m.layers[k])
         await _send(ws, frame(TAG_LAYER, k, data), timeout)
         sent += len(data)
     await _send(ws, {"op": "done", "material": m.name, "from": first, "to": last, "bytes": sent}, timeout)

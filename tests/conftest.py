@@ -71,3 +71,45 @@ def mi_eval(bsdf, uv, wi, wo):
     si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
     si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
     return np.asarray(bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*np.asarray(wo, np.float32).T)).numpy()).T
+
+
+class ServerThread:
+    """The mi-btf app on 127.0.0.1:<free port> in a background thread."""
+
+    def __init__(self, paths, deflate=True):
+        import asyncio
+        import socket
+        import threading
+        from aiohttp import web
+        from mi_btf.server import make_app
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+        app = make_app(paths, deflate)
+        self.loop = asyncio.new_event_loop()
+        started = threading.Event()
+
+        def run():
+            asyncio.set_event_loop(self.loop)
+            self.runner = web.AppRunner(app)
+            self.loop.run_until_complete(self.runner.setup())
+            self.loop.run_until_complete(web.TCPSite(self.runner, "127.0.0.1", self.port).start())
+            started.set()
+            self.loop.run_forever()
+
+        self.thread = threading.Thread(target=run, daemon=True)
+        self.thread.start()
+        started.wait(30)
+
+    def stop(self):
+        import asyncio
+        asyncio.run_coroutine_threadsafe(self.runner.cleanup(), self.loop).result(30)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+
+
+def launch_chromium(playwright):
+    """Debian's chromium, WebGL2 on SwiftShader (never --disable-software-rasterizer)."""
+    return playwright.chromium.launch(executable_path="/usr/bin/chromium",
+                                      args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                                            "--ignore-gpu-blocklist"])

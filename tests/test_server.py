@@ -46,7 +46,7 @@ async def receive_all(ws):
 def expected(path):
     m = load_material(path)
     data = path.read_bytes()
-    return b"".join(data[b:e] for b, e in m.small), [data[b:e] for b, e in m.layers]
+    return b"".join(data[b:e] for b, e in m.small), [b"".join(data[b:e] for b, e in r) for r in m.layers]
 
 
 def test_twenty_clients_get_the_file_ranges(cloth_btfz):
@@ -69,10 +69,13 @@ def test_twenty_clients_get_the_file_ranges(cloth_btfz):
         assert tables == tables_ref
         assert [layers[k] for k in sorted(layers)] == layers_ref
         assert done["bytes"] == len(tables_ref) + sum(map(len, layers_ref))
-    # the header's tensor table describes the blob exactly
+    # the header's tensor table describes the blob exactly; layer frames are L[k] then R[k]
     p = read_packed(cloth_btfz)
-    off = header["tensors"]["R"]["offset"]
-    assert tables[off:off + p.R.nbytes] == p.R.tobytes()
+    off = header["tensors"]["L_range"]["offset"]
+    assert tables[off:off + p.L_range.nbytes] == p.L_range.tobytes()
+    lk = header["L_layer_bytes"]
+    for k, data in layers.items():
+        assert data[:lk] == p.L[k].tobytes() and data[lk:] == p.R[k].tobytes()
 
 
 def test_resume_a_component_range(cloth_btfz):

@@ -1,5 +1,6 @@
 // Packed BTF data in the browser: the stream client and the one-piece file reader
-// produce the same object, { meta, tensors: {name: TypedArray + shape}, layers: [Uint8Array] }.
+// produce the same pieces: the tables (every tensor but L and R) and, per component k,
+// L[k] of every subset with R[k] (both contiguous in the component-major file).
 
 // safetensors dtype names (F16 stays as raw bits, uploaded as HALF_FLOAT)
 const TYPES = { U8: Uint8Array, U16: Uint16Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
@@ -27,9 +28,9 @@ export function parsePacked(buffer) {
         arr.shape = t.shape;
         if (name === "L") L = arr; else tensors[name] = arr;
     }
-    const c1 = L.shape[0], per = L.length / c1;
+    const c1 = L.shape[0], per = L.length / c1, R = tensors.R, rper = R.length / c1;
     const layers = [];
-    for (let k = 0; k < c1; k++) layers.push(L.subarray(k * per, (k + 1) * per));
+    for (let k = 0; k < c1; k++) layers.push([L.subarray(k * per, (k + 1) * per), R.subarray(k * rper, (k + 1) * rper)]);
     return { meta, tensors, layers, Lshape: L.shape, Ldtype: header.L.dtype };
 }
 
@@ -88,9 +89,10 @@ export class BTFStream {
                 tensors[name] = arr;
             }
             this.emit("tables", tensors);
-        } else if (tag === "LAYR") {
-            const L = this.header.tensors.L;
-            this.emit("layer", index, typed(L.dtype, data, 8, data.byteLength - 8));
+        } else if (tag === "LAYR") {              // L[k] of every subset, then R[k]
+            const h = this.header, lb = h.L_layer_bytes;
+            this.emit("layer", index, typed(h.tensors.L.dtype, data, 8, lb),
+                      typed(h.tensors.R.dtype, data, 8 + lb, data.byteLength - 8 - lb));
         }
     }
 }

@@ -67,7 +67,7 @@ export class Renderer {
         const C1 = meta.components + 1, S = meta.subsets, V = meta.views, Lt = meta.lights;
         this.btf = { meta, C1, S, V, Lt, Ldtype, qmax: meta.bits === 8 ? 255 : 65535 };
         this._tex2d("range", gl.RG32F, gl.RG, gl.FLOAT, S, C1, t.L_range);
-        this._tex2d("R", gl.RGB16F, gl.RGB, gl.HALF_FLOAT, Lt, C1 * V, t.R);
+        this._tex2d("R", gl.RGB16F, gl.RGB, gl.HALF_FLOAT, Lt, C1 * V, null);      // filled per component
         this._tex2d("subset", gl.R32I, gl.RED_INTEGER, gl.INT, V, 1, t.view_subset);
         for (const pre of ["view", "light"]) {
             const T = t[`${pre}_planes`].shape[0], G = t[`${pre}_grid`].shape[0];
@@ -92,9 +92,13 @@ export class Renderer {
         this.have = new Array(C1).fill(false);
     }
 
-    // Layer k of every subset (one contiguous piece of the file), then the mipmaps.
-    setLayer(k, data) {
+    // Component k: layer k of every subset (one contiguous piece of the file) with its
+    // mipmaps, and R[k] (V rows of the R texture).
+    setLayer(k, data, r) {
         const gl = this.gl, b = this.btf;
+        gl.bindTexture(gl.TEXTURE_2D, this.tex.R);
+        gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+        gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, k * b.V, b.Lt, b.V, gl.RGB, gl.HALF_FLOAT, r);
         gl.bindTexture(gl.TEXTURE_2D_ARRAY, this.tex.L);
         gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
         const W = b.meta.width, H = b.meta.height;

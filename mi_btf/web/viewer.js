@@ -88,8 +88,8 @@ async function startStream(name, from = 0, to = null) {
         }).on("tables", (t) => {
             renderer.setTables(state.header.meta, t, state.header.tensors.L.dtype);
             state.received = stream.received; progress();
-        }).on("layer", (k, data) => {
-            renderer.setLayer(k, data);
+        }).on("layer", (k, data, r) => {
+            renderer.setLayer(k, data, r);
             state.components = renderer.components;
             state.received = stream.received; progress(); redraw();
         }).on("done", () => { state.done = true; progress(); })
@@ -104,7 +104,7 @@ async function loadWhole(name) {
     const buf = await (await fetch(`/btf/${encodeURIComponent(name)}`)).arrayBuffer();
     const p = parsePacked(buf);
     renderer.setTables(p.meta, p.tensors, p.Ldtype);
-    p.layers.forEach((l, k) => renderer.setLayer(k, l));
+    p.layers.forEach(([l, r], k) => renderer.setLayer(k, l, r));
     state.components = renderer.components;
     redraw();
     return p.meta;

@@ -1,0 +1,101 @@
+"""The WebGL2 viewer in headless Chromium: shader parity and progressive streaming."""
+import base64
+
+import numpy as np
+import pytest
+
+from conftest import ServerThread, launch_chromium, mi_eval
+from mi_btf import sampling
+from mi_btf.decode import decode
+from mi_btf.packed import read_packed
+
+playwright = pytest.importorskip("playwright.sync_api")
+
+
+@pytest.fixture(scope="module")
+def page(cloth_btfz):
+    srv = ServerThread([cloth_btfz])
+    with playwright.sync_playwright() as p:
+        browser = launch_chromium(p)
+        pg = browser.new_page(viewport={"width": 900, "height": 660})
+        errors = []
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(f"{srv.url}/?autostart=0")
+        pg.wait_for_function("window.miBtf && window.miBtf.state.ready", timeout=60000)
+        pg.errors = errors
+        yield pg
+        browser.close()
+    srv.stop()
+
+
+def _f32(b64, h, w):
+    return np.frombuffer(base64.b64decode(b64), np.float32).reshape(h, w, 4)[..., :3]
+
+
+def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, variant):
+    """Probe pass (flat quad, constant texture-frame directions, level-0 bilinear):
+    the shader equals the numpy reference within 2e-3 absolute, and Mitsuba's eval."""
+    import mi_btf
+    mi_btf.register()
+    import mitsuba as mi
+    page.evaluate(f"window.miBtf.loadWhole({cloth_btfz.stem!r})")
+    p = read_packed(cloth_btfz)
+    bsdf = mi.load_dict({"type": "btf", "filename": str(cloth_btfz)})
+    angles = [((0, 0), (0, 0)), ((30, 60), (45, 200)), ((37, 17), (52, 291)), ((68, 133), (20, 10)),
+              ((80, 300), (10, 45))]                         # measured, between, and below 75°
+    w = h = 12
+    y, x = np.mgrid[0:h, 0:w]
+    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * 1.7   # tiling 1.7: between texels
+    worst = 0.0
+    for (tv, pv), (tl, pl) in angles:
+        v = sampling.angles_to_dirs(np.array([tv]), np.array([pv]))[0].astype(float)
+        l = sampling.angles_to_dirs(np.array([tl]), np.array([pl]))[0].astype(float)
+        got = _f32(page.evaluate(f"window.miBtf.probe({w}, {h}, {v.tolist()}, {l.tolist()}, [1.7, 1.7])"), h, w)
+        got = got.reshape(-1, 3)
+        ref = decode(p, uv, np.tile(v, (len(uv), 1)), np.tile(l, (len(uv), 1)))
+        worst = max(worst, np.abs(got - ref).max())
+        assert np.abs(got - ref).max() < 2e-3, ((tv, pv), (tl, pl))
+        mit = mi_eval(bsdf, uv, np.tile(v, (len(uv), 1)), np.tile(l, (len(uv), 1)))
+        assert np.abs(np.maximum(got, 0) - mit).max() < 2e-3
+    assert worst > 0           # a real comparison, not two copies of one code path
+    assert not page.errors
+
+
+def test_stream_progress_and_final_image(page, cloth_btfz):
+    """Stream component by component (resuming ranges): the first preview needs only
+    tables + mean + first component, the error against the full image falls, and the
+    final image equals the one-piece load."""
+    p = read_packed(cloth_btfz)
+    c = p.components
+    page.evaluate("window.miBtf.setMesh('plane')")
+    page.evaluate("window.miBtf.setControls({ltheta: 40, lphi: 120, tiling: 2})")
+    page.evaluate(f"window.miBtf.loadWhole({cloth_btfz.stem!r})")
+    full = _f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96)
+    page.evaluate(f"window.miBtf.startStream({cloth_btfz.stem!r}, 0, 1)")
+    st = page.evaluate("window.miBtf.state")
+    assert st["components"] == 1
+    page.wait_for_function("window.miBtf.state.frames > 0 && window.miBtf.state.firstFrameBytes !== null")
+    first = page.evaluate("window.miBtf.state.firstFrameBytes")
+    total = page.evaluate("window.miBtf.state.total")
+    tables = sum(e - b for k, (b, e) in p.offsets.items() if k not in ("L", "R"))
+    assert first <= tables + 2 * (p.L[0].nbytes + p.R[0].nbytes)
+    errors = [np.sqrt(np.mean((_f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2))]
+    for k in range(2, c + 1):
+        page.evaluate(f"window.miBtf.startStream({cloth_btfz.stem!r}, {k}, {k})")
+        errors.append(np.sqrt(np.mean((_f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2)))
+    st = page.evaluate("window.miBtf.state")
+    assert st["percent"] == 100 and st["received"] == total and st["components"] == c
+    assert errors[-1] == 0.0                                  # identical to the one-piece load
+    assert all(b <= a * 1.05 for a, b in zip(errors, errors[1:])), errors
+    assert errors[0] > 5 * errors[-2] if errors[-2] > 0 else True
+    print(f"first preview after {first} of {total} bytes ({100 * first / total:.1f} %); "
+          f"RMSE vs full: {[round(float(e), 5) for e in errors]}")
+    assert not page.errors
+
+
+def test_page_streams_on_open(page, cloth_btfz):
+    page.goto(page.url.split("?")[0] + f"?material={cloth_btfz.stem}")
+    page.wait_for_function("window.miBtf && window.miBtf.state.done", timeout=60000)
+    st = page.evaluate("window.miBtf.state")
+    assert st["percent"] == 100 and st["frames"] >= 1
+    assert "components 8 / 8" in page.inner_text("#status")
