@@ -73,3 +73,30 @@ def test_synth_cli_list(capsys):
     assert main(["synth", "--list"]) == 0
     out = capsys.readouterr().out
     assert all(name in out for name in MATERIALS)
+
+
+def test_interpolation_error_between_measured_directions(variant, cloth_raw):
+    """Ground truth at directions between the measured ones against the Hatka–Haindl
+    interpolation of the raw BTF: exact (up to render noise) at measured pairs, a bounded
+    error in between, and larger in between than at measured pairs."""
+    from mi_btf.decode import decode_raw
+    from mi_btf.interp import triangulate
+
+    raw = rawm.open_raw(cloth_raw)
+    vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+    h = w = 16
+    y, x = np.mgrid[0:h, 0:w]
+    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1)
+
+    def err(v_deg, l_deg):
+        v = sampling.angles_to_dirs(np.array([v_deg[0]]), np.array([v_deg[1]]))
+        l = sampling.angles_to_dirs(np.array([l_deg[0]]), np.array([l_deg[1]]))
+        gt = R.render_pairs("cloth", v, l, res=16, spp=4, seed=1, mesh_res=64)[0].reshape(-1, 3)
+        ip = decode_raw(raw, vt, lt, uv, np.repeat(v, len(uv), 0), np.repeat(l, len(uv), 0))
+        return np.sqrt(np.mean((ip - gt) ** 2)) / np.sqrt(np.mean(gt ** 2))
+
+    measured = err((30, 60), (45, 200))              # both in the UBO2003 set
+    between = np.mean([err((22, 37), (52, 190)), err((38, 100), (37, 10)), err((52, 280), (20, 77))])
+    assert measured < 1e-5                           # same seed, same samples: the raw value itself
+    assert 0.02 < between < 0.5
+    print(f"relative RMSE of interpolation: measured {measured:.2e}, between {between:.3f}")
