@@ -26,12 +26,19 @@ def sample_raw(material: str = "cloth", res: int = 64) -> Path:
 PEAK = "import resource; _peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024\n"
 
 
-def run_measured(code: str) -> dict:
+def run_measured(code: str, cold_kernels: bool = False) -> dict:
     """Run Python `code` in a fresh interpreter, so its memory peak is its own. The code
     may call ``_peak()`` (peak resident MB so far) and must print one JSON object as its
-    last line."""
-    out = subprocess.run([sys.executable, "-c", PEAK + code], capture_output=True, text=True, cwd=ROOT,
-                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    last line. ``cold_kernels``: give it an empty home, so Dr.Jit's kernel cache
+    (~/.drjit) is empty and compile times are real."""
+    import tempfile
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    home = tempfile.TemporaryDirectory() if cold_kernels else None
+    if home:
+        env["HOME"] = home.name
+    out = subprocess.run([sys.executable, "-c", PEAK + code], capture_output=True, text=True, cwd=ROOT, env=env)
+    if home:
+        home.cleanup()
     if out.returncode:
         raise RuntimeError(out.stderr)
     return json.loads(out.stdout.strip().splitlines()[-1])

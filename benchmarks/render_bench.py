@@ -2,8 +2,9 @@
 
 The same scene (scenes/preview_sphere.xml: sphere, environment map, sun), the same
 resolution and spp; each BSDF in its own interpreter. Reported: the warm render time
-(second render, kernels cached), the first render (with tracing and compilation), the
-kernel compile time from Dr.Jit's kernel history, and the peak resident memory.
+(second render, kernels cached), the first render (with tracing and compilation, from an
+empty kernel cache), the kernel compile time from Dr.Jit's kernel history, and the peak
+resident memory.
 Usage: python benchmarks/render_bench.py [--spp 32] [--res 256]
 """
 import argparse
@@ -63,7 +64,7 @@ def main():
     for kind in ("principled", "btf"):
         r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
                                      scene=str(ROOT / "scenes" / "preview_sphere.xml"),
-                                     mesh=str(ROOT / "scenes" / "meshes" / "sphere.ply")))
+                                     mesh=str(ROOT / "scenes" / "meshes" / "sphere.ply")), cold_kernels=True)
         r["bsdf"] = kind
         rows.append(r)
         print(f"  {kind}: warm {r['warm_s']:.2f} s, first {r['first_s']:.2f} s", file=sys.stderr)

@@ -235,14 +235,19 @@ def _half_bits_to_float(h):
 
 @dataclass
 class Words:
-    """Render-time copy of :class:`Packed` with each texel's (or pair's) values packed
-    four float16 (or two float32) to a 64-bit word, so one gather fetches several
-    components: L (S·H·W·PL,) and R (V·Lt·PR,) UInt64. Not differentiable; rebuilt
-    from the tensors whenever they change."""
+    """Render-time copy of :class:`Packed`: each texel's C+1 layer values packed four
+    float16 (or two float32) to a 64-bit word, and each (view, light) pair's weights
+    R[k, c] as float32, padded to whole groups of those four (or two) components, so
+    that one loop step over a group gathers whole words. Not differentiable; rebuilt
+    from the tensors whenever they change.
+
+    L: UInt64 (S·H·W·pl,); R: UInt64 (V·Lt·pr,); per: components per group.
+    """
 
     L: object
     R: object
     l_half: bool
+    per: int
     pl: int
     pr: int
 
@@ -259,14 +264,17 @@ def _pack_words(a: np.ndarray, per_item: int):
 
 def words_of(data: Packed) -> Words:
     """Pack the L and R tensors of `data` into 64-bit words (host round trip)."""
-    import mitsuba as mi
     mod = _jit_module()
     c, s, h, w, v, lt = data.shape
     lay = np.asarray(data.L.numpy())
     l_half = lay.dtype == np.float16
+    per = 4 if l_half else 2
+    groups = -(-(c + 1) // per)
     lw, pl = _pack_words(lay.reshape(s * h * w, c + 1), c + 1)
-    rw, pr = _pack_words(np.asarray(data.R.numpy(), np.float32).reshape(v * lt, 3 * (c + 1)), 3 * (c + 1))
-    return Words(mod.UInt64(lw), mod.UInt64(rw), bool(l_half), pl, pr)
+    r = np.zeros((v * lt, groups * per, 3), np.float32)
+    r[:, :c + 1] = np.asarray(data.R.numpy(), np.float32).reshape(v * lt, c + 1, 3)
+    return Words(mod.UInt64(lw), mod.UInt64(r.reshape(-1).view(np.uint64)), bool(l_half), per, pl,
+                 groups * per * 3 // 2)
 
 
 def _jit_module():
@@ -286,36 +294,48 @@ def _unpack(word, half: bool, count: int):
 
 def decode_words(data: Packed, words: Words, uv, wv, wl, components: int | None = None, filter: str = "bilinear",
                  active=True):
-    """:func:`decode` from the 64-bit word copy (same arithmetic, fewer gathers)."""
+    """:func:`decode` from the 64-bit word copy: the same sum, as a symbolic loop over
+    groups of components (the component count is an opaque value, so changing it does
+    not recompile, and the kernel stays small)."""
     import drjit as dr
     import mitsuba as mi
 
     c, s_count, h, w, v_count, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
+    per = words.per
+    groups = dr.opaque(mi.UInt32, -(-k1 // per))
+    k1o = dr.opaque(mi.UInt32, k1)
     vi, wvt = lookup(data.view, wv, active)
     li, wlt = lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
-    per_l = 4 if words.l_half else 2
-    out = mi.Color3f(0.0)
-    for a in range(3):
-        sub = dr.gather(mi.UInt32, data.subset, vi[a], active)
-        lay = [0.0] * k1
+    rwords = 3 * per // 2                       # R words per group and pair
+    subs = [dr.gather(mi.UInt32, data.subset, vi[a], active) for a in range(3)]
+    pick = lambda xs, a: dr.select(a == 0, xs[0], dr.select(a == 1, xs[1], xs[2]))
+
+    def cond(i, out):
+        return i < 3 * groups
+
+    def body(i, out):                          # step i: view vertex a = i mod 3, group j = i div 3
+        a, j = i % 3, i // 3
+        sub, v, wa = pick(subs, a), pick(vi, a), pick(wvt, a)
+        lay = [mi.Float(0.0)] * per
         for t, tw in zip(taps, twts):
-            base = (sub * (h * w) + t) * words.pl
-            for j in range(-(-k1 // per_l)):
-                vals = _unpack(dr.gather(mi.UInt64, words.L, base + j, active), words.l_half,
-                               min(per_l, k1 - j * per_l))
-                for i, x in enumerate(vals):
-                    lay[j * per_l + i] = lay[j * per_l + i] + tw * x
+            vals = _unpack(dr.gather(mi.UInt64, words.L, (sub * (h * w) + t) * words.pl + j, active),
+                           words.l_half, per)
+            lay = [x + tw * y for x, y in zip(lay, vals)]
+        lay = [dr.select(j * per + k < k1o, x, 0.0) for k, x in enumerate(lay)]
         for b in range(3):
-            base = (vi[a] * lt + li[b]) * words.pr
+            base = (v * lt + li[b]) * words.pr + j * rwords
             r = []
-            for j in range(-(-3 * k1 // 2)):
-                r += _unpack(dr.gather(mi.UInt64, words.R, base + j, active), False, min(2, 3 * k1 - 2 * j))
+            for q in range(rwords):
+                r += _unpack(dr.gather(mi.UInt64, words.R, base + q, active), False, 2)
             acc = mi.Color3f(0.0)
-            for k in range(k1):
+            for k in range(per):
                 acc += lay[k] * mi.Color3f(r[3 * k], r[3 * k + 1], r[3 * k + 2])
-            out += (wvt[a] * wlt[b]) * acc
+            out = out + (wa * wlt[b]) * acc
+        return i + 1, out
+
+    _, out = dr.while_loop((mi.UInt32(0), mi.Color3f(0.0)), cond, body, labels=("step", "value"))
     return out
 
 
