@@ -225,3 +225,17 @@ def test_bad_parameters(mi, cloth_btfz, tmp_path):
     bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}")
     with pytest.raises(Exception, match="bad.btfz"):
         mi.load_dict({"type": "btf", "filename": str(bad)})
+
+
+def test_file_is_read_once_and_kept_compact(mi, cloth_btfz):
+    """Many BSDFs on one file share one upload; L stays float16 (2 bytes per value)."""
+    import mi_btf.bsdf as B
+    B.clear_cache()
+    scene = mi.load_dict({"type": "scene",
+                          **{f"s{i}": {"type": "rectangle", "bsdf": {"type": "btf", "filename": str(cloth_btfz),
+                                                                      "components": i}} for i in range(4)}})
+    assert len(B._CACHE) == 1
+    ls = [mi.traverse(s.bsdf())["L"] for s in scene.shapes()]
+    assert len({x.index for x in ls}) == 1
+    p = read_packed(cloth_btfz)
+    assert type(ls[0]).__name__ == "TensorXf16" and tuple(ls[0].shape) == (p.L.shape[1], *p.L.shape[2:], p.L.shape[0])
