@@ -5,7 +5,6 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
 
 
 #: Modules with an ``add_commands(subparsers)`` function, in --help order.

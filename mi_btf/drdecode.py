@@ -171,7 +171,6 @@ def packed_to_device(p, precision: str = "auto") -> Packed:
     as float16 (2 bytes per value), 'single' as float32; 'auto' picks half for
     8-bit files and single for 16-bit ones (float16 cannot hold 16 bits)."""
     import mitsuba as mi
-    import drjit as dr
 
     if precision == "auto":
         precision = "half" if int(p.meta["bits"]) <= 8 else "single"
