@@ -30,7 +30,12 @@ def load_scene(path, variant: str | None = None, **params):
     import mitsuba as mi
     if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: scene file not found")
-    return mi.load_file(str(path), **{k: str(v) for k, v in params.items()})
+    try:
+        return mi.load_file(str(path), **{k: str(v) for k, v in params.items()})
+    except RuntimeError as e:
+        # Mitsuba wraps errors from Python plugins with their traceback: keep the message
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        raise ValueError(f"{path}: {lines[-1] if lines else e}") from None
 
 
 def render(scene, spp: int | None = None, seed: int = 0, progress: bool = True, desc: str = "render") -> np.ndarray:
@@ -101,6 +106,14 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
     ``$max_depth``) with the packed file, the raw BTF and (for a sample material) its
     microgeometry at ``max_depth + 1``; write EXR/PNG renders, difference images and
     ``metrics.json`` into `out_dir`; return the metrics."""
+    from .packed import read_packed
+    from .raw import open_raw
+    read_packed(btf)                                   # fail early, with the file's own error
+    if raw:
+        open_raw(raw)
+    if material:
+        from .synth import get
+        get(material)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     renders, seconds = {}, {}

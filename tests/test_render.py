@@ -91,3 +91,18 @@ def test_compare_writes_images_and_metrics(variant, cloth_raw, cloth_btfz, tmp_p
     # compression error is far below the representation error of a BTF at 16² texels
     assert m["compressed_vs_raw"]["rmse"] < m["raw_vs_ground_truth"]["rmse"]
     assert m["raw_vs_ground_truth"]["psnr_db"] > 10
+
+
+def test_render_and_compare_errors_are_one_line(variant, tmp_path, capsys):
+    from pathlib import Path
+    from mi_btf.cli import main
+    scene = Path(__file__).resolve().parent.parent / "scenes" / "sample_card.xml"
+    junk = tmp_path / "junk.btfz"
+    junk.write_bytes(b"junk")
+    assert main(["render", str(scene), "-D", f"btf={junk}", "-o", str(tmp_path / "x.exr")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "junk.btfz: truncated" in err
+    assert main(["compare", str(junk), "-o", str(tmp_path / "c")]) == 2
+    assert main(["render", str(tmp_path / "none.xml"), "-o", str(tmp_path / "x.exr")]) == 2
+    assert "scene file not found" in capsys.readouterr().err
+    assert not (tmp_path / "x.exr").exists() and not (tmp_path / "c").exists()
