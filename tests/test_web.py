@@ -13,8 +13,16 @@ playwright = pytest.importorskip("playwright.sync_api")
 
 
 @pytest.fixture(scope="module")
-def page(cloth_btfz):
-    srv = ServerThread([cloth_btfz])
+def cloth_16bit(tmp_path_factory, cloth_raw):
+    from compress import compress_file
+    path = tmp_path_factory.mktemp("packed16") / "cloth16_u16.btfz"
+    compress_file(cloth_raw, path, subset_size=3, components=6, bits=16, progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def page(cloth_btfz, cloth_16bit):
+    srv = ServerThread([cloth_btfz, cloth_16bit])
     with playwright.sync_playwright() as p:
         browser = launch_chromium(p)
         pg = browser.new_page(viewport={"width": 900, "height": 660})
@@ -32,12 +40,14 @@ def _f32(b64, h, w):
     return np.frombuffer(base64.b64decode(b64), np.float32).reshape(h, w, 4)[..., :3]
 
 
-def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, variant):
+@pytest.mark.parametrize("which", ["8-bit", "16-bit"])
+def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, cloth_16bit, variant, which):
     """Probe pass (flat quad, constant texture-frame directions, level-0 bilinear):
     the shader equals the numpy reference within 2e-3 absolute, and Mitsuba's eval."""
     import mi_btf
     mi_btf.register()
     import mitsuba as mi
+    cloth_btfz = cloth_btfz if which == "8-bit" else cloth_16bit
     page.evaluate(f"window.miBtf.loadWhole({cloth_btfz.stem!r})")
     p = read_packed(cloth_btfz)
     bsdf = mi.load_dict({"type": "btf", "filename": str(cloth_btfz)})

@@ -77,7 +77,8 @@ export class Renderer {
             this._tex2d(`${P}adj`, gl.RGB32I, gl.RGB_INTEGER, gl.INT, 1, T, t[`${pre}_adj`]);
             this._tex2d(`${P}grid`, gl.R32I, gl.RED_INTEGER, gl.INT, G, G, t[`${pre}_grid`]);
         }
-        const L = this.tex.L || gl.createTexture();
+        if (this.tex.L) gl.deleteTexture(this.tex.L);    // texStorage3D is immutable: a new material needs a new texture
+        const L = gl.createTexture();
         gl.bindTexture(gl.TEXTURE_2D_ARRAY, L);
         const W = meta.width, H = meta.height;
         const levels = 1 + Math.floor(Math.log2(Math.max(W, H)));
