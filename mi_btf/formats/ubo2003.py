@@ -47,8 +47,15 @@ def _scan(path: Path, zf: zipfile.ZipFile):
     return grid
 
 
+MAX_IMAGE_BYTES = 256 << 20      #: an entry claiming more is refused before it is read
+
+
 def _decode(path, zf, name, gamma, order, shape=None):
     from PIL import Image
+    size = zf.getinfo(name).file_size
+    if size > MAX_IMAGE_BYTES:
+        raise FormatError(path, f"entry {name!r} claims {size} bytes uncompressed; refusing more than "
+                                f"{MAX_IMAGE_BYTES}")
     try:
         with zf.open(name) as f:
             img = Image.open(io.BytesIO(f.read()))
