@@ -65,15 +65,28 @@ def draped_cloth(size: float = 2.4, n: int = 120, radius: float = 0.6, folds: in
     return verts, grid_faces(n, n), np.stack([u, v], -1).reshape(-1, 2)
 
 
+def to_trimesh(verts, faces, uv):
+    """A trimesh.Trimesh with texture coordinates, vertices kept as given."""
+    import trimesh
+    m = trimesh.Trimesh(np.asarray(verts, np.float64), np.asarray(faces), process=False)
+    m.visual = trimesh.visual.TextureVisuals(uv=np.asarray(uv, np.float64))
+    return m
+
+
 def write_ply(path, verts, faces, uv) -> Path:
     """Binary PLY with per-vertex texture coordinates (s, t), written atomically."""
     import trimesh
     from .atomic import atomic_path
-    m = trimesh.Trimesh(np.asarray(verts, np.float64), np.asarray(faces), process=False)
-    m.visual = trimesh.visual.TextureVisuals(uv=np.asarray(uv, np.float64))
     with atomic_path(path) as tmp:
-        Path(tmp).write_bytes(trimesh.exchange.ply.export_ply(m, encoding="binary", vertex_normal=True))
+        Path(tmp).write_bytes(trimesh.exchange.ply.export_ply(to_trimesh(verts, faces, uv), encoding="binary",
+                                                              vertex_normal=True))
     return Path(path)
+
+
+def to_glb(verts, faces, uv) -> bytes:
+    """glTF binary of one textured mesh (trimesh writes glTF's v-down texture coordinates)."""
+    import trimesh
+    return trimesh.exchange.gltf.export_glb(trimesh.Scene(to_trimesh(verts, faces, uv)), include_normals=True)
 
 
 def sky(width: int = 128, height: int = 64) -> np.ndarray:

@@ -212,16 +212,9 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
 
 def _meshes() -> dict[str, bytes]:
     """GLB bytes of the viewer's meshes (positions, normals, uv)."""
-    import numpy as np
-    import trimesh
     from . import meshes as M
-    out = {}
-    for name, (v, f, uv) in {"plane": M.plane(2.0, 1), "sphere": M.uv_sphere(1.0, 96, 48),
-                             "cloth": M.draped_cloth()}.items():
-        mesh = trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f), process=False)
-        mesh.visual = trimesh.visual.TextureVisuals(uv=np.asarray(uv, np.float64))
-        out[name] = trimesh.exchange.gltf.export_glb(trimesh.Scene(mesh), include_normals=True)
-    return out
+    return {name: M.to_glb(*mesh) for name, mesh in
+            {"plane": M.plane(2.0, 1), "sphere": M.uv_sphere(1.0, 96, 48), "cloth": M.draped_cloth()}.items()}
 
 
 def serve(paths, host: str = "127.0.0.1", port: int = 8000, deflate: bool = True):

@@ -61,16 +61,20 @@ def random_queries(n: int, seed: int = 0, grazing: float = 0.05):
     return rng.random((n, 2)) * 3 - 1, dirs(), dirs()
 
 
-def mi_eval(bsdf, uv, wi, wo):
-    """(n, 3) numpy: bsdf.eval at local directions (float32 queries)."""
+def mi_eval_dr(bsdf, uv, wi, wo):
+    """bsdf.eval at local directions (float32 queries), as a Dr.Jit Color3f."""
     import drjit as dr
     import mitsuba as mi
-    n = len(uv)
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si = dr.zeros(mi.SurfaceInteraction3f, len(uv))
     si.wi = mi.Vector3f(*np.asarray(wi, np.float32).T)
     si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
     si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
-    return np.asarray(bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*np.asarray(wo, np.float32).T)).numpy()).T
+    return bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*np.asarray(wo, np.float32).T))
+
+
+def mi_eval(bsdf, uv, wi, wo):
+    """(n, 3) numpy: bsdf.eval at local directions (float32 queries)."""
+    return np.asarray(mi_eval_dr(bsdf, uv, wi, wo).numpy()).T
 
 
 class ServerThread:

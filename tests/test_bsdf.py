@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from conftest import mi_eval, random_queries
+from conftest import mi_eval, mi_eval_dr, random_queries
 from mi_btf.decode import decode, decode_raw, interpolate
 from mi_btf.interp import triangulate
 from mi_btf.packed import read_packed
@@ -181,7 +181,7 @@ def test_traverse_update_and_gradient(mi, cloth_btfz):
     L = params["L"]
     dr.enable_grad(L)
     params.update()
-    loss = dr.sum(dr.sum(mi.Color3f(*mi_eval_dr(mi, bsdf, uv, wi, wo))))
+    loss = dr.sum(dr.sum(mi_eval_dr(bsdf, uv, wi, wo)))
     dr.backward(loss)
     g = dr.grad(L).numpy().ravel()
     assert np.abs(g).max() > 0
@@ -192,15 +192,6 @@ def test_traverse_update_and_gradient(mi, cloth_btfz):
     params.update()
     fd = (mi_eval(bsdf, uv, wi, wo).sum() - base.sum()) / 0.5
     assert fd == pytest.approx(g[i], rel=1e-3)
-
-
-def mi_eval_dr(mi, bsdf, uv, wi, wo):
-    import drjit as dr
-    n = len(uv)
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
-    si.wi = mi.Vector3f(*np.asarray(wi, np.float32).T)
-    si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
-    return bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*np.asarray(wo, np.float32).T))
 
 
 def test_register_needs_jit_variant():
