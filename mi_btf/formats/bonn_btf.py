@@ -214,7 +214,7 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
     with RawWriter(out, vd, ld, h, w, meta) as wr:
         for v in tqdm(range(len(vd)), desc=f"import {path.name}", unit="view", disable=not progress):
             rows = slice(v * lt, (v + 1) * lt)
-            d = np.stack([u[c][rows].astype(np.float64) @ sv[c].T.astype(np.float64) for c in range(3)], -1)
+            d = np.stack([u[c][rows].astype(np.float32) @ sv[c].T for c in range(3)], -1).astype(np.float64)
             rgb = _to_rgb(d, hd["colour_model"], hd["colour_mean"], hd["colour_transform"])
             rgb = rgb * hd["rgb_scale"] * cos_l[:, None, None]
             wr.values[v] = rgb.reshape(lt, h, w, 3)
@@ -223,33 +223,6 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
 
 #: Rec. 709 luma and chroma differences (Y, U = B - Y, V = R - Y scaled as in BT.601).
 YUV = np.array([[0.299, 0.587, 0.114], [-0.14713, -0.28886, 0.436], [0.615, -0.51499, -0.10001]])
-
-
-def _factor(blocks, rows: int, cols: int, k: int):
-    """Rank-k U (rows × k) and S (k,), S·V (cols × k) of the matrix whose rows are given
-    block by block by `blocks()` (an iterator over (row slice, (n, cols) array)), via the
-    eigen-decomposition of the smaller Gram matrix (two passes, bounded memory)."""
-    small_cols = cols <= rows
-    g = np.zeros((cols, cols) if small_cols else (rows, rows))
-    if small_cols:
-        for _, b in blocks():
-            g += b.T @ b
-    else:
-        full = np.zeros((rows, cols))
-        for sl, b in blocks():
-            full[sl] = b
-        g = full @ full.T
-    ev, vec = np.linalg.eigh(g)
-    order = np.argsort(ev)[::-1][:k]
-    s = np.sqrt(np.maximum(ev[order], 0))
-    vec = vec[:, order]
-    if small_cols:                       # vec = V (cols × k); U = A V / S
-        u = np.zeros((rows, len(order)))
-        for sl, b in blocks():
-            u[sl] = b @ vec / np.where(s > 0, s, 1)
-        return u, s, vec * s
-    sv = full.T @ vec                    # vec = U; S·V = Aᵀ U
-    return vec, s, sv
 
 
 def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, scalar_size: int = 2,
@@ -264,14 +237,26 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
         raise ValueError("colour model must be 0 (RGB) or 11 (log-Y, U/Y, V/Y)")
     transform = YUV if colour_model == 11 else np.eye(3)
     rows, cols = v_count * lt, h * w
-    k = min(components, rows, cols)
+    k = max(1, min(components, rows, cols))
 
     def channel(c):
-        def blocks():
-            for v in range(v_count):
-                d = _from_rgb(np.asarray(raw.values[v], np.float64), colour_model, transform)
-                yield slice(v * lt, (v + 1) * lt), d[..., c].reshape(lt, cols)
-        return _factor(blocks, rows, cols, k)
+        """U (rows × k), S (k,), S·V (cols × k): the texel means plus the first k − 1
+        principal components, from the streamed randomized PCA of the compressor
+        (one view per block, so memory stays O(texels · k))."""
+        from compress.pca import pca_randomized
+
+        def block(v):
+            d = _from_rgb(np.asarray(raw.values[v], np.float64), colour_model, transform)
+            return np.ascontiguousarray(d[..., c].reshape(lt, cols).T, dtype=np.float32)
+
+        m, us, vt = pca_randomized(block, [lt] * v_count, k - 1, power_iters=3)
+        sv = np.concatenate([m[:, None], us], 1)                     # texel side, S folded in
+        u = np.concatenate([np.ones((rows, 1)), vt.T], 1)             # angular side
+        s = np.linalg.norm(sv, axis=0)
+        pad = k - sv.shape[1]                                         # rank below k: zero components
+        if pad > 0:
+            sv, u, s = (np.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, pad)]) for a in (sv, u, s))
+        return u, s, sv
 
     def spherical(d):
         d = np.asarray(d, np.float64)
