@@ -124,7 +124,7 @@ window.miBtf = {
         b64(renderer.renderFloat(w, h, { probe: true, probeView: view, probeLight: light, tiling, components })),
     // The current mesh view into a float target, linear.
     snapshot: (w, h) => b64(renderer.renderFloat(w, h, uniforms(), meshes[current])),
-    setMesh: (m) => { current = m; redraw(); },
+    setMesh: (m) => { current = m; $("mesh").value = m; redraw(); },
     setControls: (o) => { for (const [k, v] of Object.entries(o)) $(k).value = v; redraw(); },
 };
 
