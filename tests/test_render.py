@@ -106,3 +106,35 @@ def test_render_and_compare_errors_are_one_line(variant, tmp_path, capsys):
     assert main(["render", str(tmp_path / "none.xml"), "-o", str(tmp_path / "x.exr")]) == 2
     assert "scene file not found" in capsys.readouterr().err
     assert not (tmp_path / "x.exr").exists() and not (tmp_path / "c").exists()
+
+
+def test_gradient_descent_through_a_render(variant, cloth_btfz):
+    """Differentiable parameters end to end: recover the BSDF's scale from a target
+    render with Mitsuba's prb integrator and Adam (60 steps)."""
+    import drjit as dr
+    import mitsuba as mi
+    import mi_btf
+    mi_btf.register()
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "prb", "max_depth": 2},
+        "sensor": {"type": "perspective", "fov": 40,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, -2, 2], target=[0, 0, 0], up=[0, 0, 1]),
+                   "film": {"type": "hdrfilm", "width": 32, "height": 32, "rfilter": {"type": "box"}}},
+        "light": {"type": "directional", "direction": [0.3, 0.2, -1], "irradiance": {"type": "rgb", "value": 2.0}},
+        "card": {"type": "rectangle", "bsdf": {"type": "btf", "filename": str(cloth_btfz)}}})
+    params = mi.traverse(scene)
+    key = "card.bsdf.scale"
+    params[key] = 1.7
+    params.update()
+    target = mi.render(scene, params, spp=16, seed=0)
+    params[key] = 1.0
+    params.update()
+    opt = mi.ad.Adam(lr=0.03)
+    opt[key] = params[key]
+    params.update(opt)
+    for it in range(60):
+        img = mi.render(scene, params, spp=4, seed=it + 1)
+        dr.backward(dr.mean(dr.square(img - target), axis=None))
+        opt.step()
+        params.update(opt)
+    assert abs(float(params[key][0]) - 1.7) < 0.05
