@@ -41,7 +41,6 @@ class Tables:
     adj: object        # Int32 (T·3,)
     grid: object       # UInt32 (G·G,)
     grid_size: int
-    count: int
 
     @staticmethod
     def from_numpy(tri) -> "Tables":
@@ -50,7 +49,7 @@ class Tables:
                       mi.UInt32(np.ascontiguousarray(tri.index, np.uint32).ravel()),
                       mi.Int32(np.ascontiguousarray(tri.adj, np.int32).ravel()),
                       mi.UInt32(np.ascontiguousarray(tri.grid, np.uint32).ravel()),
-                      int(tri.grid.shape[0]), int(tri.planes.shape[0]))
+                      int(tri.grid.shape[0]))
 
 
 def to_hemisphere(d):
@@ -197,7 +196,7 @@ def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str 
     import drjit as dr
     import mitsuba as mi
 
-    c, s_count, h, w, v_count, lt = data.shape
+    c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
     vi, wvt = lookup(data.view, wv, active)
     li, wlt = lookup(data.light, wl, active)
@@ -299,7 +298,7 @@ def decode_words(data: Packed, words: Words, uv, wv, wl, components: int | None 
     import drjit as dr
     import mitsuba as mi
 
-    c, s_count, h, w, v_count, lt = data.shape
+    c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
     per = words.per
     groups = dr.opaque(mi.UInt32, -(-k1 // per))

@@ -90,10 +90,9 @@ def to_glb(verts, faces, uv) -> bytes:
 
 
 def sky(width: int = 128, height: int = 64) -> np.ndarray:
-    """(H, W, 3) float32 lat-long environment: blue sky, warm horizon, dim ground, small sun."""
+    """(H, W, 3) float32 lat-long environment: blue sky, warm horizon, dim ground."""
     v = (np.arange(height) + 0.5) / height
-    u = (np.arange(width) + 0.5) / width
-    uu, vv = np.meshgrid(u, v)
+    vv = np.repeat(v[:, None], width, axis=1)
     elev = (0.5 - vv) * np.pi                          # +π/2 at the top row
     up = np.clip(np.sin(elev), 0, 1)[..., None]
     sky_c = (1 - up) * np.array([1.0, 0.85, 0.7]) + up * np.array([0.35, 0.55, 1.0])

@@ -18,6 +18,7 @@ light-major over Morton-ordered texels, so each light's shadow rays are coherent
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -78,8 +79,10 @@ def build_scene(material: Material | str, mesh_res: int = 128, seed: int = 0, wh
     return SynthScene(scene, material, mesh_res, white)
 
 
+@functools.lru_cache(maxsize=8)
 def morton_order(h: int, w: int) -> np.ndarray:
-    """(H·W,) int64: flat texel indices (row-major) in Morton (Z-curve) order."""
+    """(H·W,) int64, read-only (cached per size): flat texel indices (row-major) in
+    Morton (Z-curve) order."""
     def spread(x):
         x = x.astype(np.uint64)
         out = np.zeros_like(x)
@@ -87,7 +90,9 @@ def morton_order(h: int, w: int) -> np.ndarray:
             out |= ((x >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
         return out
     y, x = np.divmod(np.arange(h * w), w)
-    return np.argsort(spread(x) | (spread(y) << np.uint64(1)), kind="stable")
+    order = np.argsort(spread(x) | (spread(y) << np.uint64(1)), kind="stable")
+    order.flags.writeable = False
+    return order
 
 
 def _stratified(n_texels: int, spp: int, rng) -> np.ndarray:
