@@ -2,10 +2,10 @@
 
 The same scene (scenes/preview_sphere.xml: sphere, environment map, sun), the same
 resolution and spp; each BSDF in its own interpreter. Reported: the warm render time
-(second render, kernels cached), the first render (with tracing and compilation, from an
+(best of three renders after the first, kernels cached), the first render (with tracing and compilation, from an
 empty kernel cache), the kernel compile time from Dr.Jit's kernel history, and the peak
 resident memory.
-Usage: python benchmarks/render_bench.py [--spp 32] [--res 256]
+Usage: python benchmarks/render_bench.py [--spp 32] [--res 256] [--repeat 5]
 """
 import argparse
 import sys
@@ -43,8 +43,11 @@ t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=0); dr.eval(img); 
 first = time.perf_counter() - t
 hist = dr.kernel_history()
 compile_ms = sum(k.get("codegen_time", 0) + k.get("backend_time", 0) for k in hist)
-t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=1); dr.eval(img); dr.sync_thread()
-warm = time.perf_counter() - t
+warm = []
+for seed in range(1, 4):
+    t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=seed); dr.eval(img); dr.sync_thread()
+    warm.append(time.perf_counter() - t)
+warm = min(warm)
 print(json.dumps({{"first_s": first, "warm_s": warm, "compile_s": compile_ms / 1e3, "peak_rss_mb": _peak(),
                    "variant": v, "mean": float(np.asarray(img).mean())}}))
 """
@@ -54,26 +57,34 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--spp", type=int, default=32)
     ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--repeat", type=int, default=5, help="fresh interpreters per BSDF, interleaved")
     a, _ = ap.parse_known_args()
     raw = sample_raw("cloth", 64)
     btf = raw.with_suffix(".btfz")
     if not btf.is_file():
         from compress import compress_file
         compress_file(raw, btf, progress=False)
+    kinds = ("principled", "btf")
+    runs = {k: [] for k in kinds}
+    for rep in range(a.repeat):      # interleaved, so that drifting machine load hits both alike
+        for kind in kinds:
+            r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
+                                         scene=str(ROOT / "scenes" / "preview_sphere.xml"),
+                                         mesh=str(ROOT / "scenes" / "meshes" / "sphere.ply")), cold_kernels=True)
+            runs[kind].append(r)
+            print(f"  {kind} #{rep + 1}: warm {r['warm_s']:.2f} s, first {r['first_s']:.2f} s", file=sys.stderr)
     rows = []
-    for kind in ("principled", "btf"):
-        r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
-                                     scene=str(ROOT / "scenes" / "preview_sphere.xml"),
-                                     mesh=str(ROOT / "scenes" / "meshes" / "sphere.ply")), cold_kernels=True)
-        r["bsdf"] = kind
+    for kind in kinds:       # the median interpreter of each kind (its warm time; the rest from the same run)
+        rs = sorted(runs[kind], key=lambda r: r["warm_s"])
+        r = dict(rs[len(rs) // 2], bsdf=kind, warm_range=f"{rs[0]['warm_s']:.2f}–{rs[-1]['warm_s']:.2f}")
         rows.append(r)
-        print(f"  {kind}: warm {r['warm_s']:.2f} s, first {r['first_s']:.2f} s", file=sys.stderr)
     for r in rows:
         r["ratio"] = r["warm_s"] / rows[0]["warm_s"]
-    text = (f"scenes/preview_sphere.xml at {a.res}², {a.spp} spp, path tracer depth 3, {rows[0]['variant']}:\n\n"
-            + table(rows, [("bsdf", "BSDF", "s"), ("warm_s", "render (s)", ".2f"), ("ratio", "time / principled", ".2f"),
-                           ("first_s", "first render (s)", ".2f"), ("compile_s", "kernel compile (s)", ".2f"),
-                           ("peak_rss_mb", "peak RSS (MB)", ".0f")]))
+    text = (f"scenes/preview_sphere.xml at {a.res}², {a.spp} spp, path tracer depth 3, {rows[0]['variant']}; "
+            f"median of {a.repeat} fresh interpreters per BSDF, run interleaved:\n\n"
+            + table(rows, [("bsdf", "BSDF", "s"), ("warm_s", "render (s)", ".2f"), ("warm_range", "range (s)", "s"),
+                           ("ratio", "time / principled", ".2f"), ("first_s", "first render (s)", ".2f"),
+                           ("compile_s", "kernel compile (s)", ".2f"), ("peak_rss_mb", "peak RSS (MB)", ".0f")]))
     save("render", rows, text)
 
 

@@ -49,13 +49,13 @@ def _stat_key(kind, path, *extra):
 
 def load_packed(path, precision="auto"):
     """Device data of a packed file and its render-time word copy, read once per file
-    and variant: (:class:`~mi_btf.drdecode.Packed`, :class:`~mi_btf.drdecode.Words`)."""
-    from .drdecode import packed_to_device, words_of
+    and variant: (:class:`~mi_btf.drdecode.Packed`, :class:`~mi_btf.drdecode.Packets`)."""
+    from .drdecode import packed_to_device, packets_of
     from .packed import read_packed
     key = _stat_key("packed", path, precision)
     if key not in _CACHE:
         data = packed_to_device(read_packed(path), precision)
-        _CACHE[key] = (data, words_of(data))
+        _CACHE[key] = (data, packets_of(data))
     return _CACHE[key]
 
 
@@ -119,7 +119,7 @@ def _make_class():
                 self.path = str(resolve(str(fname)))
                 if not os.path.isfile(self.path):
                     raise FileNotFoundError(f"btf: packed file {fname!r} not found (resolved to {self.path})")
-                data, self._words = load_packed(self.path, self.precision)
+                data, self._packets = load_packed(self.path, self.precision)
                 self.raw = None
                 self.L, self.R = data.L, data.R
                 self._subset, self._view, self._light = data.subset, data.view, data.light
@@ -166,10 +166,10 @@ def _make_class():
                 val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active)
             else:
                 data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
-                if self._words is None:           # L or R carry gradients: decode the tensors
+                if self._packets is None:           # L or R carry gradients: decode the tensors
                     val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active)
                 else:
-                    val = drdecode.decode_words(data, self._words, uv, wv, wl, self.components, self.filter,
+                    val = drdecode.decode_packets(data, self._packets, uv, wv, wl, self.components, self.filter,
                                                 active)
             return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
 
@@ -211,10 +211,10 @@ def _make_class():
                     raise ValueError(f"btf: L {tuple(self.L.shape)} and R {tuple(self.R.shape)} do not agree")
                 self.components = min(self.components, k1 - 1)
                 if dr.grad_enabled(self.L) or dr.grad_enabled(self.R):
-                    self._words = None
-                elif "L" in keys or "R" in keys or self._words is None:
+                    self._packets = None
+                elif "L" in keys or "R" in keys or self._packets is None:
                     data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
-                    self._words = drdecode.words_of(data)
+                    self._packets = drdecode.packets_of(data)
 
         def to_string(self):
             src = f"raw={self.path!r}" if self.raw is not None else f"filename={self.path!r}, components={self.components}"

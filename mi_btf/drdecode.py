@@ -22,7 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .interp import WALK_STEPS
+from .interp import WALK_STEPS, refine_grid
+
+DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
 
 
 def _mod(i, n: int):
@@ -34,21 +36,24 @@ def _mod(i, n: int):
 
 @dataclass
 class Tables:
-    """One triangulation as flat Dr.Jit arrays (see ``docs/format.md``)."""
+    """One triangulation on the device: the tables of ``docs/format.md`` with one
+    16-float record per triangle (so that a walk step is two packet loads) and the
+    start grid refined to :data:`DEVICE_GRID` cells (:func:`~mi_btf.interp.refine_grid`)."""
 
-    planes: object     # Float (T·9,), row-major (T, 3 edges, xyz)
-    index: object      # UInt32 (T·3,)
-    adj: object        # Int32 (T·3,)
+    rec: object        # Float (T·16,): planes (3 edges × xyz), adj (3, Int32 bits), index (3, UInt32 bits), 0
     grid: object       # UInt32 (G·G,)
     grid_size: int
 
     @staticmethod
     def from_numpy(tri) -> "Tables":
         import mitsuba as mi
-        return Tables(mi.Float(np.ascontiguousarray(tri.planes, np.float32).ravel()),
-                      mi.UInt32(np.ascontiguousarray(tri.index, np.uint32).ravel()),
-                      mi.Int32(np.ascontiguousarray(tri.adj, np.int32).ravel()),
-                      mi.UInt32(np.ascontiguousarray(tri.grid, np.uint32).ravel()),
+        tri = refine_grid(tri, DEVICE_GRID)
+        t = len(tri.index)
+        rec = np.zeros((t, 16), np.float32)
+        rec[:, :9] = np.asarray(tri.planes, np.float32).reshape(t, 9)
+        rec[:, 9:12] = np.asarray(tri.adj, np.int32).reshape(t, 3).view(np.float32)
+        rec[:, 12:15] = np.asarray(tri.index, np.uint32).reshape(t, 3).view(np.float32)
+        return Tables(mi.Float(rec.ravel()), mi.UInt32(np.ascontiguousarray(tri.grid, np.uint32).ravel()),
                       int(tri.grid.shape[0]))
 
 
@@ -61,21 +66,19 @@ def to_hemisphere(d):
     return dr.select(n > 1e-12, v / dr.maximum(n, 1e-30), mi.Vector3f(0, 0, 1))
 
 
-def _edge_dots(tab: Tables, t, d):
+def _triangle(tab: Tables, t, d, active):
+    """Edge-plane distances (3 Floats) of d in triangle t and its neighbours (3 Int32)."""
     import drjit as dr
     import mitsuba as mi
-    base = t * 9
-    out = []
-    for e in range(3):
-        n = mi.Vector3f(dr.gather(mi.Float, tab.planes, base + 3 * e),
-                        dr.gather(mi.Float, tab.planes, base + 3 * e + 1),
-                        dr.gather(mi.Float, tab.planes, base + 3 * e + 2))
-        out.append(dr.dot(n, d))
-    return out
+    r = _gather_packet(tab.rec, t * 2, 8, active) + _gather_packet(tab.rec, t * 4 + 2, 4, active)
+    dots = [r[3 * e] * d.x + r[3 * e + 1] * d.y + r[3 * e + 2] * d.z for e in range(3)]
+    return dots, [dr.reinterpret_array(mi.Int32, r[9 + e]) for e in range(3)]
 
 
 def locate(tab: Tables, d, active=True):
-    """UInt32 triangle containing each hemisphere direction d (Vector3f)."""
+    """UInt32 triangle containing each hemisphere direction d (Vector3f) and the
+    edge-plane distances of d in it (3 Floats): the grid cell's triangle, then at
+    most WALK_STEPS steps across the edge with the most negative distance."""
     import drjit as dr
     import mitsuba as mi
 
@@ -85,22 +88,25 @@ def locate(tab: Tables, d, active=True):
     col = dr.clip(mi.Int32(dr.floor(px * g)), 0, g - 1)
     row = dr.clip(mi.Int32(dr.floor(py * g)), 0, g - 1)
     t = dr.gather(mi.UInt32, tab.grid, mi.UInt32(row * g + col), active)
-    d = dr.detach(d)
 
-    def cond(t, i, moving):
-        return moving & (i < WALK_STEPS)
+    def step(t, active):
+        (s0, s1, s2), adj = _triangle(tab, t, d, active)
+        nxt = dr.select((s0 <= s1) & (s0 <= s2), adj[0], dr.select(s1 <= s2, adj[1], adj[2]))
+        move = active & (dr.minimum(dr.minimum(s0, s1), s2) < 0.0) & (nxt >= 0)
+        return s0, s1, s2, mi.UInt32(dr.maximum(nxt, 0)), move
 
-    def body(t, i, moving):
-        s0, s1, s2 = _edge_dots(tab, t, d)
-        worst = dr.select((s0 <= s1) & (s0 <= s2), 0, dr.select(s1 <= s2, 1, 2))
-        smin = dr.minimum(dr.minimum(s0, s1), s2)
-        nxt = dr.gather(mi.Int32, tab.adj, t * 3 + mi.UInt32(worst))
-        move = (smin < 0.0) & (nxt >= 0)
-        t = dr.select(move, mi.UInt32(dr.maximum(nxt, 0)), t)
-        return t, i + 1, move
+    s0, s1, s2, nxt, move = step(t, mi.Bool(active))
 
-    t, _, _ = dr.while_loop((t, mi.UInt32(0), mi.Bool(active)), cond, body, labels=("t", "i", "moving"))
-    return t
+    def body(t, s0, s1, s2, nxt, move, i):
+        t = dr.select(move, nxt, t)
+        n0, n1, n2, nxt2, move2 = step(t, move)
+        s0, s1, s2 = dr.select(move, n0, s0), dr.select(move, n1, s1), dr.select(move, n2, s2)
+        return t, s0, s1, s2, nxt2, move & move2, i + 1
+
+    t, s0, s1, s2, _, _, _ = dr.while_loop(
+        (t, s0, s1, s2, nxt, move, mi.UInt32(0)), lambda t, s0, s1, s2, nxt, move, i: move & (i < WALK_STEPS),
+        body, labels=("t", "s0", "s1", "s2", "next", "moving", "i"))
+    return t, (s0, s1, s2)
 
 
 def lookup(tab: Tables, d, active=True):
@@ -110,10 +116,12 @@ def lookup(tab: Tables, d, active=True):
     import mitsuba as mi
 
     d = to_hemisphere(d)
-    t = locate(tab, d, active)
-    s = [dr.abs(x) for x in _edge_dots(tab, t, d)]
+    t, dots = locate(tab, dr.detach(d), active)
+    if dr.grad_enabled(d):             # the distances again with d attached, so gradients reach it
+        dots, _ = _triangle(tab, t, d, active)
+    s = [dr.abs(x) for x in dots]
     total = dr.maximum(s[0] + s[1] + s[2], 1e-30)
-    idx = [dr.gather(mi.UInt32, tab.index, t * 3 + i) for i in range(3)]
+    idx = [dr.reinterpret_array(mi.UInt32, x) for x in _gather_packet(tab.rec, t * 4 + 3, 4, active)[:3]]
     return idx, [x / total for x in s]
 
 
@@ -219,60 +227,49 @@ def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str 
     return out
 
 
-def _half_bits_to_float(h):
-    """Float from the IEEE half bits in the low 16 bits of a UInt32 (finite values,
-    exact; denormals are built from their mantissa since kernels flush float32
-    denormals to zero)."""
-    import drjit as dr
-    import mitsuba as mi
-    mag = h & 0x7FFF
-    normal = dr.reinterpret_array(mi.Float, (mag << 13) + ((127 - 15) << 23))
-    f = dr.select(mag < 0x400, mi.Float(mag) * 5.9604644775390625e-08, normal)    # 2^-24
-    return dr.select((h & 0x8000) != 0, -f, f)
+PACKET = 8       # widest packet gather: 8 float32 lanes (or 8 float16) per query in one load
+
+
+def _chunks(n: int) -> list[tuple[int, int]]:
+    """(start, width) pieces of n adjacent values, widths powers of two <= PACKET,
+    widest first: 9 -> [(0, 8), (8, 1)]."""
+    out, start = [], 0
+    while start < n:
+        w = PACKET
+        while w > n - start:
+            w //= 2
+        out.append((start, w))
+        start += w
+    return out
 
 
 @dataclass
-class Words:
-    """Render-time copy of :class:`Packed`: each texel's C+1 layer values packed four
-    float16 (or two float32) to a 64-bit word, and each (view, light) pair's weights
-    R[k, c] as float32, padded to whole groups of those four (or two) components, so
-    that one loop step over a group gathers whole words. Not differentiable; rebuilt
-    from the tensors whenever they change.
+class Packets:
+    """Render-time copy of :class:`Packed` laid out for packet gathers (one aligned
+    vector load per query and piece instead of one gather per value). Not
+    differentiable; rebuilt from the tensors whenever they change.
 
-    L: UInt64 (S·H·W·pl,); R: UInt64 (V·Lt·pr,); per: components per group.
+    L: list of (start, width, array): the layer values start .. start+width-1 of every
+    texel, width-major, as Float16 (or Float, as the L tensor) (S·H·W·width,);
+    R: Float16 (V·Lt·pr·PACKET,), each pair's (C+1)·3 weights padded to pr packets.
     """
 
-    L: object
+    L: list
     R: object
-    l_half: bool
-    per: int
-    pl: int
     pr: int
 
 
-def _pack_words(a: np.ndarray, per_item: int):
-    """(N, per_item) float16/float32 -> (N·words,) uint64, zero padded."""
-    item = a.dtype.itemsize
-    slots = 8 // item
-    words = -(-per_item // slots)
-    pad = np.zeros((a.shape[0], words * slots), a.dtype)
-    pad[:, :per_item] = a
-    return pad.view(np.uint64).ravel(), words
-
-
-def words_of(data: Packed) -> Words:
-    """Pack the L and R tensors of `data` into 64-bit words (host round trip)."""
+def packets_of(data: Packed) -> Packets:
+    """Lay the L and R tensors of `data` out for packet gathers (host round trip)."""
     mod = _jit_module()
     c, s, h, w, v, lt = data.shape
-    lay = np.asarray(data.L.numpy())
-    l_half = lay.dtype == np.float16
-    per = 4 if l_half else 2
-    groups = -(-(c + 1) // per)
-    lw, pl = _pack_words(lay.reshape(s * h * w, c + 1), c + 1)
-    r = np.zeros((v * lt, groups * per, 3), np.float32)
-    r[:, :c + 1] = np.asarray(data.R.numpy(), np.float32).reshape(v * lt, c + 1, 3)
-    return Words(mod.UInt64(lw), mod.UInt64(r.reshape(-1).view(np.uint64)), bool(l_half), per, pl,
-                 groups * per * 3 // 2)
+    lay = np.asarray(data.L.numpy()).reshape(s * h * w, c + 1)
+    arr = mod.Float16 if lay.dtype == np.float16 else mod.Float
+    pieces = [(k, n, arr(np.ascontiguousarray(lay[:, k:k + n]).ravel())) for k, n in _chunks(c + 1)]
+    pr = -(-(c + 1) * 3 // PACKET)
+    r = np.zeros((v * lt, pr * PACKET), np.float16)
+    r[:, :(c + 1) * 3] = np.asarray(data.R.numpy(), np.float16).reshape(v * lt, (c + 1) * 3)
+    return Packets(pieces, mod.Float16(r.ravel()), pr)
 
 
 def _jit_module():
@@ -281,59 +278,58 @@ def _jit_module():
     return dr.cuda.ad if mi.variant().startswith("cuda") else dr.llvm.ad
 
 
-def _unpack(word, half: bool, count: int):
-    """The first `count` floats of a UInt64 word (float16 x 4 or float32 x 2)."""
+def _gather_packet(arr, index, width: int, active):
+    """`width` Floats arr[index·width + i] (one packet load per lane for width > 1)."""
     import drjit as dr
     import mitsuba as mi
-    if half:
-        return [_half_bits_to_float(mi.UInt32((word >> (16 * i)) & 0xFFFF)) for i in range(count)]
-    return [dr.reinterpret_array(mi.Float, mi.UInt32((word >> (32 * i)) & 0xFFFFFFFF)) for i in range(count)]
+    if width == 1:
+        return [mi.Float(dr.gather(type(arr), arr, index, active))]
+    mod = _jit_module()
+    kind = mod.ArrayXf16 if isinstance(arr, mod.Float16) else mod.ArrayXf
+    g = dr.gather(kind, arr, index, active, shape=(width, dr.width(index)))
+    return [mi.Float(g[i]) for i in range(width)]
 
 
-def decode_words(data: Packed, words: Words, uv, wv, wl, components: int | None = None, filter: str = "bilinear",
-                 active=True):
-    """:func:`decode` from the 64-bit word copy: the same sum, as a symbolic loop over
-    groups of components (the component count is an opaque value, so changing it does
-    not recompile, and the kernel stays small)."""
+def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int | None = None,
+                   filter: str = "bilinear", active=True):
+    """:func:`decode` from the packet copy: the same sum, with the three view vertices
+    as a symbolic loop (which keeps the megakernel small) and each texel's and pair's
+    values read as whole packets."""
     import drjit as dr
     import mitsuba as mi
 
     c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    per = words.per
-    groups = dr.opaque(mi.UInt32, -(-k1 // per))
-    k1o = dr.opaque(mi.UInt32, k1)
     vi, wvt = lookup(data.view, wv, active)
     li, wlt = lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
-    rwords = 3 * per // 2                       # R words per group and pair
     subs = [dr.gather(mi.UInt32, data.subset, vi[a], active) for a in range(3)]
     pick = lambda xs, a: dr.select(a == 0, xs[0], dr.select(a == 1, xs[1], xs[2]))
+    pr = -(-k1 * 3 // PACKET)                  # R packets that hold the first k1 components
 
-    def cond(i, out):
-        return i < 3 * groups
-
-    def body(i, out):                          # step i: view vertex a = i mod 3, group j = i div 3
-        a, j = i % 3, i // 3
+    def body(a, out):
         sub, v, wa = pick(subs, a), pick(vi, a), pick(wvt, a)
-        lay = [mi.Float(0.0)] * per
-        for t, tw in zip(taps, twts):
-            vals = _unpack(dr.gather(mi.UInt64, words.L, (sub * (h * w) + t) * words.pl + j, active),
-                           words.l_half, per)
-            lay = [x + tw * y for x, y in zip(lay, vals)]
-        lay = [dr.select(j * per + k < k1o, x, 0.0) for k, x in enumerate(lay)]
+        lay = [mi.Float(0.0)] * k1
+        for start, n, arr in packets.L:
+            if start >= k1:
+                break
+            for t, tw in zip(taps, twts):
+                vals = _gather_packet(arr, sub * (h * w) + t, n, active)
+                for k, x in enumerate(vals[:k1 - start]):
+                    lay[start + k] = lay[start + k] + tw * x
         for b in range(3):
-            base = (v * lt + li[b]) * words.pr + j * rwords
+            pair = (v * lt + li[b]) * packets.pr
             r = []
-            for q in range(rwords):
-                r += _unpack(dr.gather(mi.UInt64, words.R, base + q, active), False, 2)
+            for q in range(pr):
+                r += _gather_packet(packets.R, pair + q, PACKET, active)
             acc = mi.Color3f(0.0)
-            for k in range(per):
+            for k in range(k1):
                 acc += lay[k] * mi.Color3f(r[3 * k], r[3 * k + 1], r[3 * k + 2])
             out = out + (wa * wlt[b]) * acc
-        return i + 1, out
+        return a + 1, out
 
-    _, out = dr.while_loop((mi.UInt32(0), mi.Color3f(0.0)), cond, body, labels=("step", "value"))
+    _, out = dr.while_loop((mi.UInt32(0), mi.Color3f(0.0)), lambda a, out: a < 3, body,
+                           labels=("vertex", "value"))
     return out
 
 

@@ -33,7 +33,7 @@ reference that the drjit and GLSL decoders follow line by line.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import ConvexHull
@@ -186,6 +186,20 @@ def _build_grid(planes, g: int) -> np.ndarray:
     centres = from_parabolic(np.stack([cu.ravel(), cv.ravel()], axis=1))
     s = np.einsum("nk,tik->nti", centres, planes)
     return np.argmax(s.min(axis=2), axis=1).reshape(g, g)
+
+
+def refine_grid(tri: Triangulation, grid_size: int) -> Triangulation:
+    """The same triangulation with a finer (grid_size, grid_size) start grid: each cell
+    holds the triangle that :func:`locate` finds for its centre. Lookups end in the same
+    triangles, after fewer walk steps (cosine-distributed directions: 14 % of them walk
+    with G = 64, 4 % with G = 256)."""
+    g = int(grid_size)
+    if g <= tri.grid.shape[0]:
+        return tri
+    c = (np.arange(g) + 0.5) / g
+    cu, cv = np.meshgrid(c, c)                                   # row = y, column = x
+    centres = from_parabolic(np.stack([cu.ravel(), cv.ravel()], axis=1))
+    return replace(tri, grid=locate(tri, centres).reshape(g, g).astype(np.int32))
 
 
 def grid_cell(grid_size: int, d) -> tuple[np.ndarray, np.ndarray]:

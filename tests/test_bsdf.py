@@ -230,3 +230,17 @@ def test_file_is_read_once_and_kept_compact(mi, cloth_btfz):
     assert len({x.index for x in ls}) == 1
     p = read_packed(cloth_btfz)
     assert type(ls[0]).__name__ == "TensorXf16" and tuple(ls[0].shape) == (p.L.shape[1], *p.L.shape[2:], p.L.shape[0])
+
+
+def test_parity_many_components_16_bit(mi, cloth_raw, tmp_path):
+    """C = 12 at 16 bits: float32 layers, the 13 values of a texel split 8 + 4 + 1 and a
+    pair's 39 weights over five packets, each prefix of components still exact."""
+    from compress import compress_file
+    path = tmp_path / "c12.btfz"
+    compress_file(cloth_raw, path, subset_size=3, components=12, bits=16, progress=False)
+    p = read_packed(path)
+    uv, wi, wo = _f32(*random_queries(300, seed=6))
+    for k in (12, 9, 5):
+        bsdf = _scene_bsdf(mi, filename=str(path), components=k)
+        ref = np.maximum(decode(p, uv, wi, wo, components=k), 0)
+        assert np.all(np.abs(mi_eval(bsdf, uv, wi, wo) - ref) <= 1e-5 * np.abs(ref) + 2e-7)

@@ -125,3 +125,19 @@ def test_rejects_bad_directions():
         interp.triangulate(np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0], [0.6, 0.0, 0.8]]))
     with pytest.raises(ValueError, match="surround"):
         interp.triangulate(np.array([[0.6, 0, 0.8], [0.6, 0.1, 0.7937], [0.5, 0.3, 0.8124]]))
+
+
+def test_refined_grid_finds_the_same_triangles_in_fewer_steps(tri_dirs):
+    tri, _ = tri_dirs
+    fine = interp.refine_grid(tri, 256)
+    assert fine.grid.shape == (256, 256) and interp.refine_grid(tri, 32) is tri
+    q = hemisphere(50_000, 2)
+    planes = tri.planes.astype(np.float64)
+    steps = {}
+    for name, t in (("coarse", tri), ("fine", fine)):
+        row, col = interp.grid_cell(t.grid.shape[0], q)
+        found, moved = interp._walk(planes, t.adj, t.grid[row, col].astype(np.int64), q, interp.WALK_STEPS)
+        steps[name] = moved.mean()
+        s = np.einsum("nk,nik->ni", q, planes[found])
+        assert s.min() > -1e-6                     # both end in a triangle that contains q
+    assert steps["fine"] < 0.5 * steps["coarse"]
