@@ -227,7 +227,7 @@ def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str 
     return out
 
 
-PACKET = 8       # widest packet gather: 8 float32 lanes (or 8 float16) per query in one load
+PACKET = 8       # widest packet gather: up to 8 adjacent values of one query in one vector load
 
 
 def _chunks(n: int) -> list[tuple[int, int]]:
