@@ -1,10 +1,10 @@
 """Rendering cost of the btf BSDF against Mitsuba's principled BSDF with a bitmap base colour.
 
 The same scene (scenes/preview_sphere.xml: sphere, environment map, sun), the same
-resolution and spp; each BSDF in its own interpreter. Reported: the warm render time
-(best of three renders after the first, kernels cached), the first render (with tracing and compilation, from an
-empty kernel cache), the kernel compile time from Dr.Jit's kernel history, and the peak
-resident memory.
+resolution and spp; each BSDF in fresh interpreters, interleaved, the median one reported:
+its warm render time (best of three renders after the first, kernels cached), the first
+render (with tracing and compilation, from an empty kernel cache), the kernel compile time
+from Dr.Jit's kernel history, and the peak resident memory.
 Usage: python benchmarks/render_bench.py [--spp 32] [--res 256] [--repeat 5]
 """
 import argparse

@@ -48,7 +48,7 @@ def _stat_key(kind, path, *extra):
 
 
 def load_packed(path, precision="auto"):
-    """Device data of a packed file and its render-time word copy, read once per file
+    """Device data of a packed file and its render-time packet copy, read once per file
     and variant: (:class:`~mi_btf.drdecode.Packed`, :class:`~mi_btf.drdecode.Packets`)."""
     from .drdecode import packed_to_device, packets_of
     from .packed import read_packed
@@ -166,11 +166,11 @@ def _make_class():
                 val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active)
             else:
                 data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
-                if self._packets is None:           # L or R carry gradients: decode the tensors
+                if self._packets is None:         # L or R carry gradients: decode the tensors
                     val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active)
                 else:
-                    val = drdecode.decode_packets(data, self._packets, uv, wv, wl, self.components, self.filter,
-                                                active)
+                    val = drdecode.decode_packets(data, self._packets, uv, wv, wl, self.components,
+                                                  self.filter, active)
             return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
 
         def eval(self, ctx, si, wo, active=True):
