@@ -23,6 +23,16 @@ def sample_raw(material: str = "cloth", res: int = 64) -> Path:
     return path
 
 
+def sample_btfz(material: str = "cloth", res: int = 64) -> Path:
+    """:func:`sample_raw` compressed with the defaults, cached beside it."""
+    raw = sample_raw(material, res)
+    btf = raw.with_suffix(".btfz")
+    if not btf.is_file():
+        from compress import compress_file
+        compress_file(raw, btf, progress=False)
+    return btf
+
+
 PEAK = "import resource; _peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024\n"
 
 

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, sample_raw, save, table  # noqa: E402
+from _common import ROOT, run_measured, sample_btfz, save, table  # noqa: E402
 
 CODE = """
 import json, time
@@ -59,11 +59,7 @@ def main():
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--repeat", type=int, default=5, help="fresh interpreters per BSDF, interleaved")
     a, _ = ap.parse_known_args()
-    raw = sample_raw("cloth", 64)
-    btf = raw.with_suffix(".btfz")
-    if not btf.is_file():
-        from compress import compress_file
-        compress_file(raw, btf, progress=False)
+    btf = sample_btfz("cloth", 64)
     kinds = ("principled", "btf")
     runs = {k: [] for k in kinds}
     for rep in range(a.repeat):      # interleaved, so that drifting machine load hits both alike

@@ -19,18 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from _common import ROOT, sample_raw, save, table  # noqa: E402
+from _common import ROOT, sample_btfz, save, table  # noqa: E402
 
 REPEAT = 5
-
-
-def packed_file() -> Path:
-    raw = sample_raw("cloth", 64)
-    btf = raw.with_suffix(".btfz")
-    if not btf.is_file():
-        from compress import compress_file
-        compress_file(raw, btf, progress=False)
-    return btf
 
 
 def seed_pngs(btf: Path) -> list[bytes]:
@@ -145,6 +136,16 @@ class Proxy:
         await asyncio.gather(pipe(cr, sw, False), pipe(sr, cw, True), return_exceptions=True)
 
 
+def measured(app, client):
+    """Median marks of REPEAT runs of ``client(base_url, proxy)`` against `app`, served on
+    loopback behind a counting :class:`Proxy`."""
+    async def go(port):
+        proxy = Proxy(port)
+        base = f"http://127.0.0.1:{await proxy.start()}"
+        return [await client(base, proxy) for _ in range(REPEAT)]
+    return median_marks(asyncio.run(serve_and(app, go)))
+
+
 def median_marks(runs):
     keys = runs[0].keys()
     return {k: (runs[0][k][0], float(np.median([r[k][1] for r in runs]))) for k in keys}
@@ -182,23 +183,14 @@ def screenshots(btf):
 
 def main():
     from mi_btf.server import make_app
-    btf = packed_file()
+    btf = sample_btfz("cloth", 64)
     name = btf.stem
     rows = []
     for deflate in (False, True):
-        async def go(port):
-            proxy = Proxy(port)
-            pp = await proxy.start()
-            return [await ws_run(f"http://127.0.0.1:{pp}/ws", name, proxy) for _ in range(REPEAT)]
-        marks = median_marks(asyncio.run(serve_and(make_app([btf], deflate), go)))
+        marks = measured(make_app([btf], deflate), lambda base, proxy: ws_run(f"{base}/ws", name, proxy))
         rows.append({"scheme": f"WebSocket file slices{' + deflate' if deflate else ''}", **flat(marks)})
     pngs = seed_pngs(btf)
-
-    async def go_seed(port):
-        proxy = Proxy(port)
-        pp = await proxy.start()
-        return [await http_run(f"http://127.0.0.1:{pp}", len(pngs), proxy) for _ in range(REPEAT)]
-    marks = median_marks(asyncio.run(serve_and(seed_server(pngs), go_seed)))
+    marks = measured(seed_server(pngs), lambda base, proxy: http_run(base, len(pngs), proxy))
     rows.append({"scheme": "seed: one PNG per component (HTTP)", **flat(marks)})
     shots = screenshots(btf)
     size = btf.stat().st_size

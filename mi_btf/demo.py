@@ -38,7 +38,7 @@ def material_mosaic(out, res: int = 64, spp: int = 4, names=None, pairs=None) ->
 def progressive_strip(scene_path, btf, out, ks=(0, 1, 2, 4, 8), spp=16, res=160, progress=True) -> Path:
     """PNG strip of the card scene rendered with the first k components, with labels."""
     from PIL import Image, ImageDraw
-    from .imageio import srgb
+    from .imageio import srgb, write_png
     from .packed import read_packed
     from .render import load_scene, render
 
@@ -57,10 +57,7 @@ def progressive_strip(scene_path, btf, out, ks=(0, 1, 2, 4, 8), spp=16, res=160,
     for t in tiles:
         strip.paste(t, (x, 0))
         x += t.width
-    from .atomic import atomic_path
-    with atomic_path(out) as tmp:
-        strip.save(tmp, format="PNG")
-    return Path(out)
+    return write_png(out, np.asarray(strip))
 
 
 def run_demo(material="cloth", out="out/demo", res=64, spp=32, components=8, subset=3, gallery=None,

@@ -153,7 +153,7 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
 class Packed:
     """Decoded packed BTF data on the device, in the layout that keeps each lookup's
     data together (the file is component-major for streaming; here the C+1 values of
-    one texel, or of one (view, light) pair, are adjacent: 2.7x faster decoding at
+    one texel, or of one (view, light) pair, are adjacent: 2.8x faster decoding at
     C = 8 than the file layout, measured on random directions).
 
     L: TensorXf16 or TensorXf (S, H, W, C+1), dequantized layers;
@@ -250,7 +250,7 @@ class Packets:
     differentiable; rebuilt from the tensors whenever they change.
 
     L: list of (start, width, array): the layer values start .. start+width-1 of every
-    texel, width-major, as Float16 (or Float, as the L tensor) (S·H·W·width,);
+    texel, texel-major, as Float16 (or Float, as the L tensor) (S·H·W·width,);
     R: Float16 (V·Lt·pr·PACKET,), each pair's (C+1)·3 weights padded to pr packets.
     """
 
@@ -283,7 +283,7 @@ def _gather_packet(arr, index, width: int, active):
     import drjit as dr
     import mitsuba as mi
     if width == 1:
-        return [mi.Float(dr.gather(type(arr), arr, index, active))]
+        return [_gather_f(arr, index, active)]
     mod = _jit_module()
     kind = mod.ArrayXf16 if isinstance(arr, mod.Float16) else mod.ArrayXf
     g = dr.gather(kind, arr, index, active, shape=(width, dr.width(index)))

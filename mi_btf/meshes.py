@@ -101,13 +101,31 @@ def sky(width: int = 128, height: int = 64) -> np.ndarray:
     return (0.8 * img).astype(np.float32)
 
 
+def standard_meshes() -> dict[str, tuple]:
+    """name -> (verts, faces, uv) of the meshes the scenes and the web viewer use."""
+    return {"plane": plane(2.0, 1), "sphere": uv_sphere(), "cloth": draped_cloth()}
+
+
+def mitsuba_mesh(name: str, verts, faces, uv, bsdf):
+    """A Mitsuba mesh with texture coordinates from numpy arrays; `bsdf` is a loaded
+    BSDF or a dict for ``mi.load_dict``."""
+    import mitsuba as mi
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf) if isinstance(bsdf, dict) else bsdf
+    mesh = mi.Mesh(name, len(verts), len(faces), props=props, has_vertex_normals=False, has_vertex_texcoords=True)
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float(np.asarray(verts, np.float32).ravel())
+    p["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
+    p["vertex_texcoords"] = mi.Float(np.asarray(uv, np.float32).ravel())
+    p.update()
+    return mesh
+
+
 def build_assets(folder) -> list[Path]:
     """Write the meshes and the environment map the scenes in ``scenes/`` use."""
     from .imageio import write_exr
     folder = Path(folder)
     (folder / "meshes").mkdir(parents=True, exist_ok=True)
-    out = [write_ply(folder / "meshes" / "plane.ply", *plane(2.0, 1)),
-           write_ply(folder / "meshes" / "sphere.ply", *uv_sphere()),
-           write_ply(folder / "meshes" / "cloth.ply", *draped_cloth())]
+    out = [write_ply(folder / "meshes" / f"{name}.ply", *mesh) for name, mesh in standard_meshes().items()]
     out.append(write_exr(folder / "sky.exr", sky()))
     return out

@@ -56,7 +56,7 @@ class Material:
 
 def load_material(path) -> Material:
     """Validate a packed file and index its byte ranges (nothing is decoded)."""
-    from .packed import _NP_TO_ST, read_packed
+    from .packed import _NP_TO_ST, read_packed, tables_of
     p = read_packed(path)
     st = lambda a: _NP_TO_ST[a.dtype.newbyteorder("<")]
     path = Path(path)
@@ -64,9 +64,7 @@ def load_material(path) -> Material:
     tensors, small, off = {}, [], 0
     arrays = {"L_range": p.L_range, "view_subset": p.view_subset, "view_dirs": p.view_dirs,
               "light_dirs": p.light_dirs}
-    for pre, tri in (("view", p.view_tri), ("light", p.light_tri)):
-        arrays.update({f"{pre}_planes": tri.planes, f"{pre}_index": tri.index, f"{pre}_adj": tri.adj,
-                       f"{pre}_grid": tri.grid})
+    arrays.update(tables_of("view", p.view_tri) | tables_of("light", p.light_tri))
     for k in order:
         b, e = p.offsets[k]
         a = arrays[k]
@@ -212,9 +210,8 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
 
 def _meshes() -> dict[str, bytes]:
     """GLB bytes of the viewer's meshes (positions, normals, uv)."""
-    from . import meshes as M
-    return {name: M.to_glb(*mesh) for name, mesh in
-            {"plane": M.plane(2.0, 1), "sphere": M.uv_sphere(1.0, 96, 48), "cloth": M.draped_cloth()}.items()}
+    from .meshes import standard_meshes, to_glb
+    return {name: to_glb(*mesh) for name, mesh in standard_meshes().items()}
 
 
 def serve(paths, host: str = "127.0.0.1", port: int = 8000, deflate: bool = True):

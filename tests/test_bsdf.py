@@ -98,14 +98,8 @@ def test_to_uv_rotation_rotates_appearance(mi, cloth_btfz):
 
 def _plane(mi, uv, bsdf: dict):
     """Unit square in z = 0 as two triangles, with the given corner uv (4, 2)."""
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict(bsdf)
-    m = mi.Mesh("plane", 4, 2, props=props, has_vertex_texcoords=True)
-    p = mi.traverse(m)
-    p["vertex_positions"] = mi.Float(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32).ravel())
-    p["faces"] = mi.UInt32(np.array([[0, 1, 2], [0, 2, 3]], np.uint32).ravel())
-    p["vertex_texcoords"] = mi.Float(np.asarray(uv, np.float32).ravel())
-    p.update()
+    from mi_btf.meshes import mitsuba_mesh
+    m = mitsuba_mesh("plane", [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], uv, bsdf)
     return mi.load_dict({"type": "scene", "plane": m})
 
 

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..raw import FormatError, RawWriter, open_raw
+from ..sampling import angles_to_dirs, dirs_to_angles
 
 SIGNATURES = (b"!DFMF08FCR", b"!DFMF08FC")
 EPS = 1e-5
@@ -163,10 +164,14 @@ def read_header(path) -> dict:
             "strings": [s.rstrip(b"\0").decode("latin-1") for s in (setup, sensor, light)]}
 
 
-def _spherical(a) -> np.ndarray:
-    """(N, 3) unit vectors of (θ, φ) radians (N, 2)."""
-    t, p = a[:, 0], a[:, 1]
-    return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1)
+def _to_dirs(a) -> np.ndarray:
+    """(N, 3) float32 unit vectors of (θ, φ) in radians (N, 2)."""
+    return angles_to_dirs(*np.degrees(a).T)
+
+
+def _to_angles(d) -> np.ndarray:
+    """(N, 2) little-endian float32 (θ, φ) in radians, φ in [0, 2π), of (N, 3) vectors."""
+    return np.radians(np.stack(dirs_to_angles(d), -1)).astype("<f4")
 
 
 def _to_rgb(d, model, mean, transform):
@@ -194,8 +199,7 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
     from tqdm import tqdm
     path = Path(path)
     hd = read_header(path)
-    vd = _spherical(hd["views"]).astype(np.float32)
-    ld = _spherical(hd["lights"]).astype(np.float32)
+    vd, ld = _to_dirs(hd["views"]), _to_dirs(hd["lights"])
     if vd[:, 2].min() <= 1e-4 or ld[:, 2].min() <= 1e-4:
         raise FormatError(path, "directions at or below the horizon")
     lt, h, w = len(ld), hd["height"], hd["width"]
@@ -258,17 +262,13 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
             sv, u, s = (np.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, pad)]) for a in (sv, u, s))
         return u, s, sv
 
-    def spherical(d):
-        d = np.asarray(d, np.float64)
-        return np.stack([np.arccos(np.clip(d[:, 2], -1, 1)), np.arctan2(d[:, 1], d[:, 0])], -1).astype("<f4")
-
     sig = SIGNATURES[0] if rotations else SIGNATURES[1]
     head = struct.pack("<I", 5) + b"mi-btf export".ljust(80, b"\0") + b"synthetic".ljust(80, b"\0") \
         + b"directional".ljust(80, b"\0") + struct.pack("<f", 0.0) + struct.pack("<3f", 1, 1, 1) \
         + struct.pack("<I", 1) + struct.pack("<I", 0) + struct.pack("<I", 3) \
         + b"".join(struct.pack("<I", 1) + ch for ch in (b"R", b"G", b"B"))
     head = struct.pack("<I", len(head) + 4) + head
-    vs, ls = spherical(raw.view_dirs), spherical(raw.light_dirs)
+    vs, ls = _to_angles(raw.view_dirs), _to_angles(raw.light_dirs)
     samp = struct.pack("<I", v_count) + b"".join(v.tobytes() + struct.pack("<I", lt) + ls.tobytes() for v in vs)
     dt = np.dtype(_DTYPES[scalar_size]).newbyteorder("<")
     with atomic_path(out) as tmp, open(tmp, "wb") as f:

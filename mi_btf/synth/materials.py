@@ -14,6 +14,8 @@ from typing import Callable
 
 import numpy as np
 
+from ..meshes import grid_faces
+
 MAX_HEIGHT = 0.2
 
 
@@ -26,7 +28,7 @@ class Material:
     name: str
     summary: str
     surface: Callable[[int, int], tuple[np.ndarray, np.ndarray]]
-    bsdf: Callable[[bool], dict]
+    bsdf: Callable[[dict], dict]
     flat: bool = False
 
 
@@ -179,8 +181,5 @@ def tile_mesh(material: Material, m: int = 128, copies: int = 1, seed: int = 0):
     hz = h[np.ix_(idx, idx)]
     verts = np.stack([gx, gy, hz], axis=-1).reshape(-1, 3)
     uv = (np.stack([gx, gy], axis=-1).reshape(-1, 2) + 0.5 / m)
-    i, j = np.meshgrid(np.arange(n - 1), np.arange(n - 1))
-    a = (j * n + i).ravel()
-    b, cc, d = a + 1, a + n, a + n + 1
-    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, cc], 1)])
+    faces = grid_faces(n - 1, n - 1)
     return verts.astype(np.float32), faces.astype(np.uint32), uv.astype(np.float32), col.astype(np.float32)

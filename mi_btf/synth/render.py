@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..meshes import mitsuba_mesh
 from .materials import MAX_HEIGHT, Material, colour_texture, get, tile_mesh
 
 TOP = MAX_HEIGHT + 0.01          #: height where primary rays start and shadow rays end (tile units)
@@ -46,25 +47,14 @@ def microgeometry_mesh(material: Material | str, mesh_res: int = 128, copies: in
                        white: bool = False, to_world=None):
     """The material's microgeometry over (2·copies + 1)² tiles as a Mitsuba mesh with
     its BSDF (``white``: every albedo 1). `to_world`: optional (4, 4) matrix."""
-    import mitsuba as mi
-
     if isinstance(material, str):
         material = get(material)
     v, f, uv, col = tile_mesh(material, mesh_res, copies=copies, seed=seed)
     if to_world is not None:
         m = np.asarray(to_world, np.float64)
         v = (v @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
-    props = mi.Properties()
     refl = {"type": "rgb", "value": 1.0} if white else colour_texture(col)
-    props["bsdf"] = mi.load_dict(material.bsdf(refl))
-    mesh = mi.Mesh(material.name, len(v), len(f), props=props,
-                   has_vertex_normals=False, has_vertex_texcoords=True)
-    p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(v.ravel())
-    p["faces"] = mi.UInt32(f.ravel())
-    p["vertex_texcoords"] = mi.Float(uv.ravel())
-    p.update()
-    return mesh
+    return mitsuba_mesh(material.name, v, f, uv, material.bsdf(refl))
 
 
 def build_scene(material: Material | str, mesh_res: int = 128, seed: int = 0, white: bool = False) -> SynthScene:
@@ -147,6 +137,22 @@ def _trace_periodic(scene, o, d, active):
     return si, hit
 
 
+def _bounce(scene, si, active, rng):
+    """Sample the BSDF at `si` (three uniform numbers per lane from `rng`) and trace the
+    periodic surface: (next si, hit, BSDF weight, ok), ok = a sample above the
+    geometric surface."""
+    import drjit as dr
+    import mitsuba as mi
+
+    u = rng.random((3, dr.width(si.p))).astype(np.float32)
+    bs, wgt = si.bsdf().sample(mi.BSDFContext(), si, mi.Float(u[0]), mi.Point2f(mi.Float(u[1]), mi.Float(u[2])),
+                               active)
+    d = si.to_world(bs.wo)
+    ok = active & (bs.pdf > 0) & (dr.dot(si.n, d) > 0)
+    si2, hit = _trace_periodic(scene, _wrap(si.p) + si.n * EPS, d, ok)
+    return si2, hit, wgt, ok
+
+
 def _primary(scene, view_dir, h: int, w: int, spp: int, rng):
     """Hit points of the rectified rays of one view, Morton texel order, `spp`
     consecutive samples per texel. Returns (si, valid) of width H·W·spp."""
@@ -219,7 +225,6 @@ def render_view(ss: SynthScene, view_dir, light_dirs, res: int = 64, spp: int = 
     Deterministic for (seed, view_dir).
     """
     import drjit as dr
-    import mitsuba as mi
 
     view_dir = np.asarray(view_dir, np.float64)
     lights = np.asarray(light_dirs, np.float32).reshape(-1, 3)
@@ -230,14 +235,7 @@ def render_view(ss: SynthScene, view_dir, light_dirs, res: int = 64, spp: int = 
     si, valid = _primary(ss.scene, view_dir, h, w, spp, rng)
     acc = _direct_all_lights(ss.scene, si, valid, lights)
     if bounce and not ss.material.flat:
-        n = dr.width(si.p)
-        bsdf = si.bsdf()
-        u = rng.random((3, n)).astype(np.float32)
-        bs, wgt = bsdf.sample(mi.BSDFContext(), si, mi.Float(u[0]), mi.Point2f(mi.Float(u[1]), mi.Float(u[2])), valid)
-        d = si.to_world(bs.wo)
-        ok = valid & (bs.pdf > 0) & (dr.dot(si.n, d) > 0)
-        o = _wrap(si.p) + si.n * EPS
-        si2, hit = _trace_periodic(ss.scene, o, d, ok)
+        si2, hit, wgt, _ = _bounce(ss.scene, si, valid, rng)
         wgt = dr.select(hit, wgt, 0.0)
         dr.eval(si2, hit, wgt)
         acc += _direct_all_lights(ss.scene, si2, hit, lights, weight=wgt)
@@ -257,19 +255,12 @@ def render_furnace(ss: SynthScene, view_dir, res: int = 32, spp: int = 16, seed:
     h = w = int(res)
     rng = np.random.default_rng([seed, 7])
     si, valid = _primary(ss.scene, np.asarray(view_dir, np.float64), h, w, spp, rng)
-    n = dr.width(si.p)
     total = mi.Spectrum(0.0)
     throughput = dr.select(valid, mi.Spectrum(1.0), 0.0)
     alive = mi.Bool(valid)
     for _ in range(2):
-        bsdf = si.bsdf()
-        u = rng.random((3, n)).astype(np.float32)
-        bs, wgt = bsdf.sample(mi.BSDFContext(), si, mi.Float(u[0]), mi.Point2f(mi.Float(u[1]), mi.Float(u[2])), alive)
-        d = si.to_world(bs.wo)
-        alive = alive & (bs.pdf > 0) & (dr.dot(si.n, d) > 0)
+        si, hit, wgt, alive = _bounce(ss.scene, si, alive, rng)
         throughput = dr.select(alive, throughput * wgt, 0.0)
-        o = _wrap(si.p) + si.n * EPS
-        si, hit = _trace_periodic(ss.scene, o, d, alive)
         total += dr.select(alive & ~hit, throughput, 0.0)      # escaped: sees the unit sky
         alive = alive & hit
         dr.eval(si, alive, throughput, total)
