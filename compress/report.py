@@ -38,7 +38,8 @@ def prefix_sq_errors(a: np.ndarray, lhat: np.ndarray, r: np.ndarray, gl: np.ndar
 
 
 def summarize(sq: np.ndarray, count: int, sum_sq: float, peak: float) -> list[dict]:
-    """Prefix table: RMSE, relative RMSE (% of the raw RMS value) and PSNR (dB)."""
+    """Prefix table: RMSE, relative RMSE (% of the raw RMS value) and PSNR (dB; None
+    where the prefix is exact, since JSON has no infinity)."""
     rms = math.sqrt(sum_sq / count)
     rows = []
     for k, e in enumerate(sq):
@@ -47,9 +48,14 @@ def summarize(sq: np.ndarray, count: int, sum_sq: float, peak: float) -> list[di
             "components": k,
             "rmse": rmse,
             "rel_rmse_pct": 100.0 * rmse / rms if rms > 0 else 0.0,
-            "psnr_db": 20 * math.log10(peak / rmse) if rmse > 0 and peak > 0 else math.inf,
+            "psnr_db": 20 * math.log10(peak / rmse) if rmse > 0 and peak > 0 else None,   # None: exact
         })
     return rows
+
+
+def format_db(psnr) -> str:
+    """'31.07dB', or 'exact' for a PSNR stored as null."""
+    return "  exact" if psnr is None else f"{psnr:>7.2f}dB"
 
 
 def format_report(rep: dict) -> str:
@@ -57,7 +63,7 @@ def format_report(rep: dict) -> str:
     lines = [f"{'components':>10} {'RMSE':>11} {'rel. RMSE':>10} {'PSNR':>9}"]
     for row in rep["prefix"]:
         lines.append(f"{row['components']:>10} {row['rmse']:>11.3e} {row['rel_rmse_pct']:>9.2f}% "
-                     f"{row['psnr_db']:>7.2f}dB")
+                     f"{format_db(row['psnr_db'])}")
     b = rep["bytes"]
     lines.append(f"payload {b['payload'] / 1e6:.3f} MB (L {b['L'] / 1e6:.3f}, R {b['R'] / 1e6:.3f}, "
                  f"tables {b['tables'] / 1e6:.3f}); ratio {rep['ratio_float32']:.1f}:1 vs float32 raw, "

@@ -38,6 +38,7 @@ def material_mosaic(out, res: int = 64, spp: int = 4, names=None, pairs=None) ->
 def progressive_strip(scene_path, btf, out, ks=(0, 1, 2, 4, 8), spp=16, res=160, progress=True) -> Path:
     """PNG strip of the card scene rendered with the first k components, with labels."""
     from PIL import Image, ImageDraw
+    from compress.report import format_db
     from .imageio import srgb, write_png
     from .packed import read_packed
     from .render import load_scene, render
@@ -50,7 +51,7 @@ def progressive_strip(scene_path, btf, out, ks=(0, 1, 2, 4, 8), spp=16, res=160,
             continue
         scene = load_scene(scene_path, btf=Path(btf).resolve(), components=k, res=res)
         im = Image.fromarray(srgb(render(scene, spp, progress=progress, desc=f"k={k}")))
-        ImageDraw.Draw(im).text((6, 4), f"k = {k}  ({curve[k]['psnr_db']:.1f} dB)", fill=(255, 255, 255))
+        ImageDraw.Draw(im).text((6, 4), f"k = {k}  ({format_db(curve[k]['psnr_db']).strip()})", fill=(255, 255, 255))
         tiles.append(im)
     strip = Image.new("RGB", (sum(t.width for t in tiles), tiles[0].height))
     x = 0

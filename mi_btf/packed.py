@@ -31,7 +31,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .interp import Triangulation
-from .raw import COLOUR_SPACE, CONVENTION, FormatError
+from .raw import COLOUR_SPACE, CONVENTION, FormatError, parse_json
 
 FORMAT = "mi-btf"
 VERSION = 1
@@ -106,7 +106,7 @@ def write_packed(path, tensors: dict[str, np.ndarray], meta: dict) -> Path:
     path = Path(path)
     arrays = {k: np.ascontiguousarray(v) for k, v in tensors.items()}
     with atomic_path(path) as tmp:
-        save_file(arrays, str(tmp), metadata={"mi_btf": json.dumps(meta, sort_keys=True)})
+        save_file(arrays, str(tmp), metadata={"mi_btf": json.dumps(meta, sort_keys=True, allow_nan=False)})
         read_packed(tmp, _name=path)
     return path
 
@@ -115,11 +115,101 @@ def _fail(path, what):
     raise FormatError(path, what)
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
 def _int_field(path, meta, key, lo, hi):
     v = meta.get(key)
-    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-        _fail(path, f"metadata field '{key}' is {v!r}; expected an integer in [{lo}, {hi}]")
+    if not _is_int(v) or not lo <= v <= hi:
+        _fail(path, f"metadata field '{key}' is {_short(v)}; expected an integer in [{lo}, {hi}]")
     return v
+
+
+def _short(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+#: Object-valued metadata fields: key -> {member: (check, description)}; see docs/format.md §3.3.
+_STR = (lambda v: isinstance(v, str), "a string")
+_NAT = (lambda v: _is_int(v) and 0 <= v < 1 << 31, "an integer >= 0")
+_INT = (lambda v: _is_int(v) and abs(v) < 1 << 63, "an integer")
+_NUM = (_is_num, "a number")
+_NUM_OR_NULL = (lambda v: v is None or _is_num(v), "a number or null")
+OBJECT_FIELDS = {
+    "sampling": ({}, {"views": _STR, "lights": _STR}),
+    "interpolation": ({"method": _STR, "grid": _STR, "grid_size": _NAT, "walk_steps": _NAT, "extension": _STR},
+                      {}),
+    "encoder": ({"method": (lambda v: v in ("randomized", "exact"), "'randomized' or 'exact'"),
+                 "power_iters": _NAT, "oversample": _NAT, "seed": _INT}, {}),
+    "source": ({}, None),                       # free form
+}
+_REPORT_ROW = {"components": _NAT, "rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL}
+_REPORT = {"rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL, "peak": _NUM, "values": _NAT,
+           "ratio_float32": _NUM, "ratio_uint8": _NUM, "encode_seconds": _NUM}
+_REPORT_BYTES = ("L", "R", "tables", "payload")
+
+
+def _check_object(name, key, value, required: dict, optional: dict | None):
+    """`value` must be a JSON object with the `required` members, and (unless
+    `optional` is None, meaning free form) no members beyond `required` | `optional`."""
+    if not isinstance(value, dict):
+        _fail(name, f"metadata field '{key}' is {_short(value)}; expected an object")
+    for member, (ok, what) in required.items():
+        if member not in value:
+            _fail(name, f"metadata field '{key}.{member}' is missing")
+    if optional is not None:
+        known = required | optional
+        for member, v in value.items():
+            if member not in known:
+                _fail(name, f"metadata field '{key}' has an unknown member {_short(member)}")
+            ok, what = known[member]
+            if not ok(v):
+                _fail(name, f"metadata field '{key}.{member}' is {_short(v)}; expected {what}")
+    return value
+
+
+def check_meta(name, meta: dict) -> dict:
+    """Type- and range-check every metadata field of docs/format.md §3.3 (raises
+    :class:`FormatError` naming the field); returns `meta`."""
+    for key, want in (("format", FORMAT), ("convention", CONVENTION), ("colour_space", COLOUR_SPACE)):
+        if meta.get(key) != want or not isinstance(meta.get(key), str):
+            _fail(name, f"metadata field '{key}' is {_short(meta.get(key))}, expected {want!r}")
+    if not _is_int(meta.get("version")) or meta["version"] != VERSION:
+        _fail(name, f"metadata field 'version' is {_short(meta.get('version'))}; this reader reads version {VERSION}")
+    if not _is_int(meta.get("bits")) or meta["bits"] not in (8, 16):
+        _fail(name, f"metadata field 'bits' is {_short(meta.get('bits'))}, expected the integer 8 or 16")
+    if meta.get("quantization") not in ("layer", "seed"):
+        _fail(name, f"metadata field 'quantization' is {_short(meta.get('quantization'))}, "
+                    "expected 'layer' or 'seed'")
+    _int_field(name, meta, "height", 1, 1 << 15)
+    _int_field(name, meta, "width", 1, 1 << 15)
+    v = _int_field(name, meta, "views", 3, 1 << 16)
+    _int_field(name, meta, "lights", 3, 1 << 16)
+    c = _int_field(name, meta, "components", 0, 4096)
+    _int_field(name, meta, "subsets", 1, v)
+    _int_field(name, meta, "subset_size", 1, v)
+    for key, (required, optional) in OBJECT_FIELDS.items():
+        if key in meta or required:
+            _check_object(name, key, meta.get(key), required, optional)
+    if "error_report" in meta:
+        rep = _check_object(name, "error_report", meta["error_report"],
+                            _REPORT | {"prefix": (lambda x: isinstance(x, list), "a list"),
+                                       "bytes": (lambda x: isinstance(x, dict), "an object")}, {})
+        rows = rep["prefix"]
+        if len(rows) != c + 1:
+            _fail(name, f"metadata field 'error_report.prefix' has {len(rows)} rows, expected {c + 1}")
+        for k, row in enumerate(rows):
+            _check_object(name, f"error_report.prefix[{k}]", row, _REPORT_ROW, {})
+            if row["components"] != k:
+                _fail(name, f"metadata field 'error_report.prefix[{k}].components' is {row['components']}")
+        _check_object(name, "error_report.bytes", rep["bytes"], {b: _NAT for b in _REPORT_BYTES}, {})
+    return meta
 
 
 def read_header(path, _name=None) -> tuple[dict, dict, int]:
@@ -127,10 +217,19 @@ def read_header(path, _name=None) -> tuple[dict, dict, int]:
 
     Returns (tensor entries, metadata dict, data start offset). Nothing is
     allocated from what the header claims before it is checked against the file.
+    Refuses what safetensors refuses: a header that is not strict UTF-8 JSON
+    starting with ``{``, and tensor bytes that do not tile the data section
+    exactly (no gap, no overlap, nothing after the last tensor).
     """
     name = _name or path
-    size = os.path.getsize(path)
-    with open(path, "rb") as f:
+    try:
+        size = os.path.getsize(path)
+        f = open(path, "rb")
+    except IsADirectoryError:
+        _fail(name, "is a folder, not a packed file")
+    except OSError as e:
+        _fail(name, f"cannot be read ({e.strerror or e})")
+    with f:
         head = f.read(8)
         if len(head) < 8:
             _fail(name, f"truncated: {size} bytes, not even a header length")
@@ -138,19 +237,17 @@ def read_header(path, _name=None) -> tuple[dict, dict, int]:
         if n > MAX_HEADER or n > size - 8:
             _fail(name, f"header length {n} exceeds the file ({size} bytes) or the limit {MAX_HEADER}")
         raw = f.read(n)
-    try:
-        header = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        _fail(name, f"header is not valid JSON ({e.__class__.__name__}: {e})")
+    if not raw.startswith(b"{"):
+        _fail(name, "header does not start with '{' (not a safetensors file, or not UTF-8)")
+    header = parse_json(raw, name, "header")
     if not isinstance(header, dict):
         _fail(name, "header is not a JSON object")
     md = header.pop("__metadata__", None)
     if not isinstance(md, dict) or not isinstance(md.get("mi_btf"), str):
         _fail(name, "no '__metadata__.mi_btf' entry: not a mi-btf packed file")
-    try:
-        meta = json.loads(md["mi_btf"])
-    except json.JSONDecodeError as e:
-        _fail(name, f"metadata 'mi_btf' is not valid JSON ({e})")
+    if not all(isinstance(v, str) for v in md.values()):
+        _fail(name, "'__metadata__' values must all be strings (safetensors)")
+    meta = parse_json(md["mi_btf"], name, "metadata 'mi_btf'")
     if not isinstance(meta, dict):
         _fail(name, "metadata 'mi_btf' is not a JSON object")
     start = 8 + n
@@ -158,26 +255,32 @@ def read_header(path, _name=None) -> tuple[dict, dict, int]:
     spans = []
     for key, ent in header.items():
         if not isinstance(ent, dict) or set(ent) != {"dtype", "shape", "data_offsets"}:
-            _fail(name, f"tensor '{key}': entry must have dtype, shape and data_offsets")
+            _fail(name, f"tensor {_short(key)}: entry must have exactly dtype, shape and data_offsets")
         dt, shape, off = ent["dtype"], ent["shape"], ent["data_offsets"]
-        if dt not in _ST_DTYPES:
-            _fail(name, f"tensor '{key}': dtype {dt!r} is not one of {sorted(_ST_DTYPES)}")
-        if (not isinstance(shape, list) or len(shape) > 8
-                or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 1 << 40 for s in shape)):
-            _fail(name, f"tensor '{key}': shape {shape!r} is not a list of sizes")
-        if (not isinstance(off, list) or len(off) != 2
-                or not all(isinstance(o, int) and not isinstance(o, bool) for o in off)
+        if not isinstance(dt, str) or dt not in _ST_DTYPES:
+            _fail(name, f"tensor {_short(key)}: dtype {_short(dt)} is not one of {sorted(_ST_DTYPES)}")
+        if (not isinstance(shape, list) or not 1 <= len(shape) <= 8
+                or not all(_is_int(s) and 0 <= s < 1 << 40 for s in shape)):
+            _fail(name, f"tensor {_short(key)}: shape {_short(shape)} is not a list of 1 to 8 sizes")
+        if (not isinstance(off, list) or len(off) != 2 or not all(_is_int(o) for o in off)
                 or not 0 <= off[0] <= off[1] <= data):
-            _fail(name, f"tensor '{key}': data_offsets {off!r} lie outside the {data} data bytes of the file")
+            _fail(name, f"tensor {_short(key)}: data_offsets {_short(off)} lie outside the {data} data bytes "
+                        "of the file")
         need = math.prod(shape) * np.dtype(_ST_DTYPES[dt]).itemsize
         if off[1] - off[0] != need:
-            _fail(name, f"tensor '{key}': shape {shape} of {dt} needs {need} bytes, "
+            _fail(name, f"tensor {_short(key)}: shape {shape} of {dt} needs {need} bytes, "
                         f"data_offsets give {off[1] - off[0]}")
         spans.append((off[0], off[1], key))
     spans.sort()
-    for (b0, e0, k0), (b1, e1, k1) in zip(spans, spans[1:]):
-        if b1 < e0:
-            _fail(name, f"tensors '{k0}' and '{k1}' overlap")
+    end = 0
+    for b, e, key in spans:
+        if b < end:
+            _fail(name, f"tensor {_short(key)} overlaps the tensor before it (bytes {b}..{e}, previous ends at {end})")
+        if b > end:
+            _fail(name, f"gap of {b - end} bytes before tensor {_short(key)} (safetensors tensors are contiguous)")
+        end = e
+    if end != data:
+        _fail(name, f"{data - end} bytes after the last tensor")
     return header, meta, start
 
 
@@ -185,27 +288,17 @@ def read_packed(path, _name=None) -> PackedBTF:
     """Open and fully validate a packed BTF file (see ``docs/format.md``)."""
     path = Path(path)
     name = Path(_name) if _name else path
+    if path.is_dir():
+        if (path / "btf.json").is_file():
+            _fail(name, "is a raw BTF folder, not a packed file; make one with "
+                        f"'mi-btf compress {name} -o {name.with_suffix(SUFFIX).name}'")
+        _fail(name, "is a folder, not a packed file")
     if not path.is_file():
         raise FormatError(name, "no such file")
     header, meta, start = read_header(path, name)
-
-    if meta.get("format") != FORMAT:
-        _fail(name, f"metadata field 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
-    if meta.get("version") != VERSION:
-        _fail(name, f"metadata field 'version' is {meta.get('version')!r}; this reader reads version {VERSION}")
-    if meta.get("convention") != CONVENTION:
-        _fail(name, f"metadata field 'convention' is {meta.get('convention')!r}, expected {CONVENTION!r}")
-    if meta.get("colour_space") != COLOUR_SPACE:
-        _fail(name, f"metadata field 'colour_space' is {meta.get('colour_space')!r}, expected {COLOUR_SPACE!r}")
-    if meta.get("bits") not in (8, 16):
-        _fail(name, f"metadata field 'bits' is {meta.get('bits')!r}, expected 8 or 16")
-    h = _int_field(name, meta, "height", 1, 1 << 15)
-    w = _int_field(name, meta, "width", 1, 1 << 15)
-    v = _int_field(name, meta, "views", 3, 1 << 16)
-    lt = _int_field(name, meta, "lights", 3, 1 << 16)
-    c = _int_field(name, meta, "components", 0, 4096)
-    s = _int_field(name, meta, "subsets", 1, v)
-    _int_field(name, meta, "subset_size", 1, v)
+    check_meta(name, meta)
+    h, w, v, lt = meta["height"], meta["width"], meta["views"], meta["lights"]
+    c, s = meta["components"], meta["subsets"]
 
     ldt = "U8" if meta["bits"] == 8 else "U16"
     expect = {
@@ -219,7 +312,7 @@ def read_packed(path, _name=None) -> PackedBTF:
     for pre in ("view", "light"):
         t = header.get(f"{pre}_planes", {}).get("shape", [None])[0]
         g = header.get(f"{pre}_grid", {}).get("shape", [None])[0]
-        if not isinstance(t, int) or not isinstance(g, int) or not (1 <= t <= 1 << 20 and 1 <= g <= 4096):
+        if not _is_int(t) or not _is_int(g) or not (1 <= t <= 1 << 20 and 1 <= g <= 4096):
             _fail(name, f"tensors '{pre}_planes' / '{pre}_grid' missing or of bad shape")
         expect.update({f"{pre}_planes": ("F32", [t, 3, 3]), f"{pre}_index": ("I32", [t, 3]),
                        f"{pre}_adj": ("I32", [t, 3]), f"{pre}_grid": ("I32", [g, g])})
@@ -232,7 +325,7 @@ def read_packed(path, _name=None) -> PackedBTF:
                         f"from the metadata")
     extra = sorted(set(header) - set(expect))
     if extra:
-        _fail(name, f"unknown tensors {extra}")
+        _fail(name, f"unknown tensors {_short(extra)}")
 
     with open(path, "rb") as f:
         mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)

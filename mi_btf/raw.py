@@ -38,6 +38,65 @@ class FormatError(ValueError):
         self.path = str(path)
 
 
+MAX_JSON_DEPTH = 32          #: nesting of arrays and objects a reader accepts in any JSON it reads
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def json_depth(data: bytes) -> int:
+    """Deepest nesting of arrays and objects in JSON text `data`, counted outside strings
+    in linear time (numpy), before any parser recurses into it."""
+    a = np.frombuffer(data, np.uint8)
+    if not a.size:
+        return 0
+    idx = np.arange(a.size)
+    bs = a == 0x5C                                                   # backslash
+    last_plain = np.maximum.accumulate(np.where(bs, -1, idx))        # last non-backslash at or before i
+    run = np.concatenate([[0], idx[:-1] - last_plain[:-1]])          # backslashes right before i
+    quote = (a == 0x22) & (run % 2 == 0)                             # unescaped quotes
+    inside = (np.cumsum(quote) - quote) % 2 == 1                     # after an opening quote
+    opens = np.isin(a, (0x5B, 0x7B)) & ~inside
+    closes = np.isin(a, (0x5D, 0x7D)) & ~inside
+    return int(np.cumsum(opens.astype(np.int64) - closes).max(initial=0))
+
+
+def _reject_constant(name):
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _finite_float(text):
+    x = float(text)
+    if not math.isfinite(x):
+        raise ValueError(f"{text} is out of the float64 range")
+    return x
+
+
+def parse_json(data, path, what: str):
+    """Parse `data` (bytes, strict UTF-8 without a byte-order mark) as JSON, or raise
+    :class:`FormatError` naming `path` and `what`.
+
+    Refuses nesting deeper than :data:`MAX_JSON_DEPTH` (checked before parsing, so no
+    recursion limit is ever reached), ``NaN`` / ``Infinity``, and integer literals
+    beyond Python's digit limit; floats that overflow float64.
+    """
+    if isinstance(data, str):
+        data = data.encode("utf-8", "surrogatepass")
+    if data.startswith(b"\xef\xbb\xbf"):
+        raise FormatError(path, f"{what} starts with a byte-order mark; it must be plain UTF-8")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise FormatError(path, f"{what} is not UTF-8 ({e.reason} at byte {e.start})") from None
+    if json_depth(data) > MAX_JSON_DEPTH:
+        raise FormatError(path, f"{what} nests deeper than {MAX_JSON_DEPTH} levels")
+    try:
+        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
+    except (ValueError, RecursionError) as e:       # JSONDecodeError, digit limit, NaN
+        raise FormatError(path, f"{what} is not valid JSON ({e})") from None
+
+
 @dataclass
 class RawBTF:
     """An opened raw BTF.
@@ -137,38 +196,45 @@ def open_raw(path, mmap: bool = True) -> RawBTF:
     """Open and validate a raw BTF folder; values are memory-mapped read-only."""
     path = Path(path)
     jpath, npath = path / "btf.json", path / "values.npy"
+    if path.is_file() and path.suffix == ".btfz":
+        raise FormatError(path, "is a packed file; a raw BTF folder (btf.json and values.npy) is expected here")
     if not path.is_dir():
-        raise FormatError(path, "not a raw BTF folder (expected btf.json and values.npy inside)")
+        raise FormatError(path, "not a raw BTF folder (expected btf.json and values.npy inside)"
+                          if path.exists() else "no such raw BTF folder")
     for p in (jpath, npath):
         if not p.is_file():
             raise FormatError(p, "missing")
     if jpath.stat().st_size > 64 << 20:
         raise FormatError(jpath, "implausibly large (> 64 MiB)")
-    try:
-        doc = json.loads(jpath.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise FormatError(jpath, f"not valid JSON ({e})") from None
-    if not isinstance(doc, dict) or doc.get("format") != RAW_FORMAT:
-        raise FormatError(jpath, f"field 'format' must be {RAW_FORMAT!r}")
-    if doc.get("version") != RAW_VERSION:
-        raise FormatError(jpath, f"field 'version' is {doc.get('version')!r}; this reader knows {RAW_VERSION}")
-    if doc.get("convention") != CONVENTION:
-        raise FormatError(jpath, f"field 'convention' must be {CONVENTION!r}")
+    doc = parse_json(jpath.read_bytes(), jpath, "the file")
+    if not isinstance(doc, dict):
+        raise FormatError(jpath, "not a JSON object")
+    for key, want in (("format", RAW_FORMAT), ("convention", CONVENTION), ("colour_space", COLOUR_SPACE),
+                      ("dtype", "float32")):
+        if doc.get(key) != want or not isinstance(doc.get(key), str):
+            raise FormatError(jpath, f"field '{key}' is {doc.get(key)!r:.60}; expected {want!r}")
+    if not _is_int(doc.get("version")) or doc["version"] != RAW_VERSION:
+        raise FormatError(jpath, f"field 'version' is {doc.get('version')!r:.60}; this reader knows {RAW_VERSION}")
+    for key in ("sampling", "source"):
+        if key in doc and not isinstance(doc[key], dict):
+            raise FormatError(jpath, f"field '{key}' must be an object")
     try:
         vd = sampling.check_directions(doc.get("view_dirs"), "view_dirs")
         ld = sampling.check_directions(doc.get("light_dirs"), "light_dirs")
     except (ValueError, TypeError) as e:
         raise FormatError(jpath, f"field {e}") from None
     shape = doc.get("shape")
-    if (not isinstance(shape, list) or len(shape) != 5 or not all(isinstance(s, int) and s > 0 for s in shape)
-            or shape[4] != 3 or shape[0] != len(vd) or shape[1] != len(ld)):
-        raise FormatError(jpath, f"field 'shape' {shape!r} must be [V, Lt, H, W, 3] matching "
-                                 f"{len(vd)} view_dirs and {len(ld)} light_dirs")
+    if (not isinstance(shape, list) or len(shape) != 5 or not all(_is_int(s) and s > 0 for s in shape)
+            or shape[4] != 3 or shape[0] != len(vd) or shape[1] != len(ld) or max(shape[2:4]) > 1 << 15):
+        raise FormatError(jpath, f"field 'shape' {shape!r:.80} must be [V, Lt, H, W, 3] matching "
+                                 f"{len(vd)} view_dirs and {len(ld)} light_dirs, H and W <= 32768")
     with open(npath, "rb") as f:
         try:
-            major, minor = np.lib.format.read_magic(f)
-            hdr = (np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0)(f)
-        except ValueError as e:
+            version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0)):
+                raise ValueError(f".npy format version {version} (1.0 and 2.0 are read)")
+            hdr = (np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0)(f)
+        except (ValueError, SyntaxError, UnicodeDecodeError) as e:
             raise FormatError(npath, f"not a .npy file ({e})") from None
         offset = f.tell()
     nshape, fortran, dtype = hdr

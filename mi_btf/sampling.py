@@ -66,8 +66,18 @@ def identify(d, tol_deg: float = 0.05) -> str | None:
 
 
 def check_directions(d, what: str = "directions") -> np.ndarray:
-    """Validate (N, 3) unit vectors in the upper hemisphere; returns float32 copy."""
-    d = np.asarray(d, dtype=np.float64)
+    """Validate (N, 3) unit vectors in the upper hemisphere (at most 65536 of them);
+    returns a float32 copy. Raises ValueError naming `what`."""
+    if isinstance(d, list) and not all(isinstance(r, list) and len(r) == 3 and
+                                       all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in r)
+                                       for r in d):
+        raise ValueError(f"{what}: expected a list of [x, y, z] number triples")
+    try:
+        d = np.asarray(d, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: expected an (N, 3) array of numbers") from None
+    if d.ndim == 2 and d.shape[0] > 1 << 16:
+        raise ValueError(f"{what}: {d.shape[0]} directions, more than 65536")
     if d.ndim != 2 or d.shape[1] != 3 or d.shape[0] < 3:
         raise ValueError(f"{what}: expected an (N >= 3, 3) array, got shape {d.shape}")
     if not np.all(np.isfinite(d)):

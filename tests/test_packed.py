@@ -152,10 +152,9 @@ def test_truncated_file(tmp_path, packed_path):
 
 
 def test_wrong_shape_in_header(tmp_path, packed_path):
-    def edit(h):
-        h["R"]["shape"][2] = 80
-        b, e = h["R"]["data_offsets"]
-        h["R"]["data_offsets"] = [b, b + (e - b) // 81 * 80]
+    def edit(h):                       # same bytes, other shape
+        c1, v, lt, ch = h["R"]["shape"]
+        h["R"]["shape"] = [c1 * v, lt, ch]
     _rewrite_header(packed_path, tmp_path / "shape.btfz", edit)
     with pytest.raises(FormatError, match=r"shape.btfz: tensor 'R'"):
         packed.read_packed(tmp_path / "shape.btfz")
@@ -185,7 +184,7 @@ def test_semantic_checks(tmp_path, packed_path):
             m[key] = value
             h["__metadata__"]["mi_btf"] = json.dumps(m)
         return edit
-    for key, value, pattern in (("version", 2, "version"), ("components", 5, "tensor 'L'"),
+    for key, value, pattern in (("version", 2, "version"), ("components", 5, "error_report.prefix. has 4 rows"),
                                 ("bits", 12, "bits"), ("convention", "brdf", "convention")):
         _rewrite_header(packed_path, tmp_path / "m.btfz", meta_edit(key, value))
         with pytest.raises(FormatError, match=pattern):
@@ -221,7 +220,7 @@ def test_bad_raw_files(tmp_path, low_rank_raw, ubo):
     with pytest.raises(FormatError, match="values.npy: file is 1000 bytes"):
         rawm.open_raw(bad)
     (bad / "btf.json").write_text("{not json")
-    with pytest.raises(FormatError, match="btf.json: not valid JSON"):
+    with pytest.raises(FormatError, match="btf.json: the file is not valid JSON"):
         rawm.open_raw(bad)
 
 

@@ -55,7 +55,7 @@ function progress() {
     if (h) {
         txt += ` · components ${Math.max(state.components, 0)} / ${h.components}`;
         const row = h.meta.error_report.prefix[Math.max(state.components, 0)];
-        if (state.components >= 0) { state.psnr = row.psnr_db; txt += ` · ${row.psnr_db.toFixed(1)} dB (rel. RMSE ${row.rel_rmse_pct.toFixed(1)} %)`; }
+        if (state.components >= 0) { state.psnr = row.psnr_db; txt += ` · ${row.psnr_db === null ? 'exact' : row.psnr_db.toFixed(1) + ' dB'} (rel. RMSE ${row.rel_rmse_pct.toFixed(1)} %)`; }
     }
     $("status").textContent = txt;
     state.percent = pct;
