@@ -59,11 +59,11 @@ def test_ubo2003_bad_files(small_raw, tmp_path):
     with zipfile.ZipFile(z) as src, zipfile.ZipFile(broken, "w") as dst:
         for n in src.namelist():
             dst.writestr(n, b"not a jpeg" if "tl000 pl000 tv000" in n else src.read(n))
-    with pytest.raises(FormatError, match="broken.zip: entry .* is not a readable image"):
+    with pytest.raises(FormatError, match="broken.zip: entry .* is not a JPEG image"):
         read_ubo2003(broken, tmp_path / "y.raw", progress=False)
     junk = tmp_path / "junk.zip"
     junk.write_bytes(b"PK\x03\x04 garbage")
-    with pytest.raises(FormatError, match="junk.zip: not a zip file"):
+    with pytest.raises(FormatError, match="junk.zip: not a readable zip file"):
         read_ubo2003(junk, tmp_path / "z.raw", progress=False)
 
 

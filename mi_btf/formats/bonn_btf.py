@@ -20,32 +20,47 @@ per channel            u8 scalar size (2/4/8), u32 components k, u32 rows, u32 c
 =====================  ==========================================================
 
 Channel c of angular row i = view · lights + light and texel x = y · width + x
-is :math:`D_c[i, x] = \sum_k U_c[i, k]\, (SV)_c[x, k]`. Colour models:
+(file row 0 is the top scanline, x runs fastest) is
+:math:`D_c[i, x] = \sum_k U_c[i, k]\, (SV)_c[x, k]`. Colour models, decoded as
+Bonn's btflib does (``undecorrelate.m``):
 
 - 0: D is RGB;
-- 11: :math:`D = (\log(Y + \epsilon), U/Y, V/Y)` with :math:`\epsilon = 10^{-5}` and
-  (Y, U, V) = M · rgb, so rgb = M⁻¹ (Y, U, V) + colour mean.
+- 11: :math:`Y = e^{D_0} - \epsilon`, :math:`U = D_1 (Y + \epsilon)`,
+  :math:`V = D_2 (Y + \epsilon)` with :math:`\epsilon = 10^{-5}`, then
+  rgb = :data:`YUV_TO_RGB` · (Y, U, V), a fixed BT.601 matrix. The file's colour
+  mean and transform are not used (btflib uses them only for model 3); a transform
+  that is not :data:`RGB_TO_YUV` gets a warning.
 
-Then rgb is multiplied by the RGB scale, and by cos θ_light when the file says the
-cosine is not in the data (the mi-btf convention includes it). Values are never
-clamped. Decoding streams view by view (the factors are memory-mapped), so the
-output raw BTF can be far larger than memory.
+The header's RGB scale is read and reported but not applied, as in btflib and
+``btf.hh``. Values are multiplied by cos θ_light when the file says the cosine is
+not in the data (the mi-btf convention includes it), and never clamped. Decoding
+streams view by view and texel block by texel block (the factors are
+memory-mapped), so memory stays bounded and the output raw BTF can be far larger
+than memory; it is refused up front when the destination's disk cannot hold it.
 """
 from __future__ import annotations
 
+import shutil
 import struct
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from ..raw import FormatError, RawWriter, open_raw
-from ..sampling import angles_to_dirs, dirs_to_angles
+from ..sampling import angles_to_dirs, check_directions, dirs_to_angles
 
 SIGNATURES = (b"!DFMF08FCR", b"!DFMF08FC")
 EPS = 1e-5
 _DTYPES = {2: np.float16, 4: np.float32, 8: np.float64}
 MAX_DIRS = 1 << 16
 MAX_SIDE = 1 << 16
+BLOCK_BYTES = 64 << 20        #: float64 bytes of one decoded block (bounds the import's memory)
+
+#: BT.601 YUV (U = 0.492 (B − Y), V = 0.877 (R − Y)): the forward matrix a model-11 file stores
+RGB_TO_YUV = np.array([[0.299, 0.587, 0.114], [-0.14713, -0.28886, 0.436], [0.615, -0.51499, -0.10001]])
+#: btflib's fixed inverse (``undecorrelate.m``, ``mat_YUV2RGB``)
+YUV_TO_RGB = np.array([[1.0, 0.0, 1.13983], [1.0, -0.39465, -0.5806], [1.0, 2.03211, 0.0]])
 
 
 class _Reader:
@@ -69,11 +84,18 @@ class _Reader:
     def f32(self, n, what):
         return np.frombuffer(self.take(4 * n, what), "<f4").astype(np.float64)
 
-    def count(self, what, hi):
+    def count(self, what, hi, lo=0):
         n = self.u32(what)
-        if n > hi:
-            raise FormatError(self.path, f"{what} is {n}, more than {hi}")
+        if not lo <= n <= hi:
+            raise FormatError(self.path, f"{what} is {n}, outside [{lo}, {hi}]")
         return n
+
+    def angles(self, n, what):
+        """(n, 2) float64 (θ, φ) in radians; θ in [0, π/2], φ finite."""
+        a = self.f32(2 * n, what).reshape(n, 2)
+        if not np.all(np.isfinite(a)) or a[:, 0].min(initial=0) < 0 or a[:, 0].max(initial=0) > np.pi / 2 + 1e-6:
+            raise FormatError(self.path, f"{what}: angles must be finite with θ in [0, π/2] radians")
+        return a
 
 
 def read_header(path) -> dict:
@@ -100,6 +122,8 @@ def read_header(path) -> dict:
     setup, sensor, light = (r.take(80, "the header strings") for _ in range(3))
     ppmm = float(r.f32(1, "ppmm")[0])
     rgb_scale = r.f32(3, "the RGB scale")
+    if not np.all(np.isfinite(rgb_scale)):
+        raise FormatError(path, f"the RGB scale {rgb_scale.tolist()} is not finite")
     cosine = bool(r.u32("the cosine flag")) if version > 1 else False
     xml = r.take(r.count("the XML size", size), "the XML") if version > 2 else b""
     channels = ["R", "G", "B"]
@@ -111,21 +135,19 @@ def read_header(path) -> dict:
         raise FormatError(path, f"header size field says {block} bytes, the fields take {r.pos - start}")
     if len(channels) != 3:
         raise FormatError(path, f"{len(channels)} colour channels; only 3 are supported")
-    nv = r.count("the view count", MAX_DIRS)
+    nv = r.count("the view count", MAX_DIRS, 3)
     views, lights = [], None
     for v in range(nv):
-        views.append(r.f32(2, f"view {v}"))
-        nl = r.count(f"the light count of view {v}", MAX_DIRS)
-        lv = r.f32(2 * nl, f"the lights of view {v}").reshape(nl, 2)
+        views.append(r.angles(1, f"view {v}")[0])
+        nl = r.count(f"the light count of view {v}", MAX_DIRS, 3)
+        lv = r.angles(nl, f"the lights of view {v}")
         if lights is None:
             lights = lv
         elif lv.shape != lights.shape or np.abs(lv - lights).max() > 1e-6:
             raise FormatError(path, f"view {v} has other light directions than view 0; "
                                     "mi-btf needs one light set for all views")
-    if not nv or lights is None or len(lights) < 3 or nv < 3:
-        raise FormatError(path, f"{nv} views and {0 if lights is None else len(lights)} lights; need at least 3 each")
-    w = r.count("the width", MAX_SIDE)
-    h = r.count("the height", MAX_SIDE)
+    w = r.count("the width", MAX_SIDE, 1)
+    h = r.count("the height", MAX_SIDE, 1)
     if sig.endswith(b"R"):
         nrot = r.count("the rotation count", MAX_DIRS)
         r.take(36 * nrot, "the rotations")
@@ -141,7 +163,7 @@ def read_header(path) -> dict:
         ss = struct.unpack("<B", r.take(1, f"channel {c} scalar size"))[0]
         if ss not in _DTYPES:
             raise FormatError(path, f"channel {c}: scalar size {ss}, expected 2, 4 or 8")
-        k = r.count(f"channel {c} components", 1 << 20)
+        k = r.count(f"channel {c} components", 1 << 20, 1)
         nr, nc = r.u32(f"channel {c} rows"), r.u32(f"channel {c} columns")
         if (nr, nc) != (rows, cols):
             raise FormatError(path, f"channel {c}: factor sizes {nr} x {nc} do not match "
@@ -174,24 +196,36 @@ def _to_angles(d) -> np.ndarray:
     return np.radians(np.stack(dirs_to_angles(d), -1)).astype("<f4")
 
 
-def _to_rgb(d, model, mean, transform):
-    """(..., 3) decorrelated channels -> linear RGB."""
+def _to_rgb(d, model):
+    """(..., 3) decorrelated channels -> linear RGB (btflib's ``undecorrelate``)."""
     if model == 0:
         return d
-    y = np.exp(d[..., 0]) - EPS
-    yuv = np.stack([y, d[..., 1] * y, d[..., 2] * y], -1)
-    return yuv @ np.linalg.inv(transform).T + mean
+    y = np.exp(np.minimum(d[..., 0], 700.0)) - EPS          # 700: below float64 overflow
+    yuv = np.stack([y, d[..., 1] * (y + EPS), d[..., 2] * (y + EPS)], -1)
+    return yuv @ YUV_TO_RGB.T
 
 
-def _from_rgb(rgb, model, transform):
+def _from_rgb(rgb, model):
+    """The inverse of :func:`_to_rgb`: (log(Y + ε), U / (Y + ε), V / (Y + ε))."""
     if model == 0:
         return rgb
-    yuv = rgb @ transform.T
-    y = yuv[..., 0]
-    if y.min() <= -EPS:
-        raise ValueError("colour model 11 needs Y > 0 everywhere")
-    safe = np.where(np.abs(y) > 1e-30, y, 1e-30)
-    return np.stack([np.log(y + EPS), yuv[..., 1] / safe, yuv[..., 2] / safe], -1)
+    yuv = rgb @ np.linalg.inv(YUV_TO_RGB).T
+    y = yuv[..., 0] + EPS
+    if y.min() <= 0:
+        raise ValueError("colour model 11 needs Y > -1e-5 everywhere")
+    return np.stack([np.log(y), yuv[..., 1] / y, yuv[..., 2] / y], -1)
+
+
+def _check_factors(path, mm, f, rows, cols):
+    """Refuse non-finite S, U or S·V values (read block by block, nothing kept)."""
+    for c, fc in enumerate(f):
+        dt = np.dtype(fc["dtype"]).newbyteorder("<")
+        n = fc["k"] * (1 + rows + cols)
+        step = max(1, BLOCK_BYTES // dt.itemsize)
+        for b in range(0, n, step):
+            part = np.frombuffer(mm, dt, count=min(step, n - b), offset=fc["S"] + b * dt.itemsize)
+            if not np.all(np.isfinite(part)):
+                raise FormatError(path, f"channel {c}: non-finite factor values")
 
 
 def read_bonn_btf(path, out, progress: bool = True) -> Path:
@@ -202,31 +236,49 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
     vd, ld = _to_dirs(hd["views"]), _to_dirs(hd["lights"])
     if vd[:, 2].min() <= 1e-4 or ld[:, 2].min() <= 1e-4:
         raise FormatError(path, "directions at or below the horizon")
+    try:
+        vd = check_directions(vd, "the view directions")
+        ld = check_directions(ld, "the light directions")
+    except ValueError as e:
+        raise FormatError(path, str(e)) from None
     lt, h, w = len(ld), hd["height"], hd["width"]
+    need = len(vd) * lt * h * w * 12
+    dest = Path(out).resolve().parent
+    free = shutil.disk_usage(dest if dest.exists() else Path.cwd()).free
+    if need > free:
+        raise FormatError(path, f"the factor sizes decode to a {need / 1e9:.1f} GB raw BTF, more than the "
+                                f"{free / 1e9:.1f} GB free at {dest}")
+    if hd["colour_model"] == 11 and np.abs(hd["colour_transform"] - RGB_TO_YUV).max() > 1e-3:
+        warnings.warn(f"{path}: the stored colour transform is not the BT.601 RGB -> YUV matrix; decoding "
+                      "colour model 11 with the fixed matrix, as btflib does", stacklevel=2)
     mm = np.memmap(path, np.uint8, "r")
     f = hd["factors"]
+    _check_factors(path, mm, f, len(vd) * lt, h * w)
 
     def arr(c, key, n):
         dt = np.dtype(f[c]["dtype"]).newbyteorder("<")
         return np.frombuffer(mm, dt, count=n, offset=f[c][key])
 
-    sv = [arr(c, "SV", h * w * f[c]["k"]).reshape(h * w, f[c]["k"]).astype(np.float32) for c in range(3)]
+    sv = [arr(c, "SV", h * w * f[c]["k"]).reshape(h * w, f[c]["k"]) for c in range(3)]
     u = [arr(c, "U", len(vd) * lt * f[c]["k"]).reshape(len(vd) * lt, f[c]["k"]) for c in range(3)]
     cos_l = ld[:, 2].astype(np.float64) if not hd["cosine_in_data"] else np.ones(lt)
+    block = max(1, BLOCK_BYTES // (lt * 3 * 8))                      # texels decoded at once
     meta = {"source": {"kind": "bonn-dfmf", "file": path.name, "colour_model": hd["colour_model"],
-                       "cosine_in_data": hd["cosine_in_data"], "setup": hd["strings"][0]}}
+                       "cosine_in_data": hd["cosine_in_data"], "rgb_scale": hd["rgb_scale"].tolist(),
+                       "setup": hd["strings"][0]}}
     with RawWriter(out, vd, ld, h, w, meta) as wr:
+        flat = wr.values.reshape(len(vd), lt, h * w, 3)
         for v in tqdm(range(len(vd)), desc=f"import {path.name}", unit="view", disable=not progress):
             rows = slice(v * lt, (v + 1) * lt)
-            d = np.stack([u[c][rows].astype(np.float32) @ sv[c].T for c in range(3)], -1).astype(np.float64)
-            rgb = _to_rgb(d, hd["colour_model"], hd["colour_mean"], hd["colour_transform"])
-            rgb = rgb * hd["rgb_scale"] * cos_l[:, None, None]
-            wr.values[v] = rgb.reshape(lt, h, w, 3)
+            for x0 in range(0, h * w, block):
+                xs = slice(x0, min(x0 + block, h * w))
+                d = np.stack([u[c][rows].astype(np.float64) @ sv[c][xs].astype(np.float64).T
+                              for c in range(3)], -1)
+                rgb = _to_rgb(d, hd["colour_model"]) * cos_l[:, None, None]
+                if not np.all(np.isfinite(rgb)):
+                    raise FormatError(path, f"view {v} decodes to non-finite values")
+                flat[v, :, xs] = rgb
     return Path(out)
-
-
-#: Rec. 709 luma and chroma differences (Y, U = B - Y, V = R - Y scaled as in BT.601).
-YUV = np.array([[0.299, 0.587, 0.114], [-0.14713, -0.28886, 0.436], [0.615, -0.51499, -0.10001]])
 
 
 def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, scalar_size: int = 2,
@@ -239,7 +291,7 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
         raise ValueError("scalar_size must be 2, 4 or 8")
     if colour_model not in (0, 11):
         raise ValueError("colour model must be 0 (RGB) or 11 (log-Y, U/Y, V/Y)")
-    transform = YUV if colour_model == 11 else np.eye(3)
+    transform = RGB_TO_YUV if colour_model == 11 else np.eye(3)
     rows, cols = v_count * lt, h * w
     k = max(1, min(components, rows, cols))
 
@@ -250,7 +302,7 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
         from compress.pca import pca_randomized
 
         def block(v):
-            d = _from_rgb(np.asarray(raw.values[v], np.float64), colour_model, transform)
+            d = _from_rgb(np.asarray(raw.values[v], np.float64), colour_model)
             return np.ascontiguousarray(d[..., c].reshape(lt, cols).T, dtype=np.float32)
 
         m, us, vt = pca_randomized(block, [lt] * v_count, k - 1, power_iters=3)
