@@ -1,0 +1,318 @@
+"""Hostile files: every reader answers with one FormatError naming the file, or reads it.
+
+A bounded property-based run over mutations of the seed corpus (``tests/corpus``),
+then one regression test per failure found by the fuzzers (issue #9).
+"""
+import io
+import json
+import resource
+import struct
+import zipfile
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import fuzzing
+from mi_btf import packed
+from mi_btf.formats import read_bonn_btf, read_ubo2003
+from mi_btf.raw import FormatError
+
+#: cases per reader in the suite (benchmarks/fuzz_bench.py runs >= 10 000)
+EXAMPLES = {"packed": 2000, "dfmf": 1500, "zip": 600}
+
+
+@pytest.fixture(scope="module")
+def wd():
+    return fuzzing.workdir()
+
+
+@pytest.mark.parametrize("reader", sorted(EXAMPLES))
+def test_mutated_files_get_a_clean_answer(reader, wd):
+    @settings(max_examples=EXAMPLES[reader], deadline=None, database=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(seed=st.integers(0, 2 ** 32 - 1))
+    def case(seed):
+        outcome, detail = fuzzing.run_case(reader, fuzzing.mutate(reader, seed), wd)
+        assert outcome in ("clean error", "accepted"), f"seed {seed}: {outcome}: {detail}"
+    case()
+
+
+def test_corpus_files_are_accepted(wd):
+    for reader in fuzzing.READERS:
+        assert fuzzing.run_case(reader, fuzzing.corpus(reader), wd) == ("accepted", "")
+
+
+# --- packed regressions ---------------------------------------------------------------------
+
+def _split(data):
+    n = struct.unpack("<Q", data[:8])[0]
+    return json.loads(data[8:8 + n]), data[8 + n:]
+
+
+def _join(header, body, text=None):
+    head = (text if text is not None else json.dumps(header)).encode() if not isinstance(text, bytes) else text
+    return struct.pack("<Q", len(head)) + head + body
+
+
+def _packed_variant(edit=None, meta_edit=None, text_edit=None, body_edit=None):
+    hdr, body = _split(fuzzing.corpus("packed"))
+    meta = json.loads(hdr["__metadata__"]["mi_btf"])
+    if meta_edit:
+        meta_edit(meta)
+    hdr["__metadata__"]["mi_btf"] = json.dumps(meta)
+    if edit:
+        edit(hdr)
+    text = json.dumps(hdr)
+    if text_edit:
+        text = text_edit(text)
+    return _join(hdr, body_edit(body) if body_edit else body, text)
+
+
+def _set(key, value):
+    def edit(h):
+        h[key] = value
+    return edit
+
+
+def _tensor(name, field, value):
+    def edit(h):
+        h[name][field] = value
+    return edit
+
+
+def _move_last_tensor(h, delta):
+    """Shift the last tensor's offsets by `delta` bytes (a gap when > 0)."""
+    last = max((k for k in h if k != "__metadata__"), key=lambda k: h[k]["data_offsets"][0])
+    h[last]["data_offsets"] = [o + delta for o in h[last]["data_offsets"]]
+
+
+PACKED_CASES = {
+    "dtype list": (_packed_variant(_tensor("R", "dtype", ["U8"])), r"tensor 'R': dtype \['U8'\]"),
+    "dtype object": (_packed_variant(_tensor("R", "dtype", {})), r"tensor 'R': dtype \{\}"),
+    "shape []": (_packed_variant(_tensor("view_planes", "shape", [])), "shape .* is not a list of 1 to 8"),
+    "header nested 100000 deep": (_packed_variant(text_edit=lambda t: t.replace(
+        '"L":', '"deep": ' + "[" * 100_000 + "]" * 100_000 + ', "L":', 1)), "header nests deeper than 32"),
+    "metadata nested 100000 deep": (_packed_variant(meta_edit=_set("source", json.loads("[]")),
+                                                    text_edit=lambda t: t.replace(
+        '\\"source\\": []', '\\"source\\": ' + "[" * 100_000 + "]" * 100_000, 1)), "'mi_btf' nests deeper"),
+    "4301-digit integer": (_packed_variant(text_edit=lambda t: t.replace('"data_offsets": [0,', '"data_offsets": ['
+                                                                          + "1" * 4301 + ",", 1)),
+                           "header is not valid JSON .*4300 digits"),
+    "bytes after the last tensor": (_packed_variant(body_edit=lambda b: b + b"\0" * 16),
+                                    "16 bytes after the last tensor"),
+    "gap between tensors": (_packed_variant(edit=lambda h: _move_last_tensor(h, 8),
+                                            body_edit=lambda b: b + b"\0" * 8), "gap of 8 bytes before"),
+    "overlapping tensors": (_packed_variant(edit=lambda h: _move_last_tensor(h, -8),
+                                            body_edit=lambda b: b[:-8]), "overlaps the tensor before"),
+    "UTF-16 header": (_packed_variant(text_edit=lambda t: t.encode("utf-16")), "does not start with '{'"),
+    "byte-order mark": (_packed_variant(text_edit=lambda t: t.encode("utf-8-sig")), "does not start with '{'"),
+    "not UTF-8": (_packed_variant(text_edit=lambda t: t.replace('"mi-btf', '"mi-btf\u00e9', 1).encode("latin-1")),
+                  "header is not UTF-8"),
+    "NaN in the header": (_packed_variant(text_edit=lambda t: t.replace('"data_offsets": [0,',
+                                                                         '"data_offsets": [NaN,', 1)),
+                          "NaN is not a JSON number"),
+}
+for key, value, pattern in (("quantization", 5, "'quantization' is 5"), ("sampling", 5, "'sampling' is 5"),
+                            ("interpolation", 5, "'interpolation' is 5"), ("encoder", 5, "'encoder' is 5"),
+                            ("source", 5, "'source' is 5"), ("error_report", 5, "'error_report' is 5"),
+                            ("bits", 16.0, "'bits' is 16.0"), ("version", True, "'version' is True"),
+                            ("format", ["mi-btf"], "'format' is"), ("height", 2.5, "'height' is 2.5")):
+    PACKED_CASES[f"metadata {key} = {value!r}"] = (_packed_variant(meta_edit=_set(key, value)), pattern)
+PACKED_CASES["encoder.method = 5"] = (_packed_variant(meta_edit=lambda m: m["encoder"].update(method=5)),
+                                      r"'encoder.method' is 5")
+PACKED_CASES["error_report.prefix[1] = []"] = (_packed_variant(
+    meta_edit=lambda m: m["error_report"]["prefix"].__setitem__(1, [])), r"'error_report.prefix\[1\]' is \[\]")
+PACKED_CASES["sampling.views = 3"] = (_packed_variant(meta_edit=lambda m: m["sampling"].update(views=3)),
+                                      r"'sampling.views' is 3")
+
+
+@pytest.mark.parametrize("case", sorted(PACKED_CASES))
+def test_packed_regressions(case, tmp_path):
+    data, pattern = PACKED_CASES[case]
+    path = tmp_path / "bad.btfz"
+    path.write_bytes(data)
+    with pytest.raises(FormatError, match=f"bad.btfz: .*{pattern}"):
+        packed.read_packed(path)
+
+
+def test_deep_json_through_load_dict(tmp_path, variant):
+    """1 000 levels, through Mitsuba's plugin constructor (a deeper Python stack)."""
+    import mitsuba as mi
+    import mi_btf
+    mi_btf.register()
+    path = tmp_path / "deep.btfz"
+    path.write_bytes(_packed_variant(text_edit=lambda t: t.replace('"L":', '"d": ' + "[" * 1000 + "]" * 1000
+                                                                    + ', "L":', 1)))
+    with pytest.raises(Exception, match="deep.btfz: header nests deeper than 32"):
+        mi.load_dict({"type": "btf", "filename": str(path)})
+
+
+def test_exact_prefix_has_null_psnr(tmp_path, low_rank_raw):
+    """A lossless prefix stores PSNR null (JSON has no infinity) and still reads."""
+    from compress import compress_file
+    from compress.report import format_report
+    out = tmp_path / "exact.btfz"
+    compress_file(low_rank_raw, out, subset_size=81, components=0, bits=16, progress=False)
+    meta = packed.read_packed(out).meta
+    assert all(r["psnr_db"] is None or np.isfinite(r["psnr_db"]) for r in meta["error_report"]["prefix"])
+    assert "dB" in format_report(meta["error_report"]) or "exact" in format_report(meta["error_report"])
+
+
+# --- DFMF regressions -----------------------------------------------------------------------
+
+def _dfmf_fields():
+    """Byte offsets of the corpus DFMF file's fields (it has 4 views x 4 lights, 4 x 3 texels)."""
+    data = fuzzing.corpus("dfmf")
+    head = 10 + int.from_bytes(data[10:14], "little")
+    views = head + 4                      # first view's θ
+    per_view = 8 + 4 + 4 * 8
+    texels = head + 4 + 4 * per_view
+    model = texels + 8 + 4 + 4            # w, h, rotation count, component count
+    channel = model + 4 + 12 + 36         # colour model, mean, transform
+    return data, {"view0_theta": views, "view0_lights": views + 8, "width": texels, "height": texels + 4,
+                  "model": model, "transform": model + 16, "channel0": channel}
+
+
+def _patch(data, at, blob):
+    b = bytearray(data)
+    b[at:at + len(blob)] = blob
+    return bytes(b)
+
+
+def _k0_file(side):
+    """Every channel with k = 0 and a `side` x `side` texel grid: tiny, claiming a huge raw."""
+    data, f = _dfmf_fields()
+    out = bytearray(data[:f["width"]]) + struct.pack("<II", side, side) + data[f["height"] + 4:f["channel0"]]
+    for _ in range(3):
+        out += struct.pack("<BIII", 4, 0, 16, side * side)
+    return bytes(out)
+
+
+def _dfmf_cases():
+    data, f = _dfmf_fields()
+    nan = struct.pack("<f", float("nan"))
+    return {
+        "k = 0 in every channel, 1024 x 1024": (_k0_file(1024), "channel 0 components is 0"),
+        "width 0": (_patch(data, f["width"], struct.pack("<I", 0)), "the width is 0"),
+        "NaN angle": (_patch(data, f["view0_theta"], nan), "view 0: angles must be finite"),
+        "view with 0 lights": (_patch(data, f["view0_lights"], struct.pack("<I", 0)),
+                               "light count of view 0 is 0"),
+        "NaN factor": (data[:-4] + nan, "channel 2: non-finite factor"),
+        "inf factor": (data[:-8] + struct.pack("<f", float("inf")) + data[-4:], "non-finite factor"),
+    }
+
+
+@pytest.mark.parametrize("case", sorted(_dfmf_cases()))
+def test_dfmf_regressions(case, tmp_path):
+    data, pattern = _dfmf_cases()[case]
+    (tmp_path / "bad.btf").write_bytes(data)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(FormatError, match=f"bad.btf: .*{pattern}"):
+        read_bonn_btf(tmp_path / "bad.btf", tmp_path / "out.raw", progress=False)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50_000        # KiB
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
+
+
+def test_dfmf_singular_transform_decodes_with_btflib_matrix(tmp_path):
+    """Colour model 11 ignores the stored transform (btflib): a zero matrix warns, decodes."""
+    data, f = _dfmf_fields()
+    from mi_btf.formats.bonn_btf import RGB_TO_YUV, write_bonn_btf
+    from mi_btf.raw import open_raw, write_raw
+    import corpus.make_corpus as mk
+    d = mk.directions()
+    raw = write_raw(tmp_path / "t.raw", mk.values(), d, d)
+    good = write_bonn_btf(raw, tmp_path / "m11.btf", components=16, colour_model=11, scalar_size=8,
+                          progress=False)
+    blob = good.read_bytes()
+    at = blob.index(np.asarray(RGB_TO_YUV, "<f4").tobytes())
+    (tmp_path / "zero.btf").write_bytes(_patch(blob, at, b"\0" * 36))
+    with pytest.warns(UserWarning, match="zero.btf: the stored colour transform is not"):
+        back = open_raw(read_bonn_btf(tmp_path / "zero.btf", tmp_path / "z.raw", progress=False))
+    np.testing.assert_allclose(back.values, mk.values(), rtol=1e-5, atol=1e-6)
+
+
+# --- UBO2003 zip regressions ----------------------------------------------------------------
+
+def _zip_with(edit_entry=None, extra=(), method=zipfile.ZIP_STORED, drop=()):
+    src = zipfile.ZipFile(io.BytesIO(fuzzing.corpus("zip")))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as dst:
+        for i, name in enumerate(src.namelist()):
+            if name in drop or any(d in name for d in drop):
+                continue
+            content = src.read(name)
+            if edit_entry:
+                name, content = edit_entry(i, name, content)
+            dst.writestr(name, content, method)
+        for name, content, m in extra:
+            dst.writestr(name, content, m)
+    return out.getvalue()
+
+
+def _image(fmt, size=(4, 3), mode="RGB"):
+    from PIL import Image
+    buf = io.BytesIO()
+    Image.new(mode, size).save(buf, fmt)
+    return buf.getvalue()
+
+
+def _first_image(content_fn):
+    def edit(i, name, content):
+        return name, (content_fn() if i == 1 else content)          # entry 0 is the sidecar
+    return edit
+
+
+def _sidecar(blob):
+    def edit(i, name, content):
+        return name, (blob if name == "mi-btf.json" else content)
+    return edit
+
+
+def _central_field(data, offset, value: bytes, entry=0):
+    """Patch a field of central-directory entry `entry` (and its local header twin)."""
+    b = bytearray(data)
+    at = -1
+    for _ in range(entry + 1):
+        at = b.index(b"PK\x01\x02", at + 1)
+    b[at + offset:at + offset + len(value)] = value
+    return bytes(b)
+
+
+def _zip_cases():
+    """name -> (function making the zip's bytes, expected message)."""
+    base = fuzzing.corpus("zip")
+    bad_name = base.replace(b"tl000 pl000 tv000 pv000", b"tl000 pl000 tv000 pv\xff\xfe0")
+    return {
+        "bad UTF-8 name flagged UTF-8": (lambda: _central_field(bad_name, 8, struct.pack("<H", 0x800), entry=1),
+                                         "not a readable zip file|cannot be read|not a JPEG"),
+        "unknown compression method": (lambda: _central_field(base, 10, struct.pack("<H", 99), entry=1),
+                                       "cannot be read|not a readable zip"),
+        "zip version 99": (lambda: _central_field(base, 6, struct.pack("<H", 99 * 10), entry=0),
+                           "not a readable zip|cannot be read"),
+        "encrypted sidecar": (lambda: _central_field(base, 8, struct.pack("<H", 1), entry=0),
+                              "mi-btf.json' cannot be read"),
+        "nested sidecar": (lambda: _zip_with(_sidecar(b'{"scale": ' + b"[" * 20_000 + b"]" * 20_000 + b"}")),
+                           "mi-btf.json': the sidecar nests deeper than 32"),
+        "sidecar scale NaN": (lambda: _zip_with(_sidecar(b'{"scale": NaN}')), "NaN is not a JSON number"),
+        "sidecar scale -1": (lambda: _zip_with(_sidecar(b'{"scale": -1}')), "'scale' must be a finite number > 0"),
+        "300 MB deflated sidecar": (lambda: _zip_with(_sidecar(b'{"scale": 1, "p": "' + b" " * (300 << 20) + b'"}'),
+                                              method=zipfile.ZIP_DEFLATED), "mi-btf.json' claims"),
+        "PNG under a .jpg name": (lambda: _zip_with(_first_image(lambda: _image("PNG"))), "is not a JPEG image"),
+        "TIFF under a .jpg name": (lambda: _zip_with(_first_image(lambda: _image("TIFF"))), "is not a JPEG image"),
+        "9000 x 9000 JPEG first": (lambda: _zip_with(_first_image(lambda: _image("JPEG", (9000, 9000), "L"))),
+                                   "is 9000x9000 pixels; refusing more than"),
+        "fewer than 3 directions": (lambda: _zip_with(drop=("tv060", "tv030")), "need at least 3 each"),
+    }
+
+
+@pytest.mark.parametrize("case", sorted(_zip_cases()))
+def test_zip_regressions(case, tmp_path):
+    make, pattern = _zip_cases()[case]
+    (tmp_path / "bad.zip").write_bytes(make())
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(FormatError, match=f"bad.zip: .*({pattern})"):
+        read_ubo2003(tmp_path / "bad.zip", tmp_path / "out.raw", progress=False)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000       # KiB
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.zip"]
