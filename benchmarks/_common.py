@@ -63,8 +63,8 @@ def table(rows: list[dict], cols: list[tuple[str, str, str]]) -> str:
 
 
 def save(name: str, rows: list[dict], text: str):
-    """Write results/NAME.{json,md} and the table into README.md between
-    ``<!-- results:NAME -->`` and ``<!-- /results -->``."""
+    """Write results/NAME.{json,md}; with ``--update-readme`` on the command line, also
+    the table into README.md between ``<!-- results:NAME -->`` and ``<!-- /results -->``."""
     import re
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=1))
@@ -72,6 +72,6 @@ def save(name: str, rows: list[dict], text: str):
     readme = ROOT / "README.md"
     doc = readme.read_text()
     pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results -->)", re.S)
-    if pat.search(doc):
+    if "--update-readme" in sys.argv and pat.search(doc):
         readme.write_text(pat.sub(lambda m: m.group(1) + text + "\n" + m.group(2), doc))
     print(text)

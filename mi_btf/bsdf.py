@@ -230,8 +230,9 @@ def register():
     if variant is None:
         raise BackendError("mi_btf.register(): no Mitsuba variant is set; call mi.set_variant('llvm_ad_rgb') "
                            "(or mi_btf.env.set_variant()) first")
-    if not (variant.startswith("llvm") or variant.startswith("cuda")):
-        raise BackendError(f"the btf BSDF needs a JIT variant (llvm_ad_rgb or cuda_ad_rgb), not {variant!r}")
+    if not (variant.startswith("llvm") or variant.startswith("cuda")) or not variant.endswith("_rgb"):
+        raise BackendError(f"the btf BSDF needs an RGB JIT variant (llvm_ad_rgb or cuda_ad_rgb), "
+                           f"not {variant!r}: measured BTFs are RGB")
     if variant not in _CLASSES:
         _CLASSES[variant] = _make_class()
         cls = _CLASSES[variant]

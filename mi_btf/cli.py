@@ -1,10 +1,18 @@
-"""The ``mi-btf`` command line: one subcommand per step of the pipeline."""
+"""mi-btf: measured materials (BTFs) for Mitsuba 3 and the web.
+
+One subcommand per step of the data flow: synth or import a raw BTF, compress it
+into a packed .btfz file, then render, compare or serve it. 'mi-btf COMMAND -h'
+describes each. Errors are one line on stderr with exit status 2.
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import os
 import sys
+import traceback
+
+from .cliargs import HelpFormatter, add, int_range, output_file
 
 
 #: Modules with an ``add_commands(subparsers)`` function, in --help order.
@@ -12,7 +20,7 @@ COMMAND_MODULES = ["mi_btf.demo", "mi_btf.synth", "mi_btf.formats", "mi_btf.rend
 
 
 def _subset(text: str):
-    return "all" if text == "all" else int(text)
+    return "all" if text == "all" else int_range(1, 1 << 16)(text)
 
 
 def cmd_compress(a):
@@ -22,6 +30,8 @@ def cmd_compress(a):
 
     raw = open_raw(a.raw)
     size = raw.shape[0] if a.subset == "all" else a.subset
+    if size > raw.shape[0]:
+        raise ValueError(f"--subset {size}: {a.raw} has only {raw.shape[0]} views (use 1..{raw.shape[0]} or 'all')")
     meta = compress_file(a.raw, a.output, subset_size=size, components=a.components, bits=a.bits,
                          method=a.method, quant=a.quant, power_iters=a.power_iters, seed=a.seed,
                          progress=not a.quiet)
@@ -52,45 +62,63 @@ def cmd_info(a):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="mi-btf", description=__doc__)
+    ap = argparse.ArgumentParser(prog="mi-btf", description=__doc__, formatter_class=HelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     import importlib
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub)
 
-    p = sub.add_parser("compress", help="compress a raw BTF into a packed .btfz file")
-    p.add_argument("raw", help="raw BTF folder")
-    p.add_argument("-o", "--output", required=True, help="packed file to write (.btfz)")
-    p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset, or 'all' (default 3)")
-    p.add_argument("--components", "-C", type=int, default=8, help="principal components (default 8)")
-    p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per L value (default 8)")
+    p = add(sub, "compress", "compress a raw BTF into a packed .btfz file",
+            "PCA over subsets of neighbouring views (L = [m | UΣ], R = [1; Vᵀ]), quantized layers and an\n"
+            "error report for every prefix of components (docs/format.md).")
+    p.add_argument("raw", help="raw BTF folder (btf.json + values.npy)")
+    p.add_argument("-o", "--output", required=True, type=output_file, help="packed file to write (.btfz)")
+    p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset (1 .. views), or 'all'")
+    p.add_argument("--components", "-C", type=int_range(0, 4096), default=8,
+                   help="principal components per subset, 0 .. 4096")
+    p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per stored layer value")
     p.add_argument("--method", choices=("randomized", "exact"), default="randomized",
-                   help="streamed randomized SVD (default) or the full SVD of the seed")
+                   help="streamed randomized SVD, or the full SVD of each subset (as in the thesis)")
     p.add_argument("--quant", choices=("layer", "seed"), default="layer",
-                   help="per-layer ranges (default) or the seed's fixed x10 mapping")
-    p.add_argument("--power-iters", type=int, default=2)
-    p.add_argument("--seed", type=int, default=0)
+                   help="a quantization range per layer and subset, or the thesis' fixed x10 mapping")
+    p.add_argument("--power-iters", type=int_range(0, 20), default=2,
+                   help="power iterations of the randomized SVD (more: closer to the exact SVD, slower)")
+    p.add_argument("--seed", type=int_range(0, 2 ** 32 - 1), default=0, help="random seed of the randomized SVD")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_compress)
 
-    p = sub.add_parser("info", help="print the header, sizes and error report of a packed file")
-    p.add_argument("file")
+    p = add(sub, "info", "print the header, sizes and error report of a packed file",
+            "Validates a packed .btfz file field by field and prints its metadata, the byte range of\n"
+            "every tensor and the error report.")
+    p.add_argument("file", help="packed file (.btfz)")
     p.add_argument("--json", action="store_true", help="print the metadata as JSON")
     p.set_defaults(func=cmd_info)
     return ap
 
 
+#: errors a user can fix: one line, exit status 2
+USER_ERRORS = (ValueError, OSError)
+
+
 def main(argv=None) -> int:
     from .env import BackendError
-    from .raw import FormatError
 
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (FormatError, BackendError, FileNotFoundError, ValueError) as e:
-        print(f"mi-btf: error: {e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("mi-btf: interrupted", file=sys.stderr)
+        return 130
+    except (BackendError, *USER_ERRORS) as e:            # FormatError is a ValueError
+        text = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
+        print(f"mi-btf: error: {' '.join(text.split())}", file=sys.stderr)
         return 2
+    except Exception:                                       # noqa: BLE001
+        print("mi-btf: internal error - this is a bug, please report it with the command line and the "
+              "traceback below", file=sys.stderr)
+        traceback.print_exc()
+        return 1
     return 0
 
 

@@ -134,15 +134,19 @@ def cmd_demo(a):
 
 
 def add_commands(sub):
+    from .cliargs import add, int_range, output_folder
     from .synth import MATERIALS
-    p = sub.add_parser("demo", help="synthesise -> compress -> render -> compare on a sample material")
-    p.add_argument("--material", choices=sorted(MATERIALS), default="cloth")
-    p.add_argument("-o", "--output", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument("--res", type=int, default=64, help="BTF texels per side (default 64)")
-    p.add_argument("--spp", type=int, default=32, help="samples per pixel of the renders (default 32)")
-    p.add_argument("-C", "--components", type=int, default=8)
-    p.add_argument("--subset", type=int, default=3)
-    p.add_argument("--gallery", help="also copy the PNGs into this folder (e.g. renders)")
-    p.add_argument("--variant")
-    p.add_argument("-q", "--quiet", action="store_true")
+    p = add(sub, "demo", "synthesise -> compress -> render -> compare on a sample material",
+            "The whole pipeline on a built-in sample material: synthesise its raw BTF, compress it,\n"
+            "render scenes/preview_sphere.xml and scenes/cloth_drape.xml, compare compressed / raw /\n"
+            "microgeometry on scenes/sample_card.xml and render the progressive-quality strip.")
+    p.add_argument("--material", choices=sorted(MATERIALS), default="cloth", help="sample material")
+    p.add_argument("-o", "--output", default="out/demo", type=output_folder, help="output folder")
+    p.add_argument("--res", type=int, choices=(16, 32, 64, 128, 256), default=64, help="BTF texels per side")
+    p.add_argument("--spp", type=int_range(1, 1 << 16), default=32, help="samples per pixel of the renders")
+    p.add_argument("-C", "--components", type=int_range(0, 4096), default=8, help="principal components")
+    p.add_argument("--subset", type=int_range(1, 81), default=3, help="views per PCA subset (1 .. 81)")
+    p.add_argument("--gallery", type=output_folder, help="also copy the PNGs into this folder (e.g. renders)")
+    p.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if usable, else llvm_ad_rgb)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_demo)

@@ -28,6 +28,9 @@ def load_scene(path, variant: str | None = None, **params):
     set_variant(variant)
     register()
     import mitsuba as mi
+    if (Path(path) / "btf.json").is_file() or Path(path).suffix == ".btfz":
+        raise ValueError(f"{path}: is a BTF, not a scene file; render it through a scene, e.g. "
+                         f"mi-btf render scenes/preview_sphere.xml -D btf={path} -o out.exr")
     if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: scene file not found")
     try:
@@ -184,28 +187,38 @@ def cmd_compare(a):
 
 
 def add_commands(sub):
-    p = sub.add_parser("render", help="render a Mitsuba scene file that uses the btf BSDF (EXR + PNG)")
+    from .cliargs import add, float_range, int_range, output_file, output_folder
+    p = add(sub, "render", "render a Mitsuba scene file that uses the btf BSDF (EXR + PNG)",
+            "Renders a Mitsuba 3 scene XML whose materials may be <bsdf type=\"btf\">, with a progress\n"
+            "bar, into a linear EXR and a tonemapped PNG beside it. Every scene in scenes/ renders as\n"
+            "it is (its default material is scenes/materials/cloth.btfz); -D btf=FILE swaps it.")
     p.add_argument("scene", help="scene XML")
-    p.add_argument("-o", "--output", required=True, help="output image (.exr; a .png is written beside it)")
-    p.add_argument("--spp", type=int, help="samples per pixel (default: the scene's)")
+    p.add_argument("-o", "--output", required=True, type=output_file,
+                   help="output image (.exr; a .png is written beside it)")
+    p.add_argument("--spp", type=int_range(1, 1 << 20), help="samples per pixel (default: the scene's)")
     p.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if usable, else llvm_ad_rgb)")
-    p.add_argument("-D", "--define", action="append", metavar="NAME=VALUE", help="scene parameter ($NAME)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops")
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("-D", "--define", action="append", metavar="NAME=VALUE",
+                   help="set a scene parameter $NAME (repeatable), e.g. -D btf=stone.btfz")
+    p.add_argument("--seed", type=int_range(0, 1 << 20), default=0, help="sampler seed")
+    p.add_argument("--exposure", type=float_range(-30, 30), default=0.0, help="PNG exposure in stops")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("compare", help="render a card scene compressed / raw / ground truth, with differences")
+    p = add(sub, "compare", "render a card scene compressed / raw / ground truth, with differences",
+            "Renders a card scene with the packed file, with the raw BTF it came from (same\n"
+            "interpolation) and, for a built-in sample material, with the microgeometry itself; writes\n"
+            "the renders, false-colour difference images and metrics.json (RMSE, PSNR, FLIP).")
     p.add_argument("btf", help="packed file (.btfz)")
     p.add_argument("--raw", help="raw BTF folder it was compressed from")
     p.add_argument("--material", help="built-in sample material, for the microgeometry ground truth")
     p.add_argument("--scene", default=str(Path(__file__).resolve().parent.parent / "scenes" / "sample_card.xml"),
-                   help="card scene (default scenes/sample_card.xml)")
-    p.add_argument("-o", "--output", default="renders/compare", help="output folder")
-    p.add_argument("--spp", type=int, default=64)
-    p.add_argument("--gt-spp", type=int, help="ground-truth spp (default 4 x spp)")
-    p.add_argument("--tiles", type=int, default=5, help="odd number of BTF tiles across the card")
-    p.add_argument("--variant")
-    p.add_argument("--exposure", type=float, default=0.0)
-    p.add_argument("-q", "--quiet", action="store_true")
+                   help="card scene")
+    p.add_argument("-o", "--output", default="renders/compare", type=output_folder, help="output folder")
+    p.add_argument("--spp", type=int_range(1, 1 << 16), default=64, help="samples per pixel of the BTF renders")
+    p.add_argument("--gt-spp", type=int_range(1, 1 << 18), help="ground-truth spp (default 4 x spp)")
+    p.add_argument("--tiles", type=int, choices=range(1, 100, 2), metavar="{1,3,...,99}", default=5,
+                   help="odd number of BTF tiles across the card")
+    p.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if usable, else llvm_ad_rgb)")
+    p.add_argument("--exposure", type=float_range(-30, 30), default=0.0, help="PNG exposure in stops")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_compare)

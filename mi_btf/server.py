@@ -226,9 +226,12 @@ def cmd_serve(a):
 
 
 def add_commands(sub):
-    p = sub.add_parser("serve", help="serve the WebGL viewer and stream packed files over a WebSocket")
-    p.add_argument("files", nargs="+", help="packed .btfz files (served by file stem)")
-    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000)
+    from .cliargs import add, int_range
+    p = add(sub, "serve", "serve the WebGL viewer and stream packed files over a WebSocket",
+            "Serves the WebGL2 viewer at http://HOST:PORT/ and streams the given packed files, component\n"
+            "by component (docs/streaming.md). Only the files named here are served, by file stem.")
+    p.add_argument("files", nargs="+", help="packed .btfz files (a raw BTF folder must be compressed first)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind")
+    p.add_argument("--port", type=int_range(0, 65535), default=8000, help="TCP port (0: any free port)")
     p.add_argument("--no-deflate", action="store_true", help="turn off permessage-deflate")
     p.set_defaults(func=cmd_serve)

@@ -13,8 +13,10 @@ def detect(path) -> str:
     """'ubo2003' for a zip, 'dfmf' for a Bonn .btf file (by content, not by name)."""
     from ..raw import FormatError
     path = Path(path)
+    if path.is_dir():
+        raise FormatError(path, "is a folder; expected a UBO2003 zip or a DFMF .btf file")
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+        raise FormatError(path, "no such file")
     with open(path, "rb") as f:
         head = f.read(10)
     if head.startswith(b"PK"):
@@ -52,22 +54,34 @@ def cmd_export(a):
 
 
 def add_commands(sub):
-    p = sub.add_parser("import", help="convert a Bonn UBO2003 zip or DFMF .btf file into a raw BTF")
-    p.add_argument("src")
-    p.add_argument("-o", "--output", required=True, help="raw BTF folder to write")
-    p.add_argument("--format", choices=("auto", "ubo2003", "dfmf"), default="auto")
-    p.add_argument("--gamma", type=float, default=2.2, help="JPEG decoding gamma (default 2.2)")
-    p.add_argument("--order", choices=("rgb", "bgr"), default="rgb", help="JPEG channel order")
-    p.add_argument("-q", "--quiet", action="store_true")
+    from ..cliargs import add, float_range, int_range, output_file, output_folder
+    p = add(sub, "import", "convert a Bonn UBO2003 zip or DFMF .btf file into a raw BTF",
+            "Reads a Bonn UBO2003 / ATRIUM zip of JPEGs or a DFMF .btf file (colour models 0 and 11,\n"
+            "as Bonn's btflib decodes them) into a raw BTF folder, view by view (docs/format.md §5).")
+    p.add_argument("src", help="UBO2003 / ATRIUM .zip or DFMF .btf file")
+    p.add_argument("-o", "--output", required=True, type=output_folder, help="raw BTF folder to write")
+    p.add_argument("--format", choices=("auto", "ubo2003", "dfmf"), default="auto",
+                   help="input format; auto: from the file's first bytes")
+    p.add_argument("--gamma", type=float_range(0, 10, lo_open=True), default=2.2,
+                   help="JPEG decoding gamma (zip only)")
+    p.add_argument("--order", choices=("rgb", "bgr"), default="rgb", help="JPEG channel order (zip only)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_import)
 
-    p = sub.add_parser("export", help="write a raw BTF as a UBO2003 zip or a DFMF .btf file")
-    p.add_argument("raw")
-    p.add_argument("--to", choices=("ubo2003", "dfmf"), required=True)
-    p.add_argument("-o", "--output", required=True)
-    p.add_argument("--gamma", type=float, default=2.2)
-    p.add_argument("--order", choices=("rgb", "bgr"), default="rgb")
-    p.add_argument("-C", "--components", type=int, default=32, help="DFMF components per channel")
-    p.add_argument("--colour-model", type=int, choices=(0, 11), default=0)
-    p.add_argument("-q", "--quiet", action="store_true")
+    p = add(sub, "export", "write a raw BTF as a UBO2003 zip or a DFMF .btf file",
+            "Writes a raw BTF folder as a UBO2003-style zip of JPEGs or as a DFMF .btf file\n"
+            "(!DFMF08FCR, float16 factors, readable by Bonn's btflib). A DFMF file keeps the first C\n"
+            "principal components of each colour channel: C = 64 leaves a few per cent relative RMSE on\n"
+            "smooth materials; noisy or sharply shadowed ones need more.")
+    p.add_argument("raw", help="raw BTF folder")
+    p.add_argument("--to", choices=("ubo2003", "dfmf"), required=True, help="output format")
+    p.add_argument("-o", "--output", required=True, type=output_file, help="file to write (.zip or .btf)")
+    p.add_argument("--gamma", type=float_range(0, 10, lo_open=True), default=2.2,
+                   help="JPEG encoding gamma (ubo2003 only)")
+    p.add_argument("--order", choices=("rgb", "bgr"), default="rgb", help="JPEG channel order (ubo2003 only)")
+    p.add_argument("-C", "--components", type=int_range(1, 4096), default=64,
+                   help="DFMF components per colour channel, 1 .. 4096 (dfmf only)")
+    p.add_argument("--colour-model", type=int, choices=(0, 11), default=0,
+                   help="DFMF colour model: 0 = RGB, 11 = log Y, U/Y, V/Y (dfmf only)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_export)

@@ -25,16 +25,19 @@ def cmd_synth(a):
 
 
 def add_commands(sub):
-    p = sub.add_parser("synth", help="render a built-in sample material into a raw BTF")
+    from ..cliargs import add, int_range, output_folder
+    p = add(sub, "synth", "render a built-in sample material into a raw BTF",
+            "Renders a tileable microgeometry (mi-btf synth --list) under every measured (view, light)\n"
+            "pair, rectified like Bonn's data, with one bounce of interreflection.")
     p.add_argument("name", nargs="?", help="material name (see --list)")
-    p.add_argument("-o", "--output", help="raw BTF folder to write")
+    p.add_argument("-o", "--output", type=output_folder, help="raw BTF folder to write")
     p.add_argument("--list", action="store_true", help="list the built-in materials")
-    p.add_argument("--res", type=int, choices=(16, 32, 64, 128, 256), default=64, help="texels per side (default 64)")
-    p.add_argument("--spp", type=int, default=4, help="stratified samples per texel (default 4)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--res", type=int, choices=(16, 32, 64, 128, 256), default=64, help="texels per side")
+    p.add_argument("--spp", type=int_range(1, 4096), default=4, help="stratified samples per texel")
+    p.add_argument("--seed", type=int_range(0, 2 ** 31 - 1), default=0, help="random seed")
     p.add_argument("--sampling", choices=("ubo2003", "ubo2014"), default="ubo2003",
-                   help="view and light directions (default ubo2003: 81 x 81)")
-    p.add_argument("--mesh-res", type=int, default=128, help="microgeometry vertices per tile side")
+                   help="view and light directions (ubo2003: 81 x 81, ubo2014: 151 x 151)")
+    p.add_argument("--mesh-res", type=int_range(8, 1024), default=128, help="microgeometry vertices per tile side")
     p.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if usable, else llvm_ad_rgb)")
-    p.add_argument("-q", "--quiet", action="store_true")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)

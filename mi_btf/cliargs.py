@@ -1,0 +1,75 @@
+"""Argument types and the help format shared by every ``mi-btf`` subcommand.
+
+Each number is range-checked where it is parsed, so a bad value is one argparse
+error line (exit 2) before any work starts.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+from .atomic import check_output
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written, and every option's default after its help (options
+    without a value, flags and required ones have none to show)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (action.default is not None and action.default is not False and action.default != argparse.SUPPRESS
+                and not action.required
+                and action.option_strings and "%(default)" not in text):
+            text += " (default: %(default)s)"
+        return text
+
+
+def int_range(lo: int, hi: int | None = None):
+    """argparse type: an integer in [lo, hi]."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"{v} is outside [{lo}, {hi if hi is not None else '∞'}]")
+        return v
+    parse.__name__ = "integer"
+    return parse
+
+
+def float_range(lo: float, hi: float, lo_open: bool = False):
+    """argparse type: a finite number in [lo, hi] ((lo, hi] when `lo_open`)."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(v) or v > hi or v < lo or (lo_open and v == lo):
+            raise argparse.ArgumentTypeError(f"{text} is outside {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+        return v
+    parse.__name__ = "number"
+    return parse
+
+
+def output_file(text: str) -> str:
+    """argparse type: a file path that can be written (not an existing folder)."""
+    try:
+        check_output(text)
+    except OSError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
+def output_folder(text: str) -> str:
+    """argparse type: a folder path that can be written (not an existing file)."""
+    try:
+        check_output(text, directory=True)
+    except OSError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
+def add(sub, name: str, help: str, description: str):
+    """A subcommand parser with the shared help format."""
+    return sub.add_parser(name, help=help, description=description, formatter_class=HelpFormatter)
