@@ -7,10 +7,12 @@ __all__ = ["MATERIALS", "Material", "get", "tile_mesh", "add_commands"]
 
 
 def cmd_synth(a):
-    if a.list or not a.name:
+    if a.list:
         for m in MATERIALS.values():
             print(f"{m.name:<10} {m.summary}")
         return
+    if not a.name:
+        raise ValueError(f"synth: give a material name, one of {', '.join(MATERIALS)} (mi-btf synth --list)")
     if not a.output:
         raise ValueError("synth: -o/--output RAW is required")
     from ..env import set_variant
