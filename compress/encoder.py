@@ -9,7 +9,7 @@ from tqdm import tqdm
 
 from mi_btf import packed
 from mi_btf.interp import GRID_SIZE, WALK_STEPS, triangulate
-from mi_btf.raw import COLOUR_SPACE, CONVENTION, RawBTF, open_raw
+from mi_btf.raw import COLOUR_SPACE, CONVENTION, FormatError, RawBTF, open_raw
 
 from .pca import passes, pca_exact, pca_randomized
 from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, seed_ranges, split_seed
@@ -87,6 +87,8 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int =
     grams = [x.astype(np.float64).T @ x.astype(np.float64) for x in lhat]
     for v in range(v_count):
         a = raw.view_block(v)
+        if not np.all(np.isfinite(a)):
+            raise FormatError(raw.path / "values.npy" if raw.path else "raw BTF", f"view {v} has non-finite values")
         s = int(view_subset[v])
         r = np.asarray(R[:, v], dtype=np.float64).reshape(c1, lt * 3)
         sq += prefix_sq_errors(a, lhat[s], r, grams[s])

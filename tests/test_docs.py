@@ -1,0 +1,84 @@
+"""What the README and docs/api.md promise a new user, run as written from the repository root."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def python_blocks(doc: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", doc.read_text(), re.S)
+
+
+def run_python(code: str):
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+def test_readme_python_snippet_runs_from_the_root():
+    blocks = python_blocks(ROOT / "README.md")
+    assert blocks
+    for code in blocks:
+        run_python(code + "\nprint(sorted(params.keys()))\n")
+
+
+def test_api_doc_runs_in_order():
+    blocks = python_blocks(ROOT / "docs" / "api.md")
+    assert len(blocks) >= 5
+    out = run_python("\n".join(blocks))
+    # the decode snippet prints the decoded Lambert value, then rho/pi cos 45 deg
+    lines = out.splitlines()
+    vals, ref = next(ln for ln in lines if ln.startswith("[[")).split("]]")
+    got, want = np.array(vals.strip("[ ").split(), float), float(ref)
+    np.testing.assert_allclose(got, want, rtol=0.05)
+    assert sum("->" in ln for ln in lines) == 2                  # both Bonn files converted
+    assert (ROOT / "out/api/sphere.exr").is_file()
+
+
+@pytest.mark.parametrize("scene", sorted(p.name for p in (ROOT / "scenes").glob("*.xml")))
+def test_every_scene_renders_out_of_the_box(scene, tmp_path, capsys):
+    """`mi-btf render scenes/X.xml -o out.exr` with no -D renders the shipped material:
+    the same image as naming scenes/materials/cloth.btfz explicitly."""
+    from mi_btf.cli import main
+    from mi_btf.imageio import read_exr
+    assert main(["render", f"scenes/{scene}", "-o", str(tmp_path / "a.exr"), "--spp", "2", "-q"]) == 0
+    assert main(["render", f"scenes/{scene}", "-o", str(tmp_path / "b.exr"), "--spp", "2", "-q",
+                 "-D", f"btf={ROOT / 'scenes/materials/cloth.btfz'}"]) == 0
+    a, b = read_exr(tmp_path / "a.exr"), read_exr(tmp_path / "b.exr")
+    assert a.shape[0] >= 256 and np.all(np.isfinite(a)) and a.mean() > 0.01
+    np.testing.assert_array_equal(a, b)
+
+
+def test_sample_material_is_small_and_valid():
+    from mi_btf.packed import read_packed
+    path = ROOT / "scenes/materials/cloth.btfz"
+    assert path.stat().st_size <= 2 << 20
+    p = read_packed(path)
+    assert p.meta["source"]["material"] == "cloth" and p.components == 8
+
+
+def test_one_material_through_both_bonn_formats_imports_to_the_same_image(tmp_path):
+    """Export a raw BTF as a DFMF file (full rank, float32) and a UBO2003 zip; both imports
+    agree with each other within the JPEG error, texel by texel (same row order)."""
+    import corpus.make_corpus as mk
+    from mi_btf import raw as rawm
+    from mi_btf.formats import import_btf, write_bonn_btf, write_ubo2003
+    d = mk.directions()
+    src = rawm.write_raw(tmp_path / "s.raw", mk.values(), d, d)
+    a = rawm.open_raw(import_btf(write_bonn_btf(src, tmp_path / "s.btf", components=12, scalar_size=4,
+                                                progress=False), tmp_path / "a.raw", progress=False))
+    b = rawm.open_raw(import_btf(write_ubo2003(src, tmp_path / "s.zip", progress=False), tmp_path / "b.raw",
+                                 progress=False))
+    np.testing.assert_allclose(a.view_dirs, b.view_dirs, atol=1e-5)
+    np.testing.assert_allclose(a.light_dirs, b.light_dirs, atol=1e-5)
+    va, vb = np.asarray(a.values), np.asarray(b.values)
+    np.testing.assert_allclose(va, mk.values(), rtol=1e-5, atol=1e-6)          # DFMF: exact at full rank
+    err = np.abs(va - vb)
+    assert err.mean() < 0.01 * va.max() and err.max() < 0.05 * va.max()
+    flipped = np.abs(va - vb[:, :, ::-1]).mean()                                # a row-order mix-up
+    assert flipped > 5 * err.mean()
