@@ -193,10 +193,14 @@ def test_register_needs_jit_variant():
     code = ("import mitsuba as mi, mi_btf\n"
             "try:\n mi_btf.register()\nexcept Exception as e: print('A', e)\n"
             "mi.set_variant('scalar_rgb')\n"
-            "try:\n mi_btf.register()\nexcept Exception as e: print('B', e)\n")
+            "try:\n mi_btf.register()\nexcept Exception as e: print('B', e)\n"
+            "for v in ('llvm_ad_spectral', 'llvm_ad_mono'):\n mi.set_variant(v)\n"
+            " try:\n  mi_btf.register()\n except Exception as e: print('C', e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout
     assert "A mi_btf.register(): no Mitsuba variant is set" in out
-    assert "B the btf BSDF needs a JIT variant" in out
+    assert "B the btf BSDF needs an RGB JIT variant (llvm_ad_rgb or cuda_ad_rgb), not 'scalar_rgb'" in out
+    for v in ("llvm_ad_spectral", "llvm_ad_mono"):     # refused in one line, not std::bad_cast at render
+        assert f"C the btf BSDF needs an RGB JIT variant (llvm_ad_rgb or cuda_ad_rgb), not '{v}'" in out
 
 
 def test_bad_parameters(mi, cloth_btfz, tmp_path):

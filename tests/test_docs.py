@@ -51,7 +51,7 @@ def test_every_scene_renders_out_of_the_box(scene, tmp_path, capsys):
                  "-D", f"btf={ROOT / 'scenes/materials/cloth.btfz'}"]) == 0
     a, b = read_exr(tmp_path / "a.exr"), read_exr(tmp_path / "b.exr")
     assert a.shape[0] >= 256 and np.all(np.isfinite(a)) and a.mean() > 0.01
-    np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)     # float summation order may differ
 
 
 def test_sample_material_is_small_and_valid():
