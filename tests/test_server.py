@@ -112,7 +112,7 @@ def test_hostile_clients_do_not_disturb_others(cloth_btfz):
                     replies = []
                     for junk in ("{not json", json.dumps({"op": "open", "material": "../../etc/passwd"}),
                                  json.dumps({"op": "open", "material": cloth_btfz.stem, "from": 7, "to": 2}),
-                                 json.dumps([1, 2]), "x" * 3000):
+                                 json.dumps([1, 2]), "x" * 3000, "[" * 1500 + "]" * 1500):
                         await ws.send_str(junk)
                         replies.append(json.loads((await ws.receive()).data))
                     await ws.send_bytes(b"\x00\x01garbage")
@@ -136,6 +136,7 @@ def test_hostile_clients_do_not_disturb_others(cloth_btfz):
     assert all(r["op"] == "error" for r in replies)
     assert "unknown material '../../etc/passwd'" in replies[1]["message"]
     assert "0 <= from <= to" in replies[2]["message"]
+    assert "nests deeper than 32" in replies[5]["message"]          # 3 KB nested 1500 deep: a reply
     assert rest[2] == {1: layers_ref[1]}
     for header, tables, layers, done in (g1, g2):
         assert tables == tables_ref and [layers[k] for k in sorted(layers)] == layers_ref

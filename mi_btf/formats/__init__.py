@@ -70,9 +70,10 @@ def add_commands(sub):
 
     p = add(sub, "export", "write a raw BTF as a UBO2003 zip or a DFMF .btf file",
             "Writes a raw BTF folder as a UBO2003-style zip of JPEGs or as a DFMF .btf file\n"
-            "(!DFMF08FCR, float16 factors, readable by Bonn's btflib). A DFMF file keeps the first C\n"
-            "principal components of each colour channel: C = 64 leaves a few per cent relative RMSE on\n"
-            "smooth materials; noisy or sharply shadowed ones need more.")
+            "(!DFMF08FCR, float16 factors, the layout Bonn's btflib reads). A DFMF file keeps the first\n"
+            "C principal components of each colour channel; the error falls with C (measured on the stone\n"
+            "sample, 16² texels, 16 spp: 14.8 % relative RMSE at C = 32, 6.4 % at C = 128, with\n"
+            "colour model 0; colour model 11 loses more: 24 % and 18.5 %).")
     p.add_argument("raw", help="raw BTF folder")
     p.add_argument("--to", choices=("ubo2003", "dfmf"), required=True, help="output format")
     p.add_argument("-o", "--output", required=True, type=output_file, help="file to write (.zip or .btf)")
