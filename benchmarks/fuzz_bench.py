@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, save, table  # noqa: E402
+from _common import run_measured, save, table  # noqa: E402
 
 CHILD = r'''
 import collections, json, resource, signal, sys, time

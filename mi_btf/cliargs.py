@@ -52,22 +52,21 @@ def float_range(lo: float, hi: float, lo_open: bool = False):
     return parse
 
 
-def output_file(text: str) -> str:
-    """argparse type: a file path that can be written (not an existing folder)."""
-    try:
-        check_output(text)
-    except OSError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    return text
+def _output(directory: bool):
+    """argparse type: a path that can be written as a file (not an existing folder), or
+    as a folder (not an existing file)."""
+    def parse(text: str) -> str:
+        try:
+            check_output(text, directory)
+        except OSError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return text
+    parse.__name__ = "folder" if directory else "file"
+    return parse
 
 
-def output_folder(text: str) -> str:
-    """argparse type: a folder path that can be written (not an existing file)."""
-    try:
-        check_output(text, directory=True)
-    except OSError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-    return text
+output_file = _output(directory=False)
+output_folder = _output(directory=True)
 
 
 def add(sub, name: str, help: str, description: str):

@@ -31,7 +31,7 @@ import numpy as np
 
 from .atomic import atomic_path
 from .interp import Triangulation
-from .raw import COLOUR_SPACE, CONVENTION, FormatError, parse_json
+from .raw import COLOUR_SPACE, CONVENTION, FormatError, is_int, parse_json
 
 FORMAT = "mi-btf"
 VERSION = 1
@@ -115,17 +115,13 @@ def _fail(path, what):
     raise FormatError(path, what)
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
 def _is_num(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _int_field(path, meta, key, lo, hi):
     v = meta.get(key)
-    if not _is_int(v) or not lo <= v <= hi:
+    if not is_int(v) or not lo <= v <= hi:
         _fail(path, f"metadata field '{key}' is {_short(v)}; expected an integer in [{lo}, {hi}]")
     return v
 
@@ -137,8 +133,8 @@ def _short(v) -> str:
 
 #: Object-valued metadata fields: key -> {member: (check, description)}; see docs/format.md §3.3.
 _STR = (lambda v: isinstance(v, str), "a string")
-_NAT = (lambda v: _is_int(v) and 0 <= v < 1 << 31, "an integer >= 0")
-_INT = (lambda v: _is_int(v) and abs(v) < 1 << 63, "an integer")
+_NAT = (lambda v: is_int(v) and 0 <= v < 1 << 31, "an integer >= 0")
+_INT = (lambda v: is_int(v) and abs(v) < 1 << 63, "an integer")
 _NUM = (_is_num, "a number")
 _NUM_OR_NULL = (lambda v: v is None or _is_num(v), "a number or null")
 OBJECT_FIELDS = {
@@ -160,7 +156,7 @@ def _check_object(name, key, value, required: dict, optional: dict | None):
     `optional` is None, meaning free form) no members beyond `required` | `optional`."""
     if not isinstance(value, dict):
         _fail(name, f"metadata field '{key}' is {_short(value)}; expected an object")
-    for member, (ok, what) in required.items():
+    for member in required:
         if member not in value:
             _fail(name, f"metadata field '{key}.{member}' is missing")
     if optional is not None:
@@ -180,9 +176,9 @@ def check_meta(name, meta: dict) -> dict:
     for key, want in (("format", FORMAT), ("convention", CONVENTION), ("colour_space", COLOUR_SPACE)):
         if meta.get(key) != want or not isinstance(meta.get(key), str):
             _fail(name, f"metadata field '{key}' is {_short(meta.get(key))}, expected {want!r}")
-    if not _is_int(meta.get("version")) or meta["version"] != VERSION:
+    if not is_int(meta.get("version")) or meta["version"] != VERSION:
         _fail(name, f"metadata field 'version' is {_short(meta.get('version'))}; this reader reads version {VERSION}")
-    if not _is_int(meta.get("bits")) or meta["bits"] not in (8, 16):
+    if not is_int(meta.get("bits")) or meta["bits"] not in (8, 16):
         _fail(name, f"metadata field 'bits' is {_short(meta.get('bits'))}, expected the integer 8 or 16")
     if meta.get("quantization") not in ("layer", "seed"):
         _fail(name, f"metadata field 'quantization' is {_short(meta.get('quantization'))}, "
@@ -260,9 +256,9 @@ def read_header(path, _name=None) -> tuple[dict, dict, int]:
         if not isinstance(dt, str) or dt not in _ST_DTYPES:
             _fail(name, f"tensor {_short(key)}: dtype {_short(dt)} is not one of {sorted(_ST_DTYPES)}")
         if (not isinstance(shape, list) or not 1 <= len(shape) <= 8
-                or not all(_is_int(s) and 0 <= s < 1 << 40 for s in shape)):
+                or not all(is_int(s) and 0 <= s < 1 << 40 for s in shape)):
             _fail(name, f"tensor {_short(key)}: shape {_short(shape)} is not a list of 1 to 8 sizes")
-        if (not isinstance(off, list) or len(off) != 2 or not all(_is_int(o) for o in off)
+        if (not isinstance(off, list) or len(off) != 2 or not all(is_int(o) for o in off)
                 or not 0 <= off[0] <= off[1] <= data):
             _fail(name, f"tensor {_short(key)}: data_offsets {_short(off)} lie outside the {data} data bytes "
                         "of the file")
@@ -312,7 +308,7 @@ def read_packed(path, _name=None) -> PackedBTF:
     for pre in ("view", "light"):
         t = header.get(f"{pre}_planes", {}).get("shape", [None])[0]
         g = header.get(f"{pre}_grid", {}).get("shape", [None])[0]
-        if not _is_int(t) or not _is_int(g) or not (1 <= t <= 1 << 20 and 1 <= g <= 4096):
+        if not is_int(t) or not is_int(g) or not (1 <= t <= 1 << 20 and 1 <= g <= 4096):
             _fail(name, f"tensors '{pre}_planes' / '{pre}_grid' missing or of bad shape")
         expect.update({f"{pre}_planes": ("F32", [t, 3, 3]), f"{pre}_index": ("I32", [t, 3]),
                        f"{pre}_adj": ("I32", [t, 3]), f"{pre}_grid": ("I32", [g, g])})

@@ -14,8 +14,10 @@ RAM are processed view by view.
 """
 from __future__ import annotations
 
+import errno
 import json
 import math
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,7 +43,8 @@ class FormatError(ValueError):
 MAX_JSON_DEPTH = 32          #: nesting of arrays and objects a reader accepts in any JSON it reads
 
 
-def _is_int(v) -> bool:
+def is_int(v) -> bool:
+    """A JSON integer: an int that is not a bool."""
     return isinstance(v, int) and not isinstance(v, bool)
 
 
@@ -149,18 +152,39 @@ class RawWriter:
     """Context manager that creates a raw BTF folder atomically.
 
     ``values`` is a writable (V, Lt, H, W, 3) float32 memory map; fill it, and
-    on a clean exit the folder is renamed into place.
+    on a clean exit the folder is renamed into place. The directions are checked, and
+    so is the free space at the destination before anything is written; with a
+    `source` (the file being converted) a failed check is a :class:`FormatError`
+    naming it.
     """
 
-    def __init__(self, path, view_dirs, light_dirs, height: int, width: int, meta=None):
+    def __init__(self, path, view_dirs, light_dirs, height: int, width: int, meta=None, source=None):
         self.path = Path(path)
-        self.view_dirs = sampling.check_directions(view_dirs, "view directions")
-        self.light_dirs = sampling.check_directions(light_dirs, "light directions")
+        self.source = source
+        try:
+            self.view_dirs = sampling.check_directions(view_dirs, "view directions")
+            self.light_dirs = sampling.check_directions(light_dirs, "light directions")
+        except ValueError as e:
+            if source is None:
+                raise
+            raise FormatError(source, str(e)) from None
         self.h, self.w = int(height), int(width)
         self.meta = dict(meta or {})
         self._ctx = None
 
+    def _check_room(self):
+        need = len(self.view_dirs) * len(self.light_dirs) * self.h * self.w * 12
+        dest = next(p for p in self.path.resolve().parents if p.exists())
+        free = shutil.disk_usage(dest).free
+        if need > free:
+            what = (f"{len(self.view_dirs)} x {len(self.light_dirs)} directions of {self.w}x{self.h} texels make a "
+                    f"{need / 1e9:.1f} GB raw BTF, more than the {free / 1e9:.1f} GB free at {dest}")
+            if self.source is None:
+                raise OSError(errno.ENOSPC, what, str(self.path))
+            raise FormatError(self.source, what)
+
     def __enter__(self):
+        self._check_room()
         self._ctx = atomic_path(self.path, directory=True)
         self._tmp = self._ctx.__enter__()
         shape = (len(self.view_dirs), len(self.light_dirs), self.h, self.w, 3)
@@ -213,7 +237,7 @@ def open_raw(path, mmap: bool = True) -> RawBTF:
                       ("dtype", "float32")):
         if doc.get(key) != want or not isinstance(doc.get(key), str):
             raise FormatError(jpath, f"field '{key}' is {doc.get(key)!r:.60}; expected {want!r}")
-    if not _is_int(doc.get("version")) or doc["version"] != RAW_VERSION:
+    if not is_int(doc.get("version")) or doc["version"] != RAW_VERSION:
         raise FormatError(jpath, f"field 'version' is {doc.get('version')!r:.60}; this reader knows {RAW_VERSION}")
     for key in ("sampling", "source"):
         if key in doc and not isinstance(doc[key], dict):
@@ -224,7 +248,7 @@ def open_raw(path, mmap: bool = True) -> RawBTF:
     except (ValueError, TypeError) as e:
         raise FormatError(jpath, f"field {e}") from None
     shape = doc.get("shape")
-    if (not isinstance(shape, list) or len(shape) != 5 or not all(_is_int(s) and s > 0 for s in shape)
+    if (not isinstance(shape, list) or len(shape) != 5 or not all(is_int(s) and s > 0 for s in shape)
             or shape[4] != 3 or shape[0] != len(vd) or shape[1] != len(ld) or max(shape[2:4]) > 1 << 15):
         raise FormatError(jpath, f"field 'shape' {shape!r:.80} must be [V, Lt, H, W, 3] matching "
                                  f"{len(vd)} view_dirs and {len(ld)} light_dirs, H and W <= 32768")

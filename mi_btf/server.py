@@ -24,7 +24,6 @@ from pathlib import Path
 WEB = Path(__file__).resolve().parent / "web"
 SEND_TIMEOUT = 20.0          #: seconds a single frame may take to leave before the client is dropped
 MAX_REQUEST = 4096           #: bytes of a client message
-MAX_JSON_DEPTH = 32          #: nesting of a client message (as every JSON reader of mi-btf)
 TAG_TABLES = b"TABL"
 TAG_LAYER = b"LAYR"
 log = logging.getLogger("mi_btf.server")
@@ -97,7 +96,7 @@ def frame(tag: bytes, index: int, payload: bytes) -> bytes:
 
 def parse_request(text: str, materials: dict) -> tuple[Material, int, int, bool]:
     """Validate an ``open`` request; returns (material, first, last, with_tables)."""
-    from .raw import FormatError, parse_json
+    from .raw import MAX_JSON_DEPTH, FormatError, parse_json
     try:
         req = parse_json(text, "request", "it")
     except FormatError as e:

@@ -232,12 +232,16 @@ def read(reader: str, path: Path, out: Path):
     open_raw(out)                                   # an accepted file must give a readable raw
 
 
+def _empty(folder: Path):
+    for p in folder.iterdir():
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
+
+
 def run_case(reader: str, data: bytes, workdir: Path) -> tuple[str, str]:
     """(outcome, detail) of reading the bytes `data` with `reader`."""
     import warnings
     from mi_btf.raw import FormatError
-    for p in workdir.iterdir():
-        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
+    _empty(workdir)
     path = workdir / ("case" + Path(READERS[reader]).suffix)
     out = workdir / "out.raw"
     path.write_bytes(data)
@@ -252,9 +256,7 @@ def run_case(reader: str, data: bytes, workdir: Path) -> tuple[str, str]:
         result = "other exception", f"{e.__class__.__name__}: {e}"[:300]
     keep = {path.name} | ({out.name} if result[0] == "accepted" else set())
     leftovers = sorted(p.name for p in workdir.iterdir() if p.name not in keep)
-    for p in workdir.iterdir():
-        if p != path:
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink()
+    _empty(workdir)
     if leftovers and result[0] != "other exception":
         return "left behind", f"{result[0]}; left {leftovers}"
     return result

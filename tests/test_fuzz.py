@@ -316,3 +316,19 @@ def test_zip_regressions(case, tmp_path):
         read_ubo2003(tmp_path / "bad.zip", tmp_path / "out.raw", progress=False)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000       # KiB
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.zip"]
+
+
+@pytest.mark.parametrize("reader", ["dfmf", "zip"])
+def test_import_larger_than_the_free_disk_is_refused_first(reader, tmp_path, monkeypatch):
+    """The importers refuse, naming the source file, before writing anything."""
+    import collections
+    import shutil as sh
+    from mi_btf.formats import import_btf
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(sh, "disk_usage", lambda p: usage(1 << 30, 1 << 30, 1000))
+    src = tmp_path / ("in" + fuzzing.Path(fuzzing.READERS[reader]).suffix)
+    src.write_bytes(fuzzing.corpus(reader))
+    with pytest.raises(FormatError, match=f"{src.name}: 4 x 4 directions of 4x3 texels make a .* GB raw BTF, "
+                                          "more than the 0.0 GB free"):
+        import_btf(src, tmp_path / "out.raw", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [src.name]

@@ -36,11 +36,11 @@ The header's RGB scale is read and reported but not applied, as in btflib and
 not in the data (the mi-btf convention includes it), and never clamped. Decoding
 streams view by view and texel block by texel block (the factors are
 memory-mapped), so memory stays bounded and the output raw BTF can be far larger
-than memory; it is refused up front when the destination's disk cannot hold it.
+than memory; :class:`~mi_btf.raw.RawWriter` refuses it up front when the
+destination's disk cannot hold it.
 """
 from __future__ import annotations
 
-import shutil
 import struct
 import warnings
 from pathlib import Path
@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from ..raw import FormatError, RawWriter, open_raw
-from ..sampling import angles_to_dirs, check_directions, dirs_to_angles
+from ..sampling import angles_to_dirs, dirs_to_angles
 
 SIGNATURES = (b"!DFMF08FCR", b"!DFMF08FC")
 EPS = 1e-5
@@ -236,18 +236,7 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
     vd, ld = _to_dirs(hd["views"]), _to_dirs(hd["lights"])
     if vd[:, 2].min() <= 1e-4 or ld[:, 2].min() <= 1e-4:
         raise FormatError(path, "directions at or below the horizon")
-    try:
-        vd = check_directions(vd, "the view directions")
-        ld = check_directions(ld, "the light directions")
-    except ValueError as e:
-        raise FormatError(path, str(e)) from None
     lt, h, w = len(ld), hd["height"], hd["width"]
-    need = len(vd) * lt * h * w * 12
-    dest = Path(out).resolve().parent
-    free = shutil.disk_usage(dest if dest.exists() else Path.cwd()).free
-    if need > free:
-        raise FormatError(path, f"the factor sizes decode to a {need / 1e9:.1f} GB raw BTF, more than the "
-                                f"{free / 1e9:.1f} GB free at {dest}")
     if hd["colour_model"] == 11 and np.abs(hd["colour_transform"] - RGB_TO_YUV).max() > 1e-3:
         warnings.warn(f"{path}: the stored colour transform is not the BT.601 RGB -> YUV matrix; decoding "
                       "colour model 11 with the fixed matrix, as btflib does", stacklevel=2)
@@ -266,7 +255,7 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
     meta = {"source": {"kind": "bonn-dfmf", "file": path.name, "colour_model": hd["colour_model"],
                        "cosine_in_data": hd["cosine_in_data"], "rgb_scale": hd["rgb_scale"].tolist(),
                        "setup": hd["strings"][0]}}
-    with RawWriter(out, vd, ld, h, w, meta) as wr:
+    with RawWriter(out, vd, ld, h, w, meta, source=path) as wr:
         flat = wr.values.reshape(len(vd), lt, h * w, 3)
         for v in tqdm(range(len(vd)), desc=f"import {path.name}", unit="view", disable=not progress):
             rows = slice(v * lt, (v + 1) * lt)

@@ -20,14 +20,13 @@ import io
 import json
 import math
 import re
-import shutil
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from ..raw import FormatError, RawWriter, open_raw, parse_json
-from ..sampling import angles_to_dirs, check_directions, dirs_to_angles
+from ..sampling import angles_to_dirs, dirs_to_angles
 
 NAME = re.compile(r"tl(\d{1,3}(?:\.\d{1,6})?)\s*pl(\d{1,3}(?:\.\d{1,6})?)\s*tv(\d{1,3}(?:\.\d{1,6})?)"
                   r"\s*pv(\d{1,3}(?:\.\d{1,6})?)\.jpe?g$", re.IGNORECASE)
@@ -151,21 +150,11 @@ def read_ubo2003(path, out, gamma: float = 2.2, order: str = "rgb", scale: float
             scale = _sidecar_scale(path, zf)
         first = _decode(path, zf, grid[views[0]][lights[0]], gamma, order)
         h, w = first.shape[:2]
-        need = len(views) * len(lights) * h * w * 12
-        dest = Path(out).resolve().parent
-        free = shutil.disk_usage(dest if dest.exists() else Path.cwd()).free
-        if need > free:
-            raise FormatError(path, f"{len(views)} x {len(lights)} images of {w}x{h} make a {need / 1e9:.1f} GB "
-                                    f"raw BTF, more than the {free / 1e9:.1f} GB free at {dest}")
         vd = angles_to_dirs(np.array([v[0] for v in views]), np.array([v[1] for v in views]))
         ld = angles_to_dirs(np.array([l[0] for l in lights]), np.array([l[1] for l in lights]))
-        try:
-            vd, ld = check_directions(vd, "the view angles"), check_directions(ld, "the light angles")
-        except ValueError as e:
-            raise FormatError(path, str(e)) from None
         meta = {"source": {"kind": "ubo2003-zip", "file": path.name, "gamma": gamma, "order": order,
                            "scale": scale}}
-        with RawWriter(out, vd, ld, h, w, meta) as wr:
+        with RawWriter(out, vd, ld, h, w, meta, source=path) as wr:
             for i, v in enumerate(tqdm(views, desc=f"import {path.name}", unit="view", disable=not progress)):
                 for j, l in enumerate(lights):
                     wr.values[i, j] = scale * _decode(path, zf, grid[v][l], gamma, order, (h, w))
