@@ -62,6 +62,7 @@ CASES = [
     ("export {root}/t.raw --to dfmf -o {root}/e.btf -C 0", "argument -C/--components: 0 is outside"),
     ("export {root}/t.raw --to dfmf -o {root}/e.btf -C -5", "argument -C/--components"),
     ("export {root}/t.raw --to dfmf -o {root}/e.btf -C 1000000000", "argument -C/--components"),
+    ("export {root}/t.raw --to dfmf -o {root}/e.btf --colour-model 11 --fit-iters -1", "argument --fit-iters"),
     ("import {root}/nested.zip -o {root}/i.raw", "the sidecar nests deeper than 32"),
     ("import {root}/t.btfz -o {root}/i.raw --gamma -1", "argument --gamma: -1 is outside"),
     ("import {root}/w0.btf -o {root}/i.raw", "w0.btf: the width is 0"),

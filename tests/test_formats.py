@@ -85,6 +85,23 @@ def test_dfmf_round_trip(tmp_path, ubo, model, size):
                           back.values)
 
 
+def test_dfmf_colour_model_11_loses_no_more_than_model_0(tmp_path, cloth_raw):
+    """At the same rank a model-11 export decodes about as close to the raw as model 0
+    (the reference: a per-channel rank-C PCA of RGB), and its linear-domain fit is what makes it so."""
+    ref = np.asarray(rawm.open_raw(cloth_raw).values, np.float64)
+
+    def err(model, iters):
+        btf = write_bonn_btf(cloth_raw, tmp_path / f"{model}-{iters}.btf", components=16, colour_model=model,
+                             refine_iters=iters, progress=False)
+        back = np.asarray(rawm.open_raw(read_bonn_btf(btf, tmp_path / f"{model}-{iters}.raw",
+                                                       progress=False)).values)
+        return np.linalg.norm(back - ref) / np.linalg.norm(ref)
+
+    e0, e11, e11_log = err(0, 0), err(11, 60), err(11, 0)
+    assert e11 <= 1.03 * e0, (e11, e0)
+    assert e11_log > 1.08 * e0, (e11_log, e0)          # without the fit: the log-domain loss
+
+
 def test_dfmf_ubo2014_sampling_without_cosine(tmp_path):
     """151 x 151 UBO2014 directions; a file whose data lacks the cosine gets it on import."""
     d = sampling.directions("ubo2014")

@@ -49,7 +49,7 @@ def cmd_export(a):
         out = write_ubo2003(a.raw, a.output, gamma=a.gamma, order=a.order, progress=not a.quiet)
     else:
         out = write_bonn_btf(a.raw, a.output, components=a.components, colour_model=a.colour_model,
-                             progress=not a.quiet)
+                             refine_iters=a.fit_iters, progress=not a.quiet)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
 
 
@@ -72,8 +72,9 @@ def add_commands(sub):
             "Writes a raw BTF folder as a UBO2003-style zip of JPEGs or as a DFMF .btf file\n"
             "(!DFMF08FCR, float16 factors, the layout Bonn's btflib reads). A DFMF file keeps the first\n"
             "C principal components of each colour channel; the error falls with C (measured on the stone\n"
-            "sample, 16² texels, 16 spp: 14.8 % relative RMSE at C = 32, 6.4 % at C = 128, with\n"
-            "colour model 0; colour model 11 loses more: 24 % and 18.5 %).")
+            "sample, 16² texels, 16 spp, relative RMSE: colour model 0 14.1 % at C = 32, 6.8 % at\n"
+            "C = 128; colour model 11 14.3 % and 7.4 %, after its linear-domain fit, which costs\n"
+            "one pass over the raw per iteration).")
     p.add_argument("raw", help="raw BTF folder")
     p.add_argument("--to", choices=("ubo2003", "dfmf"), required=True, help="output format")
     p.add_argument("-o", "--output", required=True, type=output_file, help="file to write (.zip or .btf)")
@@ -84,5 +85,8 @@ def add_commands(sub):
                    help="DFMF components per colour channel, 1 .. 4096 (dfmf only)")
     p.add_argument("--colour-model", type=int, choices=(0, 11), default=0,
                    help="DFMF colour model: 0 = RGB, 11 = log Y, U/Y, V/Y (dfmf only)")
+    p.add_argument("--fit-iters", type=int_range(0, 10000), default=60,
+                   help="L-BFGS iterations of the colour-model-11 linear-domain fit per channel; "
+                        "0: log-domain PCA only (dfmf, colour model 11 only)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_export)

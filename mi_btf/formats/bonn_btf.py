@@ -61,6 +61,7 @@ BLOCK_BYTES = 64 << 20        #: float64 bytes of one decoded block (bounds the 
 RGB_TO_YUV = np.array([[0.299, 0.587, 0.114], [-0.14713, -0.28886, 0.436], [0.615, -0.51499, -0.10001]])
 #: btflib's fixed inverse (``undecorrelate.m``, ``mat_YUV2RGB``)
 YUV_TO_RGB = np.array([[1.0, 0.0, 1.13983], [1.0, -0.39465, -0.5806], [1.0, 2.03211, 0.0]])
+_RGB_TO_YUV_EXACT = np.linalg.inv(YUV_TO_RGB)        #: the encoder's RGB -> YUV, exactly what the reader inverts
 
 
 class _Reader:
@@ -205,17 +206,6 @@ def _to_rgb(d, model):
     return yuv @ YUV_TO_RGB.T
 
 
-def _from_rgb(rgb, model):
-    """The inverse of :func:`_to_rgb`: (log(Y + ε), U / (Y + ε), V / (Y + ε))."""
-    if model == 0:
-        return rgb
-    yuv = rgb @ np.linalg.inv(YUV_TO_RGB).T
-    y = yuv[..., 0] + EPS
-    if y.min() <= 0:
-        raise ValueError("colour model 11 needs Y > -1e-5 everywhere")
-    return np.stack([np.log(y), yuv[..., 1] / y, yuv[..., 2] / y], -1)
-
-
 def _check_factors(path, mm, f, rows, cols):
     """Refuse non-finite S, U or S·V values (read block by block, nothing kept)."""
     for c, fc in enumerate(f):
@@ -270,9 +260,71 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
     return Path(out)
 
 
+def _refine_fit(target_of_view, v_count, lt, u, sv, iters, weight_of_view=None, label="", progress=False):
+    r"""Refit one rank-k colour-model-11 channel so that what a reader decodes is closest.
+
+    A model-11 file stores :math:`D = U\,(SV)^T` per channel and the reader decodes
+    :math:`\hat Y = e^{D_1} - ε` and :math:`\hat U = D_2 ∘ (\hat Y + ε)` (likewise V). An SVD
+    of :math:`\log(Y + ε)` or :math:`U / (Y + ε)` spends its rank on relative error, most of it
+    in dark entries that hardly count in RGB. This minimises the decoded error itself,
+
+    .. math:: f(U, SV) = \tfrac12 \lVert g(U (SV)^T) - T \rVert^2 / \lVert T \rVert^2,
+
+    with :math:`g(D) = e^D - ε` (luminance, ``weight_of_view`` None) or :math:`g(D) = D ∘ W`
+    (chroma, W = :math:`\hat Y + ε`), by L-BFGS over both factors from the given start. With
+    :math:`G = (g(D) - T) ∘ g'(D)`: :math:`∇_U f = G\,SV`, :math:`∇_{SV} f = G^T U` (over
+    :math:`\lVert T \rVert^2`). One pass over the raw per iteration, a view at a time, so memory
+    stays O((rows + texels) · k).
+
+    target_of_view(v), weight_of_view(v) -> (lt, texels) float64; u: (v_count · lt, k) angular
+    factor; sv: (texels, k) texel factor. Returns the refined (u, sv).
+    """
+    import scipy.optimize
+    from tqdm import tqdm
+    rows, k = u.shape
+    cols = sv.shape[0]
+    bal = np.sqrt(np.linalg.norm(sv, axis=0) / np.maximum(np.linalg.norm(u, axis=0), 1e-30))
+    bal = np.where(bal > 0, bal, 1.0)
+    u, sv = u * bal, sv / bal                      # equal column norms: a well-conditioned start
+    norm2 = sum(float(np.square(target_of_view(v)).sum()) for v in range(v_count)) or 1.0
+
+    def fg(x):
+        uu = x[:rows * k].reshape(rows, k).astype(np.float32)          # float32 passes: 2x faster,
+        ss = x[rows * k:].reshape(cols, k).astype(np.float32)          # same fit (float16 is stored)
+        gu, gs, f = np.empty_like(uu), np.zeros_like(ss), 0.0
+        for v in range(v_count):
+            sl = slice(v * lt, (v + 1) * lt)
+            d = uu[sl] @ ss.T
+            if weight_of_view is None:
+                dg = np.exp(np.minimum(d, 50.0))
+                r = dg - np.float32(EPS) - target_of_view(v).astype(np.float32)
+            else:
+                dg = weight_of_view(v).astype(np.float32)
+                r = d * dg - target_of_view(v).astype(np.float32)
+            f += float(np.square(r).sum())
+            g = r * dg
+            gu[sl] = g @ ss
+            gs += g.T @ uu[sl]
+        return 0.5 * f / norm2, np.concatenate([gu.ravel(), gs.ravel()]).astype(np.float64) / norm2
+
+    bar = tqdm(total=iters, desc=f"  model 11 {label}: linear-domain fit", unit="it", disable=not progress,
+               leave=False)
+    res = scipy.optimize.minimize(fg, np.concatenate([u.ravel(), sv.ravel()]), jac=True, method="L-BFGS-B",
+                                  options={"maxiter": iters}, callback=lambda *_: bar.update())
+    bar.close()
+    return res.x[:rows * k].reshape(rows, k), res.x[rows * k:].reshape(cols, k)
+
+
 def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, scalar_size: int = 2,
-                   rotations: bool = True, progress: bool = True) -> Path:
-    """Export a raw BTF folder as a DFMF ``.btf`` file (cosine in the data, RGB scale 1)."""
+                   rotations: bool = True, progress: bool = True, refine_iters: int = 60) -> Path:
+    """Export a raw BTF folder as a DFMF ``.btf`` file (cosine in the data, RGB scale 1).
+
+    Each colour channel keeps its texel means and first ``components − 1`` principal components.
+    With colour model 11 the luminance channel starts from a fit of log(max(Y, τ) + ε),
+    τ = 0.1 · mean Y (floored so the rank is not spent on shadows), the chroma channels from
+    U / (Ŷ + ε) with the fitted Ŷ; each is then refined for ``refine_iters`` L-BFGS iterations
+    so that what a reader decodes is closest in the linear domain (:func:`_refine_fit`).
+    """
     from ..atomic import atomic_path
     raw = open_raw(raw_path)
     v_count, lt, h, w = raw.shape
@@ -280,23 +332,47 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
         raise ValueError("scalar_size must be 2, 4 or 8")
     if colour_model not in (0, 11):
         raise ValueError("colour model must be 0 (RGB) or 11 (log-Y, U/Y, V/Y)")
+    if refine_iters < 0:
+        raise ValueError("refine_iters must be >= 0")
     transform = RGB_TO_YUV if colour_model == 11 else np.eye(3)
     rows, cols = v_count * lt, h * w
     k = max(1, min(components, rows, cols))
 
+    fitted = {}
+
+    def yuv_of_view(v):
+        return (np.asarray(raw.values[v], np.float64) @ _RGB_TO_YUV_EXACT.T).reshape(lt, cols, 3)
+
+    def y_hat(v):                                                     # Y + ε as a reader decodes it
+        u0, sv0 = fitted[0]
+        return np.exp(np.minimum(u0[v * lt:(v + 1) * lt] @ sv0.T, 700.0))
+
+    if colour_model == 11:                                       # floor of the log-domain start
+        tau = 0.1 * max(sum(float(yuv_of_view(v)[..., 0].sum()) for v in range(v_count)) / (rows * cols), 0.0)
+
     def channel(c):
         """U (rows × k), S (k,), S·V (cols × k): the texel means plus the first k − 1
         principal components, from the streamed randomized PCA of the compressor
-        (one view per block, so memory stays O(texels · k))."""
+        (one view per block, so memory stays O(texels · k)); for colour model 11 then
+        refined so that the decoded channel is closest (:func:`_refine_fit`)."""
         from compress.pca import pca_randomized
 
         def block(v):
-            d = _from_rgb(np.asarray(raw.values[v], np.float64), colour_model)
-            return np.ascontiguousarray(d[..., c].reshape(lt, cols).T, dtype=np.float32)
+            if colour_model == 0:
+                d = np.asarray(raw.values[v], np.float64)[..., c].reshape(lt, cols)
+            elif c == 0:
+                d = np.log(np.maximum(yuv_of_view(v)[..., 0], tau) + EPS)
+            else:
+                d = yuv_of_view(v)[..., c] / y_hat(v)
+            return np.ascontiguousarray(d.T, dtype=np.float32)
 
         m, us, vt = pca_randomized(block, [lt] * v_count, k - 1, power_iters=3)
         sv = np.concatenate([m[:, None], us], 1)                     # texel side, S folded in
         u = np.concatenate([np.ones((rows, 1)), vt.T], 1)             # angular side
+        if colour_model == 11 and refine_iters > 0:
+            u, sv = _refine_fit(lambda v: yuv_of_view(v)[..., c], v_count, lt, u, sv, refine_iters,
+                                None if c == 0 else y_hat, "YUV"[c], progress)
+        fitted[c] = u, sv
         s = np.linalg.norm(sv, axis=0)
         pad = k - sv.shape[1]                                         # rank below k: zero components
         if pad > 0:
