@@ -9,14 +9,15 @@ A packed BTF reconstructs the image of measured view v and light l as
 
 where ``q`` are the stored layers, ``(o, d)`` their ranges and ``R[0] = 1``.
 At arbitrary directions the 3 × 3 (view, light) pairs of the Hatka–Haindl
-triangles are blended with weights ``w_view[a] · w_light[b]``, and texels are
+triangles are blended with weights ``w_view[a] · w_light[b] · cos θ_light / cos θ_b``
+(the apparent BRDF is blended on the light side), and texels are
 filtered bilinearly with wrap-around (texel centres at ``(i + ½) / W``).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .interp import lookup
+from .interp import cosine_weights, lookup
 
 
 def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
@@ -43,8 +44,9 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     return rows, cols, wts
 
 
-def interpolate(fetch, view_tri, light_tri, uv, view, light, height, width, filter="bilinear"):
-    """(N, 3) float64 Hatka–Haindl blend of ``fetch`` over 3 × 3 (view, light) pairs.
+def interpolate(fetch, view_tri, light_tri, light_dirs, uv, view, light, height, width, filter="bilinear"):
+    """(N, 3) float64 Hatka–Haindl blend of ``fetch`` over 3 × 3 (view, light) pairs,
+    of the apparent BRDF on the light side (:func:`~mi_btf.interp.cosine_weights`).
 
     fetch(v, l, rows, cols, wts) -> (N, 3) returns the spatially filtered value
     at measured view indices v (N,) and light indices l (N,).
@@ -52,6 +54,7 @@ def interpolate(fetch, view_tri, light_tri, uv, view, light, height, width, filt
     """
     vi, wv = lookup(view_tri, view)
     li, wl = lookup(light_tri, light)
+    wl = cosine_weights(li, wl, light, light_dirs)
     rows, cols, wts = texel_taps(uv, height, width, filter)
     out = np.zeros((len(vi), 3))
     for a in range(3):
@@ -91,13 +94,13 @@ def raw_fetch(raw):
 def decode(p, uv, view, light, components=None, filter="bilinear") -> np.ndarray:
     """(N, 3) decoded values of packed BTF p at uv (N, 2) and directions (N, 3)."""
     h, w = p.L.shape[2:]
-    return interpolate(packed_fetch(p, components), p.view_tri, p.light_tri, uv, view, light, h, w, filter)
+    return interpolate(packed_fetch(p, components), p.view_tri, p.light_tri, p.light_dirs, uv, view, light, h, w, filter)
 
 
 def decode_raw(raw, view_tri, light_tri, uv, view, light, filter="bilinear") -> np.ndarray:
     """(N, 3) raw BTF values with the same interpolation as :func:`decode`."""
     _, _, h, w = raw.shape
-    return interpolate(raw_fetch(raw), view_tri, light_tri, uv, view, light, h, w, filter)
+    return interpolate(raw_fetch(raw), view_tri, light_tri, raw.light_dirs, uv, view, light, h, w, filter)
 
 
 def decode_image(p, view: int, light: int, components=None) -> np.ndarray:

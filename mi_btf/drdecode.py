@@ -11,7 +11,9 @@ the reference agree:
 2. the Hatka–Haindl weights are :math:`w_i \propto |d \cdot n_i|` with
    :math:`n_i` the edge normal opposite vertex i (the volume of the tetrahedron
    (O, d, P_j, P_k)), normalized to sum 1;
-3. the value is :math:`\sum_{a,b} w^v_a w^l_b \sum_k \tilde L_k(s(v_a), x)\, R_{k, v_a, l_b}`
+3. on the light side the weights become :math:`w^l_b \cos θ_l / \cos θ_b` (the apparent
+   BRDF is blended, :func:`mi_btf.interp.cosine_weights`);
+4. the value is :math:`\sum_{a,b} w^v_a w^l_b \sum_k \tilde L_k(s(v_a), x)\, R_{k, v_a, l_b}`
    with :math:`\tilde L_k` the bilinearly filtered (wrapping) layer k.
 
 Every function here is traced into a kernel; none uses numpy on lanes.
@@ -43,9 +45,11 @@ class Tables:
     rec: object        # Float (T·16,): planes (3 edges × xyz), adj (3, Int32 bits), index (3, UInt32 bits), 0
     grid: object       # UInt32 (G·G,)
     grid_size: int
+    rcp_z: object      # Float (N,): 1 / cos θ of each measured direction (cosine_weights)
 
     @staticmethod
-    def from_numpy(tri) -> "Tables":
+    def from_numpy(tri, dirs) -> "Tables":
+        """Tables of triangulation `tri` over the measured unit directions `dirs` (N, 3)."""
         import mitsuba as mi
         tri = refine_grid(tri, DEVICE_GRID)
         t = len(tri.index)
@@ -53,8 +57,9 @@ class Tables:
         rec[:, :9] = np.asarray(tri.planes, np.float32).reshape(t, 9)
         rec[:, 9:12] = np.asarray(tri.adj, np.int32).reshape(t, 3).view(np.float32)
         rec[:, 12:15] = np.asarray(tri.index, np.uint32).reshape(t, 3).view(np.float32)
+        rcp_z = (1.0 / np.asarray(dirs, np.float64)[:, 2]).astype(np.float32)
         return Tables(mi.Float(rec.ravel()), mi.UInt32(np.ascontiguousarray(tri.grid, np.uint32).ravel()),
-                      int(tri.grid.shape[0]))
+                      int(tri.grid.shape[0]), mi.Float(rcp_z))
 
 
 def to_hemisphere(d):
@@ -125,6 +130,15 @@ def lookup(tab: Tables, d, active=True):
     return idx, [x / total for x in s]
 
 
+def light_lookup(tab: Tables, d, active=True):
+    """:func:`lookup` with the weights of :func:`mi_btf.interp.cosine_weights`:
+    w'_b = w_b cos θ_d / cos θ_b, so that the apparent BRDF is blended."""
+    import drjit as dr
+    idx, w = lookup(tab, d, active)
+    z = to_hemisphere(d).z
+    return idx, [wb * z * dr.gather(type(z), tab.rcp_z, ib, active) for ib, wb in zip(idx, w)]
+
+
 def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     """Flat texel indices (row·W + col, UInt32) and weights (Float) of the spatial
     filter at uv (Point2f); wraps with period 1, texel centres at (i + ½) / W."""
@@ -188,7 +202,7 @@ def packed_to_device(p, precision: str = "auto") -> Packed:
     L = mod.TensorXf16(lay.astype(np.float16)) if precision == "half" else mi.TensorXf(lay)
     R = mod.TensorXf16(np.ascontiguousarray(np.asarray(p.R, np.float16).transpose(1, 2, 0, 3)))
     return Packed(L, R, mi.UInt32(np.asarray(p.view_subset, np.uint32)),
-                  Tables.from_numpy(p.view_tri), Tables.from_numpy(p.light_tri))
+                  Tables.from_numpy(p.view_tri, p.view_dirs), Tables.from_numpy(p.light_tri, p.light_dirs))
 
 
 def _gather_f(arr, idx, active=True):
@@ -207,7 +221,7 @@ def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str 
     c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
     vi, wvt = lookup(data.view, wv, active)
-    li, wlt = lookup(data.light, wl, active)
+    li, wlt = light_lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
     Lf, Rf = data.L.array, data.R.array
     out = mi.Color3f(0.0)
@@ -301,7 +315,7 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
     c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
     vi, wvt = lookup(data.view, wv, active)
-    li, wlt = lookup(data.light, wl, active)
+    li, wlt = light_lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
     subs = [dr.gather(mi.UInt32, data.subset, vi[a], active) for a in range(3)]
     pick = lambda xs, a: dr.select(a == 0, xs[0], dr.select(a == 1, xs[1], xs[2]))
@@ -346,7 +360,8 @@ class Raw:
 def raw_to_device(raw, view_tri, light_tri) -> Raw:
     import mitsuba as mi
     vals = mi.Float(np.ascontiguousarray(raw.values, np.float32).ravel())
-    return Raw(vals, raw.shape, Tables.from_numpy(view_tri), Tables.from_numpy(light_tri))
+    return Raw(vals, raw.shape, Tables.from_numpy(view_tri, raw.view_dirs),
+               Tables.from_numpy(light_tri, raw.light_dirs))
 
 
 def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True):
@@ -355,7 +370,7 @@ def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True):
 
     v_count, lt, h, w = data.shape
     vi, wvt = lookup(data.view, wv, active)
-    li, wlt = lookup(data.light, wl, active)
+    li, wlt = light_lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
     out = mi.Color3f(0.0)
     for a in range(3):

@@ -7,7 +7,9 @@ vertices closes the cap: every measured direction on the border of the cap
 at the same azimuth, which carries the value of its measured twin. The value is
 thus extended continuously below the lowest measured inclination, constant
 along each meridian and interpolated in azimuth. Query directions below the
-horizon are first clamped onto it (z = 0).
+horizon are first clamped onto it (z = 0). On the light side the blend is of the
+apparent BRDF, value / cos θ_light, times the query's cosine (:func:`cosine_weights`),
+so that the extension does not gain energy.
 
 For a query P inside the spherical triangle P1 P2 P3 the weights are the
 volumes of the tetrahedra with the origin O opposite each vertex,
@@ -224,6 +226,27 @@ def hh_weights(tri: Triangulation, t, d) -> np.ndarray:
     s = np.abs(np.einsum("nk,nik->ni", d, tri.planes[np.asarray(t)].astype(np.float64)))
     total = s.sum(axis=1, keepdims=True)
     return s / np.maximum(total, 1e-30)
+
+
+def cosine_weights(idx, w, d, dirs) -> np.ndarray:
+    r"""(N, 3) light weights that blend the apparent BRDF, not the value.
+
+    A stored value already holds cos θ_light. Blending values would hold the value of
+    the last measured ring up to the horizon (energy gain: ×3 at 85° for a Lambertian);
+    instead the decoders blend :math:`A_b / \cos θ_b` and multiply by the query's cosine,
+
+    .. math:: \hat A(d) = \cos θ_d \sum_b w_b\, A_b / \cos θ_b
+              = \sum_b w'_b A_b, \qquad w'_b = w_b \cos θ_d / \cos θ_b,
+
+    where b runs over the triangle's vertices and θ_b is the inclination of the measured
+    direction ``idx_b`` (for a horizon vertex: its measured twin). Exact for a Lambertian,
+    continuous, and 0 at the horizon.
+
+    idx (N, 3) measured indices and w (N, 3) weights from :func:`lookup`; d (N, 3) the query
+    directions; dirs (M, 3) the measured unit directions (z > 0).
+    """
+    z = to_hemisphere(d)[:, 2:3]
+    return w * z / np.asarray(dirs, np.float64)[np.asarray(idx), 2]
 
 
 def lookup(tri: Triangulation, d) -> tuple[np.ndarray, np.ndarray]:

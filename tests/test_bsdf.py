@@ -50,7 +50,7 @@ def test_parity_half_precision(mi, cloth_btfz):
     def abs_fetch(v, l, rows, cols, wts):       # the reference sum with every term made positive
         return np.einsum("knj,nj,knc->nc", lay[:, sub[v][:, None], rows, cols], wts, r_abs[:, v, l, :])
 
-    bound = interpolate(abs_fetch, p.view_tri, p.light_tri, uv, wi, wo, *p.L.shape[2:]) * 2.0 ** -11
+    bound = interpolate(abs_fetch, p.view_tri, p.light_tri, p.light_dirs, uv, wi, wo, *p.L.shape[2:]) * 2.0 ** -11
     assert np.all(np.abs(got - ref) <= bound + 1e-7)
     assert np.abs(got - ref).max() > 0                   # it is float16, not float32
 

@@ -52,7 +52,8 @@ def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, cloth_16bit, variant
     p = read_packed(cloth_btfz)
     bsdf = mi.load_dict({"type": "btf", "filename": str(cloth_btfz)})
     angles = [((0, 0), (0, 0)), ((30, 60), (45, 200)), ((37, 17), (52, 291)), ((68, 133), (20, 10)),
-              ((80, 300), (10, 45))]                         # measured, between, and below 75°
+              ((80, 300), (10, 45)), ((20, 50), (85, 120)), ((45, 10), (88, 300))]  # measured, between,
+    # and below 75° for the view and (apparent-BRDF blend, docs/format.md §3.5 step 5) for the light
     w = h = 12
     y, x = np.mgrid[0:h, 0:w]
     uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * 1.7   # tiling 1.7: between texels

@@ -2,7 +2,8 @@
 // The packed-BTF decoder in GLSL ES 3.00: what mi_btf/drdecode.py does, from the same tables.
 //   1. parabolic-map grid cell -> start triangle, visibility walk of at most WALK_STEPS steps
 //   2. Hatka-Haindl weights w_i ~ |d . n_i| (n_i: edge normal opposite vertex i), sum 1
-//   3. sum over the 3 x 3 (view, light) pairs of sum_k L_k(s(v), uv) R[k, v, l]
+//   3. light weights w_b cos(theta_l) / cos(theta_b): the apparent BRDF is blended (cosineWeights)
+//   4. sum over the 3 x 3 (view, light) pairs of sum_k L_k(s(v), uv) R[k, v, l]
 // L layers are filtered by the hardware (bilinear + mipmaps; PCA is linear, so filtering
 // the layers filters the BTF), then dequantized: offset + scale * q.
 precision highp float;
@@ -25,6 +26,7 @@ uniform sampler2D uLPlanes;
 uniform isampler2D uLIndex;
 uniform isampler2D uLAdj;
 uniform isampler2D uLGrid;
+uniform sampler2D uLRcpZ;         // width Lt: 1 / cos(theta) of each measured light direction
 
 uniform int uComponents;          // components in use (layers 0..uComponents)
 uniform int uSubsets;
@@ -75,11 +77,19 @@ void lookupDir(sampler2D planes, isampler2D index, isampler2D adj, isampler2D gr
     idx = texelFetch(index, ivec2(0, t), 0).xyz;
 }
 
+// w'_b = w_b cos(theta_d) / cos(theta_b): blend value / cos(theta_light), restore the query's cosine
+vec3 cosineWeights(ivec3 idx, vec3 w, vec3 d) {
+    return w * toHemisphere(d).z * vec3(texelFetch(uLRcpZ, ivec2(idx.x, 0), 0).r,
+                                        texelFetch(uLRcpZ, ivec2(idx.y, 0), 0).r,
+                                        texelFetch(uLRcpZ, ivec2(idx.z, 0), 0).r);
+}
+
 vec3 decodeBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv, vec3 wl) {
     ivec3 vi, li;
     vec3 wvw, wlw;
     lookupDir(uVPlanes, uVIndex, uVAdj, uVGrid, wv, vi, wvw);
     lookupDir(uLPlanes, uLIndex, uLAdj, uLGrid, wl, li, wlw);
+    wlw = cosineWeights(li, wlw, wl);
     vec3 acc = vec3(0.0);
     for (int a = 0; a < 3; ++a) {
         int v = vi[a];

@@ -69,6 +69,9 @@ export class Renderer {
         this._tex2d("range", gl.RG32F, gl.RG, gl.FLOAT, S, C1, t.L_range);
         this._tex2d("R", gl.RGB16F, gl.RGB, gl.HALF_FLOAT, Lt, C1 * V, null);      // filled per component
         this._tex2d("subset", gl.R32I, gl.RED_INTEGER, gl.INT, V, 1, t.view_subset);
+        const dirs = t.light_dirs, rcpZ = new Float32Array(Lt);
+        for (let i = 0; i < Lt; ++i) rcpZ[i] = 1 / dirs[3 * i + 2];
+        this._tex2d("LrcpZ", gl.R32F, gl.RED, gl.FLOAT, Lt, 1, rcpZ);
         for (const pre of ["view", "light"]) {
             const T = t[`${pre}_planes`].shape[0], G = t[`${pre}_grid`].shape[0];
             const P = pre === "view" ? "V" : "L";
@@ -119,7 +122,8 @@ export class Renderer {
         gl.useProgram(p);
         const units = [["uL", "L", gl.TEXTURE_2D_ARRAY], ["uRange", "range"], ["uR", "R"], ["uSubset", "subset"],
                        ["uVPlanes", "Vplanes"], ["uVIndex", "Vindex"], ["uVAdj", "Vadj"], ["uVGrid", "Vgrid"],
-                       ["uLPlanes", "Lplanes"], ["uLIndex", "Lindex"], ["uLAdj", "Ladj"], ["uLGrid", "Lgrid"]];
+                       ["uLPlanes", "Lplanes"], ["uLIndex", "Lindex"], ["uLAdj", "Ladj"], ["uLGrid", "Lgrid"],
+                       ["uLRcpZ", "LrcpZ"]];
         units.forEach(([uname, tname, target], i) => {
             gl.activeTexture(gl.TEXTURE0 + i);
             gl.bindTexture(target || gl.TEXTURE_2D, this.tex[tname]);
