@@ -33,12 +33,23 @@ def sample_btfz(material: str = "cloth", res: int = 64) -> Path:
     return btf
 
 
-PEAK = "import resource; _peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024\n"
+#: ``_peak()``: this process's own peak resident MB (VmHWM). ``ru_maxrss`` is no use in a child:
+#: it inherits the parent's peak across fork and exec. ``_mem()``: current anonymous and
+#: file-mapped resident MB (a memory-mapped raw counts in RSS but is reclaimable).
+PEAK = """
+def _status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+_peak = lambda: _status("VmHWM")
+_mem = lambda: {"anon_mb": _status("RssAnon"), "mapped_mb": _status("RssFile")}
+"""
 
 
 def run_measured(code: str, cold_kernels: bool = False) -> dict:
     """Run Python `code` in a fresh interpreter, so its memory peak is its own. The code
-    may call ``_peak()`` (peak resident MB so far) and must print one JSON object as its
+    may call ``_peak()`` (its own peak resident MB so far) and ``_mem()`` and must print one JSON object as its
     last line. ``cold_kernels``: give it an empty home, so Dr.Jit's kernel cache
     (~/.drjit) is empty and compile times are real."""
     import tempfile

@@ -1,86 +1,138 @@
 """Rendering cost of the btf BSDF against Mitsuba's principled BSDF with a bitmap base colour.
 
-The same scene (scenes/preview_sphere.xml: sphere, environment map, sun), the same
-resolution and spp; each BSDF in fresh interpreters, interleaved, the median one reported:
-its warm render time (best of three renders after the first, kernels cached), the first
-render (with tracing and compilation, from an empty kernel cache), the kernel compile time
-from Dr.Jit's kernel history, and the peak resident memory.
-Usage: python benchmarks/render_bench.py [--spp 32] [--res 256] [--repeat 5]
+The same scene, resolution and spp; the BTF material swapped for ``principled`` with the
+BTF's head-on colour as a bitmap (same UV tiling). Cases: two scenes
+(scenes/preview_sphere.xml, scenes/cloth_drape.xml) × two files (the 64² cloth and a
+256² file, the 64² layers tiled 4 × 4, so that its memory traffic is that of a 256² file).
+Each (case, BSDF) runs in ``--repeat`` fresh interpreters with empty kernel caches,
+interleaved, so that drifting machine load hits both alike. Per interpreter: the median of
+three warm renders, the first render (tracing + compilation), the kernel compile time, the
+largest kernel's operation count and hash (Dr.Jit's kernel history) and the interpreter's
+own peak RSS (VmHWM). Reported: median and range over the interpreters, and the btf /
+principled ratio of the medians and of the slowest btf interpreter.
+
+Usage: python benchmarks/render_bench.py [--spp 32] [--res 256] [--repeat 10] [--update-readme]
 """
 import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, sample_btfz, save, table  # noqa: E402
+from _common import CACHE, ROOT, run_measured, sample_btfz, save, table  # noqa: E402
 
 CODE = """
-import json, time
+import json, re, statistics, tempfile, time
+from pathlib import Path
 import numpy as np
 from mi_btf.env import set_variant
 v = set_variant()
 import drjit as dr, mitsuba as mi
 import mi_btf
 mi_btf.register()
-from mi_btf.packed import read_packed
-kind, btf, spp, res = {kind!r}, {btf!r}, {spp}, {res}
+kind, btf, spp, res, scene_path = {kind!r}, {btf!r}, {spp}, {res}, Path({scene!r})
 params = dict(btf=btf, res=str(res), spp=str(spp))
-scene = mi.load_file({scene!r}, **params)
 if kind == "principled":
-    # same scene, the sphere's BSDF swapped for principled with the BTF's mean colour as a bitmap
-    p = read_packed(btf)
+    # the same XML with the btf BSDF replaced by principled + the BTF's head-on colour
     from mi_btf.decode import decode_image
-    albedo = np.clip(decode_image(p, 0, 0) * np.pi, 0, 1).astype(np.float32)   # head-on view and light
-    tex = {{"type": "bitmap", "bitmap": mi.Bitmap(albedo, mi.Bitmap.PixelFormat.RGB),
-           "raw": True, "to_uv": mi.ScalarTransform4f().scale([12, 6, 1])}}
-    bsdf = mi.load_dict({{"type": "principled", "base_color": tex, "roughness": 0.6}})
-    d = {{"type": "scene", "integrator": scene.integrator(), "sensor": scene.sensors()[0]}}
-    d.update({{f"e{{i}}": e for i, e in enumerate(scene.emitters())}})
-    d["sphere"] = {{"type": "ply", "filename": {mesh!r}, "face_normals": False, "bsdf": bsdf}}
-    scene = mi.load_dict(d)
+    from mi_btf.imageio import write_exr
+    from mi_btf.packed import read_packed
+    tmp = Path(tempfile.mkdtemp())
+    albedo = np.clip(decode_image(read_packed(btf), 0, 0) * np.pi, 0, 1).astype(np.float32)
+    write_exr(tmp / "albedo.exr", albedo)
+    text = scene_path.read_text()
+    block = re.search(r'<bsdf type="btf">(.*?)</bsdf>', text, re.S)
+    to_uv = re.search(r'<transform name="to_uv">.*?</transform>', block.group(1), re.S)
+    tex = ('<texture type="bitmap" name="base_color"><string name="filename" value="%s"/>'
+           '<boolean name="raw" value="true"/>%s</texture>' % (tmp / "albedo.exr", to_uv.group(0) if to_uv else ""))
+    text = text[:block.start()] + '<bsdf type="principled">' + tex + '<float name="roughness" value="0.6"/></bsdf>' \\
+        + text[block.end():]
+    (tmp / scene_path.name).write_text(text)
+    mi.file_resolver().prepend(str(scene_path.parent))
+    del params["btf"]
+    scene_path = tmp / scene_path.name
+scene = mi.load_file(str(scene_path), parallel=False, **params)
 dr.set_flag(dr.JitFlag.KernelHistory, True)
 t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=0); dr.eval(img); dr.sync_thread()
 first = time.perf_counter() - t
-hist = dr.kernel_history()
-compile_ms = sum(k.get("codegen_time", 0) + k.get("backend_time", 0) for k in hist)
+hist = [k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT]
+compile_s = sum(k.get("codegen_time", 0) + k.get("backend_time", 0) for k in hist) / 1e3
+big = max(hist, key=lambda k: k["operation_count"])
 warm = []
 for seed in range(1, 4):
     t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=seed); dr.eval(img); dr.sync_thread()
     warm.append(time.perf_counter() - t)
-warm = min(warm)
-print(json.dumps({{"first_s": first, "warm_s": warm, "compile_s": compile_ms / 1e3, "peak_rss_mb": _peak(),
+print(json.dumps({{"first_s": first, "warm_s": statistics.median(warm), "compile_s": compile_s,
+                   "ops": big["operation_count"], "hash": str(big["hash"]), "peak_rss_mb": _peak(),
                    "variant": v, "mean": float(np.asarray(img).mean())}}))
 """
 
 
+def tiled_btfz(btf: Path, times: int) -> Path:
+    """A packed file whose layers are those of `btf` tiled times × times (same R, tables):
+    the render-time memory traffic of a (times·H)² file, written in seconds."""
+    from mi_btf.packed import read_packed, tables_of, write_packed
+    out = btf.with_name(f"{btf.stem}_tiled{times}.btfz")
+    if out.is_file():
+        return out
+    p = read_packed(btf)
+    meta = dict(p.meta, height=p.meta["height"] * times, width=p.meta["width"] * times)
+    meta.pop("error_report", None)
+    meta["source"] = dict(meta.get("source", {}), note=f"{btf.name} layers tiled {times} x {times} (benchmark)")
+    tensors = {"L": np.tile(np.asarray(p.L), (1, 1, times, times)), "L_range": p.L_range, "R": p.R,
+               "view_subset": p.view_subset, "view_dirs": p.view_dirs, "light_dirs": p.light_dirs,
+               **tables_of("view", p.view_tri), **tables_of("light", p.light_tri)}
+    return write_packed(out, tensors, meta)
+
+
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--spp", type=int, default=32)
-    ap.add_argument("--res", type=int, default=256)
-    ap.add_argument("--repeat", type=int, default=5, help="fresh interpreters per BSDF, interleaved")
-    a, _ = ap.parse_known_args()
-    btf = sample_btfz("cloth", 64)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spp", type=int, default=32, help="samples per pixel")
+    ap.add_argument("--res", type=int, default=256, help="image side in pixels")
+    ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case and BSDF, interleaved")
+    ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
+    a = ap.parse_args()
+    b64 = sample_btfz("cloth", 64)
+    files = {"64²": b64, "256² (tiled)": tiled_btfz(b64, 4)}
+    scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
     kinds = ("principled", "btf")
-    runs = {k: [] for k in kinds}
-    for rep in range(a.repeat):      # interleaved, so that drifting machine load hits both alike
-        for kind in kinds:
-            r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
-                                         scene=str(ROOT / "scenes" / "preview_sphere.xml"),
-                                         mesh=str(ROOT / "scenes" / "meshes" / "sphere.ply")), cold_kernels=True)
-            runs[kind].append(r)
-            print(f"  {kind} #{rep + 1}: warm {r['warm_s']:.2f} s, first {r['first_s']:.2f} s", file=sys.stderr)
+    cases = [(s, f) for s in scenes for f in files]
+    runs = {(c, k): [] for c in cases for k in kinds}
+    for rep in range(a.repeat):
+        for case in cases:
+            for kind in kinds:
+                r = run_measured(CODE.format(kind=kind, btf=str(files[case[1]]), spp=a.spp, res=a.res,
+                                             scene=str(scenes[case[0]])), cold_kernels=True)
+                runs[case, kind].append(r)
+                print(f"  {case[0]}, {case[1]}, {kind} #{rep + 1}: warm {r['warm_s']:.3f} s, "
+                      f"{r['ops']} ops", file=sys.stderr)
     rows = []
-    for kind in kinds:       # the median interpreter of each kind (its warm time; the rest from the same run)
-        rs = sorted(runs[kind], key=lambda r: r["warm_s"])
-        r = dict(rs[len(rs) // 2], bsdf=kind, warm_range=f"{rs[0]['warm_s']:.2f}–{rs[-1]['warm_s']:.2f}")
-        rows.append(r)
-    for r in rows:
-        r["ratio"] = r["warm_s"] / rows[0]["warm_s"]
-    text = (f"scenes/preview_sphere.xml at {a.res}², {a.spp} spp, path tracer depth 3, {rows[0]['variant']}; "
-            f"median of {a.repeat} fresh interpreters per BSDF, run interleaved:\n\n"
-            + table(rows, [("bsdf", "BSDF", "s"), ("warm_s", "render (s)", ".2f"), ("warm_range", "range (s)", "s"),
-                           ("ratio", "time / principled", ".2f"), ("first_s", "first render (s)", ".2f"),
-                           ("compile_s", "kernel compile (s)", ".2f"), ("peak_rss_mb", "peak RSS (MB)", ".0f")]))
+    for case in cases:
+        base = float(np.median([r["warm_s"] for r in runs[case, "principled"]]))
+        for kind in kinds:
+            rs = runs[case, kind]
+            w = np.array([r["warm_s"] for r in rs])
+            rows.append({"scene": case[0], "file": case[1], "bsdf": kind, "processes": len(rs),
+                         "warm_s": float(np.median(w)), "range": f"{w.min():.3f}–{w.max():.3f}",
+                         "ratio": float(np.median(w)) / base, "ratio_slowest": float(w.max()) / base,
+                         "first_s": float(np.median([r["first_s"] for r in rs])),
+                         "compile_s": float(np.median([r["compile_s"] for r in rs])),
+                         "kernels": len({(r["ops"], r["hash"]) for r in rs}),
+                         "ops": "/".join(sorted({str(r["ops"]) for r in rs})),
+                         "peak_rss_mb": float(np.median([r["peak_rss_mb"] for r in rs])),
+                         "variant": rs[0]["variant"]})
+    text = (f"{a.res}², {a.spp} spp, {rows[0]['variant']}; each row: {a.repeat} fresh interpreters with empty "
+            "kernel caches, all cases interleaved; render = median of 3 warm renders per interpreter; ratio = "
+            "median / principled median, slowest = slowest interpreter / principled median; kernels = distinct "
+            "(operation count, hash) of the largest kernel over the interpreters; peak RSS = the interpreter's "
+            "own VmHWM (median).\n\n"
+            + table(rows, [("scene", "scene", "s"), ("file", "file", "s"), ("bsdf", "BSDF", "s"),
+                           ("warm_s", "render (s)", ".3f"), ("range", "range (s)", "s"),
+                           ("ratio", "ratio", ".2f"), ("ratio_slowest", "slowest", ".2f"),
+                           ("first_s", "first render (s)", ".2f"), ("compile_s", "compile (s)", ".2f"),
+                           ("kernels", "kernels", "d"), ("ops", "operations", "s"),
+                           ("peak_rss_mb", "peak RSS (MB)", ".0f")]))
     save("render", rows, text)
 
 

@@ -29,6 +29,29 @@ from .interp import WALK_STEPS, refine_grid
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
 
 
+ALIGN = 64           # bytes: the widest alignment Dr.Jit's LLVM back end asks of a packet source
+
+
+def aligned(a, dtype=None) -> np.ndarray:
+    """`a` as a C-contiguous array whose data starts on an :data:`ALIGN`-byte boundary
+    (a copy only when it does not already).
+
+    On the LLVM back end Dr.Jit maps a host array without copying and marks it *unaligned*
+    unless its address is a multiple of min(64, vector width × item size); a packet gather
+    from an unaligned source silently becomes one gather per value. numpy aligns to 16
+    bytes only, so without this the traced kernel, its speed and its hash depended on
+    where malloc happened to put each table: a different kernel in different processes.
+    """
+    a = np.asarray(a, dtype)
+    if a.flags.c_contiguous and a.ctypes.data % ALIGN == 0:
+        return a
+    buf = np.empty(a.nbytes + ALIGN, np.uint8)
+    off = (-buf.ctypes.data) % ALIGN
+    out = buf[off:off + a.nbytes].view(a.dtype).reshape(a.shape)
+    out[...] = a
+    return out
+
+
 def _mod(i, n: int):
     """Non-negative i mod n for Int32 lanes."""
     import drjit as dr
@@ -58,8 +81,8 @@ class Tables:
         rec[:, 9:12] = np.asarray(tri.adj, np.int32).reshape(t, 3).view(np.float32)
         rec[:, 12:15] = np.asarray(tri.index, np.uint32).reshape(t, 3).view(np.float32)
         rcp_z = (1.0 / np.asarray(dirs, np.float64)[:, 2]).astype(np.float32)
-        return Tables(mi.Float(rec.ravel()), mi.UInt32(np.ascontiguousarray(tri.grid, np.uint32).ravel()),
-                      int(tri.grid.shape[0]), mi.Float(rcp_z))
+        return Tables(mi.Float(aligned(rec.ravel())), mi.UInt32(aligned(tri.grid, np.uint32).ravel()),
+                      int(tri.grid.shape[0]), mi.Float(aligned(rcp_z)))
 
 
 def to_hemisphere(d):
@@ -199,9 +222,9 @@ def packed_to_device(p, precision: str = "auto") -> Packed:
         raise ValueError(f"precision must be 'auto', 'half' or 'single', not {precision!r}")
     lay = np.ascontiguousarray(p.layers().transpose(1, 2, 3, 0))             # (S, H, W, C+1)
     mod = _jit_module()
-    L = mod.TensorXf16(lay.astype(np.float16)) if precision == "half" else mi.TensorXf(lay)
-    R = mod.TensorXf16(np.ascontiguousarray(np.asarray(p.R, np.float16).transpose(1, 2, 0, 3)))
-    return Packed(L, R, mi.UInt32(np.asarray(p.view_subset, np.uint32)),
+    L = mod.TensorXf16(aligned(lay, np.float16)) if precision == "half" else mi.TensorXf(aligned(lay, np.float32))
+    R = mod.TensorXf16(aligned(np.asarray(p.R, np.float16).transpose(1, 2, 0, 3)))
+    return Packed(L, R, mi.UInt32(aligned(p.view_subset, np.uint32)),
                   Tables.from_numpy(p.view_tri, p.view_dirs), Tables.from_numpy(p.light_tri, p.light_dirs))
 
 
@@ -212,15 +235,17 @@ def _gather_f(arr, idx, active=True):
     return mi.Float(dr.gather(type(arr), arr, idx, active))
 
 
-def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str = "bilinear", active=True):
+def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str = "bilinear", active=True,
+           view=None):
     """Color3f: decoded value (apparent BRDF × cos θ_light) at uv (Point2f) for view
-    wv and light wl (Vector3f, texture frame), using the first `components`."""
+    wv and light wl (Vector3f, texture frame), using the first `components`.
+    ``view``: the result of :func:`lookup` for wv, when the caller has it already."""
     import drjit as dr
     import mitsuba as mi
 
     c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    vi, wvt = lookup(data.view, wv, active)
+    vi, wvt = view if view is not None else lookup(data.view, wv, active)
     li, wlt = light_lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
     Lf, Rf = data.L.array, data.R.array
@@ -279,11 +304,11 @@ def packets_of(data: Packed) -> Packets:
     c, s, h, w, v, lt = data.shape
     lay = np.asarray(data.L.numpy()).reshape(s * h * w, c + 1)
     arr = mod.Float16 if lay.dtype == np.float16 else mod.Float
-    pieces = [(k, n, arr(np.ascontiguousarray(lay[:, k:k + n]).ravel())) for k, n in _chunks(c + 1)]
+    pieces = [(k, n, arr(aligned(lay[:, k:k + n]).ravel())) for k, n in _chunks(c + 1)]
     pr = -(-(c + 1) * 3 // PACKET)
     r = np.zeros((v * lt, pr * PACKET), np.float16)
     r[:, :(c + 1) * 3] = np.asarray(data.R.numpy(), np.float16).reshape(v * lt, (c + 1) * 3)
-    return Packets(pieces, mod.Float16(r.ravel()), pr)
+    return Packets(pieces, mod.Float16(aligned(r).ravel()), pr)
 
 
 def _jit_module():
@@ -305,7 +330,7 @@ def _gather_packet(arr, index, width: int, active):
 
 
 def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int | None = None,
-                   filter: str = "bilinear", active=True):
+                   filter: str = "bilinear", active=True, view=None):
     """:func:`decode` from the packet copy: the same sum, with the three view vertices
     as a symbolic loop (which keeps the megakernel small) and each texel's and pair's
     values read as whole packets."""
@@ -314,7 +339,7 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
 
     c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    vi, wvt = lookup(data.view, wv, active)
+    vi, wvt = view if view is not None else lookup(data.view, wv, active)
     li, wlt = light_lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
     subs = [dr.gather(mi.UInt32, data.subset, vi[a], active) for a in range(3)]
@@ -359,17 +384,17 @@ class Raw:
 
 def raw_to_device(raw, view_tri, light_tri) -> Raw:
     import mitsuba as mi
-    vals = mi.Float(np.ascontiguousarray(raw.values, np.float32).ravel())
+    vals = mi.Float(aligned(raw.values, np.float32).ravel())
     return Raw(vals, raw.shape, Tables.from_numpy(view_tri, raw.view_dirs),
                Tables.from_numpy(light_tri, raw.light_dirs))
 
 
-def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True):
+def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True, view=None):
     """Color3f: raw BTF values with the same interpolation as :func:`decode`."""
     import mitsuba as mi
 
     v_count, lt, h, w = data.shape
-    vi, wvt = lookup(data.view, wv, active)
+    vi, wvt = view if view is not None else lookup(data.view, wv, active)
     li, wlt = light_lookup(data.light, wl, active)
     taps, twts = texel_taps(uv, h, w, filter)
     out = mi.Color3f(0.0)

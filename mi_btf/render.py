@@ -34,7 +34,9 @@ def load_scene(path, variant: str | None = None, **params):
     if not Path(path).is_file():
         raise FileNotFoundError(f"{path}: scene file not found")
     try:
-        return mi.load_file(str(path), **{k: str(v) for k, v in params.items()})
+        # serial loading: Mitsuba's parallel loader numbers the objects (emitter ids baked
+        # into the kernel) in thread order, so the traced kernel's hash would vary per process
+        return mi.load_file(str(path), parallel=False, **{k: str(v) for k, v in params.items()})
     except RuntimeError as e:
         # Mitsuba wraps errors from Python plugins with their traceback: keep the message
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
