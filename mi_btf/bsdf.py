@@ -20,8 +20,10 @@ towards the camera and ``wo`` towards the light, so
 .. math::  \mathrm{eval}(x, \omega_i, \omega_o) = \mathrm{scale} \cdot A(x_{uv}, \omega_i, \omega_o),
 
 evaluated in the texture frame (the local frame rotated so that x follows
-the texture u axis after ``to_uv``). Sampling is cosine-weighted with
-``weight = eval / pdf``.
+the texture u axis after ``to_uv``). Sampling draws light directions from tables of
+the measured data (:mod:`mi_btf.importance`: per measured view, the tile-mean value on a
+cos θ × φ grid, mixed with a cosine lobe), with the exact mixture density and
+``weight = eval / pdf``; the flags say glossy when the tables peak well above a cosine.
 """
 from __future__ import annotations
 
@@ -47,27 +49,46 @@ def _stat_key(kind, path, *extra):
     return (kind, str(Path(path).resolve()), st.st_mtime_ns, st.st_size, mi.variant(), *extra)
 
 
+#: A material is flagged glossy (not diffuse) when some view's sampling table peaks more
+#: than this many times higher than a cosine lobe (:func:`mi_btf.importance.glossiness`).
+GLOSSY_PEAK = 3.0
+
+
+def _sampling(tile_mean, light_tri, light_dirs):
+    """(importance.Device, glossiness) of the sampling tables of a file."""
+    from . import importance
+    t = importance.build_tables(tile_mean, light_tri, light_dirs)
+    return importance.Device.from_tables(t), importance.glossiness(t)
+
+
 def load_packed(path, precision="auto"):
-    """Device data of a packed file and its render-time packet copy, read once per file
-    and variant: (:class:`~mi_btf.drdecode.Packed`, :class:`~mi_btf.drdecode.Packets`)."""
+    """Device data of a packed file, its render-time packet copy and its sampling tables,
+    read once per file and variant: (:class:`~mi_btf.drdecode.Packed`,
+    :class:`~mi_btf.drdecode.Packets`, (:class:`~mi_btf.importance.Device`, glossiness))."""
     from .drdecode import packed_to_device, packets_of
+    from .importance import tile_means_packed
     from .packed import read_packed
     key = _stat_key("packed", path, precision)
     if key not in _CACHE:
-        data = packed_to_device(read_packed(path), precision)
-        _CACHE[key] = (data, packets_of(data))
+        p = read_packed(path)
+        data = packed_to_device(p, precision)
+        _CACHE[key] = (data, packets_of(data), _sampling(tile_means_packed(p), p.light_tri, p.light_dirs))
     return _CACHE[key]
 
 
 def load_raw(path):
-    """Device data of a raw BTF folder (float32) with its triangulations."""
+    """Device data of a raw BTF folder (float32) with its triangulations, and its
+    sampling tables: (:class:`~mi_btf.drdecode.Raw`, (Device, glossiness))."""
     from .drdecode import raw_to_device
+    from .importance import tile_means_raw
     from .interp import triangulate
     from .raw import open_raw
     key = _stat_key("raw", Path(path) / "values.npy")
     if key not in _CACHE:
         raw = open_raw(path)
-        _CACHE[key] = raw_to_device(raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs))
+        lt = triangulate(raw.light_dirs)
+        _CACHE[key] = (raw_to_device(raw, triangulate(raw.view_dirs), lt),
+                       _sampling(tile_means_raw(raw), lt, raw.light_dirs))
     return _CACHE[key]
 
 
@@ -96,7 +117,7 @@ def _make_class():
     import drjit as dr
     import mitsuba as mi
 
-    from . import drdecode
+    from . import drdecode, importance
 
     class BTFBSDF(mi.BSDF):
         """Measured BTF, Hatka–Haindl interpolated, PCA-decoded in Dr.Jit."""
@@ -119,10 +140,10 @@ def _make_class():
                 self.path = str(resolve(str(fname)))
                 if not os.path.isfile(self.path):
                     raise FileNotFoundError(f"btf: packed file {fname!r} not found (resolved to {self.path})")
-                data, self._packets = load_packed(self.path, self.precision)
+                data, self._packets, (self._imp, gloss) = load_packed(self.path, self.precision)
                 self.raw = None
                 self.L, self.R = data.L, data.R
-                self._subset, self._view, self._light = data.subset, data.view, data.light
+                self._subset, self._view_tab, self._light = data.subset, data.view, data.light
                 c = data.shape[0]
                 k = c if int(requested) < 0 else requested
                 if not 0 <= int(k) <= c:
@@ -130,12 +151,14 @@ def _make_class():
                 self.components = int(k)
             else:
                 self.path = str(resolve(str(rawname)))
-                self.raw = load_raw(self.path)
+                self.raw, (self._imp, gloss) = load_raw(self.path)
                 self.components = None
             self.scale = mi.Float(float(props.get("scale", 1.0)))
             self.to_uv = _uv_matrix(props.get("to_uv", mi.ScalarTransform4f()))
             self._set_uv(self.to_uv)
-            flags = mi.BSDFFlags.DiffuseReflection | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
+            self.glossiness = gloss
+            self._lobe = mi.BSDFFlags.GlossyReflection if gloss > GLOSSY_PEAK else mi.BSDFFlags.DiffuseReflection
+            flags = self._lobe | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
             self.m_components = [flags]
             self.m_flags = flags
 
@@ -152,48 +175,69 @@ def _make_class():
             y = hand * (d.y * ex - d.x * ey)
             return mi.Vector3f(x, y, d.z)
 
+        def _from_texture_frame(self, d):
+            """The inverse of :meth:`_texture_frame` (a rotation, then the handedness)."""
+            ex, ey, hand = self._frame
+            y = hand * d.y
+            return mi.Vector3f(d.x * ex - y * ey, d.x * ey + y * ex, d.z)
+
         def _uv(self, si):
             a, b, c, d = self._uv_lin
             return mi.Point2f(a * si.uv.x + b * si.uv.y + self._uv_off[0],
                               c * si.uv.x + d * si.uv.y + self._uv_off[1])
 
-        def _value(self, si, wo, active):
+        def _view(self, si, active):
+            """Texture-frame view direction and its Hatka–Haindl lookup (shared by the
+            decode and the sampling density)."""
             wv = self._texture_frame(si.wi)
+            tab = self.raw.view if self.raw is not None else self._view_tab
+            return wv, drdecode.lookup(tab, wv, active)
+
+        def _value(self, si, wo, active, view):
+            wv, look = view
             wl = self._texture_frame(wo)
             uv = self._uv(si)
             active = active & (si.wi.z > 0) & (wo.z > 0)
             if self.raw is not None:
-                val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active)
+                val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active, look)
             else:
-                data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
+                data = drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light)
                 if self._packets is None:         # L or R carry gradients: decode the tensors
-                    val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active)
+                    val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active, look)
                 else:
                     val = drdecode.decode_packets(data, self._packets, uv, wv, wl, self.components,
-                                                  self.filter, active)
+                                                  self.filter, active, look)
             return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
 
+        def _pdf(self, si, wo, active, view):
+            _, (vi, wvt) = view
+            ok = active & (si.wi.z > 0) & (wo.z > 0)
+            return importance.pdf(self._imp, vi, wvt, self._texture_frame(wo), ok)
+
         def eval(self, ctx, si, wo, active=True):
-            return self._value(si, wo, active)
+            return self._value(si, wo, active, self._view(si, active))
 
         def pdf(self, ctx, si, wo, active=True):
-            ok = active & (si.wi.z > 0) & (wo.z > 0)
-            return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
+            return self._pdf(si, wo, active, self._view(si, active))
 
         def eval_pdf(self, ctx, si, wo, active=True):
-            return self._value(si, wo, active), self.pdf(ctx, si, wo, active)
+            view = self._view(si, active)
+            return self._value(si, wo, active, view), self._pdf(si, wo, active, view)
 
         def sample(self, ctx, si, sample1, sample2, active=True):
-            wo = mi.warp.square_to_cosine_hemisphere(sample2)
-            pdf = mi.warp.square_to_cosine_hemisphere_pdf(wo)
-            active = active & (si.wi.z > 0) & (pdf > 0)
+            active = active & (si.wi.z > 0)
+            view = self._view(si, active)
+            _, (vi, wvt) = view
+            wo = self._from_texture_frame(importance.sample(self._imp, vi, wvt, sample1, sample2, active))
+            pdf = self._pdf(si, wo, active, view)
+            active = active & (pdf > 0)
             bs = dr.zeros(mi.BSDFSample3f)
             bs.wo = wo
             bs.pdf = dr.select(active, pdf, 0.0)
             bs.eta = 1.0
-            bs.sampled_type = mi.UInt32(+mi.BSDFFlags.DiffuseReflection)
+            bs.sampled_type = mi.UInt32(+self._lobe)
             bs.sampled_component = 0
-            value = self._value(si, wo, active)
+            value = self._value(si, wo, active, view)
             return bs, dr.select(active, value / dr.maximum(pdf, 1e-20), 0.0)
 
         def traverse(self, callback):
@@ -213,7 +257,7 @@ def _make_class():
                 if dr.grad_enabled(self.L) or dr.grad_enabled(self.R):
                     self._packets = None
                 elif "L" in keys or "R" in keys or self._packets is None:
-                    data = drdecode.Packed(self.L, self.R, self._subset, self._view, self._light)
+                    data = drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light)
                     self._packets = drdecode.packets_of(data)
 
         def to_string(self):

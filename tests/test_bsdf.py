@@ -154,7 +154,14 @@ def test_weight_is_eval_over_pdf(mi, cloth_btfz):
     w, val, pdf, spdf = (np.asarray(x.numpy()) for x in (w, val, pdf, bs.pdf))
     assert np.allclose(pdf, spdf, rtol=1e-6)
     assert np.allclose(w, val / pdf, rtol=1e-6, atol=0)
-    assert np.allclose(bsdf.pdf(ctx, si, bs.wo).numpy(), np.asarray(bs.wo.z) / np.pi, rtol=1e-5)
+    # the density against the numpy reference of the data-driven sampler
+    from mi_btf import importance
+    from mi_btf.interp import lookup
+    p = read_packed(cloth_btfz)
+    tables = importance.build_tables(importance.tile_means_packed(p), p.light_tri, p.light_dirs)
+    vi, vw = lookup(p.view_tri, wi)
+    ref = importance.reference_pdf(tables, vi, vw, np.asarray(bs.wo.numpy()).T)
+    assert np.allclose(bsdf.pdf(ctx, si, bs.wo).numpy(), ref, rtol=1e-4)
 
 
 def test_traverse_update_and_gradient(mi, cloth_btfz):

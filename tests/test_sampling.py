@@ -1,0 +1,124 @@
+"""Importance sampling from the data (mi_btf.importance): exact densities, χ² against
+the sampler's own histogram for every sample material, flags that follow the material,
+and lower variance than cosine sampling on a glossy one."""
+import numpy as np
+import pytest
+
+from conftest import random_queries
+from mi_btf import importance
+from mi_btf.interp import lookup, triangulate
+from mi_btf.raw import open_raw
+
+
+@pytest.fixture(scope="module")
+def samples(tmp_path_factory, variant):
+    """Every sample material: a small raw BTF and its packed file (defaults)."""
+    from compress import compress_file
+    from mi_btf.synth.materials import MATERIALS
+    from mi_btf.synth.render import synth_raw
+    d = tmp_path_factory.mktemp("sampling")
+    out = {}
+    for name in MATERIALS:
+        synth_raw(name, d / f"{name}.raw", res=8, spp=4, mesh_res=48, progress=False)
+        compress_file(d / f"{name}.raw", d / f"{name}.btfz", progress=False)
+        out[name] = (d / f"{name}.raw", d / f"{name}.btfz")
+    return out
+
+
+def _bsdf(params):
+    import mitsuba as mi
+    import mi_btf
+    mi_btf.register()
+    return mi.load_dict({"type": "btf", **params})
+
+
+def _si(n, uv, wi):
+    import drjit as dr
+    import mitsuba as mi
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi = mi.Vector3f(*np.asarray(wi, np.float32).T)
+    si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    return si
+
+
+@pytest.mark.parametrize("theta", [0.0, 30.0, 60.0, 75.0])
+def test_chi2_every_sample_material(samples, theta):
+    """mitsuba.chi2: the histogram of sample() matches pdf() for each material."""
+    from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
+    import mi_btf
+    mi_btf.register()
+    t = np.radians(theta)
+    wi = [float(np.sin(t) * np.cos(0.7)), float(np.sin(t) * np.sin(0.7)), float(np.cos(t))]
+    for name, (_, btfz) in samples.items():
+        sample, pdf = BSDFAdapter("btf", {"type": "btf", "filename": str(btfz)}, wi=wi, uv=[0.3, 0.6])
+        # ires 16: the density is piecewise constant, so its bin integrals need a fine quadrature
+        chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf, sample_dim=3,
+                             sample_count=200_000, res=32, ires=16)
+        assert chi2.run(), (name, chi2.messages)
+
+
+@pytest.mark.parametrize("mode", ["packed", "raw"])
+def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
+    """pdf() equals the numpy reference mixture for random views and directions, sample()
+    returns that pdf and weight = eval / pdf, for a raw folder and a packed file."""
+    import mitsuba as mi
+    from mi_btf.packed import read_packed
+    ctx = mi.BSDFContext()
+    n = 2000
+    rng = np.random.default_rng(3)
+    for name, (raw_path, btfz) in samples.items():
+        if mode == "raw":
+            raw = open_raw(raw_path)
+            vt, lt, ldirs, tm = (triangulate(raw.view_dirs), triangulate(raw.light_dirs), raw.light_dirs,
+                                 importance.tile_means_raw(raw))
+            bsdf = _bsdf({"raw": str(raw_path)})
+        else:
+            p = read_packed(btfz)
+            vt, lt, ldirs, tm = p.view_tri, p.light_tri, p.light_dirs, importance.tile_means_packed(p)
+            bsdf = _bsdf({"filename": str(btfz)})
+        tables = importance.build_tables(tm, lt, ldirs)
+        uv, wi, wo = random_queries(n, seed=5)
+        si = _si(n, uv, wi)
+        vi, vw = lookup(vt, wi)
+        got = np.asarray(bsdf.pdf(ctx, si, mi.Vector3f(*wo.T.astype(np.float32))).numpy())
+        assert np.allclose(got, importance.reference_pdf(tables, vi, vw, wo), rtol=1e-4, atol=1e-7), name
+        s1 = mi.Float(rng.random(n).astype(np.float32))
+        s2 = mi.Point2f(*rng.random((2, n)).astype(np.float32))
+        bs, w = bsdf.sample(ctx, si, s1, s2)
+        val, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
+        w, val, pdf, spdf = (np.asarray(x.numpy()) for x in (w, val, pdf, bs.pdf))
+        assert np.all(spdf > 0) and np.allclose(pdf, spdf, rtol=1e-6), name
+        assert np.allclose(w, val / pdf, rtol=1e-5, atol=0), name
+
+
+def test_flags_follow_the_material(samples):
+    """Glossy where the data peaks (the GGX-coated samples), diffuse elsewhere."""
+    import mitsuba as mi
+    from mi_btf.synth.materials import MATERIALS
+    for name, (_, btfz) in samples.items():
+        b = _bsdf({"filename": str(btfz)})
+        glossy = bool(b.flags() & mi.BSDFFlags.GlossyReflection)
+        assert glossy == ("ggx" in MATERIALS[name].summary.lower()), (name, b.glossiness)
+        assert bool(b.flags() & mi.BSDFFlags.DiffuseReflection) != glossy
+
+
+def test_data_sampling_lowers_variance_on_a_glossy_material(samples):
+    """Directional albedo ∫ eval dω of the embossed sample near its highlight: the
+    estimator's variance with data-driven samples is under half of cosine sampling's,
+    and both estimate the same mean."""
+    import mitsuba as mi
+    bsdf = _bsdf({"filename": str(samples["embossed"][1])})
+    ctx = mi.BSDFContext()
+    n = 200_000
+    rng = np.random.default_rng(4)
+    wi = np.tile([[np.sin(0.6), 0.0, np.cos(0.6)]], (n, 1))
+    uv = rng.random((n, 2))
+    si = _si(n, uv, wi)
+    bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
+                        mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+    cos_wo = mi.warp.square_to_cosine_hemisphere(mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+    cos = np.asarray(bsdf.eval(ctx, si, cos_wo).numpy()) / np.maximum(np.asarray(cos_wo.z) / np.pi, 1e-20)
+    dat = np.asarray(w.numpy())
+    assert np.allclose(dat.mean(axis=1), cos.mean(axis=1), rtol=0.03)
+    assert dat.var(axis=1).sum() < 0.5 * cos.var(axis=1).sum(), (dat.var(axis=1), cos.var(axis=1))
