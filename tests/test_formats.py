@@ -98,8 +98,8 @@ def test_dfmf_colour_model_11_loses_no_more_than_model_0(tmp_path, cloth_raw):
         return np.linalg.norm(back - ref) / np.linalg.norm(ref)
 
     e0, e11, e11_log = err(0, 0), err(11, 60), err(11, 0)
-    assert e11 <= 1.03 * e0, (e11, e0)
-    assert e11_log > 1.08 * e0, (e11_log, e0)          # without the fit: the log-domain loss
+    assert e11 <= 1.1 * e0, (e11, e0, e11_log)
+    assert e11 < 0.97 * e11_log, (e11, e11_log, e0)     # the fit is what closes the gap
 
 
 def test_dfmf_ubo2014_sampling_without_cosine(tmp_path):

@@ -25,7 +25,7 @@ def test_white_furnace_conserves_energy(variant, ubo, name):
         img = R.render_furnace(ss, ubo[v], res=12, spp=16)
         assert img.max() <= 1 + 1e-5
         assert img.min() >= 0
-        if name != "embossed":                      # two bounces of a white diffuse surface
+        if "ggx" not in MATERIALS[name].summary.lower():   # two bounces of a white diffuse surface
             assert img.mean() > 0.85
 
 
@@ -100,3 +100,42 @@ def test_interpolation_error_between_measured_directions(variant, cloth_raw):
     assert measured < 1e-5                           # same seed, same samples: the raw value itself
     assert 0.02 < between < 0.5
     print(f"relative RMSE of interpolation: measured {measured:.2e}, between {between:.3f}")
+
+
+#: internal repeats per tile of the patterned samples (cloth: a 4-yarn weave, 8 yarns;
+#: embossed: 4 diamonds), where a wrap must look exactly like the same phase inside
+REPEATS = {"cloth": 2, "embossed": 4}
+
+
+@pytest.mark.parametrize("name", sorted(MATERIALS))
+def test_every_material_tiles_exactly(variant, name):
+    """The difference across the tile wrap (last column to first, last row to first) lies
+    within the interior differences; for a patterned sample it equals the difference at the
+    same phase inside the tile (the cloth used to have a dark last column: 0.566 of the mean
+    against 0.73 at the same weave gap inside)."""
+    res = 32
+    pairs = sampling.angles_to_dirs(np.array([0.0, 40.0, 0.0, 30.0]), np.array([0.0, 30.0, 0.0, 200.0]))
+    ss = R.build_scene(name, 96)
+    for view, light in ((pairs[0], pairs[2:3]), (pairs[1], pairs[3:4])):
+        img = R.render_view(ss, view, light, res=res, spp=64)[0].mean(-1)
+        img = img / img.mean()
+        for prof in (img.mean(0), img.mean(1)):                     # columns, rows
+            d = np.abs(np.diff(prof))
+            wrap = abs(prof[-1] - prof[0])
+            assert wrap <= d.max() + 1e-6, (name, wrap, d.max())
+            if name in REPEATS:
+                k = res // REPEATS[name]
+                assert abs(wrap - abs(prof[k - 1] - prof[k])) < 0.06, (name, wrap, prof[k - 1:k + 1])
+
+
+def test_sampling_seed_keeps_the_geometry(variant):
+    """--seed changes only the sampling noise, --geometry-seed the material: two sampling
+    seeds differ by far less than two geometries."""
+    d = sampling.directions("ubo2003")[[0, 40]]
+    base = R.render_btf("stone", d[:1], d, res=16, spp=64, seed=0, mesh_res=64)
+    other = R.render_btf("stone", d[:1], d, res=16, spp=64, seed=1, mesh_res=64)
+    geom = R.render_btf("stone", d[:1], d, res=16, spp=64, seed=0, mesh_res=64, geometry_seed=1)
+    again = R.render_btf("stone", d[:1], d, res=16, spp=64, seed=0, mesh_res=64)
+    rel = lambda a, b: np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(b ** 2))
+    assert np.array_equal(base, again)
+    assert 0 < rel(other, base) < 0.5 * rel(geom, base), (rel(other, base), rel(geom, base))

@@ -21,7 +21,7 @@ def cmd_synth(a):
     set_variant(a.variant)
     get(a.name)
     secs = synth_raw(a.name, a.output, res=a.res, spp=a.spp, seed=a.seed, sampling_name=a.sampling,
-                     mesh_res=a.mesh_res, progress=not a.quiet)
+                     mesh_res=a.mesh_res, progress=not a.quiet, geometry_seed=a.geometry_seed)
     print(f"wrote {a.output}: {a.name}, {a.sampling} views x lights, {a.res}x{a.res} texels, "
           f"{a.spp} spp, {secs:.1f} s")
 
@@ -36,7 +36,11 @@ def add_commands(sub):
     p.add_argument("--list", action="store_true", help="list the built-in materials")
     p.add_argument("--res", type=int, choices=(16, 32, 64, 128, 256), default=64, help="texels per side")
     p.add_argument("--spp", type=int_range(1, 4096), default=4, help="stratified samples per texel")
-    p.add_argument("--seed", type=int_range(0, 2 ** 31 - 1), default=0, help="random seed")
+    p.add_argument("--seed", type=int_range(0, 2 ** 31 - 1), default=0,
+                   help="sampling seed (texel jitter, bounce directions): two seeds give two noisy "
+                        "renders of one material")
+    p.add_argument("--geometry-seed", type=int_range(0, 2 ** 31 - 1), default=0,
+                   help="microgeometry seed (the material's noise); compare's ground truth uses 0")
     p.add_argument("--sampling", choices=("ubo2003", "ubo2014"), default="ubo2003",
                    help="view and light directions (ubo2003: 81 x 81, ubo2014: 151 x 151)")
     p.add_argument("--mesh-res", type=int_range(8, 1024), default=128, help="microgeometry vertices per tile side")

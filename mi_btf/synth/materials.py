@@ -84,12 +84,16 @@ def _yarn(coord_across, coord_along, n, radius, over, period, shift):
     return radius * prof + 0.6 * radius * lift, prof > 0
 
 
+YARNS = 8      #: yarns per tile in each direction: a multiple of the weave repeat (4), so the tile is periodic
+
+
 def cloth_surface(m: int, seed: int):
     """3/1 warp-faced twill: warp (red, along u) floats over three weft yarns
-    (sand, along v), which are thinner; the result is strongly anisotropic."""
+    (sand, along v), which are thinner; the result is strongly anisotropic. The weave
+    repeats every 4 yarns and a tile holds :data:`YARNS` of them, so it tiles exactly."""
     x, y = _grid(m)
-    hw, _ = _yarn(y, x, 6, 0.045, over=3, period=4, shift=1)
-    hf, _ = _yarn(x, y, 6, 0.035, over=1, period=4, shift=3)
+    hw, _ = _yarn(y, x, YARNS, 0.034, over=3, period=4, shift=1)
+    hf, _ = _yarn(x, y, YARNS, 0.026, over=1, period=4, shift=3)
     h = np.maximum(hw, hf) + 0.004 * periodic_noise(m, 2.0, seed)
     top_warp = hw >= hf
     fibre = 1.0 + 0.08 * periodic_noise(m, 1.0, seed + 1)
@@ -131,6 +135,24 @@ def _coat(reflectance: dict) -> dict:
             "diffuse_reflectance": reflectance}
 
 
+# --- glossy leather ------------------------------------------------------------------------
+
+def leather_surface(m: int, seed: int):
+    """Pebbled leather grain: rounded cells between narrow creases (the zero crossings of
+    a periodic 1/f^2.6 noise), dark brown, darker in the creases."""
+    n = periodic_noise(m, 2.6, seed, lowest=4)
+    cells = 1.0 - np.exp(-(n / 0.12) ** 2)                 # 0 in a crease, 1 on a cell
+    h = 0.025 * cells + 0.004 * periodic_noise(m, 1.5, seed + 1, lowest=8)
+    tone = 0.85 + 0.15 * periodic_noise(m, 1.2, seed + 2, lowest=2)
+    col = np.array([0.20, 0.09, 0.04]) * (tone * (0.6 + 0.4 * cells))[..., None]
+    return h - h.min(), np.clip(col, 0, 1)
+
+
+def _leather_coat(reflectance: dict) -> dict:
+    return {"type": "roughplastic", "distribution": "ggx", "alpha": 0.1, "int_ior": 1.5,
+            "diffuse_reflectance": reflectance}
+
+
 # --- flat Lambertian ------------------------------------------------------------------------
 
 LAMBERT_ALBEDO = 0.5
@@ -148,6 +170,8 @@ MATERIALS = {
                       stone_surface, _diffuse),
     "embossed": Material("embossed", "gold diamonds embossed on dark blue under a GGX coat (alpha 0.12)",
                          embossed_surface, _coat),
+    "leather": Material("leather", "pebbled dark-brown leather grain under a GGX coat (alpha 0.1)",
+                        leather_surface, _leather_coat),
     "lambert": Material("lambert", "flat Lambertian plane, albedo 0.5 (the analytic check)",
                         lambert_surface, _diffuse, flat=True),
 }

@@ -271,14 +271,16 @@ def render_furnace(ss: SynthScene, view_dir, res: int = 32, spp: int = 16, seed:
 
 
 def render_btf(material: Material | str, view_dirs, light_dirs, res: int = 64, spp: int = 4, seed: int = 0,
-               mesh_res: int = 128, out=None, progress: bool = False) -> np.ndarray:
+               mesh_res: int = 128, out=None, progress: bool = False, geometry_seed: int = 0) -> np.ndarray:
     """(V, Lt, H, W, 3) float32 rectified BTF of a sample material at any directions.
 
+    `seed` drives the sampling (texel jitter, bounce directions); `geometry_seed` the
+    microgeometry (its noise), so two seeds compare sampling noise of one material.
     `out`: optional preallocated (e.g. memory-mapped) array to fill view by view.
     """
     from tqdm import tqdm
 
-    ss = build_scene(material, mesh_res, seed)
+    ss = build_scene(material, mesh_res, geometry_seed)
     view_dirs = np.asarray(view_dirs, np.float64).reshape(-1, 3)
     light_dirs = np.asarray(light_dirs, np.float64).reshape(-1, 3)
     if out is None:
@@ -289,9 +291,10 @@ def render_btf(material: Material | str, view_dirs, light_dirs, res: int = 64, s
 
 
 def render_pairs(material: Material | str, view_dirs, light_dirs, res: int = 64, spp: int = 4, seed: int = 0,
-                 mesh_res: int = 128) -> np.ndarray:
-    """(P, H, W, 3) ground truth at P arbitrary (view, light) pairs (grouped by view)."""
-    ss = build_scene(material, mesh_res, seed)
+                 mesh_res: int = 128, geometry_seed: int = 0) -> np.ndarray:
+    """(P, H, W, 3) ground truth at P arbitrary (view, light) pairs (grouped by view);
+    seeds as in :func:`render_btf`."""
+    ss = build_scene(material, mesh_res, geometry_seed)
     view_dirs = np.asarray(view_dirs, np.float64).reshape(-1, 3)
     light_dirs = np.asarray(light_dirs, np.float64).reshape(-1, 3)
     out = np.empty((len(view_dirs), res, res, 3), np.float32)
@@ -303,17 +306,19 @@ def render_pairs(material: Material | str, view_dirs, light_dirs, res: int = 64,
 
 
 def synth_raw(name: str, path, res: int = 64, spp: int = 4, seed: int = 0, sampling_name: str = "ubo2003",
-              mesh_res: int = 128, progress: bool = True):
-    """Render sample material `name` at a built-in sampling into a raw BTF folder."""
+              mesh_res: int = 128, progress: bool = True, geometry_seed: int = 0):
+    """Render sample material `name` at a built-in sampling into a raw BTF folder
+    (`seed`: sampling, `geometry_seed`: microgeometry, as in :func:`render_btf`)."""
     import drjit as dr
     from .. import sampling
     from ..raw import RawWriter
 
     dirs = sampling.directions(sampling_name)
     meta = {"source": {"kind": "mi-btf synth", "material": name, "res": res, "spp": spp, "seed": seed,
-                       "mesh_res": mesh_res}, "material": name}
+                       "geometry_seed": geometry_seed, "mesh_res": mesh_res}, "material": name}
     t0 = time.perf_counter()
     with RawWriter(path, dirs, dirs, res, res, meta) as wr:
-        render_btf(name, dirs, dirs, res, spp, seed, mesh_res, out=wr.values, progress=progress)
+        render_btf(name, dirs, dirs, res, spp, seed, mesh_res, out=wr.values, progress=progress,
+                   geometry_seed=geometry_seed)
     dr.sync_thread()
     return time.perf_counter() - t0
