@@ -8,6 +8,7 @@ r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
         <float name="scale" value="1"/>
         <integer name="components" value="8"/>           <!-- first k; default (-1) all -->
         <string name="filter" value="bilinear"/>          <!-- or nearest -->
+        <string name="sampling" value="data"/>            <!-- or cosine -->
         <string name="raw" value="cloth.raw"/>            <!-- instead of filename; a raw
                                                               folder given as filename works too -->
     </bsdf>
@@ -134,6 +135,9 @@ def _make_class():
             self.filter = props.get("filter", "bilinear")
             if self.filter not in ("bilinear", "nearest"):
                 raise ValueError(f"btf: filter must be 'bilinear' or 'nearest', not {self.filter!r}")
+            self.sampling = props.get("sampling", "data")
+            if self.sampling not in ("data", "cosine"):
+                raise ValueError(f"btf: sampling must be 'data' or 'cosine', not {self.sampling!r}")
             self.precision = props.get("precision", "auto")
             requested = props.get("components", -1)       # raw mode: always all the data
             if fname is not None:
@@ -212,6 +216,8 @@ def _make_class():
         def _pdf(self, si, wo, active, view):
             _, (vi, wvt) = view
             ok = active & (si.wi.z > 0) & (wo.z > 0)
+            if self.sampling == "cosine":
+                return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
             return importance.pdf(self._imp, vi, wvt, self._texture_frame(wo), ok)
 
         def eval(self, ctx, si, wo, active=True):
@@ -228,7 +234,10 @@ def _make_class():
             active = active & (si.wi.z > 0)
             view = self._view(si, active)
             _, (vi, wvt) = view
-            wo = self._from_texture_frame(importance.sample(self._imp, vi, wvt, sample1, sample2, active))
+            if self.sampling == "cosine":
+                wo = mi.warp.square_to_cosine_hemisphere(sample2)
+            else:
+                wo = self._from_texture_frame(importance.sample(self._imp, vi, wvt, sample1, sample2, active))
             pdf = self._pdf(si, wo, active, view)
             active = active & (pdf > 0)
             bs = dr.zeros(mi.BSDFSample3f)
@@ -262,7 +271,7 @@ def _make_class():
 
         def to_string(self):
             src = f"raw={self.path!r}" if self.raw is not None else f"filename={self.path!r}, components={self.components}"
-            return f"BTF[{src}, filter={self.filter!r}]"
+            return f"BTF[{src}, filter={self.filter!r}, sampling={self.sampling!r}]"
 
     return BTFBSDF
 

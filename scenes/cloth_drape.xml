@@ -3,6 +3,7 @@
 <scene version="3.0.0">
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
+    <default name="sampling" value="data"/>
     <default name="res" value="320"/>
     <default name="tiles" value="8"/>
 
@@ -34,6 +35,7 @@
         <bsdf type="twosided">
             <bsdf type="btf">
                 <string name="filename" value="$btf"/>
+                <string name="sampling" value="$sampling"/>
                 <transform name="to_uv"><scale value="$tiles"/></transform>
             </bsdf>
         </bsdf>

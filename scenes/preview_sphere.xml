@@ -3,6 +3,7 @@
 <scene version="3.0.0">
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
+    <default name="sampling" value="data"/>
     <default name="res" value="320"/>
     <default name="tiles" value="6"/>
 
@@ -33,6 +34,7 @@
         <boolean name="face_normals" value="false"/>
         <bsdf type="btf">
             <string name="filename" value="$btf"/>
+            <string name="sampling" value="$sampling"/>
             <transform name="to_uv"><scale x="2" y="1"/><scale value="$tiles"/></transform>
         </bsdf>
     </shape>

@@ -3,6 +3,7 @@
 <scene version="3.0.0">
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
+    <default name="sampling" value="data"/>
     <default name="res" value="256"/>
     <default name="tiles" value="5"/>
     <default name="max_depth" value="2"/>
@@ -33,6 +34,7 @@
     <shape type="rectangle" id="card">
         <bsdf type="btf">
             <string name="filename" value="$btf"/>
+            <string name="sampling" value="$sampling"/>
             <integer name="components" value="$components"/>
             <transform name="to_uv"><scale value="$tiles"/></transform>
         </bsdf>

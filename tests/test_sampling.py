@@ -122,3 +122,24 @@ def test_data_sampling_lowers_variance_on_a_glossy_material(samples):
     dat = np.asarray(w.numpy())
     assert np.allclose(dat.mean(axis=1), cos.mean(axis=1), rtol=0.03)
     assert dat.var(axis=1).sum() < 0.5 * cos.var(axis=1).sum(), (dat.var(axis=1), cos.var(axis=1))
+
+
+def test_cosine_sampling_option(samples):
+    """sampling = "cosine" (the comparison baseline): pdf = cos θ / π, weight = eval / pdf;
+    anything else is refused with the property named."""
+    import mitsuba as mi
+    btfz = str(samples["embossed"][1])
+    bsdf = _bsdf({"filename": btfz, "sampling": "cosine"})
+    n = 1000
+    rng = np.random.default_rng(6)
+    uv, wi, _ = random_queries(n, seed=7)
+    si = _si(n, uv, wi)
+    ctx = mi.BSDFContext()
+    bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
+                        mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+    wo = np.asarray(bs.wo.numpy()).T
+    assert np.allclose(np.asarray(bs.pdf.numpy()), wo[:, 2] / np.pi, rtol=1e-5)
+    val = np.asarray(bsdf.eval(ctx, si, bs.wo).numpy())
+    assert np.allclose(np.asarray(w.numpy()), val / (wo[:, 2] / np.pi), rtol=1e-4)
+    with pytest.raises(Exception, match="sampling must be 'data' or 'cosine'"):
+        _bsdf({"filename": btfz, "sampling": "ggx"})

@@ -1,0 +1,121 @@
+"""Cosine against data-driven sampling of the btf BSDF: RMSE at equal spp and at equal time.
+
+scenes/preview_sphere.xml (sphere, environment map and a directional sun) and
+scenes/studio.xml (sphere under a softbox area light and a dim environment map), with the
+glossy sample materials (embossed, leather), path tracer depth 3, llvm or cuda; and the
+studio with the direct integrator on BSDF samples alone (no light sampling), which shows
+the sampler by itself, as for glossy indirect reflections. The reference is a
+4 096-spp render (data-driven sampling; both samplers are unbiased). Relative RMSE
+||img − ref|| / ||ref|| is the mean over ``--seeds`` renders. Equal time: the cosine
+sampler at ``--spp`` and the data-driven one at the spp that takes as long, from the
+median of three warm timings each. Writes benchmarks/results/sampling.{json,md} and the
+equal-time renders side by side in renders/sampling_MATERIAL.png.
+
+Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 3] [--update-readme]
+"""
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, sample_btfz, save, table  # noqa: E402
+
+#: (label, scene file, BSDF samples only)
+SCENES = [("sun + sky", ROOT / "scenes" / "preview_sphere.xml", False),
+          ("softbox + sky", ROOT / "scenes" / "studio.xml", False),
+          ("softbox + sky, BSDF samples only", ROOT / "scenes" / "studio.xml", True)]
+
+
+def _render(scene, spp, seed):
+    import drjit as dr
+    import mitsuba as mi
+    img = mi.render(scene, spp=spp, seed=seed)
+    dr.eval(img)
+    dr.sync_thread()
+    return np.asarray(img.numpy(), np.float64)[..., :3]
+
+
+def _bsdf_only(scene):
+    """`scene` rendered by the direct integrator with BSDF samples only (no light sampling):
+    what the sampler alone achieves, as for glossy indirect reflections."""
+    import mitsuba as mi
+    attached = [sh.emitter() for sh in scene.shapes() if sh.is_emitter()]
+    d = {"type": "scene", "sensor": scene.sensors()[0],
+         "integrator": {"type": "direct", "emitter_samples": 0, "bsdf_samples": 1}}
+    d.update({f"shape_{i}": sh for i, sh in enumerate(scene.shapes())})
+    d.update({f"emitter_{i}": e for i, e in enumerate(scene.emitters()) if not any(e is x for x in attached)})
+    return mi.load_dict(d)
+
+
+def _timed(scene, spp):
+    """Median of three warm renders (s), after one that traces and compiles."""
+    _render(scene, spp, 999)
+    times = []
+    for s in range(3):
+        t = time.perf_counter()
+        _render(scene, spp, 1000 + s)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--res", type=int, default=128, help="image side in pixels")
+    ap.add_argument("--spp", type=int, default=32, help="spp of the cosine sampler at equal time")
+    ap.add_argument("--ref-spp", type=int, default=4096, help="spp of the reference")
+    ap.add_argument("--seeds", type=int, default=3, help="renders averaged per RMSE")
+    ap.add_argument("--tiles", type=int, default=1, help="texture tiles across the sphere (few: the sampler, not the pixel footprint, dominates the noise)")
+    ap.add_argument("--material-res", type=int, default=32, help="texels per side of the sample files")
+    ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
+    a = ap.parse_args()
+    from mi_btf.imageio import srgb, write_png
+    from mi_btf.render import load_scene
+
+    rows = []
+    for (label, path, only), material in ((sc, m) for sc in SCENES for m in ("embossed", "leather")):
+        btf = sample_btfz(material, a.material_res)
+        scenes = {s: load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles) for s in ("cosine", "data")}
+        if only:
+            scenes = {s: _bsdf_only(sc) for s, sc in scenes.items()}
+        ref = sum(_render(scenes["data"], 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
+        rel = lambda img: float(np.sqrt(np.mean((img - ref) ** 2)) / np.sqrt(np.mean(ref ** 2)))
+        per_spp = {s: _timed(scenes[s], a.spp) / a.spp for s in scenes}
+        spp_eq = {"cosine": a.spp, "data": max(1, int(round(a.spp * per_spp["cosine"] / per_spp["data"])))}
+        shown = {}
+        for s in ("cosine", "data"):
+            eq_spp = [rel(_render(scenes[s], a.spp, i)) for i in range(a.seeds)]
+            imgs = [_render(scenes[s], spp_eq[s], 100 + i) for i in range(a.seeds)]
+            shown[s] = imgs[0]
+            rows.append({"scene": label, "material": material, "sampling": s, "spp_equal": a.spp,
+                         "rmse_equal_spp": statistics.mean(eq_spp), "spp_time": spp_eq[s],
+                         "ms_per_spp": per_spp[s] * 1e3,
+                         "rmse_equal_time": statistics.mean(rel(i) for i in imgs)})
+        cos_row, data_row = rows[-2], rows[-1]
+        for r in (cos_row, data_row):
+            r["ratio_spp"] = r["rmse_equal_spp"] / cos_row["rmse_equal_spp"]
+            r["ratio_time"] = r["rmse_equal_time"] / cos_row["rmse_equal_time"]
+        strip = np.concatenate([shown["cosine"], np.ones((a.res, 4, 3)), shown["data"], np.ones((a.res, 4, 3)), ref], 1)
+        write_png(ROOT / "renders" / f"sampling_{path.stem}{'_bsdf_only' if only else ''}_{material}.png",
+                  srgb(strip))
+    text = (f"scenes/preview_sphere.xml (environment map + directional sun) and scenes/studio.xml (softbox area "
+            f"light + dim environment map) at {a.res}², texture tiles {a.tiles}, path tracer depth 3, sample files "
+            f"{a.material_res}²; relative RMSE against a {a.ref_spp}-spp reference, mean of {a.seeds} renders; "
+            "equal time: the data-driven sampler at the spp that costs what the cosine sampler's "
+            f"{a.spp} spp cost (median of 3 warm timings).\n\n"
+            + table(rows, [("scene", "scene", "s"), ("material", "material", "s"), ("sampling", "sampling", "s"),
+                           ("rmse_equal_spp", f"RMSE at {a.spp} spp", ".4f"), ("ratio_spp", "/ cosine", ".2f"),
+                           ("ms_per_spp", "ms per spp", ".1f"), ("spp_time", "spp at equal time", "d"),
+                           ("rmse_equal_time", "RMSE at equal time", ".4f"), ("ratio_time", "/ cosine", ".2f")])
+            + "\n\nRenders at equal time (cosine | data-driven | reference): "
+            + ", ".join(f"[{n}](../../renders/{n})" for n in
+                        (f"sampling_{p.stem}{'_bsdf_only' if o else ''}_{m}.png" for _, p, o in SCENES
+                         for m in ("embossed", "leather"))))
+    save("sampling", rows, text)
+
+
+if __name__ == "__main__":
+    main()
