@@ -21,7 +21,7 @@ columns in the row), then a uniform point in the cell. The density is exact for 
 .. math::  p(\omega) = α \frac{\cos θ}{π} + (1 - α) \sum_a w_a \frac{P_{v_a}(c(\omega))}{Δω},
            \qquad P_v(c) = T_v(c) / \textstyle\sum_{c'} T_v(c').
 
-A view whose table is all zero falls back to the cosine lobe. Tables are built at
+A view whose tile means are all zero gets a cosine-shaped table. Tables are built at
 load from the packed file (layer means times R) or a raw folder (texel means), in
 well under a second for a 256² file. :func:`glossiness` decides the BSDF flags.
 The mapping is Mitsuba's own in both the numpy and the Dr.Jit code (a variant must be set).
@@ -86,20 +86,36 @@ def cell_of(d, n: int = N_SIDE) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Tables:
-    """Per-view sampling tables (numpy), normalised.
-
-    pmf: (V, n, n) float64 cell probabilities (each view sums to 1, or is all 0);
-    row_cdf: (V, n) cumulative row probabilities; col_cdf: (V, n, n) cumulative
-    column probabilities within each row (each row ends at 1, or is all 0).
-    """
+    """Per-view sampling tables (numpy): pmf (V, n, n) float64 cell probabilities,
+    row = square y, column = square x, each view summing to 1."""
 
     pmf: np.ndarray
-    row_cdf: np.ndarray
-    col_cdf: np.ndarray
 
     @property
     def shape(self):
         return self.pmf.shape
+
+
+def alias_tables(pmf) -> tuple[np.ndarray, np.ndarray]:
+    """Walker–Vose alias tables of each row of pmf (V, M): (prob (V, M) float64, alias
+    (V, M) int64). Cell i is kept with probability prob[i], else alias[i] is taken; all
+    zero rows give prob 1."""
+    pmf = np.asarray(pmf, np.float64)
+    v_count, m = pmf.shape
+    prob = np.ones((v_count, m))
+    alias = np.tile(np.arange(m), (v_count, 1))
+    for v in range(v_count):
+        if pmf[v].sum() <= 0:
+            continue
+        q = pmf[v] * (m / pmf[v].sum())
+        small = [i for i in range(m) if q[i] < 1.0]
+        large = [i for i in range(m) if q[i] >= 1.0]
+        while small and large:
+            s, g = small.pop(), large.pop()
+            prob[v, s], alias[v, s] = q[s], g
+            q[g] -= 1.0 - q[s]
+            (small if q[g] < 1.0 else large).append(g)
+    return prob, alias
 
 
 def build_tables(tile_mean, light_tri, light_dirs, n: int = N_SIDE) -> Tables:
@@ -109,12 +125,9 @@ def build_tables(tile_mean, light_tri, light_dirs, n: int = N_SIDE) -> Tables:
     w = cosine_weights(idx, w, d, light_dirs)                              # (N, 3)
     t = np.einsum("nb,vnb->vn", w, np.asarray(tile_mean, np.float64)[:, idx])
     t = np.maximum(t, 0.0).reshape(-1, n, n)
-    total = t.sum(axis=(1, 2), keepdims=True)
-    pmf = np.where(total > 0, t / np.where(total > 0, total, 1), 0.0)
-    rows = pmf.sum(axis=2)
-    row_cdf = np.cumsum(rows, axis=1)
-    col_cdf = np.cumsum(pmf, axis=2) / np.where(rows > 0, rows, 1)[..., None]
-    return Tables(pmf, row_cdf, col_cdf)
+    empty = t.sum(axis=(1, 2)) <= 0
+    t[empty] = d[:, 2].reshape(n, n)                  # no data in a view: a cosine-shaped table
+    return Tables(t / t.sum(axis=(1, 2), keepdims=True))
 
 
 def glossiness(tables: Tables) -> float:
@@ -133,12 +146,10 @@ def reference_pdf(tables: Tables, view_idx, view_w, wo, mix: float = COSINE_MIX)
     cell = cell_of(wo, n)
     flat = tables.pmf.reshape(v_count, -1)
     dw = 2 * np.pi / (n * n)
-    has = flat.sum(axis=1) > 0
     data = np.zeros(len(wo))
     cos = np.maximum(wo[:, 2], 0) / np.pi
     for a in range(3):
-        v = np.asarray(view_idx)[:, a]
-        data += np.asarray(view_w)[:, a] * np.where(has[v], flat[v, cell] / dw, cos)
+        data += np.asarray(view_w)[:, a] * flat[np.asarray(view_idx)[:, a], cell] / dw
     return np.where(wo[:, 2] > 0, mix * cos + (1 - mix) * data, 0.0)
 
 
@@ -146,13 +157,11 @@ def reference_pdf(tables: Tables, view_idx, view_w, wo, mix: float = COSINE_MIX)
 
 @dataclass
 class Device:
-    """:class:`Tables` on the device: pmf, col_cdf Float (V·n·n,), row_cdf Float (V·n,),
-    has Float (V,): 1 where a view has data."""
+    """:class:`Tables` on the device: pmf Float (V·n·n,); alias Float (V·n·n·2,), per cell
+    its keep probability and (as UInt32 bits) its alias, one 2-wide packet."""
 
     pmf: object
-    row_cdf: object
-    col_cdf: object
-    has: object
+    alias: object
     n: int
     mix: float = COSINE_MIX
 
@@ -160,35 +169,40 @@ class Device:
     def from_tables(t: Tables, mix: float = COSINE_MIX) -> "Device":
         import mitsuba as mi
         from .drdecode import aligned
+        flat = t.pmf.reshape(len(t.pmf), -1)
+        prob, alias = alias_tables(flat)
+        pair = np.empty(flat.shape + (2,), np.float32)
+        pair[..., 0] = prob
+        pair[..., 1] = alias.astype(np.uint32).view(np.float32)
         f = lambda a: mi.Float(aligned(a, np.float32).ravel())
-        has = (t.pmf.reshape(len(t.pmf), -1).sum(axis=1) > 0).astype(np.float32)
-        return Device(f(t.pmf), f(t.row_cdf), f(t.col_cdf), f(has), t.shape[1], float(mix))
-
-
-def _search(cdf, base, n: int, u, active):
-    """Index i in [0, n) of the first cdf[base + i] > u, and the cdf value before it."""
-    import drjit as dr
-    import mitsuba as mi
-    i = dr.binary_search(0, n - 1, lambda j: dr.gather(mi.Float, cdf, base + j, active) <= u)
-    prev = dr.select(i > 0, dr.gather(mi.Float, cdf, base + dr.maximum(i, 1) - 1, active), 0.0)
-    return i, prev, dr.gather(mi.Float, cdf, base + i, active)
+        return Device(f(flat), f(pair), t.shape[1], float(mix))
 
 
 def sample(dev: Device, vi, wv, u1, u2, active=True):
     """Vector3f light direction (texture frame) for view vertices vi (3 UInt32) with
-    weights wv (3 Float), from uniform u1 (Float) and u2 (Point2f)."""
+    weights wv (3 Float), from uniform u1 (Float) and u2 (Point2f): the cosine lobe for
+    u1 < α, else the vertex that (u1 − α) / (1 − α) picks by weight, a cell of its table by
+    the alias method on u2.x (whose remainder places the point across the cell) and u2.y
+    (down the cell)."""
     import drjit as dr
     import mitsuba as mi
+    from .drdecode import _gather_packet
     cos_dir = mi.warp.square_to_cosine_hemisphere(u2)
     a = (u1 - dev.mix) / (1.0 - dev.mix)
     v = dr.select(a < wv[0], vi[0], dr.select(a < wv[0] + wv[1], vi[1], vi[2]))
-    use_data = active & (u1 >= dev.mix) & (dr.gather(mi.Float, dev.has, v, active) > 0)
+    use_data = active & (u1 >= dev.mix)
     n = dev.n
-    row, prev, cur = _search(dev.row_cdf, v * n, n, u2.y, use_data)
-    ur = dr.clip((u2.y - prev) / dr.maximum(cur - prev, 1e-20), 0.0, 1.0 - 1e-7)
-    col, prev, cur = _search(dev.col_cdf, (v * n + row) * n, n, u2.x, use_data)
-    uc = dr.clip((u2.x - prev) / dr.maximum(cur - prev, 1e-20), 0.0, 1.0 - 1e-7)
-    sq = mi.Point2f((mi.Float(col) + uc) / n, (mi.Float(row) + ur) / n)
+    m = n * n
+    x = u2.x * m
+    i = mi.UInt32(dr.minimum(dr.floor(x), m - 1))
+    frac = dr.clip(x - mi.Float(i), 0.0, 1.0)
+    prob, alias = _gather_packet(dev.alias, v * m + i, 2, use_data)
+    keep = frac < prob
+    cell = dr.select(keep, i, dr.reinterpret_array(mi.UInt32, alias))
+    ux = dr.select(keep, frac / dr.maximum(prob, 1e-20), (frac - prob) / dr.maximum(1.0 - prob, 1e-20))
+    ux = dr.clip(ux, 0.0, 1.0 - 1e-7)
+    row, col = cell // n, cell % n
+    sq = mi.Point2f((mi.Float(col) + ux) / n, (mi.Float(row) + u2.y) / n)
     data_dir = mi.warp.square_to_uniform_hemisphere(sq)
     return dr.select(use_data, data_dir, cos_dir)
 
@@ -207,6 +221,5 @@ def pdf(dev: Device, vi, wv, wo, active=True):
     inv_dw = n * n / (2.0 * dr.pi)
     data = mi.Float(0.0)
     for a in range(3):
-        p = dr.gather(mi.Float, dev.pmf, vi[a] * (n * n) + cell, active) * inv_dw
-        data += wv[a] * dr.select(dr.gather(mi.Float, dev.has, vi[a], active) > 0, p, cos)
+        data += wv[a] * dr.gather(mi.Float, dev.pmf, vi[a] * (n * n) + cell, active) * inv_dw
     return dr.select(active & (wo.z > 0), dev.mix * cos + (1.0 - dev.mix) * data, 0.0)

@@ -143,3 +143,19 @@ def test_cosine_sampling_option(samples):
     assert np.allclose(np.asarray(w.numpy()), val / (wo[:, 2] / np.pi), rtol=1e-4)
     with pytest.raises(Exception, match="sampling must be 'data' or 'cosine'"):
         _bsdf({"filename": btfz, "sampling": "ggx"})
+
+
+def test_alias_tables_reproduce_the_pmf():
+    """Keeping cell i with prob[i] and else taking alias[i] draws each cell with exactly
+    its pmf (summed over the cells that alias to it); an all-zero view stays all-kept."""
+    rng = np.random.default_rng(8)
+    pmf = rng.random((3, 50)) ** 4
+    pmf[1, 10:] = 0
+    pmf[2] = 0
+    pmf[:2] /= pmf[:2].sum(axis=1, keepdims=True)
+    prob, alias = importance.alias_tables(pmf)
+    for v in range(2):
+        got = prob[v].copy()
+        np.add.at(got, alias[v], 1 - prob[v])
+        assert np.allclose(got / pmf.shape[1], pmf[v], atol=1e-12)
+    assert np.all(prob[2] == 1)
