@@ -23,7 +23,7 @@ async def _client(app):
 
 
 async def receive_all(ws):
-    """(header, tables bytes, {k: layer bytes}, done) of one stream."""
+    """(header, tables bytes, {k: layer bytes} in arrival order, done) of one stream."""
     header, tables, layers = None, None, {}
     async for msg in ws:
         if msg.type == aiohttp.WSMsgType.TEXT:
@@ -67,7 +67,7 @@ def test_twenty_clients_get_the_file_ranges(cloth_btfz):
     for header, tables, layers, done in results:
         assert header["components"] == len(layers_ref) - 1
         assert tables == tables_ref
-        assert [layers[k] for k in sorted(layers)] == layers_ref
+        assert list(layers.items()) == list(enumerate(layers_ref))      # in order, k = 0 .. C
         assert done["bytes"] == len(tables_ref) + sum(map(len, layers_ref))
     # the header's tensor table describes the blob exactly; layer frames are L[k] then R[k]
     p = read_packed(cloth_btfz)
@@ -91,7 +91,7 @@ def test_resume_a_component_range(cloth_btfz):
             await c.close()
 
     header, tables, layers, done = run(main())
-    assert tables is None and sorted(layers) == [3, 4, 5]
+    assert tables is None and list(layers) == [3, 4, 5]                  # in order
     assert all(layers[k] == layers_ref[k] for k in layers)
 
 
@@ -139,30 +139,67 @@ def test_hostile_clients_do_not_disturb_others(cloth_btfz):
     assert "nests deeper than 32" in replies[5]["message"]          # 3 KB nested 1500 deep: a reply
     assert rest[2] == {1: layers_ref[1]}
     for header, tables, layers, done in (g1, g2):
-        assert tables == tables_ref and [layers[k] for k in sorted(layers)] == layers_ref
+        assert tables == tables_ref and list(layers.items()) == list(enumerate(layers_ref))
 
 
-def test_stalled_client_is_dropped(cloth_btfz):
-    """A client that never reads: the server's bounded send times out and closes it,
-    while another client streams normally."""
+async def _raw_ws(host, port):
+    """A WebSocket client that does the handshake and then never reads (a tiny receive
+    buffer, so the server's sends block at once), as a stalled browser tab would."""
+    import base64
+    import os
+    import socket
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.setblocking(False)
+    await asyncio.get_running_loop().sock_connect(sock, (host, port))
+    reader, writer = await asyncio.open_connection(sock=sock)
+    key = base64.b64encode(os.urandom(16)).decode()
+    writer.write((f"GET /ws HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                  f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+    await writer.drain()
+    head = await reader.readuntil(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 101"), head
+    return writer
+
+
+def _client_frame(payload: bytes) -> bytes:
+    """One masked text frame (RFC 6455 5.2; clients must mask)."""
+    import os
+    mask = os.urandom(4)
+    n = len(payload)
+    head = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + struct.pack(">H", n))
+    return head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+
+
+def test_stalled_client_is_dropped(cloth_btfz, caplog):
+    """A client that never reads: the server's bounded send times out and drops it (the
+    server says so), while another client streams normally."""
+    import logging
+    caplog.set_level(logging.INFO, logger="mi_btf.server")
     tables_ref, layers_ref = expected(cloth_btfz)
 
     async def main():
         c = await _client(make_app([cloth_btfz], send_timeout=0.5))
         try:
-            stalled = await c.ws_connect("/ws", max_msg_size=0)
+            stalled = await _raw_ws(c.server.host, c.server.port)
             for _ in range(8):
-                await stalled.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+                stalled.write(_client_frame(json.dumps({"op": "open", "material": cloth_btfz.stem}).encode()))
+            await stalled.drain()
             async with c.ws_connect("/ws") as ws:
                 await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
                 res = await receive_all(ws)
-            await stalled.close()
+            for _ in range(40):                                 # the drop: within 0.5 s + slack
+                if any("dropping a client: TimeoutError" in r.getMessage() for r in caplog.records):
+                    break
+                await asyncio.sleep(0.1)
+            stalled.close()
             return res
         finally:
             await c.close()
 
     header, tables, layers, done = run(main())
-    assert tables == tables_ref and len(layers) == len(layers_ref)
+    assert tables == tables_ref and list(layers.items()) == list(enumerate(layers_ref))
+    assert any("dropping a client: TimeoutError" in r.getMessage() for r in caplog.records)
 
 
 def test_http_serves_only_what_it_was_given(cloth_btfz):

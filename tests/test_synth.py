@@ -61,11 +61,13 @@ def test_synth_raw_file(cloth_raw, ubo):
 
 def test_pairs_match_views(variant, ubo):
     """Ground truth at arbitrary pairs equals the per-view renderer at the same directions."""
-    vs, ls = ubo[[5, 5, 60]], ubo[[7, 70, 7]]
+    vs, ls = ubo[[5, 60, 5, 33]], ubo[[7, 7, 70, 50]]          # views in two groups, interleaved
     gt = R.render_pairs("cloth", vs, ls, res=8, spp=4, mesh_res=64)
     ss = R.build_scene("cloth", 64)
-    ref = R.render_view(ss, ubo[5], ubo[[7, 70]], res=8, spp=4)
-    assert np.allclose(gt[:2], ref)
+    for i, (v, l) in enumerate(zip([5, 60, 5, 33], [7, 7, 70, 50])):
+        ref = R.render_view(ss, ubo[v], ubo[[l]], res=8, spp=4)[0]
+        assert np.array_equal(gt[i], ref), (v, l)
+    assert not np.allclose(gt[0], gt[1], rtol=0.05)               # the views differ: a real check
 
 
 def test_synth_cli_list(capsys):

@@ -90,15 +90,34 @@ def test_stream_progress_and_final_image(page, cloth_btfz):
     total = page.evaluate("window.miBtf.state.total")
     tables = sum(e - b for k, (b, e) in p.offsets.items() if k not in ("L", "R"))
     assert first <= tables + 2 * (p.L[0].nbytes + p.R[0].nbytes)
+    # after each streamed component k, the probe pass (constant directions) equals the numpy
+    # reference decode with the first k components: the stream is in order and complete
+    w = h = 8
+    y, x = np.mgrid[0:h, 0:w]
+    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * 1.3
+    v = sampling.angles_to_dirs(np.array([35.0]), np.array([20.0]))[0].astype(float)
+    l = sampling.angles_to_dirs(np.array([50.0]), np.array([250.0]))[0].astype(float)
+
+    def probe_error(k):
+        got = _f32(page.evaluate(f"window.miBtf.probe({w}, {h}, {v.tolist()}, {l.tolist()}, [1.3, 1.3])"), h, w)
+        ref = decode(p, uv, np.tile(v, (len(uv), 1)), np.tile(l, (len(uv), 1)), components=k)
+        return np.abs(got.reshape(-1, 3) - ref).max(), np.abs(ref - decode_full).max()
+
+    decode_full = decode(p, uv, np.tile(v, (len(uv), 1)), np.tile(l, (len(uv), 1)))
     errors = [np.sqrt(np.mean((_f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2))]
+    probes = [probe_error(1)]
     for k in range(2, c + 1):
         page.evaluate(f"window.miBtf.startStream({cloth_btfz.stem!r}, {k}, {k})")
         errors.append(np.sqrt(np.mean((_f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2)))
+        probes.append(probe_error(k))
     st = page.evaluate("window.miBtf.state")
     assert st["percent"] == 100 and st["received"] == total and st["components"] == c
     assert errors[-1] == 0.0                                  # identical to the one-piece load
     assert all(b <= a * 1.05 for a, b in zip(errors, errors[1:])), errors
-    assert errors[0] > 5 * errors[-2] if errors[-2] > 0 else True
+    assert errors[0] > 0
+    for k, (shader_vs_ref, ref_vs_full) in enumerate(probes, start=1):
+        assert shader_vs_ref < 2e-3, (k, shader_vs_ref)        # the prefix k, not another one
+        assert k == c or ref_vs_full > 4 * shader_vs_ref or ref_vs_full < 1e-4, (k, ref_vs_full)
     print(f"first preview after {first} of {total} bytes ({100 * first / total:.1f} %); "
           f"RMSE vs full: {[round(float(e), 5) for e in errors]}")
     assert not page.errors
