@@ -96,6 +96,31 @@ def test_to_uv_rotation_rotates_appearance(mi, cloth_btfz):
     assert np.abs(a - c).mean() > 0.05 * np.abs(a).mean()   # the cloth is anisotropic
 
 
+@pytest.mark.parametrize("case", ["mirror", "scale+translate", "mirror+rotate"])
+def test_to_uv_mirror_scale_translate(mi, cloth_btfz, case):
+    """to_uv beyond a rotation, against what the geometry says, eval(uv, wi, wo) =
+    eval_identity(A uv + t, T wi, T wo): a mirrored texture (u' = -u) is the original seen
+    with x mirrored, T(x, y, z) = (-x, y, z); a non-uniform scale with a translation moves uv
+    only (T = identity: the texture's u axis stays the local x axis); a mirror after a 90°
+    rotation is the reflection across the diagonal, u' = v, v' = u, T(x, y, z) = (y, x, z)."""
+    S = mi.ScalarTransform4f
+    to_uv, A, t, T = {
+        "mirror": (S().scale([-1, 1, 1]), [[-1, 0], [0, 1]], [0, 0], lambda d: d * [-1, 1, 1]),
+        "scale+translate": (S().translate([0.25, 0.5, 0]) @ S().scale([2, 3, 1]), [[2, 0], [0, 3]],
+                            [0.25, 0.5], lambda d: d),
+        "mirror+rotate": (S().scale([-1, 1, 1]) @ S().rotate([0, 0, 1], 90), [[0, 1], [1, 0]], [0, 0],
+                          lambda d: d[:, [1, 0, 2]]),
+    }[case]
+    tex = _scene_bsdf(mi, filename=str(cloth_btfz), to_uv=to_uv, precision="single")
+    ident = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single")
+    uv, wi, wo = _f32(*random_queries(300, seed=12))
+    auv = uv @ np.asarray(A, float).T + t
+    a = mi_eval(tex, uv, wi, wo)
+    assert np.allclose(a, mi_eval(ident, auv, T(wi), T(wo)), rtol=1e-4, atol=1e-6)
+    if case != "scale+translate":                            # the directions matter (anisotropic cloth)
+        assert np.abs(a - mi_eval(ident, auv, wi, wo)).mean() > 0.05 * np.abs(a).mean()
+
+
 def _plane(mi, uv, bsdf: dict):
     """Unit square in z = 0 as two triangles, with the given corner uv (4, 2)."""
     from mi_btf.meshes import mitsuba_mesh

@@ -53,14 +53,30 @@ def test_file_round_trip_bit_exact(tmp_path, low_rank_raw):
 
 
 def test_exact_at_full_rank(low_rank_raw):
-    """A rank-4 BTF compressed with C = 4 is reproduced up to quantization."""
+    """A low-rank BTF compressed at full rank decodes at every measured pair within the
+    quantisation bound that the file's own ranges give: half a step d_k / (2 qmax) of each
+    layer times |R_k|, plus R's float16 rounding (2^-11 of |L_k R_k|). A reader that
+    dequantised with q / (qmax + 1), or an encoder with qmax = 2^bits, is off by a whole
+    step and fails."""
     raw = rawm.open_raw(low_rank_raw)
-    vals = np.asarray(raw.values)
-    for bits, tol in ((16, 2e-4), (8, 2e-2)):
+    vals = np.asarray(raw.values, np.float64)
+    for bits in (16, 8):
         tensors, meta = compress(raw, subset_size=81, components=4, bits=bits, progress=False)
         p = _as_packed(tensors, meta)
-        err = max(np.abs(decode.decode_image(p, v, l) - vals[v, l]).max() for v in (0, 40, 80) for l in (0, 33))
-        assert err < tol * vals.max(), (bits, err)
+        lay = p.layers().astype(np.float64)                              # (k+1, S, H, W)
+        half_step = np.asarray(p.L_range, np.float64)[..., 1] / (2 * p.qmax)   # (k+1, S)
+        r = np.abs(np.asarray(p.R, np.float64))                          # (k+1, V, Lt, 3)
+        worst = 0.0
+        for v in range(0, 81, 8):
+            s_ = int(p.view_subset[v])
+            for l in range(0, 81, 5):
+                err = np.abs(decode.decode_image(p, v, l) - vals[v, l])   # (H, W, 3)
+                bound = (np.einsum("k,kc->c", half_step[:, s_], r[:, v, l])
+                         + np.einsum("khw,kc->hwc", np.abs(lay[:, s_]), r[:, v, l]) * 2.0 ** -11
+                         + 1e-6 * np.abs(vals[v, l]).max())
+                assert np.all(err <= bound), (bits, v, l, (err / bound).max())
+                worst = max(worst, (err / bound).max())
+        assert worst > 0.05, worst            # the bound is tight enough to mean something
         assert meta["error_report"]["rel_rmse_pct"] < (0.01 if bits == 16 else 1.0)
 
 
@@ -71,8 +87,13 @@ def _as_packed(tensors, meta, tmp=[]):
     return packed.read_packed(os.path.join(d, "t.btfz"))
 
 
-def test_error_report_matches_direct_decode(packed_path, low_rank_raw):
-    p = packed.read_packed(packed_path)
+@pytest.mark.parametrize("bits", [16, 8])
+def test_error_report_matches_direct_decode(low_rank_raw, tmp_path, bits):
+    """The error report of each prefix equals a direct decode of every measured pair, at
+    both bit depths (8 bits: where the quantisation error dominates)."""
+    path = tmp_path / "lr.btfz"
+    compress_file(low_rank_raw, path, subset_size=3, components=3, bits=bits, progress=False)
+    p = packed.read_packed(path)
     vals = np.asarray(rawm.open_raw(low_rank_raw).values)
     rep = p.meta["error_report"]
     for k in (0, 1, 3):
