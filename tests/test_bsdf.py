@@ -220,6 +220,37 @@ def test_traverse_update_and_gradient(mi, cloth_btfz):
     assert fd == pytest.approx(g[i], rel=1e-3)
 
 
+def test_gradient_path_with_fewer_components(mi, cloth_btfz):
+    """With components = 3 of the file's 8, the gradient path (L and R attached) gives zero
+    gradient to layers and weights k > 3, and matches finite differences of the render path
+    on the five largest entries of each, for L and for R."""
+    import drjit as dr
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single", components=3)
+    uv, wi, wo = random_queries(64, seed=13)
+    params = mi.traverse(bsdf)
+    for key in ("L", "R"):
+        base = mi_eval(bsdf, uv, wi, wo).sum()
+        x = params[key]
+        dr.enable_grad(x)
+        params.update()
+        dr.backward(dr.sum(dr.sum(mi_eval_dr(bsdf, uv, wi, wo))))
+        g = np.asarray(dr.grad(x).numpy(), np.float64)
+        vals = np.asarray(x.numpy()).copy()
+        dr.disable_grad(x)
+        kaxis = 3 if key == "L" else 2                         # L (S, H, W, C+1), R (V, Lt, C+1, 3)
+        assert np.all(np.take(g, range(4, g.shape[kaxis]), axis=kaxis) == 0), key
+        assert np.abs(np.take(g, range(4), axis=kaxis)).max() > 0, key
+        for i in np.argsort(np.abs(g).ravel())[-5:]:
+            bump = vals.copy().ravel()
+            bump[i] += 0.25
+            params[key] = type(x)(bump.reshape(vals.shape))
+            params.update()
+            fd = (mi_eval(bsdf, uv, wi, wo).sum() - base) / 0.25
+            assert fd == pytest.approx(g.ravel()[i], rel=2e-3, abs=1e-6), (key, i)
+        params[key] = type(x)(vals)
+        params.update()
+
+
 def test_register_needs_jit_variant():
     import subprocess, sys
     code = ("import mitsuba as mi, mi_btf\n"
