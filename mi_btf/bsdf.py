@@ -22,9 +22,11 @@ towards the camera and ``wo`` towards the light, so
 
 evaluated in the texture frame (the local frame rotated so that x follows
 the texture u axis after ``to_uv``). Sampling draws light directions from tables of
-the measured data (:mod:`mi_btf.importance`: per measured view, the tile-mean value on a
-cos θ × φ grid, mixed with a cosine lobe), with the exact mixture density and
-``weight = eval / pdf``; the flags say glossy when the tables peak well above a cosine.
+the measured data (:mod:`mi_btf.importance`: per measured view, the tile-mean value on
+48 × 48 equal-solid-angle cells, mixed with a cosine lobe), with the exact mixture density
+and ``weight = eval / pdf``; the flags say glossy when the tables peak well above a cosine.
+The tables come from the file: after ``L`` or ``R`` are changed through ``mi.traverse``
+sampling stays exact (pdf and samples agree), only less well matched.
 """
 from __future__ import annotations
 
@@ -146,7 +148,9 @@ def _make_class():
                     raise FileNotFoundError(f"btf: packed file {fname!r} not found (resolved to {self.path})")
                 data, self._packets, (self._imp, gloss) = load_packed(self.path, self.precision)
                 self.raw = None
-                self.L, self.R = data.L, data.R
+                # own wrappers of the cached tensors: enabling gradients on one BSDF's L or R
+                # must not attach those of every other BSDF that uses the same file
+                self.L, self.R = type(data.L)(data.L), type(data.R)(data.R)
                 self._subset, self._view_tab, self._light = data.subset, data.view, data.light
                 c = data.shape[0]
                 k = c if int(requested) < 0 else requested

@@ -15,15 +15,15 @@ pair (v, l) and :math:`w'_b` the light weights of :func:`mi_btf.interp.cosine_we
 
 A query view ω_v has Hatka–Haindl vertices :math:`v_a` with weights :math:`w_a`.
 Sampling picks the cosine lobe with probability α, else vertex a with probability
-:math:`w_a`, then a cell of :math:`T_{v_a}` (marginal over rows, conditional over
-columns in the row), then a uniform point in the cell. The density is exact for every ω:
+:math:`w_a`, then a cell of :math:`T_{v_a}` by the alias method (:func:`alias_tables`),
+then a uniform point in the cell. The density is exact for every ω:
 
 .. math::  p(\omega) = α \frac{\cos θ}{π} + (1 - α) \sum_a w_a \frac{P_{v_a}(c(\omega))}{Δω},
            \qquad P_v(c) = T_v(c) / \textstyle\sum_{c'} T_v(c').
 
 A view whose tile means are all zero gets a cosine-shaped table. Tables are built at
 load from the packed file (layer means times R) or a raw folder (texel means), in
-well under a second for a 256² file. :func:`glossiness` decides the BSDF flags.
+0.4 s for a 256² file (2 cores). :func:`glossiness` decides the BSDF flags.
 The mapping is Mitsuba's own in both the numpy and the Dr.Jit code (a variant must be set).
 """
 from __future__ import annotations

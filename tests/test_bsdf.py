@@ -220,6 +220,19 @@ def test_traverse_update_and_gradient(mi, cloth_btfz):
     assert fd == pytest.approx(g[i], rel=1e-3)
 
 
+def test_gradients_stay_with_their_bsdf(mi, cloth_btfz):
+    """Two BSDFs of one file share the uploaded data, not its gradient state: enabling
+    gradients on one's L leaves the other on its fast (packet) path."""
+    import drjit as dr
+    a = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single")
+    b = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single")
+    pa = mi.traverse(a)
+    dr.enable_grad(pa["L"])
+    pa.update()
+    assert dr.grad_enabled(mi.traverse(a)["L"]) and not dr.grad_enabled(mi.traverse(b)["L"])
+    assert b._packets is not None
+
+
 def test_gradient_path_with_fewer_components(mi, cloth_btfz):
     """With components = 3 of the file's 8, the gradient path (L and R attached) gives zero
     gradient to layers and weights k > 3, and matches finite differences of the render path
