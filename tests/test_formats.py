@@ -102,6 +102,53 @@ def test_dfmf_colour_model_11_loses_no_more_than_model_0(tmp_path, cloth_raw):
     assert e11 < 0.97 * e11_log, (e11, e11_log, e0)     # the fit is what closes the gap
 
 
+def test_dfmf_hand_built_bytes(tmp_path):
+    """A DFMF file spelled out byte by byte from btflib's layout, not by our writer:
+    angular row i = view · nL + light, texel = y · W + x (x fastest, file row 0 on top),
+    channel c value = Σ_k U[i, k] · (SV)[x, k], colour model 0, cosine already in the data."""
+    import struct
+    P = struct.pack
+    theta, phis = np.radians(10.0), np.radians([0.0, 120.0, 240.0])
+    head = (P("<I", 2) + b"hand-built".ljust(80, b"\0") + b"none".ljust(80, b"\0") + b"none".ljust(80, b"\0")
+            + P("<f", 0.0) + P("<3f", 1, 1, 1) + P("<I", 1))                  # version 2: the cosine flag
+    head = P("<I", len(head) + 4) + head
+    lights = b"".join(P("<2f", theta, ph) for ph in phis)
+    sampling_ = P("<I", 3) + b"".join(P("<2f", theta, ph) + P("<I", 3) + lights for ph in phis)
+    sv = [[1.0 * (c + 1), 10.0 * (c + 1)] for c in range(3)]                 # texel x = 0, 1
+    body = P("<II", 2, 1) + P("<I", 0)                                        # W = 2, H = 1, no rotations
+    body += P("<Ii", 1, 0) + P("<3f", 0, 0, 0) + P("<9f", *np.eye(3).ravel())  # k, model 0, mean, M
+    for c in range(3):
+        body += P("<BIII", 4, 1, 9, 2) + P("<f", 1.0)                          # float32, k = 1, 9 x 2; S
+        body += b"".join(P("<f", i + 1.0) for i in range(9))                  # U[i] = i + 1
+        body += b"".join(P("<f", x) for x in sv[c])                            # SV[x]
+    btf = tmp_path / "hand.btf"
+    btf.write_bytes(b"!DFMF08FCR" + head + sampling_ + body)
+    raw = rawm.open_raw(read_bonn_btf(btf, tmp_path / "hand.raw", progress=False))
+    assert raw.shape == (3, 3, 1, 2)
+    vals = np.asarray(raw.values)
+    for v in range(3):
+        for l in range(3):
+            for x in range(2):
+                assert np.allclose(vals[v, l, 0, x], [(v * 3 + l + 1) * sv[c][x] for c in range(3)]), (v, l, x)
+    assert np.allclose(raw.view_dirs, sampling.angles_to_dirs(np.full(3, 10.0), np.degrees(phis)), atol=1e-6)
+
+    # colour model 11, btflib's undecorrelate.m: Y = exp(D0) - eps, U = D1 (Y + eps),
+    # V = D2 (Y + eps), eps = 1e-5, rgb = [[1, 0, 1.13983], [1, -0.39465, -0.5806], [1, 2.03211, 0]] (Y, U, V)
+    eps = 1e-5
+    y = np.array([0.2, 0.4])                                                   # texel x = 0, 1
+    d = [np.log(y + eps), np.array([0.1, 0.1]), np.array([-0.05, 0.2])]       # D_c[i, x] = 1 · d_c[x]
+    body11 = P("<II", 2, 1) + P("<I", 0) + P("<Ii", 1, 11) + P("<3f", 0, 0, 0)
+    body11 += P("<9f", 0.299, 0.587, 0.114, -0.14713, -0.28886, 0.436, 0.615, -0.51499, -0.10001)
+    for c in range(3):
+        body11 += P("<BIII", 8, 1, 9, 2) + P("<d", 1.0) + P("<9d", *[1.0] * 9) + P("<2d", *d[c])
+    btf11 = tmp_path / "hand11.btf"
+    btf11.write_bytes(b"!DFMF08FCR" + head + sampling_ + body11)
+    got = np.asarray(rawm.open_raw(read_bonn_btf(btf11, tmp_path / "hand11.raw", progress=False)).values)
+    yuv = np.stack([y, d[1] * (y + eps), d[2] * (y + eps)], -1)               # (x, 3)
+    rgb = yuv @ np.array([[1, 0, 1.13983], [1, -0.39465, -0.5806], [1, 2.03211, 0]]).T
+    assert np.allclose(got, rgb[None, None, None], rtol=1e-5, atol=1e-7)
+
+
 def test_dfmf_ubo2014_sampling_without_cosine(tmp_path):
     """151 x 151 UBO2014 directions; a file whose data lacks the cosine gets it on import."""
     d = sampling.directions("ubo2014")
