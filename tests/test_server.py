@@ -226,7 +226,86 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
         assert out[bad][0] == 404, bad
 
 
-def test_serve_binds_localhost_by_default():
-    from mi_btf.cli import build_parser
-    a = build_parser().parse_args(["serve", "x.btfz"])
-    assert a.host == "127.0.0.1"
+def test_protocol_promises(cloth_btfz):
+    """docs/streaming.md, message by message, against the file read independently:
+    the header's sizes and tensor offsets, TABL by default only from 0, LAYR k = L[k] of
+    every subset then R[k], the done message, an error for a request that is not an open,
+    and a closed socket for a request over 4096 bytes."""
+    import numpy as np
+    p = read_packed(cloth_btfz)
+    data = cloth_btfz.read_bytes()
+    c = p.components
+
+    async def main():
+        cl = await _client(make_app([cloth_btfz]))
+        try:
+            async with cl.ws_connect("/ws") as ws:
+                await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem, "from": 0, "to": 1}))
+                first = await receive_all(ws)
+                await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem, "from": 2}))
+                second = await receive_all(ws)
+                await ws.send_str(json.dumps({"op": "close", "material": cloth_btfz.stem}))
+                not_open = json.loads((await ws.receive()).data)
+                await ws.send_str(json.dumps({"op": "open", "material": "x" * 5000}))
+                big = await ws.receive()
+            return first, second, not_open, big
+        finally:
+            await cl.close()
+
+    (h, tables, layers, done), (h2, tables2, layers2, done2), not_open, big = run(main())
+    assert h["op"] == "header" and h["material"] == cloth_btfz.stem and h["components"] == c
+    assert h["file_bytes"] == len(data) and h["meta"] == p.meta
+    for k in range(c + 1):
+        b, e = p.component_range(k)
+        r = np.ascontiguousarray(p.R[k]).tobytes()
+        assert h["layer_bytes"][k] == (e - b) + len(r) and h["L_layer_bytes"] == e - b
+        got = (layers if k <= 1 else layers2)[k]
+        assert got == data[b:e] + r, k                          # L[k] of every subset, then R[k]
+    assert list(layers) == [0, 1] and list(layers2) == list(range(2, c + 1))
+    assert len(tables) == h["tables_bytes"] and tables2 is None  # tables only with from == 0
+    for name, t in h["tensors"].items():
+        if name in ("L", "R"):
+            continue
+        arr = getattr(p, name) if hasattr(p, name) else getattr(getattr(p, name.split("_")[0] + "_tri"),
+                                                               name.split("_", 1)[1])
+        assert tables[t["offset"]:t["offset"] + t["bytes"]] == np.ascontiguousarray(arr).tobytes(), name
+    assert done == {"op": "done", "material": cloth_btfz.stem, "from": 0, "to": 1,   # payload bytes sent
+                    "bytes": len(tables) + sum(len(v) for v in layers.values())}
+    assert done2["from"] == 2 and done2["to"] == c
+    assert not_open["op"] == "error"
+    assert big.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.CLOSING)
+
+
+def test_serve_listens_on_loopback_only(cloth_btfz, tmp_path):
+    """`mi-btf serve` with no --host: the listening socket is bound to 127.0.0.1
+    (read from /proc/net/tcp, the kernel's own table), and it serves the file."""
+    import os
+    import socket
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen([sys.executable, "-m", "mi_btf.cli", "serve", str(cloth_btfz), "--port", str(port)],
+                            cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        listening = []
+        for _ in range(100):
+            rows = [ln.split() for ln in Path("/proc/net/tcp").read_text().splitlines()[1:]]
+            rows += [ln.split() for ln in Path("/proc/net/tcp6").read_text().splitlines()[1:]] \
+                if Path("/proc/net/tcp6").exists() else []
+            listening = [r[1] for r in rows if r[3] == "0A" and int(r[1].split(":")[1], 16) == port]
+            if listening:
+                break
+            time.sleep(0.1)
+        assert listening == ["0100007F:%04X" % port], listening        # 127.0.0.1, nothing else
+        import urllib.request
+        body = urllib.request.urlopen(f"http://127.0.0.1:{port}/btf/{cloth_btfz.stem}", timeout=10).read()
+        assert body == cloth_btfz.read_bytes()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
