@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import CACHE, ROOT, run_measured, sample_btfz, save, table  # noqa: E402
+from _common import ROOT, run_measured, sample_btfz, save, table  # noqa: E402
 
 CODE = """
 import json, re, statistics, tempfile, time

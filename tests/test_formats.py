@@ -43,6 +43,23 @@ def test_ubo2003_bgr_order(small_raw, tmp_path):
     swapped = rawm.open_raw(read_ubo2003(z, tmp_path / "swap.raw", order="rgb", progress=False))
     assert np.allclose(np.asarray(swapped.values)[..., ::-1], good.values)
     assert not np.allclose(swapped.values, good.values, atol=1e-2)
+    # the JPEG itself, decoded by Pillow: stored channel 0 is blue, 2 is red (byte = 255 (x / scale)^(1/2.2))
+    import io
+    import json as json_
+    from PIL import Image
+    from mi_btf.formats.ubo2003 import SIDECAR
+    r = rawm.open_raw(small_raw)
+    src = np.asarray(r.values, np.float64)
+    with zipfile.ZipFile(z) as zf:
+        scale = json_.loads(zf.read(SIDECAR))["scale"]
+        name = next(n for n in zf.namelist() if n.endswith(" tl015 pl060 tv030 pv330.jpg"))
+        px = np.asarray(Image.open(io.BytesIO(zf.read(name))).convert("RGB"), np.float64)
+    nearest = lambda dirs, t, p: int(np.argmin(np.linalg.norm(
+        dirs - sampling.angles_to_dirs(np.array([t]), np.array([p])), axis=1)))
+    v, l = nearest(r.view_dirs, 30.0, 330.0), nearest(r.light_dirs, 15.0, 60.0)
+    expected = 255 * np.clip(src[v, l] / scale, 0, 1) ** (1 / 2.2)
+    assert np.abs(px[..., 0] - expected[..., 2]).mean() < 3 and np.abs(px[..., 2] - expected[..., 0]).mean() < 3
+    assert np.abs(px[..., 0] - expected[..., 0]).mean() > 3 * np.abs(px[..., 0] - expected[..., 2]).mean()
 
 
 def test_ubo2003_bad_files(small_raw, tmp_path):

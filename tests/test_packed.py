@@ -252,5 +252,13 @@ def test_cli_compress_and_info(tmp_path, low_rank_raw, capsys):
     assert main(["info", str(out)]) == 0
     text = capsys.readouterr().out
     assert "PSNR" in text and "ratio" in text and "subset_size: 81" in text
+    # the table's numbers are the file's error report and byte ranges, read independently
+    p = packed.read_packed(out)
+    assert f"{out}: {out.stat().st_size} bytes" in text
+    for k, row in enumerate(p.meta["error_report"]["prefix"]):
+        line = next(ln for ln in text.splitlines() if ln.split()[:1] == [str(k)])
+        assert float(line.split()[1]) == pytest.approx(row["rmse"], rel=1e-3), k
+    for name, (b, e) in p.offsets.items():
+        assert f"{b}..{e}" in text and f"({e - b} bytes)" in text, name
     assert main(["info", str(tmp_path / "missing.btfz")]) == 2
     assert "missing.btfz: no such file" in capsys.readouterr().err

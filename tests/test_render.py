@@ -54,7 +54,8 @@ def test_lambert_plane_render_is_analytic(variant, lambert_btfz, light_deg, tol)
 
 def test_scene_files_load_and_render(variant, tmp_path):
     """Each XML scene in scenes/ loads with a packed file given by a path relative to
-    the scene file and renders."""
+    the scene file and renders what Mitsuba's diffuse BSDF renders for the same (flat,
+    albedo 0.5) material: image mean within 3 %, 8 x 8 blocks within 10 % of the peak."""
     import shutil
     from pathlib import Path
     from compress import compress_file
@@ -68,10 +69,22 @@ def test_scene_files_load_and_render(variant, tmp_path):
     compress_file(tmp_path / "l.raw", root / "materials" / "flat.btfz", components=1)
     xmls = sorted(root.glob("*.xml"))
     assert len(xmls) >= 3
+    import re
     for xml in xmls:
-        scene = load_scene(xml, btf="materials/flat.btfz", res=24)
-        img = render(scene, 4, progress=False)
-        assert img.shape == (24, 24, 3) and np.isfinite(img).all() and img.mean() > 0.01
+        scene = load_scene(xml, btf="materials/flat.btfz", res=32)
+        img = render(scene, 64, progress=False)
+        assert img.shape == (32, 32, 3) and np.isfinite(img).all()
+        # the same scene with Mitsuba's own diffuse BSDF (albedo 0.5) in place of the flat BTF:
+        # an independent renderer of the same material, equal up to render noise
+        text = re.sub(r'<bsdf type="btf">.*?</bsdf>', '<bsdf type="diffuse"><rgb name="reflectance" value="0.5"/></bsdf>',
+                      xml.read_text(), flags=re.S)
+        ref_xml = xml.with_name(xml.stem + "_diffuse.xml")
+        ref_xml.write_text(text)
+        ref = render(load_scene(ref_xml, res=32), 64, progress=False)
+        ref_xml.unlink()
+        blocks = lambda a: a.reshape(4, 8, 4, 8, 3).mean(axis=(1, 3))
+        assert abs(img.mean() / ref.mean() - 1) < 0.03, (xml.name, img.mean(), ref.mean())
+        assert np.abs(blocks(img) - blocks(ref)).max() < 0.1 * blocks(ref).max(), xml.name
     exr, png = save(img, tmp_path / "out.exr")
     assert np.allclose(read_exr(exr), img)
     assert png.stat().st_size > 0
@@ -90,7 +103,15 @@ def test_compare_writes_images_and_metrics(variant, cloth_raw, cloth_btfz, tmp_p
     m = res["metrics"]
     # compression error is far below the representation error of a BTF at 16² texels
     assert m["compressed_vs_raw"]["rmse"] < m["raw_vs_ground_truth"]["rmse"]
-    assert m["raw_vs_ground_truth"]["psnr_db"] > 10
+    # the reported numbers are those of the written images, recomputed here from the EXRs
+    from mi_btf.imageio import read_exr
+    img = {n: read_exr(tmp_path / f"{n}.exr").astype(np.float64) for n in ("compressed", "raw", "ground_truth")}
+    for pair, (a, b) in {"compressed_vs_ground_truth": ("compressed", "ground_truth"),
+                         "raw_vs_ground_truth": ("raw", "ground_truth"), "compressed_vs_raw": ("compressed", "raw")}.items():
+        rmse = np.sqrt(np.mean((img[a] - img[b]) ** 2))
+        assert m[pair]["rmse"] == pytest.approx(rmse, rel=1e-5), pair
+        assert m[pair]["psnr_db"] == pytest.approx(20 * np.log10(img[b].max() / rmse), abs=1e-3), pair
+        assert saved["metrics"][pair]["rmse"] == pytest.approx(m[pair]["rmse"], rel=1e-9)
 
 
 def test_render_and_compare_errors_are_one_line(variant, tmp_path, capsys):
