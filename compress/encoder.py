@@ -97,9 +97,24 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int =
         bar.update(1)
     bar.close()
 
-    view_tri, light_tri = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+    encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
+    source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
+    return assemble(L, L_range, R, view_subset, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak,
+                    dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant,
+                         sampling=raw.meta.get("sampling", {}), encoder=encoder, source=source,
+                         encode_seconds=encode_s))
+
+
+def assemble(L, L_range, R, view_subset, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tuple[dict, dict]:
+    """(tensors, metadata) of a packed file from its quantized L, ranges, R, subset map and
+    directions, the prefix squared errors ``sq``, the raw's Σ x² and peak, and ``info``
+    (components, subset_size, bits, quant, sampling, encoder, source, encode_seconds)."""
+    c1, n_sub, h, w = L.shape
+    v_count, lt = R.shape[1:3]
+    components = info["components"]
+    view_tri, light_tri = triangulate(view_dirs), triangulate(light_dirs)
     tensors = {"L": L, "L_range": L_range, "R": R, "view_subset": view_subset,
-               "view_dirs": raw.view_dirs.astype(np.float32), "light_dirs": raw.light_dirs.astype(np.float32),
+               "view_dirs": np.asarray(view_dirs, np.float32), "light_dirs": np.asarray(light_dirs, np.float32),
                **packed.tables_of("view", view_tri), **packed.tables_of("light", light_tri)}
     nbytes = {"L": L.nbytes, "R": R.nbytes}
     nbytes["payload"] = sum(t.nbytes for t in tensors.values())
@@ -108,19 +123,19 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int =
     prefix = summarize(sq, count, sum_sq, peak)
     report = {**prefix[-1], "prefix": prefix, "peak": peak, "values": count,
               "bytes": nbytes, "ratio_float32": count * 4 / nbytes["payload"],
-              "ratio_uint8": count / nbytes["payload"], "encode_seconds": encode_s}
+              "ratio_uint8": count / nbytes["payload"], "encode_seconds": info["encode_seconds"]}
     del report["components"]
     meta = {
         "format": packed.FORMAT, "version": packed.VERSION,
         "height": h, "width": w, "views": v_count, "lights": lt,
-        "components": components, "subsets": n_sub, "subset_size": int(len(groups[0])),
-        "bits": bits, "quantization": quant,
+        "components": components, "subsets": n_sub, "subset_size": info["subset_size"],
+        "bits": info["bits"], "quantization": info["quant"],
         "convention": CONVENTION, "colour_space": COLOUR_SPACE,
-        "sampling": raw.meta.get("sampling", {}),
+        "sampling": info["sampling"],
         "interpolation": {"method": "hatka-haindl", "grid": "parabolic", "grid_size": GRID_SIZE,
                           "walk_steps": WALK_STEPS, "extension": "horizon-ring"},
-        "encoder": {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed},
-        "source": {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})},
+        "encoder": info["encoder"],
+        "source": info["source"],
         "error_report": report,
     }
     return tensors, meta

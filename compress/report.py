@@ -20,21 +20,25 @@ import math
 import numpy as np
 
 
-def prefix_sq_errors(a: np.ndarray, lhat: np.ndarray, r: np.ndarray, gl: np.ndarray | None = None):
+def prefix_sq_errors(a: np.ndarray | None, lhat: np.ndarray | None, r: np.ndarray, gl: np.ndarray | None = None,
+                     x: np.ndarray | None = None, a2: float | None = None):
     """(C+1,) squared errors of prefixes 0..C (0 = mean only) for one block.
 
     a: (N, M) raw; lhat: (N, C+1) decoded layers; r: (C+1, M) weights;
-    gl: optional precomputed lhatᵀ lhat.
+    gl: optional precomputed lhatᵀ lhat. A caller that accumulates the block in pieces
+    passes ``x`` = lhatᵀ a rᵀ and ``a2`` = ‖a‖² (and gl) instead of a and lhat.
     """
-    a = a.astype(np.float64, copy=False)
     r = r.astype(np.float64)
-    lhat = lhat.astype(np.float64, copy=False)
+    if x is None:
+        a = a.astype(np.float64, copy=False)
+        lhat = lhat.astype(np.float64, copy=False)
+        x = lhat.T @ (a @ r.T)
+        a2 = float(np.sum(a * a))
     gl = lhat.T @ lhat if gl is None else gl
-    x = lhat.T @ (a @ r.T)
     quad = gl * (r @ r.T)
     cum_cross = np.cumsum(np.diag(x))
     cum_quad = np.array([quad[: k + 1, : k + 1].sum() for k in range(len(r))])
-    return np.maximum(float(np.sum(a * a)) - 2 * cum_cross + cum_quad, 0.0)
+    return np.maximum(a2 - 2 * cum_cross + cum_quad, 0.0)
 
 
 def summarize(sq: np.ndarray, count: int, sum_sq: float, peak: float) -> list[dict]:

@@ -28,13 +28,24 @@ def cmd_compress(a):
     from compress.report import format_report
     from .raw import open_raw
 
-    raw = open_raw(a.raw)
-    size = raw.shape[0] if a.subset == "all" else a.subset
-    if size > raw.shape[0]:
-        raise ValueError(f"--subset {size}: {a.raw} has only {raw.shape[0]} views (use 1..{raw.shape[0]} or 'all')")
-    meta = compress_file(a.raw, a.output, subset_size=size, components=a.components, bits=a.bits,
-                         method=a.method, quant=a.quant, power_iters=a.power_iters, seed=a.seed,
-                         progress=not a.quiet)
+    if os.path.isfile(a.raw):                      # a DFMF file: straight from its factors
+        from compress.dfmf import compress_dfmf_file
+        from .formats.bonn_btf import read_header
+        n_views = len(read_header(a.raw)["views"])
+        size = n_views if a.subset == "all" else a.subset
+        if size > n_views:
+            raise ValueError(f"--subset {size}: {a.raw} has only {n_views} views (use 1..{n_views} or 'all')")
+        meta = compress_dfmf_file(a.raw, a.output, subset_size=size, components=a.components, bits=a.bits,
+                                  quant=a.quant, progress=not a.quiet)
+    else:
+        raw = open_raw(a.raw)
+        size = raw.shape[0] if a.subset == "all" else a.subset
+        if size > raw.shape[0]:
+            raise ValueError(f"--subset {size}: {a.raw} has only {raw.shape[0]} views "
+                             f"(use 1..{raw.shape[0]} or 'all')")
+        meta = compress_file(a.raw, a.output, subset_size=size, components=a.components, bits=a.bits,
+                             method=a.method, quant=a.quant, power_iters=a.power_iters, seed=a.seed,
+                             progress=not a.quiet)
     print(f"wrote {a.output} ({os.path.getsize(a.output) / 1e6:.3f} MB): {meta['subsets']} subsets of "
           f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L, "
           f"{meta['error_report']['encode_seconds']:.1f} s")
@@ -69,10 +80,13 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub)
 
-    p = add(sub, "compress", "compress a raw BTF into a packed .btfz file",
+    p = add(sub, "compress", "compress a raw BTF (or a Bonn DFMF .btf file) into a packed .btfz file",
             "PCA over subsets of neighbouring views (L = [m | UΣ], R = [1; Vᵀ]), quantized layers and an\n"
-            "error report for every prefix of components (docs/format.md).")
-    p.add_argument("raw", help="raw BTF folder (btf.json + values.npy)")
+            "error report for every prefix of components (docs/format.md). A DFMF .btf file (colour\n"
+            "model 0) is converted straight from its own factors, with no raw BTF in between: the exact\n"
+            "PCA from a QR of each factor and a small SVD (--method and the randomized options do not\n"
+            "apply), then one decoding pass for the error report.")
+    p.add_argument("raw", help="raw BTF folder (btf.json + values.npy), or a DFMF .btf file")
     p.add_argument("-o", "--output", required=True, type=output_file, help="packed file to write (.btfz)")
     p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset (1 .. views), or 'all'")
     p.add_argument("--components", "-C", type=int_range(0, 4096), default=8,
