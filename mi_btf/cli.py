@@ -23,12 +23,20 @@ def _subset(text: str):
     return "all" if text == "all" else int_range(1, 1 << 16)(text)
 
 
+def _starts_with(path, magic: bytes) -> bool:
+    """Whether `path` is a file whose first bytes are `magic`."""
+    if not os.path.isfile(path):
+        return False
+    with open(path, "rb") as f:
+        return f.read(len(magic)) == magic
+
+
 def cmd_compress(a):
     from compress.encoder import compress_file
     from compress.report import format_report
     from .raw import open_raw
 
-    if os.path.isfile(a.raw):                      # a DFMF file: straight from its factors
+    if _starts_with(a.raw, b"!DFMF"):                 # a Bonn DFMF file: straight from its factors
         from compress.dfmf import compress_dfmf_file
         from .formats.bonn_btf import read_header
         n_views = len(read_header(a.raw)["views"])
