@@ -136,6 +136,7 @@ _STR = (lambda v: isinstance(v, str), "a string")
 _NAT = (lambda v: is_int(v) and 0 <= v < 1 << 31, "an integer >= 0")
 _INT = (lambda v: is_int(v) and abs(v) < 1 << 63, "an integer")
 _NUM = (_is_num, "a number")
+_COUNT = (lambda v: is_int(v) and 0 <= v < 1 << 53, "an integer in 0 .. 2^53")   # a UBO2014 BTF: 1.1e10 values
 _NUM_OR_NULL = (lambda v: v is None or _is_num(v), "a number or null")
 OBJECT_FIELDS = {
     "sampling": ({}, {"views": _STR, "lights": _STR}),
@@ -146,7 +147,7 @@ OBJECT_FIELDS = {
     "source": ({}, None),                       # free form
 }
 _REPORT_ROW = {"components": _NAT, "rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL}
-_REPORT = {"rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL, "peak": _NUM, "values": _NAT,
+_REPORT = {"rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL, "peak": _NUM, "values": _COUNT,
            "ratio_float32": _NUM, "ratio_uint8": _NUM, "encode_seconds": _NUM}
 _REPORT_BYTES = ("L", "R", "tables", "payload")
 
@@ -204,7 +205,7 @@ def check_meta(name, meta: dict) -> dict:
             _check_object(name, f"error_report.prefix[{k}]", row, _REPORT_ROW, {})
             if row["components"] != k:
                 _fail(name, f"metadata field 'error_report.prefix[{k}].components' is {row['components']}")
-        _check_object(name, "error_report.bytes", rep["bytes"], {b: _NAT for b in _REPORT_BYTES}, {})
+        _check_object(name, "error_report.bytes", rep["bytes"], {b: _COUNT for b in _REPORT_BYTES}, {})
     return meta
 
 

@@ -262,3 +262,22 @@ def test_cli_compress_and_info(tmp_path, low_rank_raw, capsys):
         assert f"{b}..{e}" in text and f"({e - b} bytes)" in text, name
     assert main(["info", str(tmp_path / "missing.btfz")]) == 2
     assert "missing.btfz: no such file" in capsys.readouterr().err
+
+
+def test_report_counts_beyond_32_bits(tmp_path, packed_path):
+    """A UBO2014 BTF has 1.1e10 values (beyond 32 bits): its report must be readable; a count
+    beyond 2^53 (no longer exact in JSON) is refused with the field named."""
+    import json as json_
+    from safetensors.numpy import load_file, save_file
+    tensors = load_file(str(packed_path))
+    meta = packed.read_packed(packed_path).meta
+    for values, ok in ((151 * 151 * 400 * 400 * 3, True), (1 << 53, False)):
+        m = json_.loads(json_.dumps(meta))
+        m["error_report"]["values"] = values
+        path = tmp_path / f"v{values}.btfz"
+        save_file(tensors, str(path), metadata={"mi_btf": json_.dumps(m)})
+        if ok:
+            assert packed.read_packed(path).meta["error_report"]["values"] == values
+        else:
+            with pytest.raises(FormatError, match="error_report.values"):
+                packed.read_packed(path)

@@ -325,7 +325,6 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
     U / (Ŷ + ε) with the fitted Ŷ; each is then refined for ``refine_iters`` L-BFGS iterations
     so that what a reader decodes is closest in the linear domain (:func:`_refine_fit`).
     """
-    from ..atomic import atomic_path
     raw = open_raw(raw_path)
     v_count, lt, h, w = raw.shape
     if scalar_size not in _DTYPES:
@@ -379,24 +378,46 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
             sv, u, s = (np.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, pad)]) for a in (sv, u, s))
         return u, s, sv
 
+    return write_dfmf(out, raw.view_dirs, raw.light_dirs, w, h, (channel(c) for c in range(3)), colour_model,
+                      transform, scalar_size, rotations, k)
+
+
+def write_dfmf(out, view_dirs, light_dirs, width: int, height: int, channels, colour_model: int = 0,
+               transform=None, scalar_size: int = 4, rotations: bool = True, k: int | None = None) -> Path:
+    """Write a DFMF ``.btf`` file from given factors (cosine in the data, RGB scale 1).
+
+    channels: three (U (rows × k), S (k,), S·V (texels × k)) per colour channel, rows =
+    view · lights + light, texel = y · width + x (an iterable, consumed one channel at a
+    time, so a caller can compute them lazily); `k`: the components in the header
+    (default: from the first channel). Written atomically."""
+    from ..atomic import atomic_path
+    if scalar_size not in _DTYPES:
+        raise ValueError("scalar_size must be 2, 4 or 8")
+    v_count, lt = len(view_dirs), len(light_dirs)
+    rows, cols = v_count * lt, width * height
+    transform = np.eye(3) if transform is None else transform
+    channels = iter(channels)
+    first = next(channels)
+    k = first[0].shape[1] if k is None else k
     sig = SIGNATURES[0] if rotations else SIGNATURES[1]
     head = struct.pack("<I", 5) + b"mi-btf export".ljust(80, b"\0") + b"synthetic".ljust(80, b"\0") \
         + b"directional".ljust(80, b"\0") + struct.pack("<f", 0.0) + struct.pack("<3f", 1, 1, 1) \
         + struct.pack("<I", 1) + struct.pack("<I", 0) + struct.pack("<I", 3) \
         + b"".join(struct.pack("<I", 1) + ch for ch in (b"R", b"G", b"B"))
     head = struct.pack("<I", len(head) + 4) + head
-    vs, ls = _to_angles(raw.view_dirs), _to_angles(raw.light_dirs)
+    vs, ls = _to_angles(view_dirs), _to_angles(light_dirs)
     samp = struct.pack("<I", v_count) + b"".join(v.tobytes() + struct.pack("<I", lt) + ls.tobytes() for v in vs)
     dt = np.dtype(_DTYPES[scalar_size]).newbyteorder("<")
     with atomic_path(out) as tmp, open(tmp, "wb") as f:
-        f.write(sig + head + samp + struct.pack("<II", w, h))
+        f.write(sig + head + samp + struct.pack("<II", width, height))
         if rotations:
             f.write(struct.pack("<I", 0))
         f.write(struct.pack("<Ii", k, colour_model) + struct.pack("<3f", 0, 0, 0)
                 + np.asarray(transform, "<f4").tobytes())
-        for c in range(3):
-            u, s, sv = channel(c)
+        for u, s_, sv in [first, *channels]:
+            if u.shape != (rows, k) or sv.shape != (cols, k) or len(s_) != k:
+                raise ValueError(f"factors must be U ({rows} x {k}), S ({k}) and S·V ({cols} x {k})")
             f.write(struct.pack("<BIII", scalar_size, k, rows, cols))
-            for a in (s, u, sv):
+            for a in (s_, u, sv):
                 f.write(np.ascontiguousarray(a, dt).tobytes())
     return Path(out)
