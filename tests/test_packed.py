@@ -1,4 +1,5 @@
 import json
+import re
 import struct
 
 import numpy as np
@@ -281,3 +282,56 @@ def test_report_counts_beyond_32_bits(tmp_path, packed_path):
         else:
             with pytest.raises(FormatError, match="error_report.values"):
                 packed.read_packed(path)
+
+
+def _drop(name):
+    def f(t):
+        del t[name]
+    return f
+
+
+def _set_item(name, index, value):
+    def f(t):
+        t[name] = t[name].copy()
+        t[name][index] = value
+    return f
+
+
+#: docs/format.md §3.7, the tensor lines, one malformed file each (written by safetensors itself)
+TENSOR_MUSTS = {
+    "a missing tensor": (_drop("view_grid"), "view_grid"),
+    "an unknown tensor": (lambda t: t.__setitem__("extra", np.zeros(3, np.float32)), "extra"),
+    "a dtype that disagrees with §3.4": (lambda t: t.__setitem__("R", t["R"].astype(np.float32)), "'R'"),
+    "a shape that disagrees with the metadata": (lambda t: t.__setitem__("L", t["L"][:, :, :-1]), "'L'"),
+    "non-finite L_range": (_set_item("L_range", (0, 0, 0), np.nan), "'L_range' has non-finite"),
+    "non-finite planes": (_set_item("light_planes", (0, 0, 0), np.inf), "'light_planes' has non-finite"),
+    "non-finite directions": (_set_item("view_dirs", (0, 0), np.nan), "'view_dirs' has non-finite"),
+    "a negative scale in L_range": (_set_item("L_range", (1, 0, 1), -1.0), "'L_range' has a negative scale"),
+    "view_subset not onto all subsets": (_set_item("view_subset", slice(None), 0), "'view_subset' must map"),
+    "view_subset out of range": (_set_item("view_subset", 0, 99), "'view_subset' must map"),
+    "a direction that is not a unit vector": (_set_item("light_dirs", (3, 2), 2.0), "'light_dirs' must hold unit"),
+    "a direction below the horizon": (_set_item("view_dirs", 5, [0.0, 0.6, -0.8]), "'view_dirs' must hold unit"),
+    "index out of range": (_set_item("view_index", (0, 0), 81), "'view_index' refers to directions outside"),
+    "adj out of range": (_set_item("light_adj", (0, 0), 10 ** 6), "'light_adj' refers to triangles outside"),
+    "adj below -1": (_set_item("light_adj", (0, 1), -2), "'light_adj' refers to triangles outside"),
+    "grid out of range": (_set_item("view_grid", (0, 0), -1), "'view_grid' refers to triangles outside"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TENSOR_MUSTS))
+def test_reader_rejects_each_tensor_must(case, tmp_path, packed_path):
+    """Each tensor line of the must-reject list of docs/format.md §3.7, as a file that the
+    safetensors library writes, gets one FormatError naming the file and the tensor; the
+    untouched file reads."""
+    from safetensors.numpy import load_file, save_file
+    edit, pattern = TENSOR_MUSTS[case]
+    tensors = load_file(str(packed_path))
+    meta = packed.read_packed(packed_path).meta
+    edit(tensors)
+    bad = tmp_path / "bad.btfz"
+    save_file(tensors, str(bad), metadata={"mi_btf": json.dumps(meta)})
+    with pytest.raises(FormatError, match="bad.btfz") as e:
+        packed.read_packed(bad)
+    assert re.search(pattern, str(e.value)), (case, str(e.value))
+    save_file(load_file(str(packed_path)), str(tmp_path / "good.btfz"), metadata={"mi_btf": json.dumps(meta)})
+    packed.read_packed(tmp_path / "good.btfz")
