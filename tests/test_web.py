@@ -72,6 +72,43 @@ def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, cloth_16bit, variant
     assert not page.errors
 
 
+@pytest.mark.parametrize("which", ["8-bit", "16-bit"])
+def test_shader_random_pairs(page, cloth_btfz, cloth_16bit, which):
+    """1 024 random (view, light) pairs, one per pixel, each at its own uv, grazing ones and
+    multi-step walks included: the shader equals the numpy reference to float32 precision
+    (1e-5 of the peak). Both bit depths store exact values (q / 255 in R8, q / 65535 in
+    R32F) and SwiftShader filters in float32; a GPU whose texture unit filters with 8-bit
+    weights would need Σ_k d_k |R_k| 2^-8 for 8-bit files (about 5e-3 here)."""
+    from mi_btf.interp import _walk, grid_cell, to_hemisphere
+    path = cloth_btfz if which == "8-bit" else cloth_16bit
+    page.evaluate(f"window.miBtf.loadWhole({path.stem!r})")
+    p = read_packed(path)
+    w = h = 32
+    rng = np.random.default_rng(21)
+
+    def dirs(n):
+        d = rng.normal(size=(n, 3))
+        d[:, 2] = np.abs(d[:, 2]) + 0.02
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    view, light = dirs(w * h), dirs(w * h)
+    y, x = np.mgrid[0:h, 0:w]
+    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * 2.3
+    flat = np.concatenate([view, light]).ravel().tolist()
+    got = _f32(page.evaluate(f"window.miBtf.probePairs({w}, {h}, {flat}, [2.3, 2.3])"), h, w).reshape(-1, 3)
+    ref = decode(p, uv, view, light)
+    tol = 1e-5 * np.abs(ref).max() + 1e-6
+    err = np.abs(got - ref)
+    assert err.max() <= tol, (which, err.max(), tol)
+    assert err.max() > 0                                      # two code paths, not one
+    for tri, dd in ((p.view_tri, view), (p.light_tri, light)):   # the pairs exercise the walk
+        dd = to_hemisphere(dd)
+        r0, c0 = grid_cell(tri.grid.shape[0], dd)
+        _, moved = _walk(tri.planes.astype(np.float64), tri.adj, tri.grid[r0, c0].astype(np.int64), dd, 8)
+        assert moved.max() >= 2
+    assert not page.errors
+
+
 def test_stream_progress_and_final_image(page, cloth_btfz):
     """Stream component by component (resuming ranges): the first preview needs only
     tables + mean + first component, the error against the full image falls, and the

@@ -37,7 +37,8 @@ uniform vec3 uEye;                // world camera position
 uniform vec3 uLightDir;           // world direction towards the light
 uniform float uIrradiance;
 uniform float uExposure;          // stops, display pass only
-uniform int uProbe;               // 1: constant texture-frame directions, linear output
+uniform int uProbe;               // 1: constant texture-frame directions, 2: a pair per pixel; linear output
+uniform sampler2D uProbeDirs;     // uProbe 2, width w, height 2h: view of pixel (x, y) at (x, y), light at (x, y + h)
 uniform vec3 uProbeView;
 uniform vec3 uProbeLight;
 uniform int uLinear;              // 1: write linear values (float target)
@@ -114,9 +115,15 @@ vec3 srgb(vec3 x) {
 void main() {
     vec3 value;
     vec2 uv = vUV * uTiling;
-    if (uProbe == 1) {                              // level 0, exactly bilinear
-        value = decodeBTF(uv, vec2(0.0), vec2(0.0), uProbeView, uProbeLight) * uScale;
-        value = (uProbeView.z > 0.0 && uProbeLight.z > 0.0) ? value : vec3(0.0);
+    if (uProbe >= 1) {                              // level 0, exactly bilinear
+        vec3 pv = uProbeView, pl = uProbeLight;
+        if (uProbe == 2) {
+            ivec2 px = ivec2(gl_FragCoord.xy);
+            pv = texelFetch(uProbeDirs, px, 0).xyz;
+            pl = texelFetch(uProbeDirs, px + ivec2(0, textureSize(uProbeDirs, 0).y / 2), 0).xyz;
+        }
+        value = decodeBTF(uv, vec2(0.0), vec2(0.0), pv, pl) * uScale;
+        value = (pv.z > 0.0 && pl.z > 0.0) ? value : vec3(0.0);
     } else {
         vec2 gx = dFdx(uv), gy = dFdy(uv);          // uniform control flow: explicit gradients
         // texture frame from screen-space derivatives: x along dp/du, z the normal

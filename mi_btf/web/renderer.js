@@ -123,7 +123,13 @@ export class Renderer {
         const units = [["uL", "L", gl.TEXTURE_2D_ARRAY], ["uRange", "range"], ["uR", "R"], ["uSubset", "subset"],
                        ["uVPlanes", "Vplanes"], ["uVIndex", "Vindex"], ["uVAdj", "Vadj"], ["uVGrid", "Vgrid"],
                        ["uLPlanes", "Lplanes"], ["uLIndex", "Lindex"], ["uLAdj", "Ladj"], ["uLGrid", "Lgrid"],
-                       ["uLRcpZ", "LrcpZ"]];
+                       ["uLRcpZ", "LrcpZ"], ["uProbeDirs", "probeDirs"]];
+        if (u.probeDirs) {          // one (view, light) pair per pixel: view at (x, y), light at (x, y + h)
+            const [w, h, dirs] = u.probeDirs;
+            this._tex2d("probeDirs", gl.RGBA32F, gl.RGBA, gl.FLOAT, w, 2 * h, dirs);
+        } else if (!this.tex.probeDirs) {
+            this._tex2d("probeDirs", gl.RGBA32F, gl.RGBA, gl.FLOAT, 1, 2, new Float32Array(8));
+        }
         units.forEach(([uname, tname, target], i) => {
             gl.activeTexture(gl.TEXTURE0 + i);
             gl.bindTexture(target || gl.TEXTURE_2D, this.tex[tname]);
@@ -140,7 +146,7 @@ export class Renderer {
         gl.uniform3fv(gl.getUniformLocation(p, "uLightDir"), u.lightDir ?? [0, 0, 1]);
         gl.uniform1f(gl.getUniformLocation(p, "uIrradiance"), u.irradiance ?? 1.0);
         gl.uniform1f(gl.getUniformLocation(p, "uExposure"), u.exposure ?? 0.0);
-        gl.uniform1i(gl.getUniformLocation(p, "uProbe"), u.probe ? 1 : 0);
+        gl.uniform1i(gl.getUniformLocation(p, "uProbe"), u.probeDirs ? 2 : u.probe ? 1 : 0);
         gl.uniform3fv(gl.getUniformLocation(p, "uProbeView"), u.probeView ?? [0, 0, 1]);
         gl.uniform3fv(gl.getUniformLocation(p, "uProbeLight"), u.probeLight ?? [0, 0, 1]);
         gl.uniform1i(gl.getUniformLocation(p, "uLinear"), u.linear ? 1 : 0);

@@ -122,6 +122,13 @@ window.miBtf = {
     // Probe: decode at constant texture-frame directions over a w x h grid of texel uvs.
     probe: (w, h, view, light, tiling = [1, 1], components) =>
         b64(renderer.renderFloat(w, h, { probe: true, probeView: view, probeLight: light, tiling, components })),
+    // Probe with one (view, light) pair per pixel (texture frame). dirs: w·h views then w·h
+    // lights, xyz each, pixel i = y·w + x with row 0 at the bottom (v = 0).
+    probePairs: (w, h, dirs, tiling = [1, 1], components) => {
+        const rgba = new Float32Array(2 * w * h * 4);
+        for (let i = 0; i < 2 * w * h; ++i) rgba.set(dirs.slice(3 * i, 3 * i + 3), 4 * i);
+        return b64(renderer.renderFloat(w, h, { probeDirs: [w, h, rgba], tiling, components }));
+    },
     // The current mesh view into a float target, linear.
     snapshot: (w, h) => b64(renderer.renderFloat(w, h, uniforms(), meshes[current])),
     setMesh: (m) => { current = m; $("mesh").value = m; redraw(); },
