@@ -33,8 +33,7 @@ from mi_btf import packed
 from mi_btf.formats.bonn_btf import BLOCK_BYTES, _to_dirs, read_header
 from mi_btf.raw import FormatError
 
-from .encoder import assemble, view_subsets
-from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, seed_ranges, split_seed
+from .encoder import Subsets, assemble, check_options, view_subsets
 from .report import prefix_sq_errors
 
 
@@ -58,12 +57,7 @@ def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8
     """Compress a DFMF file (colour model 0) without a raw BTF. Returns (tensors, metadata)
     for :func:`mi_btf.packed.write_packed`; arguments as :func:`compress.compress`."""
     path = Path(path)
-    if bits not in (8, 16):
-        raise ValueError(f"bits must be 8 or 16, not {bits}")
-    if quant not in QUANT_MODES:
-        raise ValueError(f"quant must be one of {QUANT_MODES}, not {quant!r}")
-    if components < 0:
-        raise ValueError("components must be >= 0")
+    check_options(bits, quant, components)
     hd = read_header(path)
     if hd["colour_model"] != 0:
         raise FormatError(path, f"colour model {hd['colour_model']} is not linear in its factors; convert it "
@@ -92,34 +86,19 @@ def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8
 
     groups = view_subsets(v_count, subset_size)
     n_sub, c1 = len(groups), components + 1
-    L = np.zeros((c1, n_sub, h, w), dtype=np.uint8 if bits == 8 else np.uint16)
-    L_range = np.zeros((c1, n_sub, 2), dtype=np.float32)
-    R = np.zeros((c1, v_count, lt, 3), dtype=np.float16)
-    view_subset = np.zeros(v_count, dtype=np.int32)
-    lhat = []
+    out = Subsets(components, n_sub, h, w, v_count, lt, bits, quant)
     bar = tqdm(total=n_sub + v_count, desc=f"compress {path.name}", unit="step", disable=not progress, leave=False)
     for s, views in enumerate(groups):
-        view_subset[views] = s
         b = b_of(views)
         mu = b.mean(axis=1)
         mean = A @ mu
         qb, rb = np.linalg.qr((b - mu[:, None]).T)
         us_, sig, vst = np.linalg.svd(ra @ rb.T)
         k = min(components, len(sig))
-        us, vt = (qa @ us_[:, :k]) * sig[:k], vst[:k] @ qb.T
-        if quant == "seed":
-            us, vt = split_seed(mean, us, vt)
-        layers = np.zeros((c1, h * w))
-        layers[0], layers[1:k + 1] = mean, us.T
-        rmat = np.zeros((c1, len(views) * lt * 3))
-        rmat[0], rmat[1:k + 1] = 1.0, vt
-        q, rng = quantize_layers(layers, bits, seed_ranges(c1) if quant == "seed" else None)
-        L[:, s] = q.reshape(c1, h, w)
-        L_range[:, s] = rng
-        R[:, views] = rmat.reshape(c1, len(views), lt, 3).astype(np.float16)
-        lhat.append(dequantize_layers(q, rng, bits).T)
+        out.store(s, views, mean, (qa @ us_[:, :k]) * sig[:k], vst[:k] @ qb.T)
         bar.update(1)
     encode_s = time.perf_counter() - t0
+    view_subset, R, lhat = out.view_subset, out.R, out.lhat
 
     # Error report: the raw values of each view, decoded from the factors in texel blocks.
     sq = np.zeros(c1)
@@ -146,7 +125,7 @@ def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8
                         "colour_model": 0, "cosine_in_data": hd["cosine_in_data"],
                         "rgb_scale": hd["rgb_scale"].tolist(), "setup": hd["strings"][0]},
                 encode_seconds=encode_s)
-    return assemble(L, L_range, R, view_subset, vd, ld, sq, sum_sq, peak, info)
+    return assemble(out.L, out.L_range, R, view_subset, vd, ld, sq, sum_sq, peak, info)
 
 
 def compress_dfmf_file(path, out_path, **kw) -> dict:

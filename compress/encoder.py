@@ -25,6 +25,49 @@ def view_subsets(n_views: int, size: int) -> list[np.ndarray]:
     return [np.arange(i, min(i + size, n_views)) for i in range(0, n_views, size)]
 
 
+def check_options(bits: int, quant: str, components: int):
+    """Refuse bit depths, quantization modes and component counts a packed file cannot hold."""
+    if bits not in (8, 16):
+        raise ValueError(f"bits must be 8 or 16, not {bits}")
+    if quant not in QUANT_MODES:
+        raise ValueError(f"quant must be one of {QUANT_MODES}, not {quant!r}")
+    if components < 0:
+        raise ValueError("components must be >= 0")
+
+
+class Subsets:
+    """The tensors a packed file is filled with, subset by subset: L (C+1, S, H, W)
+    quantized, L_range (C+1, S, 2), R (C+1, V, Lt, 3) float16, view_subset (V,), and the
+    decoded layers of each subset, lhat[s] (H·W, C+1) float32, for the error report."""
+
+    def __init__(self, components: int, n_sub: int, h: int, w: int, v_count: int, lt: int, bits: int,
+                 quant: str):
+        self.c1, self.lt, self.bits, self.quant = components + 1, lt, bits, quant
+        self.L = np.zeros((self.c1, n_sub, h, w), dtype=np.uint8 if bits == 8 else np.uint16)
+        self.L_range = np.zeros((self.c1, n_sub, 2), dtype=np.float32)
+        self.R = np.zeros((self.c1, v_count, lt, 3), dtype=np.float16)
+        self.view_subset = np.zeros(v_count, dtype=np.int32)
+        self.lhat = []
+
+    def store(self, s: int, views, mean, us, vt):
+        """Quantize subset s (its views, texel mean (H·W,), U_kΣ_k (H·W, k), V_kᵀ (k, cols))
+        into the tensors: L = [m | UΣ], R = [1; Vᵀ] (the thesis' split first for quant 'seed')."""
+        c1, lt = self.c1, self.lt
+        self.view_subset[views] = s
+        k = us.shape[1]
+        if self.quant == "seed":
+            us, vt = split_seed(mean, us, vt)
+        layers = np.zeros((c1, len(mean)))
+        layers[0], layers[1:k + 1] = mean, us.T
+        rmat = np.zeros((c1, len(views) * lt * 3))
+        rmat[0], rmat[1:k + 1] = 1.0, vt
+        q, rng = quantize_layers(layers, self.bits, seed_ranges(c1) if self.quant == "seed" else None)
+        self.L[:, s] = q.reshape(self.L.shape[:1] + self.L.shape[2:])
+        self.L_range[:, s] = rng
+        self.R[:, views] = rmat.reshape(c1, len(views), lt, 3).astype(np.float16)
+        self.lhat.append(dequantize_layers(q, rng, self.bits).T)        # (H·W, C+1) float32
+
+
 def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int = 8,
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
              oversample: int = 8, seed: int = 0, progress: bool = True):
@@ -36,28 +79,18 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int =
     'exact' (full SVD of the whole subset matrix, as the seed).
     quant: 'layer' (per-layer ranges) or 'seed' (the thesis' fixed ×10 scheme).
     """
-    if bits not in (8, 16):
-        raise ValueError(f"bits must be 8 or 16, not {bits}")
+    check_options(bits, quant, components)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
-    if quant not in QUANT_MODES:
-        raise ValueError(f"quant must be one of {QUANT_MODES}, not {quant!r}")
-    if components < 0:
-        raise ValueError("components must be >= 0")
     v_count, lt, h, w = raw.shape
     groups = view_subsets(v_count, subset_size)
-    n_sub, c1 = len(groups), components + 1
-    L = np.zeros((c1, n_sub, h, w), dtype=np.uint8 if bits == 8 else np.uint16)
-    L_range = np.zeros((c1, n_sub, 2), dtype=np.float32)
-    R = np.zeros((c1, v_count, lt, 3), dtype=np.float16)
-    view_subset = np.zeros(v_count, dtype=np.int32)
-    lhat = []                                   # decoded layers per subset, for the report
+    c1 = components + 1
+    out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant)
 
     reads = v_count * (passes(method, power_iters) + 1)
     bar = tqdm(total=reads, desc="compress", unit="view", disable=not progress, leave=False)
     t0 = time.perf_counter()
     for s, views in enumerate(groups):
-        view_subset[views] = s
         if method == "exact":
             blocks = [raw.view_block(int(v)) for v in views]
             bar.update(len(views))
@@ -67,19 +100,9 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int =
             mean, us, vt = pca_randomized(lambda j: raw.view_block(int(views[j])), [lt * 3] * len(views),
                                           components, oversample=oversample, power_iters=power_iters,
                                           seed=seed + s, tick=lambda: bar.update(1))
-        k = us.shape[1]
-        if quant == "seed":
-            us, vt = split_seed(mean, us, vt)
-        layers = np.zeros((c1, h * w))
-        layers[0], layers[1:k + 1] = mean, us.T
-        rmat = np.zeros((c1, len(views) * lt * 3))
-        rmat[0], rmat[1:k + 1] = 1.0, vt
-        q, rng = quantize_layers(layers, bits, seed_ranges(c1) if quant == "seed" else None)
-        L[:, s] = q.reshape(c1, h, w)
-        L_range[:, s] = rng
-        R[:, views] = rmat.reshape(c1, len(views), lt, 3).astype(np.float16)
-        lhat.append(dequantize_layers(q, rng, bits).T)        # (H·W, C+1) float32
+        out.store(s, views, mean, us, vt)
     encode_s = time.perf_counter() - t0
+    view_subset, R, lhat = out.view_subset, out.R, out.lhat
 
     # Error report: decode what the file holds (quantized L, float16 R) against the raw data.
     sq = np.zeros(c1)
@@ -99,7 +122,7 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int =
 
     encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
     source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
-    return assemble(L, L_range, R, view_subset, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak,
+    return assemble(out.L, out.L_range, R, view_subset, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak,
                     dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant,
                          sampling=raw.meta.get("sampling", {}), encoder=encoder, source=source,
                          encode_seconds=encode_s))
