@@ -57,14 +57,14 @@ def tile_means_raw(raw) -> np.ndarray:
     return np.maximum(out, 0.0)
 
 
-def _to_hemisphere(sq) -> np.ndarray:
+def _square_to_hemisphere(sq) -> np.ndarray:
     """(N, 3) directions of unit-square points (N, 2): Mitsuba's concentric uniform map."""
     import mitsuba as mi
     sq = np.asarray(sq, np.float32).reshape(-1, 2)
     return np.asarray(mi.warp.square_to_uniform_hemisphere(mi.Point2f(*sq.T)).numpy(), np.float64).T
 
 
-def _to_square(d) -> np.ndarray:
+def _hemisphere_to_square(d) -> np.ndarray:
     """(N, 2) unit-square points of hemisphere directions (N, 3): the inverse map."""
     import mitsuba as mi
     d = np.asarray(d, np.float32).reshape(-1, 3)
@@ -75,12 +75,12 @@ def cell_centres(n: int = N_SIDE) -> np.ndarray:
     """(n · n, 3) unit vectors of the cell centres, row-major (row = square y)."""
     c = (np.arange(n) + 0.5) / n
     x, y = np.meshgrid(c, c)
-    return _to_hemisphere(np.stack([x.ravel(), y.ravel()], 1))
+    return _square_to_hemisphere(np.stack([x.ravel(), y.ravel()], 1))
 
 
 def cell_of(d, n: int = N_SIDE) -> np.ndarray:
     """(N,) int64 cell index (row · n + column) of upper-hemisphere directions (N, 3)."""
-    sq = np.clip(np.floor(_to_square(d) * n), 0, n - 1).astype(np.int64)
+    sq = np.clip(np.floor(_hemisphere_to_square(d) * n), 0, n - 1).astype(np.int64)
     return sq[:, 1] * n + sq[:, 0]
 
 
