@@ -23,7 +23,6 @@ Colour model 11 is not linear in its factors and is refused (import it first).
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +65,6 @@ def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8
     if vd[:, 2].min() <= 1e-4 or ld[:, 2].min() <= 1e-4:
         raise FormatError(path, "directions at or below the horizon")
     v_count, lt, h, w = len(vd), len(ld), hd["height"], hd["width"]
-    t0 = time.perf_counter()
     fac = _factors(path, hd)
     cos_l = np.ones(lt) if hd["cosine_in_data"] else ld[:, 2].astype(np.float64)
     ks = [u.shape[1] for u, _ in fac]
@@ -97,7 +95,6 @@ def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8
         k = min(components, len(sig))
         out.store(s, views, mean, (qa @ us_[:, :k]) * sig[:k], vst[:k] @ qb.T)
         bar.update(1)
-    encode_s = time.perf_counter() - t0
     view_subset, R, lhat = out.view_subset, out.R, out.lhat
 
     # Error report: the raw values of each view, decoded from the factors in texel blocks.
@@ -123,8 +120,7 @@ def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8
                 sampling={}, encoder={"method": "exact", "power_iters": 0, "oversample": 0, "seed": 0},
                 source={"kind": "bonn-dfmf", "file": path.name, "conversion": "from the factors",
                         "colour_model": 0, "cosine_in_data": hd["cosine_in_data"],
-                        "rgb_scale": hd["rgb_scale"].tolist(), "setup": hd["strings"][0]},
-                encode_seconds=encode_s)
+                        "rgb_scale": hd["rgb_scale"].tolist(), "setup": hd["strings"][0]})
     return assemble(out.L, out.L_range, R, view_subset, vd, ld, sq, sum_sq, peak, info)
 
 

@@ -1,17 +1,17 @@
 """Raw BTF → packed file: view subsets, PCA, quantization, tables, error report."""
 from __future__ import annotations
 
-import time
+import functools
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from mi_btf import packed
 from mi_btf.interp import GRID_SIZE, WALK_STEPS, triangulate
 from mi_btf.raw import COLOUR_SPACE, CONVENTION, FormatError, RawBTF, open_raw
 
-from .pca import passes, pca_exact, pca_randomized
+from .passes import Pass, Progress, ViewReader, lockstep, run
+from .pca import exact_job, passes, randomized_job
 from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, seed_ranges, split_seed
 from .report import prefix_sq_errors, summarize
 
@@ -68,6 +68,65 @@ class Subsets:
         self.lhat.append(dequantize_layers(q, rng, self.bits).T)        # (H·W, C+1) float32
 
 
+def report_kernel(a: np.ndarray, lhat: np.ndarray, gram: np.ndarray, v: int, r: np.ndarray):
+    """Error-report share of view v's raw block a (H·W, Lt·3) against the decoded layers
+    lhat (H·W, C+1) of its subset and its weights r (C+1, Lt·3): (prefix squared errors,
+    Σ a², max a, v if a holds a non-finite value else a large number)."""
+    bad = v if not np.all(np.isfinite(a)) else 1 << 62
+    return prefix_sq_errors(a, lhat, r, gram), float(np.sum(a.astype(np.float64) ** 2)), float(a.max()), bad
+
+
+def report_add(x, y):
+    """Combine two :func:`report_kernel` results."""
+    return x[0] + y[0], x[1] + y[1], max(x[2], y[2]), min(x[3], y[3])
+
+
+def compress_job(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int = 8,
+                 method: str = "randomized", quant: str = "layer", power_iters: int = 2,
+                 oversample: int = 8, seed: int = 0):
+    """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
+    then the error report's pass; returns (tensors, metadata)."""
+    check_options(bits, quant, components)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    v_count, lt, h, w = raw.shape
+    groups = view_subsets(v_count, subset_size)
+    c1 = components + 1
+    out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant)
+    reader = ViewReader(raw)
+    if method == "exact":
+        jobs = [exact_job(reader, views, components) for views in groups]
+    else:
+        jobs = [randomized_job(reader, views, h * w, lt * 3, components, oversample, power_iters, seed + s)
+                for s, views in enumerate(groups)]
+    pcas = yield from lockstep(jobs)
+    for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
+        out.store(s, views, mean, us, vt)
+    R, lhat = out.R, out.lhat
+
+    # Error report: decode what the file holds (quantized L, float16 R) against the raw data.
+    grams = [x.astype(np.float64).T @ x.astype(np.float64) for x in lhat]
+    parts = yield [Pass(reader, [int(v) for v in views], report_kernel, shared=(lhat[s], grams[s]),
+                        per=[(int(v), np.asarray(R[:, v], np.float64).reshape(c1, lt * 3)) for v in views],
+                        reduce=report_add)
+                   for s, views in enumerate(groups)]
+    sq, sum_sq, peak, bad = functools.reduce(report_add, parts)
+    if bad < v_count:
+        raise FormatError(raw.path / "values" if raw.path else "raw BTF", f"view {bad} has non-finite values")
+
+    encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
+    source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
+    return assemble(out.L, out.L_range, R, out.view_subset, raw.view_dirs, raw.light_dirs, sq, sum_sq,
+                    max(peak, 0.0),
+                    dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant,
+                         sampling=raw.meta.get("sampling", {}), encoder=encoder, source=source))
+
+
+def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> int:
+    """View reads :func:`compress_job` makes (its progress total)."""
+    return raw.shape[0] * (passes(method, power_iters) + 1)
+
+
 def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int = 8,
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
              oversample: int = 8, seed: int = 0, progress: bool = True):
@@ -78,60 +137,17 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int =
     bits: 8 or 16 bits per stored L value. method: 'randomized' (streamed) or
     'exact' (full SVD of the whole subset matrix, as the seed).
     quant: 'layer' (per-layer ranges) or 'seed' (the thesis' fixed ×10 scheme).
+    The passes run as Dask graphs on the active scheduler (:mod:`compress.passes`).
     """
-    check_options(bits, quant, components)
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
-    v_count, lt, h, w = raw.shape
-    groups = view_subsets(v_count, subset_size)
-    c1 = components + 1
-    out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant)
-
-    reads = v_count * (passes(method, power_iters) + 1)
-    bar = tqdm(total=reads, desc="compress", unit="view", disable=not progress, leave=False)
-    t0 = time.perf_counter()
-    for s, views in enumerate(groups):
-        if method == "exact":
-            blocks = [raw.view_block(int(v)) for v in views]
-            bar.update(len(views))
-            mean, us, vt = pca_exact(blocks, components)
-            del blocks
-        else:
-            mean, us, vt = pca_randomized(lambda j: raw.view_block(int(views[j])), [lt * 3] * len(views),
-                                          components, oversample=oversample, power_iters=power_iters,
-                                          seed=seed + s, tick=lambda: bar.update(1))
-        out.store(s, views, mean, us, vt)
-    encode_s = time.perf_counter() - t0
-    view_subset, R, lhat = out.view_subset, out.R, out.lhat
-
-    # Error report: decode what the file holds (quantized L, float16 R) against the raw data.
-    sq = np.zeros(c1)
-    sum_sq, peak = 0.0, 0.0
-    grams = [x.astype(np.float64).T @ x.astype(np.float64) for x in lhat]
-    for v in range(v_count):
-        a = raw.view_block(v)
-        if not np.all(np.isfinite(a)):
-            raise FormatError(raw.path / "values.npy" if raw.path else "raw BTF", f"view {v} has non-finite values")
-        s = int(view_subset[v])
-        r = np.asarray(R[:, v], dtype=np.float64).reshape(c1, lt * 3)
-        sq += prefix_sq_errors(a, lhat[s], r, grams[s])
-        sum_sq += float(np.sum(a.astype(np.float64) ** 2))
-        peak = max(peak, float(a.max()))
-        bar.update(1)
-    bar.close()
-
-    encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
-    source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
-    return assemble(out.L, out.L_range, R, view_subset, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak,
-                    dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant,
-                         sampling=raw.meta.get("sampling", {}), encoder=encoder, source=source,
-                         encode_seconds=encode_s))
+    job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed)
+    with Progress(reads_of(raw, method, power_iters), "compress", progress) as bar:
+        return run(job, bar)
 
 
 def assemble(L, L_range, R, view_subset, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tuple[dict, dict]:
     """(tensors, metadata) of a packed file from its quantized L, ranges, R, subset map and
     directions, the prefix squared errors ``sq``, the raw's Σ x² and peak, and ``info``
-    (components, subset_size, bits, quant, sampling, encoder, source, encode_seconds)."""
+    (components, subset_size, bits, quant, sampling, encoder, source)."""
     c1, n_sub, h, w = L.shape
     v_count, lt = R.shape[1:3]
     components = info["components"]
@@ -146,7 +162,7 @@ def assemble(L, L_range, R, view_subset, view_dirs, light_dirs, sq, sum_sq, peak
     prefix = summarize(sq, count, sum_sq, peak)
     report = {**prefix[-1], "prefix": prefix, "peak": peak, "values": count,
               "bytes": nbytes, "ratio_float32": count * 4 / nbytes["payload"],
-              "ratio_uint8": count / nbytes["payload"], "encode_seconds": info["encode_seconds"]}
+              "ratio_uint8": count / nbytes["payload"]}
     del report["components"]
     meta = {
         "format": packed.FORMAT, "version": packed.VERSION,
@@ -164,9 +180,99 @@ def assemble(L, L_range, R, view_subset, view_dirs, light_dirs, sq, sum_sq, peak
     return tensors, meta
 
 
-def compress_file(raw_path, out_path, **kw) -> dict:
-    """Compress the raw BTF folder `raw_path` into the packed file `out_path`; returns the metadata."""
-    raw = open_raw(raw_path)
-    tensors, meta = compress(raw, **kw)
+def compress_file(raw_path, out_path, scheduler: str | None = None, **kw) -> dict:
+    """Compress the raw BTF folder `raw_path` into the packed file `out_path`; returns the metadata.
+    scheduler: address of a dask.distributed scheduler, or None for the local one."""
+    from .passes import connect
+    with connect(scheduler):
+        raw = open_raw(raw_path)
+        tensors, meta = compress(raw, **kw)
     packed.write_packed(Path(out_path), tensors, meta)
     return meta
+
+
+def _dfmf_kernel(path, kw):
+    from .dfmf import compress_dfmf
+    return compress_dfmf(path, progress=False, **kw)
+
+
+def _import_kernel(path, out):
+    from mi_btf.formats import import_btf
+    return str(import_btf(path, out, progress=False))
+
+
+DFMF_OPTIONS = ("subset_size", "components", "bits", "quant")     #: the options a DFMF conversion takes
+
+
+def input_kind(path) -> str:
+    """'dfmf', 'zip' or 'raw' for an input of ``mi-btf compress``, by content."""
+    path = Path(path)
+    if path.is_file():
+        with open(path, "rb") as f:
+            head = f.read(5)
+        if head == b"!DFMF":
+            return "dfmf"
+        if head.startswith(b"PK"):
+            return "zip"
+    return "raw"
+
+
+def file_job(src, tmp_dir, expect, subset_size=3, **kw):
+    """Job converting one input of ``mi-btf compress`` into (tensors, metadata): a raw folder
+    by :func:`compress_job`; a DFMF .btf file straight from its factors (one task,
+    :mod:`compress.dfmf`); a UBO2003 zip imported into a raw folder under `tmp_dir` (one
+    task), then compressed. `subset_size` may be 'all'. expect(n): n more view reads to come."""
+    import shutil
+    import tempfile
+    kind = input_kind(src)
+    if kind == "dfmf":
+        from mi_btf.formats.bonn_btf import read_header
+        n_views = len(read_header(src)["views"])
+        size = _subset_size(src, subset_size, n_views)
+        expect(n_views)
+        opts = {k: v for k, v in kw.items() if k in DFMF_OPTIONS}
+        [[out]] = yield [Pass(None, [0], _dfmf_kernel, shared=(str(src), {**opts, "subset_size": size}),
+                            weight=n_views)]
+        return out
+    folder = None
+    if kind == "zip":
+        folder = Path(tempfile.mkdtemp(prefix=f".{Path(src).name}.import-", dir=tmp_dir))
+        expect(1)
+        [[raw_path]] = yield [Pass(None, [0], _import_kernel, shared=(str(src), str(folder / "raw")))]
+        src = raw_path
+    try:
+        raw = open_raw(src)
+        size = _subset_size(src, subset_size, raw.shape[0])
+        expect(reads_of(raw, kw.get("method", "randomized"), kw.get("power_iters", 2)))
+        return (yield from compress_job(raw, size, **kw))
+    finally:
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _subset_size(src, size, n_views: int) -> int:
+    size = n_views if size == "all" else int(size)
+    if size > n_views:
+        raise ValueError(f"--subset {size}: {src} has only {n_views} views (use 1..{n_views} or 'all')")
+    return size
+
+
+def compress_files(sources, outputs, scheduler: str | None = None, progress: bool = True, **kw) -> list[dict]:
+    """Convert every input in `sources` (raw folders, DFMF .btf, UBO2003 .zip) into the packed
+    file of the same index in `outputs`, all side by side on one scheduler (`scheduler`: a
+    dask.distributed address, or None for the local one) with one progress bar. Each
+    output is written as soon as its file is done; returns their metadata."""
+    from .passes import connect
+    outputs = [Path(o) for o in outputs]
+    metas: list = [None] * len(sources)
+    with connect(scheduler), Progress(0, "compress", progress) as bar:
+        def expect(n):
+            bar.bar.total += n
+            bar.bar.refresh()
+
+        def one(i):
+            tensors, meta = yield from file_job(sources[i], outputs[i].parent, expect, **kw)
+            packed.write_packed(outputs[i], tensors, meta)
+            metas[i] = meta
+        run(lockstep([one(i) for i in range(len(sources))]), bar)
+    return metas

@@ -7,16 +7,28 @@ The subset's data matrix ``A`` has one row per texel (H·W) and one column per
 .. math::  L = [\,m \mid U_k \Sigma_k\,], \qquad R = [\,1 ; V_k^\top\,], \qquad A \approx L R .
 
 :func:`pca_exact` forms ``A`` and takes a full SVD (the method of the seed).
-:func:`pca_randomized` never forms ``A``: it streams column blocks (one view
+:func:`randomized_job` never forms ``A``: it streams column blocks (one view
 at a time) through a randomized range finder with power iterations
 (Halko, Martinsson & Tropp 2011, Alg. 4.3), centring on the fly, so memory is
-O(H·W·(k + p)) plus one block, and each pass reads the data once.
+O(H·W·(k + p)) plus one block, and each pass reads the data once. It is a job of
+:mod:`compress.passes` (each pass one Dask graph over the views); the kernels below
+are the per-view work of its passes:
+
+.. math::
+
+    \text{pass 1:}\; (A_j 1,\; A_j Ω_j), \qquad
+    \text{power:}\; Z_j = B_j^\top Q,\; (A_j Z_j,\; 1^\top Z_j), \qquad
+    \text{last:}\; Q^\top B_j,
+
+with B_j = A_j − m 1ᵀ applied implicitly (m: the texel means).
 """
 from __future__ import annotations
 
 from typing import Callable
 
 import numpy as np
+
+from .passes import Pass, add
 
 
 def pca_exact(blocks: list[np.ndarray], k: int):
@@ -29,53 +41,69 @@ def pca_exact(blocks: list[np.ndarray], k: int):
     return m, u[:, :k] * s[:k], vt[:k]
 
 
-def pca_randomized(get_block: Callable[[int], np.ndarray], widths: list[int], k: int,
-                   oversample: int = 8, power_iters: int = 2, seed: int = 0,
-                   tick: Callable[[], None] | None = None):
-    """Like :func:`pca_exact` for the column blocks ``get_block(j)`` ((rows,
-    widths[j]) float32 each), streamed in ``power_iters + 2`` passes."""
-    tick = tick or (lambda: None)
+def start_kernel(b: np.ndarray, omega_j: np.ndarray):
+    """Pass 1 of view block b (rows, w): (row sums (rows,), b Ω_j (rows, ell)), float64."""
+    return b.sum(axis=1, dtype=np.float64), (b @ omega_j).astype(np.float64)
+
+
+def power_kernel(b: np.ndarray, qf: np.ndarray, mq: np.ndarray):
+    """A power iteration's share of block b: Z = bᵀQ − 1 (mᵀQ); returns (b Z, 1ᵀZ)."""
+    z = (b.T @ qf).astype(np.float64) - mq[None, :]
+    return (b @ z.astype(np.float32)).astype(np.float64), z.sum(axis=0)
+
+
+def project_kernel(b: np.ndarray, qf: np.ndarray, qm: np.ndarray):
+    """Last pass: Qᵀ b − (Qᵀm) 1ᵀ, (ell, w) float64."""
+    return (qf.T @ b).astype(np.float64) - qm[:, None]
+
+
+def exact_kernel(reader, views, k: int):
+    """The whole subset read and decomposed at once (:func:`pca_exact`): one task."""
+    return pca_exact([reader(v) for v in views], k)
+
+
+def randomized_job(reader, views, rows: int, width: int, k: int, oversample: int = 8, power_iters: int = 2,
+                   seed: int = 0):
+    """Job (compress.passes) of the randomized PCA of the views' column blocks ((rows, width)
+    float32 each), in ``power_iters + 2`` passes; returns as :func:`pca_exact`."""
     rng = np.random.default_rng(seed)
-    ncols = int(sum(widths))
-    starts = np.concatenate([[0], np.cumsum(widths)]).astype(np.int64)
-    omega = None
+    ncols = width * len(views)
+    ell = min(k + oversample, ncols, rows)
+    omega = rng.standard_normal((ncols, ell)).astype(np.float32)
+    per = [(omega[j * width:(j + 1) * width],) for j in range(len(views))]
     # Pass 1: row sums (the mean m) and A Ω together; then Y = B Ω = A Ω − m (1ᵀ Ω).
-    rowsum = y = None
-    for j in range(len(widths)):
-        b = get_block(j)
-        if y is None:
-            rows = b.shape[0]
-            ell = min(k + oversample, ncols, rows)
-            omega = rng.standard_normal((ncols, ell)).astype(np.float32)
-            rowsum, y = np.zeros(rows), np.zeros((rows, ell))
-        rowsum += b.sum(axis=1, dtype=np.float64)
-        y += b @ omega[starts[j]:starts[j + 1]]
-        tick()
+    [(rowsum, y)] = yield [Pass(reader, list(views), start_kernel, per=per, reduce=add)]
     m = rowsum / ncols
-    y -= np.outer(m, omega.sum(axis=0, dtype=np.float64))
-    # Power iterations Y ← B Bᵀ Q, one pass each: Z_j = B_jᵀ Q, Y = Σ_j B_j Z_j.
+    y = y - np.outer(m, omega.sum(axis=0, dtype=np.float64))
+    # Power iterations Y ← B Bᵀ Q, one pass each.
     for _ in range(power_iters):
         q, _ = np.linalg.qr(y)
-        qf, mq = q.astype(np.float32), m @ q
-        y, zsum = np.zeros_like(y), np.zeros(ell)
-        for j in range(len(widths)):
-            b = get_block(j)
-            z = (b.T @ qf).astype(np.float64) - mq[None, :]
-            y += b @ z.astype(np.float32)
-            zsum += z.sum(axis=0)
-            tick()
-        y -= np.outer(m, zsum)
+        qf = q.astype(np.float32)
+        [(y, zsum)] = yield [Pass(reader, list(views), power_kernel, shared=(qf, m @ q), reduce=add)]
+        y = y - np.outer(m, zsum)
     # Last pass: P = Qᵀ B (ell × cols), then the small SVD P = Ũ S Vᵀ, U = Q Ũ.
     q, _ = np.linalg.qr(y)
-    qf, qm = q.astype(np.float32), q.T @ m
-    p = np.empty((ell, ncols))
-    for j in range(len(widths)):
-        b = get_block(j)
-        p[:, starts[j]:starts[j + 1]] = (qf.T @ b).astype(np.float64) - qm[:, None]
-        tick()
-    ut, s, vt = np.linalg.svd(p, full_matrices=False)
+    [parts] = yield [Pass(reader, list(views), project_kernel, shared=(q.astype(np.float32), q.T @ m))]
+    ut, s, vt = np.linalg.svd(np.hstack(parts), full_matrices=False)
     k = min(k, len(s))
     return m, (q @ ut[:, :k]) * s[:k], vt[:k]
+
+
+def exact_job(reader, views, k: int):
+    """Job of :func:`pca_exact` over the views: one task that reads them all."""
+    [[out]] = yield [Pass(None, [0], exact_kernel, shared=(reader, list(views), k), weight=len(views))]
+    return out
+
+
+def pca_randomized(get_block: Callable[[int], np.ndarray], widths: list[int], k: int,
+                   oversample: int = 8, power_iters: int = 2, seed: int = 0,
+                   tick: Callable[[int], None] | None = None):
+    """:func:`randomized_job` run in this process over the column blocks ``get_block(j)``
+    ((rows, widths[j]) float32, all widths equal)."""
+    from .passes import run_serial
+    rows = get_block(0).shape[0]
+    return run_serial(randomized_job(get_block, range(len(widths)), rows, widths[0], k, oversample,
+                                     power_iters, seed), tick)
 
 
 def passes(method: str, power_iters: int) -> int:

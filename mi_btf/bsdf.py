@@ -86,7 +86,7 @@ def load_raw(path):
     from .importance import tile_means_raw
     from .interp import triangulate
     from .raw import open_raw
-    key = _stat_key("raw", Path(path) / "values.npy")
+    key = _stat_key("raw", Path(path) / "btf.json")       # a raw folder is written whole, then renamed
     if key not in _CACHE:
         raw = open_raw(path)
         lt = triangulate(raw.light_dirs)

@@ -12,7 +12,7 @@ import os
 import sys
 import traceback
 
-from .cliargs import HelpFormatter, add, int_range, output_file
+from .cliargs import HelpFormatter, add, int_range
 
 
 #: Modules with an ``add_commands(subparsers)`` function, in --help order.
@@ -23,41 +23,38 @@ def _subset(text: str):
     return "all" if text == "all" else int_range(1, 1 << 16)(text)
 
 
-def _starts_with(path, magic: bytes) -> bool:
-    """Whether `path` is a file whose first bytes are `magic`."""
-    if not os.path.isfile(path):
-        return False
-    with open(path, "rb") as f:
-        return f.read(len(magic)) == magic
-
-
 def cmd_compress(a):
-    from compress.encoder import compress_file
-    from compress.report import format_report
-    from .raw import open_raw
+    import time
+    from pathlib import Path
 
-    if _starts_with(a.raw, b"!DFMF"):                 # a Bonn DFMF file: straight from its factors
-        from compress.dfmf import compress_dfmf_file
-        from .formats.bonn_btf import read_header
-        n_views = len(read_header(a.raw)["views"])
-        size = n_views if a.subset == "all" else a.subset
-        if size > n_views:
-            raise ValueError(f"--subset {size}: {a.raw} has only {n_views} views (use 1..{n_views} or 'all')")
-        meta = compress_dfmf_file(a.raw, a.output, subset_size=size, components=a.components, bits=a.bits,
-                                  quant=a.quant, progress=not a.quiet)
+    from compress.encoder import compress_files
+    from compress.report import format_db, format_report
+    from .atomic import check_output
+
+    if len(a.inputs) > 1:
+        check_output(a.output, directory=True)
+        stems = [Path(p.rstrip("/")).name.split(".")[0] or "btf" for p in a.inputs]
+        dup = sorted({s for s in stems if stems.count(s) > 1})
+        if dup:
+            raise ValueError(f"inputs {', '.join(dup)} would write the same {dup[0]}.btfz in {a.output}; "
+                             "convert them in separate runs")
+        outputs = [Path(a.output) / f"{s}.btfz" for s in stems]
     else:
-        raw = open_raw(a.raw)
-        size = raw.shape[0] if a.subset == "all" else a.subset
-        if size > raw.shape[0]:
-            raise ValueError(f"--subset {size}: {a.raw} has only {raw.shape[0]} views "
-                             f"(use 1..{raw.shape[0]} or 'all')")
-        meta = compress_file(a.raw, a.output, subset_size=size, components=a.components, bits=a.bits,
-                             method=a.method, quant=a.quant, power_iters=a.power_iters, seed=a.seed,
-                             progress=not a.quiet)
-    print(f"wrote {a.output} ({os.path.getsize(a.output) / 1e6:.3f} MB): {meta['subsets']} subsets of "
-          f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L, "
-          f"{meta['error_report']['encode_seconds']:.1f} s")
-    print(format_report(meta["error_report"]))
+        outputs = [Path(check_output(a.output))]
+    t0 = time.perf_counter()
+    metas = compress_files(a.inputs, outputs, scheduler=a.scheduler, progress=not a.quiet,
+                           subset_size=a.subset, components=a.components, bits=a.bits, method=a.method,
+                           quant=a.quant, power_iters=a.power_iters, seed=a.seed)
+    wall = time.perf_counter() - t0
+    for out, meta in zip(outputs, metas):
+        print(f"wrote {out} ({os.path.getsize(out) / 1e6:.3f} MB): {meta['subsets']} subsets of "
+              f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L")
+        if len(outputs) == 1:
+            print(format_report(meta["error_report"]))
+        else:
+            rep = meta["error_report"]
+            print(f"  rel. RMSE {rep['rel_rmse_pct']:.2f} %, PSNR {format_db(rep['psnr_db']).strip()}")
+    print(f"{len(outputs)} file(s) in {wall:.1f} s" + (f" on {a.scheduler}" if a.scheduler else ""))
 
 
 def cmd_info(a):
@@ -88,14 +85,24 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub)
 
-    p = add(sub, "compress", "compress a raw BTF (or a Bonn DFMF .btf file) into a packed .btfz file",
+    p = add(sub, "compress", "compress raw BTFs (or Bonn DFMF .btf files, UBO2003 zips) into packed .btfz files",
             "PCA over subsets of neighbouring views (L = [m | UΣ], R = [1; Vᵀ]), quantized layers and an\n"
             "error report for every prefix of components (docs/format.md). A DFMF .btf file (colour\n"
             "model 0) is converted straight from its own factors, with no raw BTF in between: the exact\n"
             "PCA from a QR of each factor and a small SVD (--method and the randomized options do not\n"
-            "apply), then one decoding pass for the error report.")
-    p.add_argument("raw", help="raw BTF folder (btf.json + values.npy), or a DFMF .btf file")
-    p.add_argument("-o", "--output", required=True, type=output_file, help="packed file to write (.btfz)")
+            "apply), then one decoding pass for the error report. A UBO2003 zip is imported into a\n"
+            "temporary raw folder beside the output first.\n\n"
+            "The passes over the data run as Dask graphs, on the local threaded scheduler or, with\n"
+            "--scheduler, on a dask.distributed cluster whose workers see the inputs at the same paths.\n"
+            "Several inputs (-o is then a folder, one NAME.btfz per input) run side by side on the\n"
+            "same scheduler under one progress bar.")
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="raw BTF folder (btf.json + values.zarr or values.npy), DFMF .btf file or UBO2003 .zip")
+    p.add_argument("-o", "--output", required=True,
+                   help="packed file to write (.btfz); with several inputs, the folder to write them into")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="dask.distributed scheduler to run on, e.g. tcp://127.0.0.1:8786 (default: the local "
+                        "threaded scheduler)")
     p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset (1 .. views), or 'all'")
     p.add_argument("--components", "-C", type=int_range(0, 4096), default=8,
                    help="principal components per subset, 0 .. 4096")

@@ -72,3 +72,12 @@ output_folder = _output(directory=True)
 def add(sub, name: str, help: str, description: str):
     """A subcommand parser with the shared help format."""
     return sub.add_parser(name, help=help, description=description, formatter_class=HelpFormatter)
+
+
+def add_store_options(p):
+    """--store and --compression of a command that writes a raw BTF folder."""
+    p.add_argument("--store", choices=("zarr", "npy"), default="zarr",
+                   help="value store of the raw folder: values.zarr (Zarr v3, one chunk per view) or "
+                        "values.npy (one memory-mappable file)")
+    p.add_argument("--compression", choices=("none", "zstd"), default="none",
+                   help="chunk compression of a zarr store (lossless; measured noise compresses little)")

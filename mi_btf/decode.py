@@ -79,8 +79,9 @@ def packed_fetch(p, components: int | None = None):
 
 
 def raw_fetch(raw):
-    """A ``fetch`` for :func:`interpolate` reading a :class:`~mi_btf.raw.RawBTF`."""
-    vals = raw.values
+    """A ``fetch`` for :func:`interpolate` reading a :class:`~mi_btf.raw.RawBTF` (whole,
+    into memory, unless it is memory-mapped)."""
+    vals = raw.array()
 
     def fetch(v, l, rows, cols, wts):
         out = np.zeros((len(v), 3))

@@ -24,32 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .arrays import ALIGN, aligned  # noqa: F401  (ALIGN: re-exported for tests)
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
-
-
-ALIGN = 64           # bytes: the widest alignment Dr.Jit's LLVM back end asks of a packet source
-
-
-def aligned(a, dtype=None) -> np.ndarray:
-    """`a` as a C-contiguous array whose data starts on an :data:`ALIGN`-byte boundary
-    (a copy only when it does not already).
-
-    On the LLVM back end Dr.Jit maps a host array without copying and marks it *unaligned*
-    unless its address is a multiple of min(64, vector width × item size); a packet gather
-    from an unaligned source silently becomes one gather per value. numpy aligns to 16
-    bytes only, so without this the traced kernel, its speed and its hash depended on
-    where malloc happened to put each table: a different kernel in different processes.
-    """
-    a = np.asarray(a, dtype)
-    if a.flags.c_contiguous and a.ctypes.data % ALIGN == 0:
-        return a
-    buf = np.empty(a.nbytes + ALIGN, np.uint8)
-    off = (-buf.ctypes.data) % ALIGN
-    out = buf[off:off + a.nbytes].view(a.dtype).reshape(a.shape)
-    out[...] = a
-    return out
 
 
 def _mod(i, n: int):
@@ -384,7 +362,7 @@ class Raw:
 
 def raw_to_device(raw, view_tri, light_tri) -> Raw:
     import mitsuba as mi
-    vals = mi.Float(aligned(raw.values, np.float32).ravel())
+    vals = mi.Float(aligned(raw.array(), np.float32).ravel())
     return Raw(vals, raw.shape, Tables.from_numpy(view_tri, raw.view_dirs),
                Tables.from_numpy(light_tri, raw.light_dirs))
 

@@ -53,7 +53,7 @@ def tile_means_raw(raw) -> np.ndarray:
     v_count, lt, _, _ = raw.shape
     out = np.empty((v_count, lt))
     for v in range(v_count):
-        out[v] = np.asarray(raw.values[v], np.float64).mean(axis=(1, 2)) @ LUMINANCE
+        out[v] = raw.view(v).astype(np.float64).mean(axis=(1, 2)) @ LUMINANCE
     return np.maximum(out, 0.0)
 
 

@@ -148,7 +148,8 @@ OBJECT_FIELDS = {
 }
 _REPORT_ROW = {"components": _NAT, "rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL}
 _REPORT = {"rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL, "peak": _NUM, "values": _COUNT,
-           "ratio_float32": _NUM, "ratio_uint8": _NUM, "encode_seconds": _NUM}
+           "ratio_float32": _NUM, "ratio_uint8": _NUM}
+_REPORT_OPTIONAL = {"encode_seconds": _NUM}      #: written by files before 0.2 (a file is now reproducible)
 _REPORT_BYTES = ("L", "R", "tables", "payload")
 
 
@@ -197,7 +198,7 @@ def check_meta(name, meta: dict) -> dict:
     if "error_report" in meta:
         rep = _check_object(name, "error_report", meta["error_report"],
                             _REPORT | {"prefix": (lambda x: isinstance(x, list), "a list"),
-                                       "bytes": (lambda x: isinstance(x, dict), "an object")}, {})
+                                       "bytes": (lambda x: isinstance(x, dict), "an object")}, _REPORT_OPTIONAL)
         rows = rep["prefix"]
         if len(rows) != c + 1:
             _fail(name, f"metadata field 'error_report.prefix' has {len(rows)} rows, expected {c + 1}")

@@ -2,21 +2,26 @@
 
 A raw BTF is a folder holding
 
-- ``values.npy``: (V, Lt, H, W, 3) little-endian float32, linear RGB; entry
+- the values, (V, Lt, H, W, 3) little-endian float32, linear RGB; entry
   ``[v, l, y, x]`` is the texel in row y (texture v) and column x (texture u)
-  seen from view direction v under light direction l;
+  seen from view direction v under light direction l, in one of two stores:
+  ``values.zarr``, a Zarr v3 array chunked by view (one chunk per view or per
+  block of lights of a view, optionally zstd-compressed; what ``synth``,
+  ``generate`` and ``import`` write by default), or ``values.npy``, one
+  memory-mappable NumPy file;
 - ``btf.json``: the direction tables and metadata (see ``docs/format.md``).
 
 Values follow the *measured convention*: apparent BRDF × cos θ_light, i.e. the
 radiance leaving the texel under a directional light of unit irradiance at
-normal incidence. ``values.npy`` is opened memory-mapped, so BTFs larger than
-RAM are processed view by view.
+normal incidence. Either store is read a view at a time, so BTFs larger than
+RAM are processed in bounded memory.
 """
 from __future__ import annotations
 
 import errno
 import json
 import math
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +32,8 @@ from . import sampling
 from .atomic import atomic_path
 
 RAW_FORMAT = "mi-btf-raw"
+STORES = ("zarr", "npy")      #: value stores a raw folder may hold (values.zarr / values.npy)
+COMPRESSIONS = ("none", "zstd")   #: chunk compression of a zarr store
 RAW_VERSION = 1
 CONVENTION = "brdf_cos_light"
 COLOUR_SPACE = "linear_srgb"
@@ -104,7 +111,8 @@ def parse_json(data, path, what: str):
 class RawBTF:
     """An opened raw BTF.
 
-    values: (V, Lt, H, W, 3) float32, possibly a read-only memory map.
+    values: (V, Lt, H, W, 3) float32: a read-only memory map (``values.npy``), a
+    ``zarr.Array`` (``values.zarr``) or any array in memory; ``values[v]`` reads view v.
     view_dirs: (V, 3) float32 unit vectors, local frame.
     light_dirs: (Lt, 3) float32 unit vectors, local frame.
     meta: dict, the rest of ``btf.json`` (sampling names, source, ...).
@@ -125,8 +133,26 @@ class RawBTF:
         """(H·W, Lt·3) float32: all lights of view v in the per-texel
         arrangement (columns ordered light-major, then RGB)."""
         _, lt, h, w, _ = self.values.shape
-        blk = np.asarray(self.values[v], dtype=np.float32)          # (Lt, H, W, 3)
+        blk = self.view(v)                                            # (Lt, H, W, 3)
         return np.ascontiguousarray(blk.transpose(1, 2, 0, 3).reshape(h * w, lt * 3))
+
+    def view(self, v: int) -> np.ndarray:
+        """(Lt, H, W, 3) float32 values of view v; a chunk the store cannot deliver
+        is a :class:`FormatError` naming it."""
+        if isinstance(self.values, np.ndarray):
+            return np.asarray(self.values[v], dtype=np.float32)
+        try:
+            return np.asarray(self.values[v], dtype=np.float32)
+        except Exception as e:                                        # noqa: BLE001  (codec, I/O, size)
+            where = self.path / "values.zarr" if self.path else "raw BTF"
+            raise FormatError(where, f"view {v}: its chunk cannot be read ({type(e).__name__}: "
+                                     f"{' '.join(str(e).split())[:200]})") from None
+
+    def array(self) -> np.ndarray:
+        """All values as one (V, Lt, H, W, 3) float32 array (a memory map stays one)."""
+        if isinstance(self.values, np.ndarray):
+            return self.values
+        return np.stack([self.view(v) for v in range(self.shape[0])])
 
 
 def _meta_json(view_dirs, light_dirs, h, w, meta) -> dict:
@@ -148,19 +174,55 @@ def _meta_json(view_dirs, light_dirs, h, w, meta) -> dict:
     return out
 
 
+class _ZarrViews:
+    """Write side of a zarr store, a view at a time: writes into view v (``[v]``,
+    ``[v, l]``, ``[list of views]``) fill an in-memory (Lt, H, W, 3) view that is stored,
+    one chunk row, when another view is written or the writer closes."""
+
+    def __init__(self, arr):
+        self.arr, self.shape, self.dtype = arr, tuple(arr.shape), np.dtype("<f4")
+        self._v, self._buf = None, None
+
+    def __setitem__(self, key, value):
+        if isinstance(key, (list, np.ndarray)):
+            for i, v in enumerate(key):
+                self[int(v)] = value[i]
+            return
+        v, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
+        v = int(v)
+        if v != self._v:
+            self.flush()
+            self._v, self._buf = v, np.zeros(self.shape[1:], np.float32)
+        self._buf[rest] = value
+
+    def flush(self):
+        if self._v is not None:
+            self.arr[self._v] = self._buf
+            self._v, self._buf = None, None
+
+
 class RawWriter:
     """Context manager that creates a raw BTF folder atomically.
 
-    ``values`` is a writable (V, Lt, H, W, 3) float32 memory map; fill it, and
-    on a clean exit the folder is renamed into place. The directions are checked, and
-    so is the free space at the destination before anything is written; with a
-    `source` (the file being converted) a failed check is a :class:`FormatError`
-    naming it.
+    ``values`` takes (V, Lt, H, W, 3) float32 values, a view (``values[v] = …``) or a
+    view and light (``values[v, l] = …``) at a time; fill it view by view, and on a clean
+    exit the folder is renamed into place. store: 'zarr' (``values.zarr``, one chunk per
+    view, `compression` 'none' or 'zstd') or 'npy' (``values.npy``, a writable memory map).
+    The directions are checked, and so is the free space at the destination before
+    anything is written; with a `source` (the file being converted) a failed check is a
+    :class:`FormatError` naming it.
     """
 
-    def __init__(self, path, view_dirs, light_dirs, height: int, width: int, meta=None, source=None):
+    def __init__(self, path, view_dirs, light_dirs, height: int, width: int, meta=None, source=None,
+                 store: str = "zarr", compression: str = "none"):
         self.path = Path(path)
         self.source = source
+        if store not in STORES:
+            raise ValueError(f"store must be one of {STORES}, not {store!r}")
+        if compression not in COMPRESSIONS or (compression != "none" and store != "zarr"):
+            raise ValueError(f"compression must be one of {COMPRESSIONS} (zstd for a zarr store only), "
+                             f"not {compression!r}")
+        self.store, self.compression = store, compression
         try:
             self.view_dirs = sampling.check_directions(view_dirs, "view directions")
             self.light_dirs = sampling.check_directions(light_dirs, "light directions")
@@ -173,6 +235,8 @@ class RawWriter:
         self._ctx = None
 
     def _check_room(self):
+        if self.compression != "none":              # the compressed size is not known in advance
+            return
         need = len(self.view_dirs) * len(self.light_dirs) * self.h * self.w * 12
         dest = next(p for p in self.path.resolve().parents if p.exists())
         free = shutil.disk_usage(dest).free
@@ -188,8 +252,15 @@ class RawWriter:
         self._ctx = atomic_path(self.path, directory=True)
         self._tmp = self._ctx.__enter__()
         shape = (len(self.view_dirs), len(self.light_dirs), self.h, self.w, 3)
-        self.values = np.lib.format.open_memmap(self._tmp / "values.npy", mode="w+",
-                                                dtype="<f4", shape=shape)
+        if self.store == "npy":
+            self.values = np.lib.format.open_memmap(self._tmp / "values.npy", mode="w+", dtype="<f4", shape=shape)
+        else:
+            import zarr
+            from zarr.codecs import ZstdCodec
+            arr = zarr.create_array(str(self._tmp / "values.zarr"), shape=shape, chunks=(1, *shape[1:]),
+                                    dtype="<f4", fill_value=0.0, zarr_format=3,
+                                    compressors=ZstdCodec(level=1) if self.compression == "zstd" else None)
+            self.values = _ZarrViews(arr)
         return self
 
     def __exit__(self, exc_type, exc, tb):
@@ -203,31 +274,131 @@ class RawWriter:
         return self._ctx.__exit__(exc_type, exc, tb)
 
 
-def write_raw(path, values, view_dirs, light_dirs, meta=None) -> Path:
-    """Write (V, Lt, H, W, 3) values as a raw BTF folder at `path`."""
+def write_raw(path, values, view_dirs, light_dirs, meta=None, store: str = "zarr",
+              compression: str = "none") -> Path:
+    """Write (V, Lt, H, W, 3) values as a raw BTF folder at `path` (store as :class:`RawWriter`)."""
     values = np.asarray(values)
     v, l, h, w, c = values.shape
     if (v, l, c) != (len(view_dirs), len(light_dirs), 3):
         raise ValueError(f"values shape {values.shape} does not match {len(view_dirs)} views, "
                          f"{len(light_dirs)} lights, RGB")
-    with RawWriter(path, view_dirs, light_dirs, h, w, meta) as wr:
+    with RawWriter(path, view_dirs, light_dirs, h, w, meta, store=store, compression=compression) as wr:
         for i in range(v):
             wr.values[i] = values[i]
     return Path(path)
 
 
+MAX_CHUNKS = 1 << 20            #: chunks a zarr store may have
+MAX_CHUNK_BYTES = 4 << 30       #: dense bytes of one zarr chunk
+MAX_ZSTD_RATIO = 10_000         #: dense bytes over stored bytes a compressed chunk may claim
+
+
+def _open_npy(npath: Path, shape: list, mmap: bool):
+    with open(npath, "rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0)):
+                raise ValueError(f".npy format version {version} (1.0 and 2.0 are read)")
+            hdr = (np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0)(f)
+        except (ValueError, SyntaxError, UnicodeDecodeError) as e:
+            raise FormatError(npath, f"not a .npy file ({e})") from None
+        offset = f.tell()
+    nshape, fortran, dtype = hdr
+    if list(nshape) != shape or fortran or dtype != np.dtype("<f4"):
+        raise FormatError(npath, f"array is {dtype}{list(nshape)}{' (Fortran order)' if fortran else ''}; "
+                                 f"btf.json says <f4{shape}")
+    need = offset + math.prod(shape) * 4
+    have = npath.stat().st_size
+    if have != need:
+        raise FormatError(npath, f"file is {have} bytes, the header needs {need} (truncated or padded)")
+    return np.load(npath, mmap_mode="r" if mmap else None)
+
+
+def _open_zarr(zpath: Path, shape: list):
+    """Validate a Zarr v3 array folder against btf.json's `shape` (docs/format.md §2.1) before
+    zarr reads any of it: metadata, codecs, and every chunk present at a plausible size."""
+    meta_path = zpath / "zarr.json"
+    if not meta_path.is_file():
+        raise FormatError(meta_path, "missing (values.zarr must be a Zarr v3 array)")
+    if meta_path.stat().st_size > 1 << 20:
+        raise FormatError(meta_path, "implausibly large (> 1 MiB)")
+    doc = parse_json(meta_path.read_bytes(), meta_path, "the file")
+    if not isinstance(doc, dict):
+        raise FormatError(meta_path, "not a JSON object")
+
+    def want(key, ok, expected):
+        if not ok(doc.get(key)):
+            raise FormatError(meta_path, f"field '{key}' is {doc.get(key)!r:.80}; expected {expected}")
+
+    want("zarr_format", lambda x: is_int(x) and x == 3, "3")
+    want("node_type", lambda x: x == "array", "'array'")
+    want("shape", lambda x: x == shape, f"{shape} (btf.json's shape)")
+    want("data_type", lambda x: x == "float32", "'float32'")
+    want("storage_transformers", lambda x: x in (None, []), "none")
+    grid = doc.get("chunk_grid")
+    cs = grid.get("configuration", {}).get("chunk_shape") if isinstance(grid, dict) and isinstance(
+        grid.get("configuration"), dict) else None
+    if (not isinstance(grid, dict) or grid.get("name") != "regular" or not isinstance(cs, list) or len(cs) != 5
+            or not all(is_int(c) and 0 < c <= n for c, n in zip(cs, shape)) or cs[2:] != shape[2:]):
+        raise FormatError(meta_path, f"field 'chunk_grid' {grid!r:.120} must be regular with chunk_shape "
+                                     f"[views, lights, {shape[2]}, {shape[3]}, 3] (whole images)")
+    counts = [-(-n // c) for n, c in zip(shape, cs)]
+    dense = math.prod(cs) * 4
+    if math.prod(counts) > MAX_CHUNKS or dense > MAX_CHUNK_BYTES:
+        raise FormatError(meta_path, f"chunk_shape {cs} makes {math.prod(counts)} chunks of {dense} bytes "
+                                     f"(at most {MAX_CHUNKS} chunks of {MAX_CHUNK_BYTES} bytes)")
+    enc = doc.get("chunk_key_encoding")
+    sep = enc.get("configuration", {}).get("separator", "/") if isinstance(enc, dict) and isinstance(
+        enc.get("configuration", {}), dict) else None
+    if not isinstance(enc, dict) or enc.get("name") != "default" or sep not in ("/", "."):
+        raise FormatError(meta_path, f"field 'chunk_key_encoding' {enc!r:.80} must be 'default' with "
+                                     "separator '/' or '.'")
+    codecs = doc.get("codecs")
+    names = [c.get("name") if isinstance(c, dict) else None for c in codecs] if isinstance(codecs, list) else None
+    endian = codecs[0].get("configuration", {}) if names and isinstance(codecs[0].get("configuration", {}), dict) else None
+    if (names is None or not names or names[0] != "bytes" or not isinstance(endian, dict)
+            or endian.get("endian", "little") != "little" or any(n not in ("zstd", "crc32c") for n in names[1:])):
+        raise FormatError(meta_path, f"field 'codecs' {codecs!r:.120} must be 'bytes' (little-endian), then "
+                                     "optionally 'zstd' and 'crc32c'")
+    compressed = len(names) > 1
+    for idx in np.ndindex(*counts):
+        key = "c" + sep + sep.join(map(str, idx))
+        chunk = zpath / key
+        rows = cs[0] if (idx[0] + 1) * cs[0] <= shape[0] else shape[0] - idx[0] * cs[0]
+        lights = cs[1] if (idx[1] + 1) * cs[1] <= shape[1] else shape[1] - idx[1] * cs[1]
+        size = chunk.stat().st_size if chunk.is_file() else None
+        if size is None:
+            raise FormatError(zpath, f"chunk {key} (views from {idx[0] * cs[0]}, lights from {idx[1] * cs[1]}) "
+                                     "is missing")
+        if not compressed and size != dense:
+            raise FormatError(zpath, f"chunk {key} is {size} bytes; its shape {cs} needs {dense}")
+        if compressed and (size == 0 or dense > MAX_ZSTD_RATIO * size):
+            raise FormatError(zpath, f"chunk {key} is {size} bytes, implausibly small for {dense} bytes "
+                                     f"of values ({rows} x {lights} images)")
+    import zarr
+    try:
+        return zarr.open_array(str(zpath), mode="r")
+    except Exception as e:                                            # noqa: BLE001
+        raise FormatError(meta_path, f"zarr cannot open it ({type(e).__name__}: {e})") from None
+
+
 def open_raw(path, mmap: bool = True) -> RawBTF:
-    """Open and validate a raw BTF folder; values are memory-mapped read-only."""
+    """Open and validate a raw BTF folder; values are memory-mapped (``values.npy``) or
+    read a chunk at a time (``values.zarr``), never loaded on opening."""
     path = Path(path)
-    jpath, npath = path / "btf.json", path / "values.npy"
+    jpath = path / "btf.json"
     if path.is_file() and path.suffix == ".btfz":
-        raise FormatError(path, "is a packed file; a raw BTF folder (btf.json and values.npy) is expected here")
+        raise FormatError(path, "is a packed file; a raw BTF folder (btf.json and values.zarr or values.npy) "
+                                "is expected here")
     if not path.is_dir():
-        raise FormatError(path, "not a raw BTF folder (expected btf.json and values.npy inside)"
+        raise FormatError(path, "not a raw BTF folder (expected btf.json and values.zarr or values.npy inside)"
                           if path.exists() else "no such raw BTF folder")
-    for p in (jpath, npath):
-        if not p.is_file():
-            raise FormatError(p, "missing")
+    if not jpath.is_file():
+        raise FormatError(jpath, "missing")
+    stores = [n for n in ("values.zarr", "values.npy") if os.path.lexists(path / n)]
+    if len(stores) != 1:
+        raise FormatError(path, "holds both values.zarr and values.npy; keep one" if stores
+                          else "values.zarr or values.npy missing")
     if jpath.stat().st_size > 64 << 20:
         raise FormatError(jpath, "implausibly large (> 64 MiB)")
     doc = parse_json(jpath.read_bytes(), jpath, "the file")
@@ -252,23 +423,14 @@ def open_raw(path, mmap: bool = True) -> RawBTF:
             or shape[4] != 3 or shape[0] != len(vd) or shape[1] != len(ld) or max(shape[2:4]) > 1 << 15):
         raise FormatError(jpath, f"field 'shape' {shape!r:.80} must be [V, Lt, H, W, 3] matching "
                                  f"{len(vd)} view_dirs and {len(ld)} light_dirs, H and W <= 32768")
-    with open(npath, "rb") as f:
-        try:
-            version = np.lib.format.read_magic(f)
-            if version not in ((1, 0), (2, 0)):
-                raise ValueError(f".npy format version {version} (1.0 and 2.0 are read)")
-            hdr = (np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0)(f)
-        except (ValueError, SyntaxError, UnicodeDecodeError) as e:
-            raise FormatError(npath, f"not a .npy file ({e})") from None
-        offset = f.tell()
-    nshape, fortran, dtype = hdr
-    if list(nshape) != shape or fortran or dtype != np.dtype("<f4"):
-        raise FormatError(npath, f"array is {dtype}{list(nshape)}{' (Fortran order)' if fortran else ''}; "
-                                 f"btf.json says <f4{shape}")
-    need = offset + math.prod(shape) * 4
-    have = npath.stat().st_size
-    if have != need:
-        raise FormatError(npath, f"file is {have} bytes, the header needs {need} (truncated or padded)")
-    values = np.load(npath, mmap_mode="r" if mmap else None)
+    store = path / stores[0]
+    if stores[0] == "values.npy":
+        if not store.is_file():
+            raise FormatError(store, "not a file")
+        values = _open_npy(store, shape, mmap)
+    else:
+        if not store.is_dir():
+            raise FormatError(store, "not a folder (a Zarr v3 array)")
+        values = _open_zarr(store, shape)
     meta = {k: v for k, v in doc.items() if k not in ("view_dirs", "light_dirs")}
     return RawBTF(values=values, view_dirs=vd, light_dirs=ld, meta=meta, path=path)

@@ -76,7 +76,7 @@ def test_one_material_through_both_bonn_formats_imports_to_the_same_image(tmp_pa
                                  progress=False))
     np.testing.assert_allclose(a.view_dirs, b.view_dirs, atol=1e-5)
     np.testing.assert_allclose(a.light_dirs, b.light_dirs, atol=1e-5)
-    va, vb = np.asarray(a.values), np.asarray(b.values)
+    va, vb = a.array(), b.array()
     np.testing.assert_allclose(va, mk.values(), rtol=1e-5, atol=1e-6)          # DFMF: exact at full rank
     err = np.abs(va - vb)
     assert err.mean() < 0.01 * va.max() and err.max() < 0.05 * va.max()

@@ -32,8 +32,8 @@ def test_ubo2003_round_trip(small_raw, tmp_path):
     assert back.shape == src.shape
     assert np.allclose(back.view_dirs, src.view_dirs, atol=1e-5)
     assert np.allclose(back.light_dirs, src.light_dirs, atol=1e-5)
-    err = np.abs(np.asarray(back.values) - src.values)
-    peak = float(src.values.max())
+    err = np.abs(back.array() - src.array())
+    peak = float(src.array().max())
     assert err.mean() < 0.01 * peak and err.max() < 0.06 * peak
 
 
@@ -41,15 +41,15 @@ def test_ubo2003_bgr_order(small_raw, tmp_path):
     z = write_ubo2003(small_raw, tmp_path / "bgr.zip", order="bgr", progress=False)
     good = rawm.open_raw(read_ubo2003(z, tmp_path / "good.raw", order="bgr", progress=False))
     swapped = rawm.open_raw(read_ubo2003(z, tmp_path / "swap.raw", order="rgb", progress=False))
-    assert np.allclose(np.asarray(swapped.values)[..., ::-1], good.values)
-    assert not np.allclose(swapped.values, good.values, atol=1e-2)
+    assert np.allclose(swapped.array()[..., ::-1], good.array())
+    assert not np.allclose(swapped.array(), good.array(), atol=1e-2)
     # the JPEG itself, decoded by Pillow: stored channel 0 is blue, 2 is red (byte = 255 (x / scale)^(1/2.2))
     import io
     import json as json_
     from PIL import Image
     from mi_btf.formats.ubo2003 import SIDECAR
     r = rawm.open_raw(small_raw)
-    src = np.asarray(r.values, np.float64)
+    src = r.array().astype(np.float64)
     with zipfile.ZipFile(z) as zf:
         scale = json_.loads(zf.read(SIDECAR))["scale"]
         name = next(n for n in zf.namelist() if n.endswith(" tl015 pl060 tv030 pv330.jpg"))
@@ -95,17 +95,17 @@ def test_dfmf_round_trip(tmp_path, ubo, model, size):
     assert hd["signature"] == "!DFMF08FCR" and hd["colour_model"] == model
     back = rawm.open_raw(read_bonn_btf(btf, tmp_path / "b.raw", progress=False))
     assert np.allclose(back.view_dirs, ubo, atol=1e-6) and np.allclose(back.light_dirs, ubo, atol=1e-6)
-    rel = np.abs(np.asarray(back.values) - vals).max() / vals.max()
+    rel = np.abs(back.array() - vals).max() / vals.max()
     assert rel < (2e-3 if size == 2 else 1e-5)
     assert detect(btf) == "dfmf"
     assert np.array_equal(np.asarray(rawm.open_raw(import_btf(btf, tmp_path / "c.raw", progress=False)).values),
-                          back.values)
+                          back.array())
 
 
 def test_dfmf_colour_model_11_loses_no_more_than_model_0(tmp_path, cloth_raw):
     """At the same rank a model-11 export decodes about as close to the raw as model 0
     (the reference: a per-channel rank-C PCA of RGB), and its linear-domain fit is what makes it so."""
-    ref = np.asarray(rawm.open_raw(cloth_raw).values, np.float64)
+    ref = rawm.open_raw(cloth_raw).array().astype(np.float64)
 
     def err(model, iters):
         btf = write_bonn_btf(cloth_raw, tmp_path / f"{model}-{iters}.btf", components=16, colour_model=model,
@@ -142,7 +142,7 @@ def test_dfmf_hand_built_bytes(tmp_path):
     btf.write_bytes(b"!DFMF08FCR" + head + sampling_ + body)
     raw = rawm.open_raw(read_bonn_btf(btf, tmp_path / "hand.raw", progress=False))
     assert raw.shape == (3, 3, 1, 2)
-    vals = np.asarray(raw.values)
+    vals = raw.array()
     for v in range(3):
         for l in range(3):
             for x in range(2):
@@ -180,7 +180,7 @@ def test_dfmf_ubo2014_sampling_without_cosine(tmp_path):
     (tmp_path / "nocos.btf").write_bytes(bytes(data))
     back = rawm.open_raw(read_bonn_btf(tmp_path / "nocos.btf", tmp_path / "b.raw", progress=False))
     assert back.meta["sampling"]["views"] == "ubo2014"
-    assert np.allclose(back.values[:, :, 0, 0, 0], 0.3 * d[None, :, 2], rtol=1e-5)
+    assert np.allclose(back.array()[:, :, 0, 0, 0], 0.3 * d[None, :, 2], rtol=1e-5)
 
 
 def test_dfmf_bad_files(tmp_path, small_raw):

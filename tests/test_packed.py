@@ -23,7 +23,7 @@ def test_raw_round_trip(tmp_path, ubo):
     vals = low_rank_values(2, 81, 81, 4, 6, seed=4)
     rawm.write_raw(tmp_path / "x.raw", vals, ubo, ubo)
     r = rawm.open_raw(tmp_path / "x.raw")
-    assert np.array_equal(np.asarray(r.values), vals)
+    assert np.array_equal(r.array(), vals)
     assert r.meta["sampling"] == {"views": "ubo2003", "lights": "ubo2003"}
     blk = r.view_block(7)
     assert blk.shape == (24, 243) and blk[5, 3 * 10 + 2] == vals[7, 10, 0, 5, 2]
@@ -60,7 +60,7 @@ def test_exact_at_full_rank(low_rank_raw):
     dequantised with q / (qmax + 1), or an encoder with qmax = 2^bits, is off by a whole
     step and fails."""
     raw = rawm.open_raw(low_rank_raw)
-    vals = np.asarray(raw.values, np.float64)
+    vals = raw.array().astype(np.float64)
     for bits in (16, 8):
         tensors, meta = compress(raw, subset_size=81, components=4, bits=bits, progress=False)
         p = _as_packed(tensors, meta)
@@ -95,7 +95,7 @@ def test_error_report_matches_direct_decode(low_rank_raw, tmp_path, bits):
     path = tmp_path / "lr.btfz"
     compress_file(low_rank_raw, path, subset_size=3, components=3, bits=bits, progress=False)
     p = packed.read_packed(path)
-    vals = np.asarray(rawm.open_raw(low_rank_raw).values)
+    vals = rawm.open_raw(low_rank_raw).array()
     rep = p.meta["error_report"]
     for k in (0, 1, 3):
         full = np.stack([np.stack([decode.decode_image(p, v, l, components=k) for l in range(81)]) for v in range(81)])
@@ -234,9 +234,8 @@ def test_failed_write_keeps_old_file(tmp_path, packed_path, low_rank_raw):
 
 
 def test_bad_raw_files(tmp_path, low_rank_raw, ubo):
-    import shutil
     bad = tmp_path / "bad.raw"
-    shutil.copytree(low_rank_raw, bad)
+    rawm.write_raw(bad, rawm.open_raw(low_rank_raw).array(), ubo, ubo, store="npy")
     with open(bad / "values.npy", "r+b") as f:
         f.truncate(1000)
     with pytest.raises(FormatError, match="values.npy: file is 1000 bytes"):

@@ -54,9 +54,9 @@ def test_synth_raw_file(cloth_raw, ubo):
     raw = rawm.open_raw(cloth_raw)
     assert raw.shape == (81, 81, 16, 16)
     assert raw.meta["material"] == "cloth"
-    assert np.isfinite(raw.values).all() and raw.values.min() >= 0
+    assert np.isfinite(raw.array()).all() and raw.array().min() >= 0
     # the measured convention: the light's cos factor is in the data, so grazing light is darker
-    assert raw.values[0, 80].mean() < raw.values[0, 0].mean()
+    assert raw.array()[0, 80].mean() < raw.array()[0, 0].mean()
 
 
 def test_pairs_match_views(variant, ubo):

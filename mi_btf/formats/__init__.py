@@ -28,17 +28,21 @@ def detect(path) -> str:
     raise FormatError(path, f"unknown BTF format (starts with {head!r}); expected a UBO2003 zip or a DFMF .btf")
 
 
-def import_btf(src, out, fmt: str = "auto", gamma: float = 2.2, order: str = "rgb", progress: bool = True) -> Path:
+def import_btf(src, out, fmt: str = "auto", gamma: float = 2.2, order: str = "rgb", progress: bool = True,
+               store: str = "zarr", compression: str = "none") -> Path:
+    """Convert a UBO2003 zip or a DFMF file `src` (`fmt`: 'auto', 'ubo2003', 'dfmf') into the
+    raw BTF folder `out` (`store`, `compression`: as :class:`~mi_btf.raw.RawWriter`)."""
     fmt = detect(src) if fmt == "auto" else fmt
     if fmt == "ubo2003":
-        return read_ubo2003(src, out, gamma=gamma, order=order, progress=progress)
+        return read_ubo2003(src, out, gamma=gamma, order=order, progress=progress, store=store,
+                            compression=compression)
     if fmt == "dfmf":
-        return read_bonn_btf(src, out, progress=progress)
+        return read_bonn_btf(src, out, progress=progress, store=store, compression=compression)
     raise ValueError(f"unknown format {fmt!r}")
 
 
 def cmd_import(a):
-    out = import_btf(a.src, a.output, a.format, a.gamma, a.order, not a.quiet)
+    out = import_btf(a.src, a.output, a.format, a.gamma, a.order, not a.quiet, a.store, a.compression)
     from ..raw import open_raw
     r = open_raw(out)
     print(f"wrote {out}: {r.shape[0]} views x {r.shape[1]} lights, {r.shape[3]}x{r.shape[2]} texels")
@@ -54,7 +58,7 @@ def cmd_export(a):
 
 
 def add_commands(sub):
-    from ..cliargs import add, float_range, int_range, output_file, output_folder
+    from ..cliargs import add, add_store_options, float_range, int_range, output_file, output_folder
     p = add(sub, "import", "convert a Bonn UBO2003 zip or DFMF .btf file into a raw BTF",
             "Reads a Bonn UBO2003 / ATRIUM zip of JPEGs or a DFMF .btf file (colour models 0 and 11,\n"
             "as Bonn's btflib decodes them) into a raw BTF folder, view by view (docs/format.md §5).")
@@ -65,6 +69,7 @@ def add_commands(sub):
     p.add_argument("--gamma", type=float_range(0, 10, lo_open=True), default=2.2,
                    help="JPEG decoding gamma (zip only)")
     p.add_argument("--order", choices=("rgb", "bgr"), default="rgb", help="JPEG channel order (zip only)")
+    add_store_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_import)
 

@@ -218,8 +218,9 @@ def _check_factors(path, mm, f, rows, cols):
                 raise FormatError(path, f"channel {c}: non-finite factor values")
 
 
-def read_bonn_btf(path, out, progress: bool = True) -> Path:
-    """Convert a DFMF ``.btf`` file into a raw BTF folder `out`, view by view."""
+def read_bonn_btf(path, out, progress: bool = True, store: str = "zarr", compression: str = "none") -> Path:
+    """Convert a DFMF ``.btf`` file into a raw BTF folder `out`, view by view (`store`,
+    `compression`: as :class:`~mi_btf.raw.RawWriter`)."""
     from tqdm import tqdm
     path = Path(path)
     hd = read_header(path)
@@ -245,8 +246,8 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
     meta = {"source": {"kind": "bonn-dfmf", "file": path.name, "colour_model": hd["colour_model"],
                        "cosine_in_data": hd["cosine_in_data"], "rgb_scale": hd["rgb_scale"].tolist(),
                        "setup": hd["strings"][0]}}
-    with RawWriter(out, vd, ld, h, w, meta, source=path) as wr:
-        flat = wr.values.reshape(len(vd), lt, h * w, 3)
+    with RawWriter(out, vd, ld, h, w, meta, source=path, store=store, compression=compression) as wr:
+        view = np.empty((lt, h * w, 3), np.float32)
         for v in tqdm(range(len(vd)), desc=f"import {path.name}", unit="view", disable=not progress):
             rows = slice(v * lt, (v + 1) * lt)
             for x0 in range(0, h * w, block):
@@ -256,7 +257,8 @@ def read_bonn_btf(path, out, progress: bool = True) -> Path:
                 rgb = _to_rgb(d, hd["colour_model"]) * cos_l[:, None, None]
                 if not np.all(np.isfinite(rgb)):
                     raise FormatError(path, f"view {v} decodes to non-finite values")
-                flat[v, :, xs] = rgb
+                view[:, xs] = rgb
+            wr.values[v] = view.reshape(lt, h, w, 3)
     return Path(out)
 
 
@@ -340,7 +342,7 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
     fitted = {}
 
     def yuv_of_view(v):
-        return (np.asarray(raw.values[v], np.float64) @ _RGB_TO_YUV_EXACT.T).reshape(lt, cols, 3)
+        return (raw.view(v).astype(np.float64) @ _RGB_TO_YUV_EXACT.T).reshape(lt, cols, 3)
 
     def y_hat(v):                                                     # Y + ε as a reader decodes it
         u0, sv0 = fitted[0]
@@ -358,7 +360,7 @@ def write_bonn_btf(raw_path, out, components: int = 32, colour_model: int = 0, s
 
         def block(v):
             if colour_model == 0:
-                d = np.asarray(raw.values[v], np.float64)[..., c].reshape(lt, cols)
+                d = raw.view(v).astype(np.float64)[..., c].reshape(lt, cols)
             elif c == 0:
                 d = np.log(np.maximum(yuv_of_view(v)[..., 0], tau) + EPS)
             else:

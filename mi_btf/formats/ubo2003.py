@@ -116,7 +116,7 @@ def _sidecar_scale(path, zf) -> float:
 
 
 def read_ubo2003(path, out, gamma: float = 2.2, order: str = "rgb", scale: float | None = None,
-                 progress: bool = True):
+                 progress: bool = True, store: str = "zarr", compression: str = "none"):
     """Convert a UBO2003/ATRIUM zip into a raw BTF folder `out`; returns its path.
 
     ``order``: channel order of the JPEGs ('rgb' or 'bgr'); ``scale``: value of a
@@ -154,7 +154,7 @@ def read_ubo2003(path, out, gamma: float = 2.2, order: str = "rgb", scale: float
         ld = angles_to_dirs(np.array([l[0] for l in lights]), np.array([l[1] for l in lights]))
         meta = {"source": {"kind": "ubo2003-zip", "file": path.name, "gamma": gamma, "order": order,
                            "scale": scale}}
-        with RawWriter(out, vd, ld, h, w, meta, source=path) as wr:
+        with RawWriter(out, vd, ld, h, w, meta, source=path, store=store, compression=compression) as wr:
             for i, v in enumerate(tqdm(views, desc=f"import {path.name}", unit="view", disable=not progress)):
                 for j, l in enumerate(lights):
                     wr.values[i, j] = scale * _decode(path, zf, grid[v][l], gamma, order, (h, w))
@@ -180,7 +180,7 @@ def write_ubo2003(raw_path, out, gamma: float = 2.2, order: str = "rgb", scale: 
 
     raw = open_raw(raw_path)
     if scale is None:
-        scale = max(float(np.max(raw.values[v])) for v in range(raw.shape[0])) or 1.0
+        scale = max(float(np.max(raw.view(v))) for v in range(raw.shape[0])) or 1.0
     tv, pv = dirs_to_angles(raw.view_dirs)
     tl, pl = dirs_to_angles(raw.light_dirs)
     with atomic_path(out) as tmp:
@@ -188,8 +188,9 @@ def write_ubo2003(raw_path, out, gamma: float = 2.2, order: str = "rgb", scale: 
             zf.writestr(SIDECAR, json.dumps({"scale": scale, "gamma": gamma, "order": order}))
             n = 0
             for v in tqdm(range(raw.shape[0]), desc=f"export {Path(out).name}", unit="view", disable=not progress):
+                view = raw.view(v)
                 for l in range(raw.shape[1]):
-                    a = np.clip(np.asarray(raw.values[v, l], np.float64) / scale, 0, 1) ** (1 / gamma)
+                    a = np.clip(view[l].astype(np.float64) / scale, 0, 1) ** (1 / gamma)
                     if order == "bgr":
                         a = a[..., ::-1]
                     buf = io.BytesIO()

@@ -21,13 +21,14 @@ def cmd_synth(a):
     set_variant(a.variant)
     get(a.name)
     secs = synth_raw(a.name, a.output, res=a.res, spp=a.spp, seed=a.seed, sampling_name=a.sampling,
-                     mesh_res=a.mesh_res, progress=not a.quiet, geometry_seed=a.geometry_seed)
+                     mesh_res=a.mesh_res, progress=not a.quiet, geometry_seed=a.geometry_seed,
+                     store=a.store, compression=a.compression)
     print(f"wrote {a.output}: {a.name}, {a.sampling} views x lights, {a.res}x{a.res} texels, "
           f"{a.spp} spp, {secs:.1f} s")
 
 
 def add_commands(sub):
-    from ..cliargs import add, int_range, output_folder
+    from ..cliargs import add, add_store_options, int_range, output_folder
     p = add(sub, "synth", "render a built-in sample material into a raw BTF",
             "Renders a tileable microgeometry (mi-btf synth --list) under every measured (view, light)\n"
             "pair, rectified like Bonn's data, with one bounce of interreflection.")
@@ -45,5 +46,6 @@ def add_commands(sub):
                    help="view and light directions (ubo2003: 81 x 81, ubo2014: 151 x 151)")
     p.add_argument("--mesh-res", type=int_range(8, 1024), default=128, help="microgeometry vertices per tile side")
     p.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if usable, else llvm_ad_rgb)")
+    add_store_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)

@@ -306,9 +306,11 @@ def render_pairs(material: Material | str, view_dirs, light_dirs, res: int = 64,
 
 
 def synth_raw(name: str, path, res: int = 64, spp: int = 4, seed: int = 0, sampling_name: str = "ubo2003",
-              mesh_res: int = 128, progress: bool = True, geometry_seed: int = 0):
+              mesh_res: int = 128, progress: bool = True, geometry_seed: int = 0, store: str = "zarr",
+              compression: str = "none"):
     """Render sample material `name` at a built-in sampling into a raw BTF folder
-    (`seed`: sampling, `geometry_seed`: microgeometry, as in :func:`render_btf`)."""
+    (`seed`: sampling, `geometry_seed`: microgeometry, as in :func:`render_btf`; `store`,
+    `compression`: as :class:`~mi_btf.raw.RawWriter`)."""
     import drjit as dr
     from .. import sampling
     from ..raw import RawWriter
@@ -317,7 +319,7 @@ def synth_raw(name: str, path, res: int = 64, spp: int = 4, seed: int = 0, sampl
     meta = {"source": {"kind": "mi-btf synth", "material": name, "res": res, "spp": spp, "seed": seed,
                        "geometry_seed": geometry_seed, "mesh_res": mesh_res}, "material": name}
     t0 = time.perf_counter()
-    with RawWriter(path, dirs, dirs, res, res, meta) as wr:
+    with RawWriter(path, dirs, dirs, res, res, meta, store=store, compression=compression) as wr:
         render_btf(name, dirs, dirs, res, spp, seed, mesh_res, out=wr.values, progress=progress,
                    geometry_seed=geometry_seed)
     dr.sync_thread()
