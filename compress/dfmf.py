@@ -54,7 +54,15 @@ def _factors(path, hd):
 def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8, quant: str = "layer",
                   progress: bool = True):
     """Compress a DFMF file (colour model 0) without a raw BTF. Returns (tensors, metadata)
-    for :func:`mi_btf.packed.write_packed`; arguments as :func:`compress.compress`."""
+    for :func:`mi_btf.packed.write_packed`; arguments as :func:`compress.compress`. BLAS runs
+    on one thread (:func:`compress.passes.one_blas_thread`), so the bytes are the same
+    wherever it runs."""
+    from .passes import one_blas_thread
+    with one_blas_thread():
+        return _compress_dfmf(path, subset_size, components, bits, quant, progress)
+
+
+def _compress_dfmf(path, subset_size, components, bits, quant, progress):
     path = Path(path)
     check_options(bits, quant, components)
     hd = read_header(path)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, seed_rang
 from .report import prefix_sq_errors, summarize
 
 METHODS = ("randomized", "exact")
+REPORT_BLOCK = 64 << 20        #: bytes of float64 raw values the error report holds at once per task
 
 
 def view_subsets(n_views: int, size: int) -> list[np.ndarray]:
@@ -72,8 +74,14 @@ def report_kernel(a: np.ndarray, lhat: np.ndarray, gram: np.ndarray, v: int, r: 
     """Error-report share of view v's raw block a (H·W, Lt·3) against the decoded layers
     lhat (H·W, C+1) of its subset and its weights r (C+1, Lt·3): (prefix squared errors,
     Σ a², max a, v if a holds a non-finite value else a large number)."""
-    bad = v if not np.all(np.isfinite(a)) else 1 << 62
-    return prefix_sq_errors(a, lhat, r, gram), float(np.sum(a.astype(np.float64) ** 2)), float(a.max()), bad
+    x, a2 = np.zeros((len(r), len(r))), 0.0
+    step = max(1, REPORT_BLOCK // (8 * a.shape[1]))                   # texels in float64 at once
+    for t in range(0, len(a), step):
+        a64 = a[t:t + step].astype(np.float64)
+        a2 += float(np.vdot(a64, a64))
+        x += lhat[t:t + step].astype(np.float64).T @ (a64 @ r.T)
+    bad = v if not math.isfinite(a2) and not np.all(np.isfinite(a)) else 1 << 62     # Σ a² is finite unless…
+    return prefix_sq_errors(None, None, r, gram, x=x, a2=a2), a2, float(a.max()), bad
 
 
 def report_add(x, y):
@@ -264,6 +272,8 @@ def compress_files(sources, outputs, scheduler: str | None = None, progress: boo
     output is written as soon as its file is done; returns their metadata."""
     from .passes import connect
     outputs = [Path(o) for o in outputs]
+    for o in outputs:
+        o.parent.mkdir(parents=True, exist_ok=True)
     metas: list = [None] * len(sources)
     with connect(scheduler), Progress(0, "compress", progress) as bar:
         def expect(n):

@@ -116,18 +116,49 @@ def _call(reader, v, kernel, shared, per):
     return kernel(_al(reader(v)), *args) if reader is not None else kernel(*args)
 
 
+_WORKER_PINNED = False
+
+
+def _pin_worker_blas():
+    """On a dask.distributed worker, BLAS gets one thread for good (see :func:`one_blas_thread`)."""
+    global _WORKER_PINNED
+    if not _WORKER_PINNED and _on_worker():
+        from threadpoolctl import threadpool_limits
+        threadpool_limits(1, user_api="blas")
+        _WORKER_PINNED = True
+
+
+def _on_worker() -> bool:
+    try:
+        from distributed import get_worker
+        get_worker()
+        return True
+    except (ImportError, ValueError):
+        return False
+
+
 def _task(reader, v, kernel, shared, per):
+    _pin_worker_blas()
     out = _call(reader, v, kernel, shared, per)
     _tell_progress()
     return out
 
 
 def _tell_progress():
-    try:
+    if _on_worker():
         from distributed import get_worker
         get_worker().log_event(TOPIC, 1)
-    except (ImportError, ValueError):
-        pass
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """BLAS on one thread inside (restored after). A matrix product's rounding depends on how
+    many threads split it, so every kernel and every step between passes runs on one BLAS
+    thread, in this process and on each worker: the file's bytes then do not depend on the
+    scheduler or the machine's core count. The parallelism is the scheduler's, a view per task."""
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(1, user_api="blas"):
+        yield
 
 
 # ---- drivers ------------------------------------------------------------------------------
@@ -166,6 +197,11 @@ def reads(p: Pass) -> int:
 def run_serial(job: Job, tick: Callable[[int], None] | None = None):
     """Run `job` in this process, view after view, reducing as results arrive."""
     tick = tick or (lambda n: None)
+    with one_blas_thread():
+        return _run_serial(job, tick)
+
+
+def _run_serial(job, tick):
     try:
         req = next(job)
         while True:
@@ -213,6 +249,11 @@ def run(job: Job, progress=None):
     """Run `job` with Dask: each round's passes as one graph on the active scheduler.
     `progress`: a :class:`Progress` (or None) that counts the view reads."""
     import dask
+    with one_blas_thread():
+        return _run(job, progress, dask)
+
+
+def _run(job, progress, dask):
     try:
         req = next(job)
         while True:

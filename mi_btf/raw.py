@@ -175,9 +175,10 @@ def _meta_json(view_dirs, light_dirs, h, w, meta) -> dict:
 
 
 class _ZarrViews:
-    """Write side of a zarr store, a view at a time: writes into view v (``[v]``,
-    ``[v, l]``, ``[list of views]``) fill an in-memory (Lt, H, W, 3) view that is stored,
-    one chunk row, when another view is written or the writer closes."""
+    """Write side of a zarr store, a view at a time: a whole view (``[v] = (Lt, H, W, 3)``)
+    goes straight to its chunk (threads may write different views at once); partial writes
+    (``[v, l]``) fill an in-memory view that is stored when another view is written or the
+    writer closes."""
 
     def __init__(self, arr):
         self.arr, self.shape, self.dtype = arr, tuple(arr.shape), np.dtype("<f4")
@@ -190,6 +191,11 @@ class _ZarrViews:
             return
         v, rest = (key[0], key[1:]) if isinstance(key, tuple) else (key, ())
         v = int(v)
+        if not rest and np.shape(value) == self.shape[1:]:       # a whole view: straight to its chunk
+            if v == self._v:
+                self._v, self._buf = None, None
+            self.arr[v] = np.asarray(value, np.float32)
+            return
         if v != self._v:
             self.flush()
             self._v, self._buf = v, np.zeros(self.shape[1:], np.float32)

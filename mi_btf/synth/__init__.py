@@ -27,8 +27,17 @@ def cmd_synth(a):
           f"{a.spp} spp, {secs:.1f} s")
 
 
+def cmd_generate(a):
+    from .lowrank import lowrank_raw
+    secs = lowrank_raw(a.output, a.sampling, a.res, a.rank, a.noise, a.seed, a.store, a.compression,
+                       progress=not a.quiet)
+    n = {"ubo2003": 81, "ubo2014": 151}[a.sampling]
+    print(f"wrote {a.output}: rank {a.rank} + noise {a.noise:g}, {n} x {n} directions, {a.res}x{a.res} texels "
+          f"({n * n * a.res * a.res * 12 / 1e9:.2f} GB of values), {secs:.1f} s")
+
+
 def add_commands(sub):
-    from ..cliargs import add, add_store_options, int_range, output_folder
+    from ..cliargs import add, add_store_options, float_range, int_range, output_folder
     p = add(sub, "synth", "render a built-in sample material into a raw BTF",
             "Renders a tileable microgeometry (mi-btf synth --list) under every measured (view, light)\n"
             "pair, rectified like Bonn's data, with one bounce of interreflection.")
@@ -49,3 +58,19 @@ def add_commands(sub):
     add_store_options(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_synth)
+
+    p = add(sub, "generate", "write a BTF of known quality at any size (low rank plus noise), at disk speed",
+            "For scale tests: values = cos θ_light · Σ_k a_k(texel) b_k(view, light, RGB) + σ·n, with\n"
+            "r = --rank non-negative random factors and Gaussian noise of deviation σ = --noise, seeded\n"
+            "per view. A PCA with the mean and C >= r components leaves only the noise, an RMSE of\n"
+            "about σ, so a compression's error is known in advance. No microgeometry is rendered.")
+    p.add_argument("-o", "--output", required=True, type=output_folder, help="raw BTF folder to write")
+    p.add_argument("--sampling", choices=("ubo2003", "ubo2014"), default="ubo2003",
+                   help="view and light directions (ubo2003: 81 x 81, ubo2014: 151 x 151)")
+    p.add_argument("--res", type=int_range(1, 8192), default=256, help="texels per side")
+    p.add_argument("--rank", type=int_range(1, 1024), default=8, help="rank r of the noise-free field")
+    p.add_argument("--noise", type=float_range(0, 1), default=0.01, help="noise deviation σ")
+    p.add_argument("--seed", type=int_range(0, 2 ** 31 - 1), default=0, help="seed of factors and noise")
+    add_store_options(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_generate)

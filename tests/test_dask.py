@@ -1,0 +1,126 @@
+"""The compressor on Dask (compress.passes): a dask.distributed cluster of 2 worker processes
+writes the same bytes as the local scheduler, batch conversion equals one file at a time, and
+the passes agree with the serial driver."""
+import numpy as np
+import pytest
+
+from compress import compress_file
+from compress.dfmf import compress_dfmf_file
+from compress.encoder import compress, compress_files, reads_of
+from mi_btf import raw as rawm
+from mi_btf.formats import write_bonn_btf, write_ubo2003
+from mi_btf.packed import read_packed
+
+distributed = pytest.importorskip("distributed")
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None, silence_logs=40) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory, cloth_raw):
+    """A raw folder, a DFMF file and a UBO2003 zip of the cloth sample."""
+    root = tmp_path_factory.mktemp("batch")
+    btf = write_bonn_btf(cloth_raw, root / "dfmf.btf", components=12, scalar_size=4, progress=False)
+    z = write_ubo2003(cloth_raw, root / "jpegs.zip", progress=False)
+    return [cloth_raw, btf, z]
+
+
+def _psnr(path):
+    return read_packed(path).meta["error_report"]["psnr_db"]
+
+
+def test_cluster_writes_the_same_bytes_as_the_local_scheduler(tmp_path, cluster, cloth_raw):
+    for method in ("randomized", "exact"):
+        local, dist = tmp_path / f"local-{method}.btfz", tmp_path / f"dist-{method}.btfz"
+        compress_file(cloth_raw, local, subset_size=3, components=8, method=method, progress=False)
+        compress_file(cloth_raw, dist, scheduler=cluster.scheduler_address, subset_size=3, components=8,
+                      method=method, progress=False)
+        assert dist.read_bytes() == local.read_bytes(), method
+        assert abs(_psnr(dist) - _psnr(local)) < 0.01
+
+
+def test_batch_on_a_cluster_equals_one_file_at_a_time(tmp_path, cluster, inputs):
+    raw, btf, z = inputs
+    one = tmp_path / "one"
+    one.mkdir()
+    compress_file(raw, one / "raw.btfz", components=6, progress=False)
+    compress_dfmf_file(btf, one / "dfmf.btfz", components=6, progress=False)
+    from mi_btf.formats import read_ubo2003
+    compress_file(read_ubo2003(z, tmp_path / "raw", progress=False), one / "zip.btfz", components=6,
+                  progress=False)
+    outs = [tmp_path / "local" / n for n in ("raw.btfz", "dfmf.btfz", "zip.btfz")]
+    compress_files(inputs, outs, components=6, progress=False)
+    assert outs[0].read_bytes() == (one / "raw.btfz").read_bytes()
+    assert outs[1].read_bytes() == (one / "dfmf.btfz").read_bytes()
+    a, b = read_packed(outs[2]), read_packed(one / "zip.btfz")          # same data; the source name differs
+    for k in ("L", "L_range", "R"):
+        assert np.array_equal(np.asarray(getattr(a, k)), np.asarray(getattr(b, k))), k
+    assert [p.name for p in (tmp_path / "local").iterdir()] and not any(
+        p.name.startswith(".") for p in (tmp_path / "local").iterdir())      # the zip's import is gone
+    dist = [tmp_path / "dist" / p.name for p in outs]
+    compress_files(inputs, dist, scheduler=cluster.scheduler_address, components=6, progress=False)
+    for o, d in zip(outs, dist):
+        assert d.read_bytes() == o.read_bytes(), d.name
+
+
+def test_cli_batch_on_a_cluster(tmp_path, cluster, inputs, capsys):
+    from mi_btf.cli import main
+    out = tmp_path / "out"
+    assert main(["compress", *map(str, inputs), "-o", str(out), "-C", "4", "-q",
+                 "--scheduler", cluster.scheduler_address]) == 0
+    text = capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["cloth16.btfz", "dfmf.btfz", "jpegs.btfz"]
+    for p in out.iterdir():
+        assert f"wrote {p} " in text
+        assert read_packed(p).meta["components"] == 4
+    assert f"3 file(s) in" in text and cluster.scheduler_address in text
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--scheduler", "tcp://127.0.0.1:9"], "--scheduler tcp://127.0.0.1:9: no Dask scheduler answers there"),
+    (["-o", "{dup}"], "would write the same"),
+])
+def test_cli_batch_errors(tmp_path, inputs, capsys, argv, message):
+    from mi_btf.cli import main
+    srcs = [str(inputs[0])] * (2 if "{dup}" in argv else 1)
+    argv = [a.replace("{dup}", str(tmp_path / "o")) for a in argv]
+    if "-o" not in argv:
+        argv += ["-o", str(tmp_path / "x.btfz")]
+    assert main(["compress", *srcs, "-q", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and "Traceback" not in err[0], err
+
+
+def test_progress_counts_every_view_read(cloth_raw, monkeypatch):
+    """The bar's ticks on the local scheduler are the reads of compress_job: V per pass."""
+    from compress import passes
+    ticks = []
+    monkeypatch.setattr(passes.Progress, "tick", lambda self, n: ticks.append(n))
+    raw = rawm.open_raw(cloth_raw)
+    for method, iters in (("randomized", 2), ("randomized", 0), ("exact", 2)):
+        ticks.clear()
+        compress(raw, subset_size=9, components=4, method=method, power_iters=iters, progress=True)
+        assert sum(ticks) == reads_of(raw, method, iters) == 81 * (1 + (1 if method == "exact" else iters + 2))
+
+
+def test_dask_passes_agree_with_the_serial_driver(cloth_raw):
+    """randomized_job on Dask (tree reduction) and in process (running sums): the same PCA
+    up to float rounding."""
+    from compress.passes import ViewReader, run, run_serial
+    from compress.pca import randomized_job
+    raw = rawm.open_raw(cloth_raw)
+    views = list(range(10, 19))
+    a = run(randomized_job(ViewReader(raw), views, 256, 243, 6, seed=3))
+    b = run_serial(randomized_job(ViewReader(raw), views, 256, 243, 6, seed=3))
+    for x, y in zip(a, b):
+        assert np.allclose(x, y, rtol=1e-5, atol=1e-7 * np.abs(y).max())
+    recon = a[0][:, None] + a[1] @ a[2]
+    block = np.hstack([raw.view_block(v) for v in views])
+    exact = np.linalg.svd(block - block.mean(1, keepdims=True), compute_uv=False)
+    err = np.linalg.norm(block - recon) / np.linalg.norm(block - block.mean(1, keepdims=True))
+    assert err < 1.02 * np.sqrt(np.sum(exact[6:] ** 2) / np.sum(exact ** 2))   # near the optimal rank-6 error

@@ -1,0 +1,145 @@
+"""Raw value stores (docs/format.md §2): values.zarr and values.npy hold the same BTF, the zarr
+reader's musts one malformed store each, and the low-rank generator's known quality."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import low_rank_values
+from compress.encoder import compress
+from mi_btf import raw as rawm
+from mi_btf.raw import FormatError
+
+
+@pytest.fixture(scope="module")
+def values(ubo):
+    return low_rank_values(2, 81, 81, 6, 5, seed=4) * 0.8 + 0.01
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory, values, ubo):
+    root = tmp_path_factory.mktemp("stores")
+    return {(store, comp): rawm.write_raw(root / f"{store}-{comp}.raw", values, ubo, ubo, store=store,
+                                          compression=comp)
+            for store, comp in (("zarr", "none"), ("zarr", "zstd"), ("npy", "none"))}
+
+
+def test_every_store_holds_the_values_and_compresses_alike(stores, values):
+    ref = None
+    for (store, comp), path in stores.items():
+        r = rawm.open_raw(path)
+        assert (path / f"values.{store}").exists() and not (path / f"values.{'npy' if store == 'zarr' else 'zarr'}").exists()
+        assert np.array_equal(r.array(), values), (store, comp)
+        assert np.array_equal(r.view(17), values[17])
+        assert np.array_equal(r.view_block(17), values[17].transpose(1, 2, 0, 3).reshape(30, 243))
+        tensors, _ = compress(r, subset_size=9, components=3, progress=False)
+        if ref is None:
+            ref = tensors
+        for k in ("L", "L_range", "R"):
+            assert np.array_equal(tensors[k], ref[k]), (store, comp, k)
+    zstd = sum(f.stat().st_size for f in (stores["zarr", "zstd"] / "values.zarr").rglob("*") if f.is_file())
+    assert zstd < values.nbytes                                     # smooth test data does compress
+
+
+def test_partial_writes_fill_whole_views(tmp_path, values, ubo):
+    """RawWriter takes a view and light at a time (as the zip importer writes) into a zarr store."""
+    with rawm.RawWriter(tmp_path / "p.raw", ubo, ubo, 6, 5) as wr:
+        for v in (3, 0, 1, 2, *range(4, 81)):                       # out of order: each view once
+            for l in range(81):
+                wr.values[v, l] = values[v, l]
+    assert np.array_equal(rawm.open_raw(tmp_path / "p.raw").array(), values)
+
+
+def _zarr_meta(path):
+    return path / "values.zarr" / "zarr.json"
+
+
+def _edit(key, value):
+    def go(p):
+        m = json.loads(_zarr_meta(p).read_text())
+        if value is KeyError:
+            del m[key]
+        else:
+            m[key] = value
+        _zarr_meta(p).write_text(json.dumps(m))
+    return go
+
+
+def _truncate(p):
+    chunk = p / "values.zarr" / "c" / "5" / "0" / "0" / "0" / "0"
+    chunk.write_bytes(chunk.read_bytes()[:100])
+
+
+def _remove_chunk(p):
+    (p / "values.zarr" / "c" / "7" / "0" / "0" / "0" / "0").unlink()
+
+
+def _both(p):
+    np.save(p / "values.npy", np.zeros(3, np.float32))
+
+
+#: docs/format.md §2.1, one case per "a reader MUST reject" line: (case, edit, message)
+ZARR_MUSTS = [
+    ("no zarr.json", lambda p: _zarr_meta(p).unlink(), "zarr.json: missing"),
+    ("zarr.json not JSON", lambda p: _zarr_meta(p).write_text("{oops"), "zarr.json: the file is not valid JSON"),
+    ("zarr_format 2", _edit("zarr_format", 2), "field 'zarr_format'"),
+    ("a group", _edit("node_type", "group"), "field 'node_type'"),
+    ("shape differs", _edit("shape", [81, 81, 6, 5, 4]), "field 'shape'"),
+    ("float64", _edit("data_type", "float64"), "field 'data_type'"),
+    ("storage transformer", _edit("storage_transformers", [{"name": "x"}]), "field 'storage_transformers'"),
+    ("chunks split images", _edit("chunk_grid", {"name": "regular", "configuration": {"chunk_shape": [1, 81, 3, 5, 3]}}),
+     "field 'chunk_grid'"),
+    ("irregular grid", _edit("chunk_grid", {"name": "rectilinear"}), "field 'chunk_grid'"),
+    ("v2 chunk keys", _edit("chunk_key_encoding", {"name": "v2"}), "field 'chunk_key_encoding'"),
+    ("big-endian", _edit("codecs", [{"name": "bytes", "configuration": {"endian": "big"}}]), "field 'codecs'"),
+    ("unknown codec", _edit("codecs", [{"name": "transpose", "configuration": {"order": [0, 1, 2, 3, 4]}},
+                                       {"name": "bytes"}]), "field 'codecs'"),
+    ("no codecs", _edit("codecs", KeyError), "field 'codecs'"),
+    ("missing chunk", _remove_chunk, "chunk c/7/0/0/0/0 (views from 7, lights from 0) is missing"),
+    ("truncated chunk", _truncate, "chunk c/5/0/0/0/0 is 100 bytes; its shape [1, 81, 6, 5, 3] needs 29160"),
+    ("both stores", _both, "holds both values.zarr and values.npy"),
+    ("neither store", lambda p: shutil.rmtree(p / "values.zarr"), "values.zarr or values.npy missing"),
+]
+
+
+@pytest.mark.parametrize("case,edit,message", ZARR_MUSTS, ids=[c[0] for c in ZARR_MUSTS])
+def test_zarr_reader_musts(tmp_path, stores, case, edit, message):
+    bad = tmp_path / "bad.raw"
+    shutil.copytree(stores["zarr", "none"], bad)
+    edit(bad)
+    with pytest.raises(FormatError) as e:
+        rawm.open_raw(bad)
+    assert message in str(e.value) and str(bad) in str(e.value), str(e.value)
+
+
+def test_corrupt_compressed_chunk_is_a_clean_error(tmp_path, stores):
+    """A zstd chunk that passes the size checks but does not decode: the view read names it."""
+    bad = tmp_path / "bad.raw"
+    shutil.copytree(stores["zarr", "zstd"], bad)
+    chunk = bad / "values.zarr" / "c" / "9" / "0" / "0" / "0" / "0"
+    chunk.write_bytes(b"\x28\xb5\x2f\xfd" + bytes(range(200)))
+    r = rawm.open_raw(bad)
+    assert np.array_equal(r.view(8), rawm.open_raw(stores["zarr", "zstd"]).view(8))
+    with pytest.raises(FormatError, match=r"values.zarr: view 9: its chunk cannot be read"):
+        r.view_block(9)
+    with pytest.raises(FormatError, match="view 9"):
+        compress(r, subset_size=81, components=2, progress=False)
+
+
+def test_generated_btf_has_its_known_quality(tmp_path):
+    """`mi-btf generate`: PCA with the mean plus C >= rank components leaves the noise,
+    whose RMSE is known: σ·sqrt(1 − (C+1)/texels) (the C + 1 kept texel-side dimensions take
+    their share of it), plus the 16-bit quantization; one component fewer and the error is well above."""
+    from mi_btf.synth.lowrank import lowrank_raw
+    sigma, rank, n = 0.01, 4, 16 * 16
+    lowrank_raw(tmp_path / "g.raw", res=16, rank=rank, noise=sigma, progress=False, threads=2)
+    lowrank_raw(tmp_path / "g1.raw", res=16, rank=rank, noise=sigma, progress=False, threads=1, store="npy")
+    r = rawm.open_raw(tmp_path / "g.raw")
+    assert np.array_equal(r.array(), rawm.open_raw(tmp_path / "g1.raw").array())   # seeded per view
+    assert r.meta["source"] == {"kind": "mi-btf generate", "rank": rank, "noise": sigma, "seed": 0, "res": 16}
+    for c in (rank, rank + 4):
+        _, meta = compress(r, subset_size=81, components=c, bits=16, progress=False)
+        want = sigma * np.sqrt(1 - (c + 1) / n)
+        assert meta["error_report"]["rmse"] == pytest.approx(want, rel=0.02), c
+    assert meta["error_report"]["prefix"][rank - 1]["rmse"] > 1.4 * sigma     # one component short
