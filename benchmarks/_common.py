@@ -46,18 +46,33 @@ _peak = lambda: _status("VmHWM")
 _mem = lambda: {"anon_mb": _status("RssAnon"), "mapped_mb": _status("RssFile")}
 """
 
+#: ``_maxmem``: the largest anonymous and file-mapped resident MB seen so far, sampled every
+#: 50 ms by a thread (the kernel keeps a peak of the total only, VmHWM).
+SAMPLER = """
+import threading as _th, time as _time
+_maxmem = {"anon_mb": 0.0, "mapped_mb": 0.0}
+def _sample():
+    while True:
+        for _k, _v in _mem().items():
+            _maxmem[_k] = max(_maxmem[_k], _v)
+        _time.sleep(0.05)
+_th.Thread(target=_sample, daemon=True).start()
+"""
 
-def run_measured(code: str, cold_kernels: bool = False) -> dict:
+
+def run_measured(code: str, cold_kernels: bool = False, sample: bool = False) -> dict:
     """Run Python `code` in a fresh interpreter, so its memory peak is its own. The code
     may call ``_peak()`` (its own peak resident MB so far) and ``_mem()`` and must print one JSON object as its
     last line. ``cold_kernels``: give it an empty home, so Dr.Jit's kernel cache
-    (~/.drjit) is empty and compile times are real."""
+    (~/.drjit) is empty and compile times are real. ``sample``: also run :data:`SAMPLER`, so the
+    code may read ``_maxmem``."""
     import tempfile
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     home = tempfile.TemporaryDirectory() if cold_kernels else None
     if home:
         env["HOME"] = home.name
-    out = subprocess.run([sys.executable, "-c", PEAK + code], capture_output=True, text=True, cwd=ROOT, env=env)
+    out = subprocess.run([sys.executable, "-c", PEAK + (SAMPLER if sample else "") + code], capture_output=True,
+                         text=True, cwd=ROOT, env=env)
     if home:
         home.cleanup()
     if out.returncode:

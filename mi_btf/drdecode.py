@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .arrays import ALIGN, aligned  # noqa: F401  (ALIGN: re-exported for tests)
+from .arrays import aligned
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)

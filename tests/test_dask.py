@@ -78,7 +78,7 @@ def test_cli_batch_on_a_cluster(tmp_path, cluster, inputs, capsys):
     for p in out.iterdir():
         assert f"wrote {p} " in text
         assert read_packed(p).meta["components"] == 4
-    assert f"3 file(s) in" in text and cluster.scheduler_address in text
+    assert "3 file(s) in" in text and cluster.scheduler_address in text
 
 
 @pytest.mark.parametrize("argv,message", [

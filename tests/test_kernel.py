@@ -30,7 +30,7 @@ def test_aligned_tables_keep_packet_gathers(variant, offset):
     """A table that starts `offset` bytes past a 64-byte boundary (numpy guarantees only 16)
     still gives packet loads once it passes through drdecode.aligned, and the same values."""
     import mitsuba as mi
-    from mi_btf.drdecode import ALIGN, aligned
+    from mi_btf.arrays import ALIGN, aligned
     base = np.empty(128 * 4 + 64 + offset, np.uint8)
     start = (-base.ctypes.data) % 64 + offset
     a = base[start:start + 128 * 4].view(np.float32)
