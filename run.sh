@@ -45,6 +45,11 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     "$VENV/bin/python" -m pip install -q -e ".[test,web,bench]"
     touch "$stamp"
 fi
+# three.js for the static site and its browser tests: npm, from package.json and its lockfile.
+if [ ! -f node_modules/three/build/three.module.js ] || [ package-lock.json -nt node_modules/.package-lock.json ]; then
+    command -v npm >/dev/null 2>&1 || apt_install nodejs npm
+    npm ci --no-audit --no-fund --loglevel=error
+fi
 export PATH=$VENV/bin:$PATH
 
 job=${1:-demo}; shift || true

@@ -16,7 +16,7 @@ from .cliargs import HelpFormatter, add, int_range
 
 
 #: Modules with an ``add_commands(subparsers)`` function, in --help order.
-COMMAND_MODULES = ["mi_btf.demo", "mi_btf.synth", "mi_btf.formats", "mi_btf.render", "mi_btf.server"]
+COMMAND_MODULES = ["mi_btf.demo", "mi_btf.synth", "mi_btf.formats", "mi_btf.render", "mi_btf.server", "mi_btf.site"]
 
 
 def _subset(text: str):

@@ -1,6 +1,6 @@
 // WebGL2 renderer of packed BTFs: textures in the file's layout, btf.{vert,frag}.glsl.
 
-async function text(url) { return (await fetch(url)).text(); }
+import { loadGLSL } from "./glsl.js";
 
 function compile(gl, type, src) {
     const s = gl.createShader(type);
@@ -15,7 +15,8 @@ export class Renderer {
         const gl = canvas.getContext("webgl2", { antialias: false, preserveDrawingBuffer: true });
         if (!gl) throw new Error("WebGL2 is not available");
         const r = new Renderer(gl);
-        const [vs, fs] = await Promise.all([text(base + "btf.vert.glsl"), text(base + "btf.frag.glsl")]);
+        const abs = new URL(base, location.href).href;
+        const [vs, fs] = await Promise.all([loadGLSL(abs + "btf.vert.glsl"), loadGLSL(abs + "btf.frag.glsl")]);
         const p = gl.createProgram();
         gl.attachShader(p, compile(gl, gl.VERTEX_SHADER, vs));
         gl.attachShader(p, compile(gl, gl.FRAGMENT_SHADER, fs));

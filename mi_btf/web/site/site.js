@@ -1,0 +1,129 @@
+// The static viewer written by `mi-btf site`: materials.json lists the materials; ?material=NAME
+// picks one (default: the first), ?model=URL.glb shows a glTF model instead of the sphere.
+// window.miBtf.state = { received, total, firstFrameBytes, frames, done, transport, title, components }.
+
+import * as THREE from "three";
+import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
+import { BTFMaterial, loadBTF } from "./BTFMaterial.js";
+
+const $ = (id) => document.getElementById(id);
+const params = new URLSearchParams(location.search);
+const state = { received: 0, total: 0, firstFrameBytes: null, frames: 0, done: false, transport: null,
+                title: null, components: 0, error: null };
+
+const renderer = new THREE.WebGLRenderer({ canvas: $("view"), antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(window.devicePixelRatio);
+renderer.toneMapping = THREE.NeutralToneMapping;
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x151517);
+const camera = new THREE.PerspectiveCamera(35, 1, 0.05, 100);
+camera.position.set(0, 0.9, 3.2);
+const controls = new OrbitControls(camera, renderer.domElement);
+controls.enableDamping = true;
+const sun = new THREE.DirectionalLight(0xffffff, 2.5);
+sun.position.set(2, 3, 2);
+scene.add(sun, new THREE.AmbientLight(0xffffff, 0.6));
+
+let material = null, object = null, btf = null;
+
+function resize() {
+    const w = renderer.domElement.clientWidth, h = renderer.domElement.clientHeight;
+    renderer.setSize(w, h, false);
+    camera.aspect = w / Math.max(h, 1);
+    camera.updateProjectionMatrix();
+}
+new ResizeObserver(resize).observe(renderer.domElement);
+
+function status() {
+    const mb = (x) => (x / 1e6).toFixed(2);
+    const rep = btf?.meta.error_report?.prefix?.[Math.max(state.components - 1, 0)];
+    const db = rep?.psnr_db ? ` · ${rep.psnr_db.toFixed(1)} dB` : "";
+    $("fill").style.width = `${state.total ? (100 * state.received) / state.total : 0}%`;
+    $("status").textContent = state.error ? `error: ${state.error}`
+        : `${mb(state.received)} / ${mb(state.total)} MB · components ${state.components} / ${btf ? btf.C1 : "?"}${db}`
+          + (state.done ? " · done" : "");
+}
+
+async function showModel(url) {
+    if (object) scene.remove(object);
+    if (url) {
+        const gltf = await new GLTFLoader().loadAsync(url);
+        object = gltf.scene;
+        object.traverse((o) => { if (o.isMesh) o.material = material; });
+    } else {
+        object = new THREE.Mesh(new THREE.SphereGeometry(1, 128, 64), material);
+    }
+    scene.add(object);
+}
+
+async function open(entry) {
+    state.title = entry.title;
+    $("title").textContent = entry.title;
+    document.title = `${entry.title} · mi-btf`;
+    btf = await loadBTF(`materials/${entry.file}`, {
+        onProgress: (e) => { Object.assign(state, { received: e.received, total: e.total, components: e.components }); status(); },
+    });
+    state.transport = btf.transport;
+    state.firstFrameBytes = btf.firstFrameBytes;
+    material = new BTFMaterial({ btf, tiling: entry.tiling || [4, 4] });
+    await showModel(params.get("model"));
+    btf.done.then(() => { state.done = true; state.components = btf.components; status(); });
+}
+
+function frame() {
+    controls.update();
+    if (material) {
+        renderer.render(scene, camera);
+        state.frames++;
+    }
+    requestAnimationFrame(frame);
+}
+
+// Parity probe: one (view, light) pair per pixel in the texture frame, linear float output.
+function probePairs(w, h, dirs, tiling = [1, 1]) {
+    const rgba = new Float32Array(2 * w * h * 4);
+    for (let i = 0; i < 2 * w * h; ++i) rgba.set(dirs.slice(3 * i, 3 * i + 3), 4 * i);
+    const tex = new THREE.DataTexture(rgba, w, 2 * h, THREE.RGBAFormat, THREE.FloatType);
+    tex.needsUpdate = true;
+    const m = new BTFMaterial({ btf, tiling });
+    m.uniforms.uProbe.value = 2;
+    m.uniforms.uProbeDirs.value = tex;
+    const quad = new THREE.Mesh(new THREE.PlaneGeometry(2, 2), m);
+    quad.frustumCulled = false;
+    const s = new THREE.Scene();
+    s.add(quad);
+    const target = new THREE.WebGLRenderTarget(w, h, { type: THREE.FloatType, depthBuffer: false });
+    const tone = renderer.toneMapping;
+    renderer.toneMapping = THREE.NoToneMapping;
+    renderer.setRenderTarget(target);
+    renderer.render(s, camera);
+    const out = new Float32Array(w * h * 4);
+    renderer.readRenderTargetPixels(target, 0, 0, w, h, out);
+    renderer.setRenderTarget(null);
+    renderer.toneMapping = tone;
+    target.dispose(); tex.dispose(); m.dispose();
+    const bytes = new Uint8Array(out.buffer);
+    let bin = "";
+    for (let i = 0; i < bytes.length; i += 0x8000) bin += String.fromCharCode(...bytes.subarray(i, i + 0x8000));
+    return btoa(bin);
+}
+
+window.miBtf = { state, probePairs, renderer, scene, camera, get btf() { return btf; }, get material() { return material; } };
+
+async function main() {
+    resize();
+    const list = await (await fetch("materials.json")).json();
+    for (const m of list) $("material").add(new Option(m.title, m.name));
+    const pick = list.find((m) => m.name === params.get("material")) || list[0];
+    $("material").value = pick.name;
+    $("material").onchange = () => {
+        const q = new URLSearchParams(location.search);
+        q.set("material", $("material").value);
+        location.search = q.toString();
+    };
+    requestAnimationFrame(frame);
+    await open(pick);
+}
+
+main().catch((e) => { state.error = String(e.message || e); status(); console.error(e); });

@@ -1,0 +1,261 @@
+"""`mi-btf site` and the three.js BTFMaterial in headless Chromium: static hosting with and without
+Range requests, parity with the numpy decoder, three's own Lambert material as the oracle of the
+lighting (sun and uniform sky), a user's glTF model, and the README's own-page snippet."""
+import base64
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import launch_chromium
+from mi_btf.decode import decode
+from mi_btf.packed import read_packed
+
+playwright = pytest.importorskip("playwright.sync_api")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class PlainServer:
+    """python -m http.server: no Range requests, the file in one GET."""
+
+    def __init__(self, folder):
+        self.port = _port()
+        self.proc = subprocess.Popen([sys.executable, "-m", "http.server", "-b", "127.0.0.1", "-d", str(folder),
+                                      str(self.port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        self.url = f"http://127.0.0.1:{self.port}"
+        import time
+        import urllib.request
+        for _ in range(100):
+            try:
+                urllib.request.urlopen(self.url + "/materials.json", timeout=1).read()
+                break
+            except OSError:
+                time.sleep(0.05)
+
+    def stop(self):
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+class RangeServer:
+    """aiohttp's static files, which answer Range requests (206)."""
+
+    def __init__(self, folder):
+        import asyncio
+        from aiohttp import web
+        self.port = _port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        app = web.Application()
+
+        async def index(request):
+            return web.FileResponse(Path(folder) / "index.html")
+        app.router.add_get("/", index)
+        app.router.add_static("/", str(folder))
+        self.loop = asyncio.new_event_loop()
+        started = threading.Event()
+
+        def run():
+            asyncio.set_event_loop(self.loop)
+            self.runner = web.AppRunner(app)
+            self.loop.run_until_complete(self.runner.setup())
+            self.loop.run_until_complete(web.TCPSite(self.runner, "127.0.0.1", self.port).start())
+            started.set()
+            self.loop.run_forever()
+        threading.Thread(target=run, daemon=True).start()
+        started.wait(30)
+
+    def stop(self):
+        import asyncio
+        asyncio.run_coroutine_threadsafe(self.runner.cleanup(), self.loop).result(10)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+
+
+@pytest.fixture(scope="module")
+def lambert_btfz(tmp_path_factory, variant):
+    from compress import compress_file
+    from mi_btf.synth.render import synth_raw
+    root = tmp_path_factory.mktemp("lambert")
+    synth_raw("lambert", root / "lambert.raw", res=16, spp=1, mesh_res=16, progress=False)
+    compress_file(root / "lambert.raw", root / "lambert.btfz", subset_size=81, components=2, bits=16,
+                  progress=False)
+    return root / "lambert.btfz"
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory, cloth_btfz, lambert_btfz):
+    from mi_btf.cli import main
+    from mi_btf.meshes import plane, to_glb
+    out = tmp_path_factory.mktemp("site") / "site"
+    assert main(["site", str(out), str(cloth_btfz), str(lambert_btfz)]) == 0
+    (out / "model.glb").write_bytes(to_glb(*plane(2.0, 4)))             # a user's glTF model
+    return out
+
+
+@pytest.fixture(scope="module", params=["plain", "range"])
+def served(request, site):
+    srv = (PlainServer if request.param == "plain" else RangeServer)(site)
+    with playwright.sync_playwright() as p:
+        browser = launch_chromium(p)
+        yield request.param, srv.url, browser
+        browser.close()
+    srv.stop()
+
+
+def _open(browser, url, query=""):
+    pg = browser.new_page(viewport={"width": 640, "height": 480})
+    pg.errors = []
+    pg.on("pageerror", lambda e: pg.errors.append(str(e)))
+    pg.goto(f"{url}/{query}")
+    pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)", timeout=90000)
+    pg.wait_for_function("window.miBtf.state.frames > 2", timeout=30000)
+    return pg
+
+
+def _f32(b64, h, w):
+    return np.frombuffer(base64.b64decode(b64), np.float32).reshape(h, w, 4)[..., :3]
+
+
+def test_site_streams_over_either_host(served, cloth_btfz):
+    kind, url, browser = served
+    pg = _open(browser, url)
+    st = pg.evaluate("window.miBtf.state")
+    size = cloth_btfz.stat().st_size
+    assert st["error"] is None and st["done"] and st["total"] == size and st["components"] == 9
+    assert st["transport"] == ("range" if kind == "range" else "stream")
+    meta = read_packed(cloth_btfz).meta
+    c1 = meta["components"] + 1
+    b = meta["error_report"]["bytes"]
+    if kind == "range":          # header (first 64 KiB asked), tables, then R[0] and L[0] only
+        assert st["firstFrameBytes"] <= 65536 + b["tables"] + (b["R"] + b["L"]) / c1 + 4096, st
+        assert st["received"] <= size + 65536
+    else:                        # file order: the tables, all of R, then L[0]
+        assert st["firstFrameBytes"] >= b["tables"] + b["R"] + b["L"] / c1
+        assert st["received"] == size
+    assert st["title"].startswith("cloth (16×16 texels")
+    assert pg.title().startswith("cloth")
+    assert not pg.errors, pg.errors
+    pg.close()
+
+
+def test_material_matches_numpy_on_random_pairs(served, cloth_btfz):
+    """BTFMaterial's probe (one random (view, light) pair per pixel, its own uv, level-0
+    bilinear) against the numpy reference: within 2e-3, as the viewer's shader."""
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough for the decode")
+    pg = _open(browser, url, "?material=cloth16")
+    p = read_packed(cloth_btfz)
+    w = h = 32
+    rng = np.random.default_rng(5)
+
+    def dirs(n):
+        d = rng.normal(size=(n, 3))
+        d[:, 2] = np.abs(d[:, 2]) + 0.02
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+    view, light = dirs(w * h), dirs(w * h)
+    y, x = np.mgrid[0:h, 0:w]
+    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * 2.3
+    flat = np.concatenate([view, light]).ravel().tolist()
+    got = _f32(pg.evaluate(f"window.miBtf.probePairs({w}, {h}, {flat}, [2.3, 2.3])"), h, w).reshape(-1, 3)
+    ref = decode(p, uv, view, light)
+    err = np.abs(got - ref)
+    assert err.max() < 2e-3 and err.max() > 0, err.max()
+    assert not pg.errors
+
+
+LAMBERT_VIEW = """
+(async () => {
+    const THREE = await import("three");
+    const { renderer, scene, camera, material } = window.miBtf;
+    const sphere = scene.children.find((o) => o.isMesh);
+    const rho = %r, E = 2.0, A = 0.7;
+    scene.children.filter((o) => o.isLight).forEach((l) => scene.remove(l));
+    const sun = new THREE.DirectionalLight(0xffffff, E);
+    sun.position.set(1, 2, 3);
+    scene.add(sun, new THREE.AmbientLight(0xffffff, A));
+    camera.position.set(0.4, 0.5, 3.0);
+    camera.lookAt(0, 0, 0);
+    camera.updateMatrixWorld();
+    const shot = (m) => {
+        sphere.material = m;
+        const t = new THREE.WebGLRenderTarget(96, 96, { type: THREE.FloatType });
+        const tone = renderer.toneMapping;
+        renderer.toneMapping = THREE.NoToneMapping;
+        renderer.setRenderTarget(t);
+        renderer.render(scene, camera);
+        const out = new Float32Array(96 * 96 * 4);
+        renderer.readRenderTargetPixels(t, 0, 0, 96, 96, out);
+        renderer.setRenderTarget(null);
+        renderer.toneMapping = tone;
+        return Array.from(out);
+    };
+    const lam = new THREE.MeshLambertMaterial({ color: new THREE.Color().setRGB(rho, rho, rho, THREE.LinearSRGBColorSpace) });
+    const a = shot(material), b = shot(lam);
+    sphere.material = material;
+    return [a, b];
+})()
+"""
+
+
+def test_lighting_matches_threes_own_lambert(served, lambert_btfz):
+    """The Lambert BTF (ρ = 0.5) under a sun and an ambient light against three.js's
+    MeshLambertMaterial of albedo ρ in the same scene: the sun term (ρ/π E cos θ) and the
+    uniform-sky term (ρ A / π, from the sky table of the BTF) both agree."""
+    kind, url, browser = served
+    if kind != "plain":
+        pytest.skip("one host is enough for the lighting")
+    pg = _open(browser, url, "?material=lambert")
+    a, b = (np.array(x).reshape(96, 96, 4) for x in pg.evaluate(LAMBERT_VIEW % 0.5))
+    on = b[..., 3] > 0.5                                            # the sphere's pixels
+    assert on.sum() > 2000
+    ba, bb = a[on][:, :3], b[on][:, :3]
+    assert np.abs(ba - bb).max() < 0.02 * bb.max() + 1e-3, np.abs(ba - bb).max()
+    assert abs(ba.mean() / bb.mean() - 1) < 0.01
+    dark = on & (b[..., 0] < 0.12)                                   # the side the sun does not reach
+    assert dark.sum() > 50 and np.allclose(a[dark][:, :3], 0.5 * 0.7 / np.pi, rtol=0.03)
+    assert not pg.errors
+
+
+def test_user_gltf_model_loads(served):
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough")
+    pg = _open(browser, url, "?material=lambert&model=model.glb")
+    n = pg.evaluate("(() => { let n = 0; window.miBtf.scene.traverse((o) => { if (o.isMesh && o.material.isBTFMaterial) n++; }); return n; })()")
+    assert n >= 1
+    assert not pg.errors
+
+
+def test_readme_snippet_runs_on_its_own_page(served, site, tmp_path):
+    """The README's 'BTF on your own three.js page' snippet, saved as a page of the site."""
+    kind, url, browser = served
+    if kind != "plain":
+        pytest.skip("one host is enough")
+    html = re.findall(r"```html\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert len(html) == 1
+    (site / "own.html").write_text(html[0].replace("materials/cloth.btfz", "materials/cloth16.btfz"))
+    pg = browser.new_page(viewport={"width": 320, "height": 240})
+    errors = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.goto(f"{url}/own.html")
+    pg.wait_for_function("window.done === true", timeout=90000)
+    pg.wait_for_timeout(300)
+    import io
+    from PIL import Image
+    img = np.asarray(Image.open(io.BytesIO(pg.locator("canvas").screenshot())).convert("RGB"), float)
+    lit = (img.max(axis=2) > 40).mean()
+    assert 0.05 < lit < 0.9, lit                     # the knot is drawn, lit, and not everywhere
+    assert not errors, errors
+    (site / "own.html").unlink()
