@@ -17,8 +17,9 @@ thin QR factorisations :math:`A = Q_a R_a` and :math:`(B_s - μ 1^\top)^\top = Q
 from the SVD :math:`R_a R_b^\top = U' Σ V'^\top` of a K × K matrix: the exact PCA of
 :func:`compress.pca.pca_exact`, at a cost that scales with the factor sizes
 (texels · K², columns · K²), never with texels × directions. Quantization is the
-encoder's. The error report needs the raw values themselves (its RMSE and peak); it
-decodes them view by view in bounded blocks, one pass, nothing written to disk.
+encoder's. The error report is the factors' too: with G = AᵀA, ‖A b_v‖² = Σ b_v ∘ (G b_v),
+and its cross terms are (L̂ᵀA) b_v Rᵀ; only the PSNR peak, the largest raw value, needs
+the values themselves, decoded view by view in bounded float32 blocks, nothing written to disk.
 Colour model 11 is not linear in its factors and is refused (import it first).
 """
 from __future__ import annotations
@@ -105,21 +106,25 @@ def _compress_dfmf(path, subset_size, components, bits, quant, progress):
         bar.update(1)
     view_subset, R, lhat = out.view_subset, out.R, out.lhat
 
-    # Error report: the raw values of each view, decoded from the factors in texel blocks.
+    # Error report from the factors: the raw block of view v is A b_v, so with G = AᵀA and
+    # M_s = L̂_sᵀ A (both small) ‖A b_v‖² = Σ b_v ∘ (G b_v) and L̂ᵀ (A b_v) rᵀ = M_s b_v rᵀ; only
+    # the PSNR peak, max A b_v, needs the values themselves (float32, in texel blocks).
     sq = np.zeros(c1)
     sum_sq, peak = 0.0, 0.0
     step = max(1, BLOCK_BYTES // (lt * 3 * 8))
     grams = [x.astype(np.float64).T @ x.astype(np.float64) for x in lhat]
+    gram_a = A.T @ A
+    ms = [x.astype(np.float64).T @ A for x in lhat]
+    a32 = A.astype(np.float32)
     for v in range(v_count):
         s = int(view_subset[v])
         b = b_of([v])
         r = np.asarray(R[:, v], dtype=np.float64).reshape(c1, lt * 3)
-        x, a2 = np.zeros((c1, c1)), 0.0
+        a2 = float(np.sum(b * (gram_a @ b)))
+        x = (ms[s] @ b) @ r.T
+        b32 = b.astype(np.float32)
         for t in range(0, h * w, step):
-            a = A[t:t + step] @ b                                             # (block, Lt · 3)
-            x += lhat[s][t:t + step].astype(np.float64).T @ (a @ r.T)
-            a2 += float(np.sum(a * a))
-            peak = max(peak, float(a.max()))
+            peak = max(peak, float((a32[t:t + step] @ b32).max()))
         sq += prefix_sq_errors(None, None, r, grams[s], x=x, a2=a2)
         sum_sq += a2
         bar.update(1)

@@ -11,7 +11,7 @@ from mi_btf import packed
 from mi_btf.interp import GRID_SIZE, WALK_STEPS, triangulate
 from mi_btf.raw import COLOUR_SPACE, CONVENTION, FormatError, RawBTF, open_raw
 
-from .passes import Pass, Progress, ViewReader, lockstep, run
+from .passes import Pass, Progress, ViewReader, lockstep, run, wave_views, waves
 from .pca import exact_job, passes, randomized_job
 from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, seed_ranges, split_seed
 from .report import prefix_sq_errors, summarize
@@ -107,7 +107,9 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: i
     else:
         jobs = [randomized_job(reader, views, h * w, lt * 3, components, oversample, power_iters, seed + s)
                 for s, views in enumerate(groups)]
-    pcas = yield from lockstep(jobs)
+    pcas = []
+    for wave in waves([len(g) for g in groups], wave_views()):        # bounded state: a wave at a time
+        pcas += yield from lockstep([jobs[s] for s in wave])
     for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
         out.store(s, views, mean, us, vt)
     R, lhat = out.R, out.lhat

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Callable, Generator
@@ -187,6 +188,28 @@ def lockstep(jobs: list[Job]) -> Job:
                 del pending[i]
             at += n
     return results
+
+
+def waves(sizes: list[int], limit: int) -> list[list[int]]:
+    """Consecutive groups of the indices of `sizes` whose sizes sum to at most `limit` (a group
+    of one may exceed it): jobs run a wave at a time, so the state held between passes (each
+    PCA's range basis, the per-view results awaiting their reduction) stays bounded however
+    many subsets a file has."""
+    out, cur, total = [], [], 0
+    for i, n in enumerate(sizes):
+        if cur and total + n > limit:
+            out.append(cur)
+            cur, total = [], 0
+        cur.append(i)
+        total += n
+    return out + [cur] if cur else out
+
+
+def wave_views() -> int:
+    """Views in flight per wave: 4 per thread of the active scheduler, at least 16."""
+    client = _client()
+    threads = sum(client.nthreads().values()) if client is not None else (os.cpu_count() or 1)
+    return max(16, 4 * threads)
 
 
 def reads(p: Pass) -> int:

@@ -218,12 +218,12 @@ def test_lighting_matches_threes_own_lambert(served, lambert_btfz):
         pytest.skip("one host is enough for the lighting")
     pg = _open(browser, url, "?material=lambert")
     a, b = (np.array(x).reshape(96, 96, 4) for x in pg.evaluate(LAMBERT_VIEW % 0.5))
-    on = b[..., 3] > 0.5                                            # the sphere's pixels
+    on = b[..., 0] > 0.05                           # the sphere's pixels (the background is 0.0075 linear)
     assert on.sum() > 2000
     ba, bb = a[on][:, :3], b[on][:, :3]
     assert np.abs(ba - bb).max() < 0.02 * bb.max() + 1e-3, np.abs(ba - bb).max()
     assert abs(ba.mean() / bb.mean() - 1) < 0.01
-    dark = on & (b[..., 0] < 0.12)                                   # the side the sun does not reach
+    dark = on & (b[..., 0] < 0.5 * 0.7 / np.pi * 1.002)             # the side the sun does not reach
     assert dark.sum() > 50 and np.allclose(a[dark][:, :3], 0.5 * 0.7 / np.pi, rtol=0.03)
     assert not pg.errors
 
