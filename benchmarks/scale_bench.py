@@ -207,7 +207,7 @@ def case_workers(tmp: Path, raw: Path, res: int, base_s: float) -> list[dict]:
     # the client's QR / SVD steps between passes and the scheduling), while the shared disk allows it.
     two = rows[-1]
     for n in (4, 8, 16):
-        rows.append({"workers": n, "estimate": True,
+        rows.append({"workers": n, "estimate": "on paper",
                      "wall_s": two["fixed_s"] + two["reads"] * two["per_read_s"] / n})
     return rows
 
@@ -254,8 +254,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3, help="fresh-process compressions of the ubo2003 case")
     ap.add_argument("--dir", default=str(ROOT / "out"), help="where the temporary files go (~50 GB)")
     ap.add_argument("--update-readme", action="store_true", help="also write the tables into README.md")
+    ap.add_argument("--report-only", action="store_true", help="run nothing; write the tables from the last results")
     a = ap.parse_args()
-    cases = a.cases.split(",")
+    cases = [] if a.report_only else a.cases.split(",")
     Path(a.dir).mkdir(parents=True, exist_ok=True)
     results = {"stores": [], "workers": [], "dfmf": []}
     old = ROOT / "benchmarks" / "results" / "scale.json"
@@ -263,6 +264,9 @@ def main():
         prev = json.loads(old.read_text())
         if isinstance(prev, dict):
             results.update({k: v for k, v in prev.items() if k in results})
+    for r in results["workers"]:
+        if r.get("estimate") is True:                   # results written before the label
+            r["estimate"] = "on paper"
     tmp = Path(tempfile.mkdtemp(prefix="scale-", dir=a.dir))
     try:
         if "ubo2003" in cases or "workers" in cases:
@@ -300,10 +304,10 @@ def main():
             "`dask worker --nthreads 1`), the same bytes as the local run; \"per read\" is the mean compute "
             "time of a view-read task from the scheduler's task stream, \"fixed\" the rest of the 2-worker "
             "wall time (the client's QR / SVD steps between passes, scheduling, transfers). Rows marked "
-            "\"estimate\" are fixed + reads × per read / N, valid while the storage keeps up (each read "
+            "\"on paper\" are fixed + reads × per read / N, valid while the storage keeps up (each read "
             "is one 64 MB chunk).\n\n"
             + table(results["workers"], [
-                ("workers", "workers", "d"), ("estimate", "estimate", ""), ("wall_s", "wall (s)", ".1f"),
+                ("workers", "workers", "d"), ("estimate", "estimate", "s"), ("wall_s", "wall (s)", ".1f"),
                 ("local_s", "local scheduler (s)", ".1f"), ("reads", "reads", "d"), ("per_read_s", "per read (s)", ".3f"),
                 ("fixed_s", "fixed (s)", ".1f"), ("worker_anon_mb", "worker peak anon (MB)", ".0f"),
                 ("psnr_db", "PSNR (dB)", ".2f")])

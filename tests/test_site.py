@@ -259,3 +259,131 @@ def test_readme_snippet_runs_on_its_own_page(served, site, tmp_path):
     assert 0.05 < lit < 0.9, lit                     # the knot is drawn, lit, and not everywhere
     assert not errors, errors
     (site / "own.html").unlink()
+
+
+class Relay:
+    """The site over HTTP with Range requests (or without: `ranges=False`), where the material
+    file's answers can be cut: `drop(start, after)` makes the next request whose range starts at
+    byte `start` send `after` bytes and drop the connection. `ranges` logs every (start, end,
+    complete) it served."""
+
+    def __init__(self, folder, ranges=True):
+        import asyncio
+        from aiohttp import web
+        self.folder, self.allow_ranges = Path(folder), ranges
+        self.ranges, self.drops = [], {}
+        self.port = _port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        app = web.Application()
+        app.router.add_get("/materials/{name}", self.material)
+        app.router.add_get("/", lambda r: web.FileResponse(self.folder / "index.html"))
+        app.router.add_static("/", str(folder))
+        self.loop = asyncio.new_event_loop()
+        started = threading.Event()
+
+        def run():
+            asyncio.set_event_loop(self.loop)
+            self.runner = web.AppRunner(app)
+            self.loop.run_until_complete(self.runner.setup())
+            self.loop.run_until_complete(web.TCPSite(self.runner, "127.0.0.1", self.port).start())
+            started.set()
+            self.loop.run_forever()
+        threading.Thread(target=run, daemon=True).start()
+        started.wait(30)
+
+    def drop(self, start, after=1000):
+        self.drops[start] = after
+
+    async def material(self, request):
+        from aiohttp import web
+        data = (self.folder / "materials" / request.match_info["name"]).read_bytes()
+        rng = request.headers.get("Range") if self.allow_ranges else None
+        a, b = 0, len(data)
+        if rng:
+            lo, hi = rng.split("=")[1].split("-")
+            a, b = int(lo), min(int(hi) + 1, len(data))
+        resp = web.StreamResponse(status=206 if rng else 200, headers={
+            "Content-Length": str(b - a), "Last-Modified": "Mon, 14 Dec 2026 00:00:00 GMT",
+            **({"Content-Range": f"bytes {a}-{b - 1}/{len(data)}", "Accept-Ranges": "bytes"} if rng else {})})
+        await resp.prepare(request)
+        if a in self.drops:
+            await resp.write(data[a:a + self.drops.pop(a)])
+            self.ranges.append((a, b, False))
+            request.transport.abort()
+            return resp
+        await resp.write(data[a:b])
+        self.ranges.append((a, b, True))
+        return resp
+
+    def stop(self):
+        import asyncio
+        asyncio.run_coroutine_threadsafe(self.runner.cleanup(), self.loop).result(10)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+
+
+def _pieces(path):
+    """Byte ranges (start, end) of the tables, R[k] and L[k] in a packed file, as the loader asks."""
+    from mi_btf.packed import read_header
+    entries, meta, start = read_header(path)
+    tables = [e["data_offsets"] for n, e in entries.items() if n not in ("L", "R")]
+    c1 = entries["L"]["shape"][0]
+
+    def comp(name, k):
+        a, b = (o + start for o in entries[name]["data_offsets"])
+        return a + (b - a) // c1 * k, a + (b - a) // c1 * (k + 1)
+    return ([(min(t[0] for t in tables) + start, max(t[1] for t in tables) + start)]
+            + [comp(n, k) for k in range(c1) for n in ("R", "L")])
+
+
+def test_drop_then_resume_and_reload_from_cache(site, cloth_btfz):
+    """A connection dropped in the middle of L[3] is retried with backoff and resumes at that
+    piece: every other piece crossed the wire once. A reload takes every piece from the Cache
+    API and asks the network for the first 64 KiB only."""
+    relay = Relay(site)
+    pieces = _pieces(site / "materials" / cloth_btfz.name)
+    cut = pieces[1 + 2 * 3 + 1]                                     # L[3]
+    relay.drop(cut[0])
+    try:
+        with playwright.sync_playwright() as p:
+            browser = launch_chromium(p)
+            ctx = browser.new_context()
+            pg = ctx.new_page()
+            pg.goto(f"{relay.url}/?material=cloth16")
+            pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)",
+                                 timeout=90000)
+            st = pg.evaluate("window.miBtf.state")
+            assert st["done"] and st["error"] is None and st["reconnects"] >= 1, st
+            served = [(a, b) for a, b, ok in relay.ranges if ok]
+            assert (cut[0], cut[1], False) in relay.ranges
+            for piece in pieces:
+                assert served.count(piece) == 1, piece                # once each, the cut one included
+            assert st["wire"] == 65536 + sum(b - a for a, b in pieces), st      # the cut piece's part is lost
+            relay.ranges.clear()
+            pg.reload()
+            pg.wait_for_function("window.miBtf && window.miBtf.state.done", timeout=90000)
+            st = pg.evaluate("window.miBtf.state")
+            assert [(a, b) for a, b, _ in relay.ranges] == [(0, 65536)], relay.ranges
+            assert st["fromCache"] == sum(b - a for a, b in pieces) and st["wire"] == 65536, st
+            browser.close()
+    finally:
+        relay.stop()
+
+
+def test_drop_without_range_support_reconnects(site, cloth_btfz):
+    """A host without Range requests, dropping the one GET mid-file: the loader reconnects, reads
+    the file again and finishes (the components it had are not uploaded twice)."""
+    relay = Relay(site, ranges=False)
+    relay.drop(0, after=200_000)                                    # after the tables and part of R
+    try:
+        with playwright.sync_playwright() as p:
+            browser = launch_chromium(p)
+            pg = browser.new_page()
+            pg.goto(f"{relay.url}/?material=cloth16")
+            pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)",
+                                 timeout=90000)
+            st = pg.evaluate("window.miBtf.state")
+            assert st["done"] and st["reconnects"] >= 1 and st["transport"] == "stream", st
+            assert [ok for *_, ok in relay.ranges] == [False, True]
+            browser.close()
+    finally:
+        relay.stop()

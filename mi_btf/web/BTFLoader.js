@@ -7,12 +7,17 @@
 // order. Where it does not (python -m http.server), one streaming GET is parsed as it
 // arrives: a component is ready once both its slices have crossed the wire.
 //
+// A request that fails (a drop, a stall ended by the network, a 5xx) is retried with
+// exponential backoff and resumes at the piece it was fetching; pieces are kept in the Cache
+// API, so a reload takes what it already has from there ('status' events tell each state).
+//
 // Resolves, once the tables and component 0 are in, to a BTF (a three.js EventDispatcher):
 //   btf.textures        the uniforms BTFMaterial binds (L, range, R, subset, tables, LrcpZ)
 //   btf.components      components ready so far (layers 0 .. components - 1)
 //   btf.meta            the file's metadata (title, sizes, error report)
 //   btf.done            a Promise of the whole file
-//   events              'progress' { received, total, components }, 'component' { k }, 'done', 'error'
+//   events              'progress' { received, total, components }, 'component' { k }, 'done', 'error',
+//                       'status' { state: 'reconnecting' | 'resumed', attempt, delay }
 
 import * as THREE from "three";
 import { loadGLSL } from "./glsl.js";
@@ -49,7 +54,10 @@ export class BTF extends THREE.EventDispatcher {
         this.entries = entries;
         this.shaders = shaders;
         this.components = 0;
-        this.received = 0;
+        this.received = 0;         // bytes of the file in hand (from the wire or the cache)
+        this.wire = 0;             // bytes that crossed the network
+        this.fromCache = 0;        // bytes taken from the Cache API
+        this.reconnects = 0;
         this.total = 0;
         this.firstFrameBytes = null;
         this.have = [];
@@ -159,95 +167,188 @@ function tablesOf(entries, names, get) {
     return t;
 }
 
+// ---- fetching: retries with backoff, and the Cache API ---------------------------------------
+
+export const RETRY = { attempts: 8, baseMs: 400, maxMs: 8000 };    // backoff 0.4, 0.8, ... 8 s
+
+class HTTPError extends Error {
+    constructor(url, status) {
+        super(`${url}: HTTP ${status}`);
+        this.permanent = status >= 400 && status < 500 && status !== 408 && status !== 429;
+    }
+}
+
 async function fetchOk(url, init) {
     const r = await fetch(url, init);
-    if (!r.ok) throw new Error(`${url}: HTTP ${r.status}`);
+    if (!r.ok) throw new HTTPError(url, r.status);
     return r;
 }
 
-// Range transport: header, tables, then R[k] and L[k] for every k (two requests at a time).
+const sleep = (ms) => new Promise((res) => setTimeout(res, ms));
+
+// fn() until it succeeds: network errors, short reads and 5xx answers are retried with
+// exponential backoff, reported to btf (a 'status' event each time, once it exists); 4xx
+// answers and aborts are not retried.
+async function withRetry(fn, getBTF, signal) {
+    for (let attempt = 0; ; ++attempt) {
+        try {
+            const out = await fn();
+            if (attempt > 0) getBTF()?.dispatchEvent({ type: "status", state: "resumed", attempt });
+            return out;
+        } catch (e) {
+            if (e.permanent || e.name === "AbortError" || signal?.aborted || attempt + 1 >= RETRY.attempts) throw e;
+            const delay = Math.min(RETRY.maxMs, RETRY.baseMs * 2 ** attempt);
+            const btf = getBTF();
+            if (btf) {
+                btf.reconnects++;
+                btf.dispatchEvent({ type: "status", state: "reconnecting", attempt: attempt + 1, delay,
+                                    error: String(e.message || e) });
+            }
+            await sleep(delay);
+        }
+    }
+}
+
+// Received pieces, kept across reloads in the Cache API under the file's identity (ETag or
+// Last-Modified, and size), so a reload or a resume asks the network only for what is missing.
+class PieceCache {
+    static async open(url, response, size) {
+        const id = response.headers.get("ETag") || response.headers.get("Last-Modified") || "";
+        let cache = null;
+        try { cache = globalThis.caches ? await caches.open("mi-btf-pieces-v1") : null; } catch { cache = null; }
+        return new PieceCache(cache, url, `${encodeURIComponent(id)}-${size}`);
+    }
+
+    constructor(cache, url, id) { this.cache = cache; this.url = url; this.id = id; }
+
+    key(a, b) { return `${this.url}?mi-btf-piece=${a}-${b}&id=${this.id}`; }
+
+    async get(a, b) {
+        if (!this.cache) return null;
+        const r = await this.cache.match(this.key(a, b));
+        if (!r) return null;
+        const got = new Uint8Array(await r.arrayBuffer());
+        return got.byteLength === b - a ? got : null;
+    }
+
+    async put(a, b, bytes) {
+        if (this.cache) await this.cache.put(this.key(a, b), new Response(bytes.slice())).catch(() => {});
+    }
+}
+
+// Range transport: header, tables, then R[k] and L[k] for every k (two requests at a time),
+// each piece from the cache when it is there, else fetched (and retried) and cached.
 async function viaRange(url, first, total, btfReady, signal) {
     let buf = new Uint8Array(await first.arrayBuffer());
+    const firstBytes = buf.byteLength;
+    const cache = await PieceCache.open(url, first, total);
     let head = parseHeader(buf);
+    let extra = 0;
     if (!head) {                                    // a header longer than the first answer
         const n = Number(new DataView(buf.buffer, 0, 8).getBigUint64(0, true));
-        const r = await fetchOk(url, { headers: { Range: `bytes=0-${8 + n - 1}` }, signal });
-        buf = new Uint8Array(await r.arrayBuffer());
+        buf = await withRetry(async () => {
+            const r = await fetchOk(url, { headers: { Range: `bytes=0-${8 + n - 1}` }, signal });
+            return new Uint8Array(await r.arrayBuffer());
+        }, () => null, signal);
         head = parseHeader(buf);
+        extra = buf.byteLength;
     }
     const btf = await btfReady(head, total);
-    btf.received = buf.byteLength;
+    btf.received = btf.wire = firstBytes + extra;
     const lay = layout(head.entries, head.start);
-    const range = async (a, b) => {
-        const r = await fetchOk(url, { headers: { Range: `bytes=${a}-${b - 1}` }, signal });
-        const got = new Uint8Array(await r.arrayBuffer());
-        if (got.byteLength !== b - a) throw new Error(`${url}: asked for ${b - a} bytes, got ${got.byteLength}`);
+    const piece = async (a, b) => {
+        let got = await cache.get(a, b);
+        if (got) {
+            btf.fromCache += got.byteLength;
+        } else {
+            got = await withRetry(async () => {
+                const r = await fetchOk(url, { headers: { Range: `bytes=${a}-${b - 1}` }, signal });
+                const bytes = new Uint8Array(await r.arrayBuffer());
+                btf.wire += bytes.byteLength;
+                if (r.status !== 206 || bytes.byteLength !== b - a) {
+                    throw new Error(`${url}: asked for bytes ${a}-${b - 1}, got ${bytes.byteLength} (HTTP ${r.status})`);
+                }
+                return bytes;
+            }, () => btf, signal);
+            await cache.put(a, b, got);
+        }
         btf.received += got.byteLength;
         btf.progress();
         return got;
     };
-    const tb = await range(lay.lo, lay.hi);
+    const tb = await piece(lay.lo, lay.hi);
     btf.setTables(tablesOf(head.entries, lay.tables, ([a, b]) => tb.subarray(a + head.start - lay.lo, b + head.start - lay.lo)));
     for (let k = 0; k < lay.C1; ++k) {
         const [[ra, rb], [la, lb]] = [lay.R(k), lay.L(k)];
-        const [rk, lk] = await Promise.all([range(ra, rb), range(la, lb)]);
+        const [rk, lk] = await Promise.all([piece(ra, rb), piece(la, lb)]);
         btf.setComponent(k, typed(head.entries.L.dtype, lk), typed(head.entries.R.dtype, rk));
         btf.progress();
     }
     return btf;
 }
 
-// Streaming GET: the body in file order; each piece handed over once complete.
-async function viaStream(response, total, btfReady) {
-    const reader = response.body.getReader();
-    let buf = new Uint8Array(total || 1 << 20), n = 0, head = null, btf = null, lay = null, tablesDone = false;
-    let next = 0;                                   // next component to hand over
-    for (;;) {
-        const { done, value } = await reader.read();
-        if (value) {
-            if (n + value.byteLength > buf.byteLength) {
-                const bigger = new Uint8Array(Math.max(2 * buf.byteLength, n + value.byteLength));
-                bigger.set(buf.subarray(0, n));
-                buf = bigger;
+// Streaming GET: the body in file order; each piece handed over once complete. After a drop
+// the GET starts again (a host without Range cannot resume mid-file); components already
+// handed over are skipped, not uploaded twice.
+async function viaStream(url, response, total, btfReady, signal) {
+    let btf = null, head = null, lay = null, tablesDone = false, next = 0;
+    const once = async (resp) => {
+        const reader = resp.body.getReader();
+        let buf = new Uint8Array(total || 1 << 20), n = 0;
+        for (;;) {
+            const { done, value } = await reader.read();
+            if (value) {
+                if (n + value.byteLength > buf.byteLength) {
+                    const bigger = new Uint8Array(Math.max(2 * buf.byteLength, n + value.byteLength));
+                    bigger.set(buf.subarray(0, n));
+                    buf = bigger;
+                }
+                buf.set(value, n);
+                n += value.byteLength;
+                if (btf) btf.wire += value.byteLength;
             }
-            buf.set(value, n);
-            n += value.byteLength;
+            if (!head && n >= 8) {
+                head = parseHeader(buf.subarray(0, n));
+                if (head) {
+                    btf = await btfReady(head, total);
+                    btf.wire = n;
+                    lay = layout(head.entries, head.start);
+                }
+            }
+            if (btf) {
+                btf.received = Math.max(btf.received, n);
+                if (!tablesDone && n >= lay.hi) {
+                    btf.setTables(tablesOf(head.entries, lay.tables, ([a, b]) => buf.subarray(a + head.start, b + head.start)));
+                    tablesDone = true;
+                }
+                while (tablesDone && next < lay.C1 && n >= Math.max(lay.R(next)[1], lay.L(next)[1])) {
+                    const [la, lb] = lay.L(next), [ra, rb] = lay.R(next);
+                    btf.setComponent(next, typed(head.entries.L.dtype, buf.subarray(la, lb)),
+                                     typed(head.entries.R.dtype, buf.subarray(ra, rb)));
+                    next++;
+                }
+                btf.progress();
+            }
+            if (done) break;
         }
-        if (!head && n >= 8) {
-            head = parseHeader(buf.subarray(0, n));
-            if (head) {
-                btf = await btfReady(head, total);
-                lay = layout(head.entries, head.start);
-            }
-        }
-        if (btf) {
-            btf.received = n;
-            if (!tablesDone && n >= lay.hi) {
-                btf.setTables(tablesOf(head.entries, lay.tables, ([a, b]) => buf.subarray(a + head.start, b + head.start)));
-                tablesDone = true;
-            }
-            while (tablesDone && next < lay.C1 && n >= Math.max(lay.R(next)[1], lay.L(next)[1])) {
-                const [la, lb] = lay.L(next), [ra, rb] = lay.R(next);
-                btf.setComponent(next, typed(head.entries.L.dtype, buf.subarray(la, lb)),
-                                 typed(head.entries.R.dtype, buf.subarray(ra, rb)));
-                next++;
-            }
-            btf.progress();
-        }
-        if (done) break;
-    }
-    if (!btf || next < lay.C1) throw new Error(`${response.url}: the file ended after ${n} bytes`);
+        if (!btf || next < lay.C1) throw new Error(`${url}: the file ended after ${n} bytes`);
+    };
+    let first = true;
+    await withRetry(async () => {
+        const resp = first ? response : await fetchOk(url, { signal });
+        first = false;
+        await once(resp);
+    }, () => btf, signal);
     return btf;
 }
 
-export async function loadBTF(url, { onProgress = null, signal = null } = {}) {
+export async function loadBTF(url, { onProgress = null, onStatus = null, signal = null } = {}) {
     url = new URL(url, location.href).href;
     const shaderBase = new URL(".", import.meta.url).href;
     const shaders = Promise.all(SHADERS.map((s) => loadGLSL(shaderBase + s)));
     let resolveFirst, rejectFirst;
     const first = new Promise((res, rej) => { resolveFirst = res; rejectFirst = rej; });
-    let btf = null;
-    let transport = null;
+    let btf = null, transport = null;
     const btfReady = async (head, total) => {
         const [vert, frag, sky] = await shaders;
         btf = new BTF(head.meta, head.entries, { vert, frag, sky });
@@ -255,15 +356,18 @@ export async function loadBTF(url, { onProgress = null, signal = null } = {}) {
         btf.url = url;
         btf.transport = transport;
         if (onProgress) btf.addEventListener("progress", onProgress);
+        if (onStatus) btf.addEventListener("status", onStatus);
         btf.addEventListener("component", () => resolveFirst(btf));
         return btf;
     };
     const done = (async () => {
-        const r = await fetchOk(url, { headers: { Range: "bytes=0-65535" }, signal });
+        const r = await withRetry(() => fetchOk(url, { headers: { Range: "bytes=0-65535" }, signal }), () => null,
+                                  signal);
         const size = r.status === 206 ? Number((r.headers.get("Content-Range") || "").split("/")[1])
                                       : Number(r.headers.get("Content-Length"));
         transport = r.status === 206 ? "range" : "stream";
-        btf = r.status === 206 ? await viaRange(url, r, size, btfReady, signal) : await viaStream(r, size, btfReady);
+        btf = r.status === 206 ? await viaRange(url, r, size, btfReady, signal)
+                               : await viaStream(url, r, size, btfReady, signal);
         btf.dispatchEvent({ type: "done" });
         return btf;
     })();

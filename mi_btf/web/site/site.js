@@ -1,6 +1,7 @@
 // The static viewer written by `mi-btf site`: materials.json lists the materials; ?material=NAME
 // picks one (default: the first), ?model=URL.glb shows a glTF model instead of the sphere.
-// window.miBtf.state = { received, total, firstFrameBytes, frames, done, transport, title, components }.
+// window.miBtf.state = { received, total, firstFrameBytes, frames, done, transport, title, components,
+//                        wire (bytes over the network), fromCache, reconnects, connection }.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
@@ -10,7 +11,7 @@ import { BTFMaterial, loadBTF } from "./BTFMaterial.js";
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
 const state = { received: 0, total: 0, firstFrameBytes: null, frames: 0, done: false, transport: null,
-                title: null, components: 0, error: null };
+                title: null, components: 0, error: null, wire: 0, fromCache: 0, reconnects: 0, connection: "connecting" };
 
 const renderer = new THREE.WebGLRenderer({ canvas: $("view"), antialias: true, preserveDrawingBuffer: true });
 renderer.setPixelRatio(window.devicePixelRatio);
@@ -40,9 +41,11 @@ function status() {
     const rep = btf?.meta.error_report?.prefix?.[Math.max(state.components - 1, 0)];
     const db = rep?.psnr_db ? ` · ${rep.psnr_db.toFixed(1)} dB` : "";
     $("fill").style.width = `${state.total ? (100 * state.received) / state.total : 0}%`;
+    const conn = state.connection === "reconnecting" ? ` · connection lost, retrying (attempt ${state.attempt})…`
+        : state.fromCache ? ` · ${mb(state.fromCache)} MB from cache` : "";
     $("status").textContent = state.error ? `error: ${state.error}`
         : `${mb(state.received)} / ${mb(state.total)} MB · components ${state.components} / ${btf ? btf.C1 : "?"}${db}`
-          + (state.done ? " · done" : "");
+          + conn + (state.done ? " · done" : "");
 }
 
 async function showModel(url) {
@@ -61,14 +64,21 @@ async function open(entry) {
     state.title = entry.title;
     $("title").textContent = entry.title;
     document.title = `${entry.title} · mi-btf`;
+    const sync = (b) => Object.assign(state, { wire: b.wire, fromCache: b.fromCache, reconnects: b.reconnects });
     btf = await loadBTF(`materials/${entry.file}`, {
-        onProgress: (e) => { Object.assign(state, { received: e.received, total: e.total, components: e.components }); status(); },
+        onProgress: (e) => {
+            Object.assign(state, { received: e.received, total: e.total, components: e.components });
+            sync(e.target);
+            status();
+        },
+        onStatus: (e) => { Object.assign(state, { connection: e.state, attempt: e.attempt }); sync(e.target); status(); },
     });
     state.transport = btf.transport;
     state.firstFrameBytes = btf.firstFrameBytes;
     material = new BTFMaterial({ btf, tiling: entry.tiling || [4, 4] });
     await showModel(params.get("model"));
-    btf.done.then(() => { state.done = true; state.components = btf.components; status(); });
+    btf.done.then(() => { sync(btf); Object.assign(state, { done: true, components: btf.components, connection: "done" }); status(); })
+        .catch((e) => { state.error = String(e.message || e); status(); });
 }
 
 function frame() {
