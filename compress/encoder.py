@@ -231,7 +231,8 @@ def file_job(src, tmp_dir, expect, subset_size=3, **kw):
     """Job converting one input of ``mi-btf compress`` into (tensors, metadata): a raw folder
     by :func:`compress_job`; a DFMF .btf file straight from its factors (one task,
     :mod:`compress.dfmf`); a UBO2003 zip imported into a raw folder under `tmp_dir` (one
-    task), then compressed. `subset_size` may be 'all'. expect(n): n more view reads to come."""
+    task), then compressed. `subset_size` may be 'all'. expect(n): n more view reads to come.
+    tmp_dir: an existing folder for the zip's temporary raw (on the output's disk)."""
     import shutil
     import tempfile
     kind = input_kind(src)
@@ -274,8 +275,6 @@ def compress_files(sources, outputs, scheduler: str | None = None, progress: boo
     output is written as soon as its file is done; returns their metadata."""
     from .passes import connect
     outputs = [Path(o) for o in outputs]
-    for o in outputs:
-        o.parent.mkdir(parents=True, exist_ok=True)
     metas: list = [None] * len(sources)
     with connect(scheduler), Progress(0, "compress", progress) as bar:
         def expect(n):
@@ -283,7 +282,8 @@ def compress_files(sources, outputs, scheduler: str | None = None, progress: boo
             bar.bar.refresh()
 
         def one(i):
-            tensors, meta = yield from file_job(sources[i], outputs[i].parent, expect, **kw)
+            near = next(p for p in outputs[i].resolve().parents if p.is_dir())    # creates no folder
+            tensors, meta = yield from file_job(sources[i], near, expect, **kw)
             packed.write_packed(outputs[i], tensors, meta)
             metas[i] = meta
         run(lockstep([one(i) for i in range(len(sources))]), bar)

@@ -53,7 +53,18 @@ CASES = [
     ("compress {root}/t.raw -o {root}/c.btfz -C 100000", "argument --components/-C: 100000 is outside"),
     ("compress {root}/t.btfz -o {root}/c.btfz", "is a packed file; a raw BTF folder"),
     ("compress {root}/nothing.raw -o {root}/c.btfz", "nothing.raw: no such raw BTF folder"),
+    ("compress {root}/t.raw {root}/t.raw -o {root}/b", "would write the same t.btfz in"),
+    ("compress {root}/t.raw {root}/w0.btf -o {root}/a_file", "a_file: is a file; give the name of the folder"),
+    ("compress {root}/t.raw {root}/a_dir -o {root}/b", "a_dir/btf.json: missing"),
+    ("compress {root}/t.raw -o {root}/c.btfz --scheduler tcp://127.0.0.1:9", "no Dask scheduler answers there"),
     ("synth cloth -o {root}/s.raw --spp 0", "argument --spp: 0 is outside"),
+    ("synth cloth -o {root}/s.raw --store parquet", "argument --store: invalid choice"),
+    ("generate -o {root}/g.raw --res 0", "argument --res: 0 is outside"),
+    ("generate -o {root}/g.raw --noise nan", "argument --noise: nan is outside"),
+    ("generate -o {root}/a_file", "a_file: is a file; give the name of the folder"),
+    ("site {root}/site {root}/missing.btfz", "missing.btfz: no such file"),
+    ("site {root}/site {root}/bad.btfz", "bad.btfz: tensor 'L': data_offsets"),
+    ("site {root}/a_file {root}/t.btfz", "a_file: is a file; give the name of the folder"),
     ("synth cloth -o {root}/s.raw --mesh-res 0", "argument --mesh-res: 0 is outside"),
     ("synth -o {root}/s.raw --res 16", "synth: give a material name"),
     ("export {root}/t.raw --to ubo2003 -o {root}/e.zip --gamma 0", "argument --gamma: 0 is outside (0, 10]"),
@@ -99,8 +110,8 @@ def test_bad_input_is_one_line(args, message, files, capsys):
 def test_every_command_and_option_is_described():
     ap = build_parser()
     sub = next(a for a in ap._actions if a.__class__.__name__ == "_SubParsersAction")
-    assert set(sub.choices) == {"demo", "synth", "import", "export", "render", "compare", "serve", "compress",
-                                "info"}
+    assert set(sub.choices) == {"demo", "synth", "generate", "import", "export", "render", "compare", "serve",
+                                "site", "compress", "info"}
     for name, p in sub.choices.items():
         assert p.description and len(p.description) > 40, name
         for act in p._actions:

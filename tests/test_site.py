@@ -3,7 +3,6 @@ Range requests, parity with the numpy decoder, three's own Lambert material as t
 lighting (sun and uniform sky), a user's glTF model, and the README's own-page snippet."""
 import base64
 import re
-import shutil
 import socket
 import subprocess
 import sys
@@ -103,13 +102,18 @@ def site(tmp_path_factory, cloth_btfz, lambert_btfz):
     return out
 
 
-@pytest.fixture(scope="module", params=["plain", "range"])
-def served(request, site):
-    srv = (PlainServer if request.param == "plain" else RangeServer)(site)
+@pytest.fixture(scope="module")
+def browser():
     with playwright.sync_playwright() as p:
-        browser = launch_chromium(p)
-        yield request.param, srv.url, browser
-        browser.close()
+        b = launch_chromium(p)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module", params=["plain", "range"])
+def served(request, site, browser):
+    srv = (PlainServer if request.param == "plain" else RangeServer)(site)
+    yield request.param, srv.url, browser
     srv.stop()
 
 
@@ -119,7 +123,7 @@ def _open(browser, url, query=""):
     pg.on("pageerror", lambda e: pg.errors.append(str(e)))
     pg.goto(f"{url}/{query}")
     pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)", timeout=90000)
-    pg.wait_for_function("window.miBtf.state.frames > 2", timeout=30000)
+    pg.wait_for_function("window.miBtf.state.frames >= 1", timeout=30000)
     return pg
 
 
@@ -173,6 +177,7 @@ def test_material_matches_numpy_on_random_pairs(served, cloth_btfz):
     err = np.abs(got - ref)
     assert err.max() < 2e-3 and err.max() > 0, err.max()
     assert not pg.errors
+    pg.close()
 
 
 LAMBERT_VIEW = """
@@ -183,7 +188,7 @@ LAMBERT_VIEW = """
     const rho = %r, E = 2.0, A = 0.7;
     scene.children.filter((o) => o.isLight).forEach((l) => scene.remove(l));
     const sun = new THREE.DirectionalLight(0xffffff, E);
-    sun.position.set(1, 2, 3);
+    sun.position.set(-3, 1, -0.5);              // from the side: half the visible sphere unlit
     scene.add(sun, new THREE.AmbientLight(0xffffff, A));
     camera.position.set(0.4, 0.5, 3.0);
     camera.lookAt(0, 0, 0);
@@ -226,6 +231,7 @@ def test_lighting_matches_threes_own_lambert(served, lambert_btfz):
     dark = on & (b[..., 0] < 0.5 * 0.7 / np.pi * 1.002)             # the side the sun does not reach
     assert dark.sum() > 50 and np.allclose(a[dark][:, :3], 0.5 * 0.7 / np.pi, rtol=0.03)
     assert not pg.errors
+    pg.close()
 
 
 def test_user_gltf_model_loads(served):
@@ -236,6 +242,7 @@ def test_user_gltf_model_loads(served):
     n = pg.evaluate("(() => { let n = 0; window.miBtf.scene.traverse((o) => { if (o.isMesh && o.material.isBTFMaterial) n++; }); return n; })()")
     assert n >= 1
     assert not pg.errors
+    pg.close()
 
 
 def test_readme_snippet_runs_on_its_own_page(served, site, tmp_path):
@@ -258,6 +265,7 @@ def test_readme_snippet_runs_on_its_own_page(served, site, tmp_path):
     lit = (img.max(axis=2) > 40).mean()
     assert 0.05 < lit < 0.9, lit                     # the knot is drawn, lit, and not everywhere
     assert not errors, errors
+    pg.close()
     (site / "own.html").unlink()
 
 
@@ -307,7 +315,9 @@ class Relay:
             **({"Content-Range": f"bytes {a}-{b - 1}/{len(data)}", "Accept-Ranges": "bytes"} if rng else {})})
         await resp.prepare(request)
         if a in self.drops:
+            import asyncio
             await resp.write(data[a:a + self.drops.pop(a)])
+            await asyncio.sleep(0.5)                     # let the bytes arrive: a reset discards unread ones
             self.ranges.append((a, b, False))
             request.transport.abort()
             return resp
@@ -335,18 +345,17 @@ def _pieces(path):
             + [comp(n, k) for k in range(c1) for n in ("R", "L")])
 
 
-def test_drop_then_resume_and_reload_from_cache(site, cloth_btfz):
+def test_drop_then_resume_and_reload_from_cache(site, cloth_btfz, browser):
     """A connection dropped in the middle of L[3] is retried with backoff and resumes at that
     piece: every other piece crossed the wire once. A reload takes every piece from the Cache
-    API and asks the network for the first 64 KiB only."""
+    API and asks the network for the first 64 KiB at most (the browser's HTTP cache may hold it)."""
     relay = Relay(site)
     pieces = _pieces(site / "materials" / cloth_btfz.name)
     cut = pieces[1 + 2 * 3 + 1]                                     # L[3]
     relay.drop(cut[0])
+    ctx = browser.new_context()
     try:
-        with playwright.sync_playwright() as p:
-            browser = launch_chromium(p)
-            ctx = browser.new_context()
+        if True:
             pg = ctx.new_page()
             pg.goto(f"{relay.url}/?material=cloth16")
             pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)",
@@ -356,34 +365,33 @@ def test_drop_then_resume_and_reload_from_cache(site, cloth_btfz):
             served = [(a, b) for a, b, ok in relay.ranges if ok]
             assert (cut[0], cut[1], False) in relay.ranges
             for piece in pieces:
-                assert served.count(piece) == 1, piece                # once each, the cut one included
+                assert served.count(piece) == 1, (piece, relay.ranges)   # once each, the cut one included
             assert st["wire"] == 65536 + sum(b - a for a, b in pieces), st      # the cut piece's part is lost
             relay.ranges.clear()
             pg.reload()
             pg.wait_for_function("window.miBtf && window.miBtf.state.done", timeout=90000)
             st = pg.evaluate("window.miBtf.state")
-            assert [(a, b) for a, b, _ in relay.ranges] == [(0, 65536)], relay.ranges
-            assert st["fromCache"] == sum(b - a for a, b in pieces) and st["wire"] == 65536, st
-            browser.close()
+            assert [(a, b) for a, b, _ in relay.ranges] in ([], [(0, 65536)]), relay.ranges   # the probe, or
+            assert st["fromCache"] == sum(b - a for a, b in pieces) and st["wire"] == 65536, st  # its HTTP cache
     finally:
+        ctx.close()
         relay.stop()
 
 
-def test_drop_without_range_support_reconnects(site, cloth_btfz):
+def test_drop_without_range_support_reconnects(site, cloth_btfz, browser):
     """A host without Range requests, dropping the one GET mid-file: the loader reconnects, reads
     the file again and finishes (the components it had are not uploaded twice)."""
     relay = Relay(site, ranges=False)
     relay.drop(0, after=200_000)                                    # after the tables and part of R
+    pg = browser.new_page()
     try:
-        with playwright.sync_playwright() as p:
-            browser = launch_chromium(p)
-            pg = browser.new_page()
+        if True:
             pg.goto(f"{relay.url}/?material=cloth16")
             pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)",
                                  timeout=90000)
             st = pg.evaluate("window.miBtf.state")
-            assert st["done"] and st["reconnects"] >= 1 and st["transport"] == "stream", st
+            assert st["done"] and st["reconnects"] >= 1 and st["transport"] == "stream", (str(st), relay.ranges)
             assert [ok for *_, ok in relay.ranges] == [False, True]
-            browser.close()
     finally:
+        pg.close()
         relay.stop()

@@ -262,7 +262,9 @@ async function viaRange(url, first, total, btfReady, signal) {
             btf.fromCache += got.byteLength;
         } else {
             got = await withRetry(async () => {
-                const r = await fetchOk(url, { headers: { Range: `bytes=${a}-${b - 1}` }, signal });
+                // with the Cache API keeping the pieces, the HTTP cache need not keep a second copy
+                const r = await fetchOk(url, { headers: { Range: `bytes=${a}-${b - 1}` }, signal,
+                                               cache: cache.cache ? "no-store" : "default" });
                 const bytes = new Uint8Array(await r.arrayBuffer());
                 btf.wire += bytes.byteLength;
                 if (r.status !== 206 || bytes.byteLength !== b - a) {

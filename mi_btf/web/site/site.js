@@ -27,12 +27,15 @@ sun.position.set(2, 3, 2);
 scene.add(sun, new THREE.AmbientLight(0xffffff, 0.6));
 
 let material = null, object = null, btf = null;
+let dirty = true;                                    // draw only when something changed
+const redraw = () => { dirty = true; };
 
 function resize() {
     const w = renderer.domElement.clientWidth, h = renderer.domElement.clientHeight;
     renderer.setSize(w, h, false);
     camera.aspect = w / Math.max(h, 1);
     camera.updateProjectionMatrix();
+    dirty = true;
 }
 new ResizeObserver(resize).observe(renderer.domElement);
 
@@ -76,16 +79,21 @@ async function open(entry) {
     state.transport = btf.transport;
     state.firstFrameBytes = btf.firstFrameBytes;
     material = new BTFMaterial({ btf, tiling: entry.tiling || [4, 4] });
+    btf.addEventListener("component", redraw);
     await showModel(params.get("model"));
+    redraw();
     btf.done.then(() => { sync(btf); Object.assign(state, { done: true, components: btf.components, connection: "done" }); status(); })
         .catch((e) => { state.error = String(e.message || e); status(); });
 }
 
+controls.addEventListener("change", redraw);
+
 function frame() {
-    controls.update();
-    if (material) {
+    const moved = controls.update();
+    if (material && (dirty || moved)) {
         renderer.render(scene, camera);
         state.frames++;
+        dirty = false;
     }
     requestAnimationFrame(frame);
 }
@@ -119,7 +127,8 @@ function probePairs(w, h, dirs, tiling = [1, 1]) {
     return btoa(bin);
 }
 
-window.miBtf = { state, probePairs, renderer, scene, camera, get btf() { return btf; }, get material() { return material; } };
+window.miBtf = { state, probePairs, redraw, renderer, scene, camera, get btf() { return btf; },
+                 get material() { return material; } };
 
 async function main() {
     resize();
