@@ -5,6 +5,14 @@ file slices), with and without permessage-deflate. Baseline, the seed's scheme: 
 per component (the layer of every subset tiled into one 8-bit image, R[k] as a 16-bit
 PNG), fetched over HTTP one after another. Same material, same machine, one run.
 Also takes the viewer screenshots (mid-stream and full quality) for renders/.
+
+Then in headless Chromium throttled to 2 Mbit/s (CDP Network.emulateNetworkConditions, 20 ms
+latency), one fresh page per transport: the WebSocket viewer of `mi-btf serve`, the static
+site of `mi-btf site` over a host without Range requests (python -m http.server: one
+streaming GET) and over one with them (aiohttp static files), and the seed's scheme (one
+PNG per component, fetched one after another). Reported: material bytes at the first
+preview, seconds to the first preview and to full quality from navigation (page and
+scripts included), and the bytes of the page itself.
 Usage: python benchmarks/stream_bench.py
 """
 import asyncio
@@ -181,6 +189,108 @@ def screenshots(btf):
     return out
 
 
+THROTTLE_BPS = 2e6          #: emulated downlink and uplink, bit/s
+
+
+def _throttled_page(browser):
+    ctx = browser.new_context(viewport={"width": 640, "height": 480})
+    page = ctx.new_page()
+    cdp = ctx.new_cdp_session(page)
+    cdp.send("Network.enable")
+    cdp.send("Network.emulateNetworkConditions", {"offline": False, "latency": 20,
+                                                  "downloadThroughput": THROTTLE_BPS / 8,
+                                                  "uploadThroughput": THROTTLE_BPS / 8})
+    return ctx, page
+
+
+PAGE_BYTES = """(() => performance.getEntriesByType("resource").concat(performance.getEntriesByType("navigation"))
+    .filter((e) => !/\\.btfz|\\.png/.test(e.name)).reduce((a, e) => a + (e.transferSize || 0), 0))()"""
+
+
+def browser_transports(btf, pngs):
+    """One row per transport at THROTTLE_BPS: first preview and full quality in Chromium."""
+    import shutil
+    import subprocess
+    import tempfile
+    import threading
+    from conftest import ServerThread, launch_chromium
+    from playwright.sync_api import sync_playwright
+    from mi_btf.site import write_site
+    rows = []
+    tmp = Path(tempfile.mkdtemp())
+    site = write_site(tmp / "site", [btf])
+    port = free_port()
+    plain = subprocess.Popen([sys.executable, "-m", "http.server", "-b", "127.0.0.1", "-d", str(site), str(port)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    from aiohttp import web
+    loop = asyncio.new_event_loop()
+    rport, sport = free_port(), free_port()
+
+    async def index(request):
+        return web.FileResponse(site / "index.html")
+    rapp = web.Application()
+    rapp.router.add_get("/", index)
+    rapp.router.add_static("/", str(site))
+    sapp = seed_server(pngs)
+    sapp.router.add_get("/", lambda r: web.Response(text="<!doctype html><title>seed</title>", content_type="text/html"))
+    runners = []
+
+    def serve():
+        asyncio.set_event_loop(loop)
+        for app, p in ((rapp, rport), (sapp, sport)):
+            r = web.AppRunner(app)
+            loop.run_until_complete(r.setup())
+            loop.run_until_complete(web.TCPSite(r, "127.0.0.1", p).start())
+            runners.append(r)
+        loop.run_forever()
+    threading.Thread(target=serve, daemon=True).start()
+    ws = ServerThread([btf])
+    time.sleep(1.0)
+    size = btf.stat().st_size
+    try:
+        with sync_playwright() as p:
+            b = launch_chromium(p)
+            for label, url, kind in (("WebSocket (mi-btf serve viewer)", f"{ws.url}/?material={btf.stem}", "ws"),
+                                     ("static site, streaming GET (no Range)", f"http://127.0.0.1:{port}/", "site"),
+                                     ("static site, Range requests", f"http://127.0.0.1:{rport}/", "site")):
+                ctx, page = _throttled_page(b)
+                t0 = time.perf_counter()
+                page.goto(url, timeout=120000)
+                page.wait_for_function("window.miBtf && window.miBtf.state.frames > 0 && "
+                                       "window.miBtf.state.firstFrameBytes !== null", timeout=300000, polling=50)
+                first = time.perf_counter() - t0
+                page.wait_for_function("window.miBtf.state.done", timeout=300000, polling=50)
+                full = time.perf_counter() - t0
+                st = page.evaluate("window.miBtf.state")
+                rows.append({"transport": label, "first_bytes": st["firstFrameBytes"],
+                             "first_pct": 100 * st["firstFrameBytes"] / size, "first_s": first, "full_s": full,
+                             "page_bytes": page.evaluate(PAGE_BYTES)})
+                ctx.close()
+            ctx, page = _throttled_page(b)
+            page.goto(f"http://127.0.0.1:{sport}/", timeout=120000)
+            marks = page.evaluate("""(async (n) => {
+                const out = []; let bytes = 0;
+                for (let k = 0; k < n; ++k) {
+                    for (const part of ["L", "R"]) bytes += (await (await fetch(`/seed/${k}/${part}.png`)).arrayBuffer()).byteLength;
+                    out.push([performance.now(), bytes]);
+                }
+                return out;
+            })""", len(pngs))
+            rows.append({"transport": "seed: one PNG per component", "first_bytes": marks[0][1],      # ms since
+                         "first_pct": 100 * marks[0][1] / marks[-1][1], "first_s": marks[0][0] / 1e3,  # navigation
+                         "full_s": marks[-1][0] / 1e3, "page_bytes": page.evaluate(PAGE_BYTES)})
+            ctx.close()
+            b.close()
+    finally:
+        plain.terminate()
+        ws.stop()
+        for r in runners:
+            asyncio.run_coroutine_threadsafe(r.cleanup(), loop).result(10)
+        loop.call_soon_threadsafe(loop.stop)
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rows
+
+
 def main():
     from mi_btf.server import make_app
     btf = sample_btfz("cloth", 64)
@@ -193,6 +303,7 @@ def main():
     marks = measured(seed_server(pngs), lambda base, proxy: http_run(base, len(pngs), proxy))
     rows.append({"scheme": "seed: one PNG per component (HTTP)", **flat(marks)})
     shots = screenshots(btf)
+    browser_rows = browser_transports(btf, pngs)
     size = btf.stat().st_size
     text = (f"`cloth` 64², subsets of 3, C = 8, 8-bit ({size / 1e6:.2f} MB file), loopback, median of {REPEAT}; "
             f"bytes are counted on the wire by a relay (framing, HTTP headers and compression included):\n\n"
@@ -203,8 +314,15 @@ def main():
             + f"\n\nIn headless Chromium (SwiftShader): first frame after {shots['browser_first_frame_s']:.2f} s "
             f"(page load included) with {shots['browser_first_frame_bytes']} bytes received "
             f"({100 * shots['browser_first_frame_bytes'] / rows[0]['full_bytes']:.0f} %), full quality after "
-            f"{shots['browser_full_s']:.2f} s.")
-    save("stream", rows + [shots], text)
+            f"{shots['browser_full_s']:.2f} s."
+            + f"\n\nIn headless Chromium at {THROTTLE_BPS / 1e6:g} Mbit/s (CDP throttling, 20 ms latency), one fresh "
+            "page each; seconds from navigation, page and scripts included (\"page bytes\": everything but the "
+            "material; the three.js site carries three.js unminified, about 2.3 MB); material bytes at the first "
+            "preview:\n\n"
+            + table(browser_rows, [("transport", "transport", "s"), ("first_bytes", "material bytes at first preview", "d"),
+                                   ("first_pct", "% of the file", ".1f"), ("first_s", "s to first preview", ".1f"),
+                                   ("full_s", "s to full quality", ".1f"), ("page_bytes", "page bytes", "d")]))
+    save("stream", rows + [shots] + browser_rows, text)
 
 
 def flat(marks):

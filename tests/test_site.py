@@ -395,3 +395,37 @@ def test_drop_without_range_support_reconnects(site, cloth_btfz, browser):
     finally:
         pg.close()
         relay.stop()
+
+
+DROP = """
+(async () => {
+    const files = [];
+    for (const name of %r) {
+        const bytes = await (await fetch(name)).arrayBuffer();
+        files.push(new File([bytes], name.split("/").pop()));
+    }
+    const dt = new DataTransfer();
+    for (const f of files) dt.items.add(f);
+    window.dispatchEvent(new DragEvent("drop", { dataTransfer: dt, cancelable: true }));
+})()
+"""
+
+
+def test_drag_and_drop_of_a_material_and_a_model(served):
+    """A .btfz dropped on the page replaces the material (its title from its metadata), a .glb
+    the model, which then wears the material."""
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough")
+    pg = _open(browser, url, "?material=cloth16")
+    pg.evaluate(DROP % ["model.glb"])
+    pg.wait_for_function("window.miBtf.scene.children.some((o) => o.isGroup || (o.type === 'Group'))", timeout=30000)
+    pg.evaluate(DROP % ["materials/lambert.btfz"])
+    pg.wait_for_function("window.miBtf.state.done && window.miBtf.state.title.startsWith('lambert')", timeout=60000)
+    n = pg.evaluate("(() => { let n = 0; window.miBtf.scene.traverse((o) => { if (o.isMesh && o.material === "
+                    "window.miBtf.material) n++; }); return n; })()")
+    assert n >= 1
+    assert pg.evaluate("window.miBtf.btf.meta.source.material") == "lambert"
+    assert pg.evaluate("window.miBtf.state.transport") in ("range", "stream")
+    assert not pg.errors, pg.errors
+    pg.close()

@@ -214,8 +214,10 @@ async function withRetry(fn, getBTF, signal) {
 class PieceCache {
     static async open(url, response, size) {
         const id = response.headers.get("ETag") || response.headers.get("Last-Modified") || "";
-        let cache = null;
-        try { cache = globalThis.caches ? await caches.open("mi-btf-pieces-v1") : null; } catch { cache = null; }
+        let cache = null;                          // only for http(s): not blob: or file: URLs
+        try {
+            cache = globalThis.caches && /^https?:/.test(url) ? await caches.open("mi-btf-pieces-v1") : null;
+        } catch { cache = null; }
         return new PieceCache(cache, url, `${encodeURIComponent(id)}-${size}`);
     }
 

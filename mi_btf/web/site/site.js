@@ -1,7 +1,9 @@
 // The static viewer written by `mi-btf site`: materials.json lists the materials; ?material=NAME
 // picks one (default: the first), ?model=URL.glb shows a glTF model instead of the sphere.
+// Dropping a .btfz file on the page shows that material, a .glb file that model.
 // window.miBtf.state = { received, total, firstFrameBytes, frames, done, transport, title, components,
-//                        wire (bytes over the network), fromCache, reconnects, connection }.
+//                        wire (bytes over the network), fromCache, reconnects, connection,
+//                        firstFrameMs, fullMs (since navigation start) }.
 
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
@@ -11,7 +13,8 @@ import { BTFMaterial, loadBTF } from "./BTFMaterial.js";
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
 const state = { received: 0, total: 0, firstFrameBytes: null, frames: 0, done: false, transport: null,
-                title: null, components: 0, error: null, wire: 0, fromCache: 0, reconnects: 0, connection: "connecting" };
+                title: null, components: 0, error: null, wire: 0, fromCache: 0, reconnects: 0, connection: "connecting",
+                firstFrameMs: null, fullMs: null };     // ms since navigation start
 
 const renderer = new THREE.WebGLRenderer({ canvas: $("view"), antialias: true, preserveDrawingBuffer: true });
 renderer.setPixelRatio(window.devicePixelRatio);
@@ -51,10 +54,11 @@ function status() {
           + conn + (state.done ? " · done" : "");
 }
 
-async function showModel(url) {
+async function showModel(url, buffer = null) {
     if (object) scene.remove(object);
-    if (url) {
-        const gltf = await new GLTFLoader().loadAsync(url);
+    if (url || buffer) {
+        const loader = new GLTFLoader();
+        const gltf = buffer ? await loader.parseAsync(buffer, "") : await loader.loadAsync(url);
         object = gltf.scene;
         object.traverse((o) => { if (o.isMesh) o.material = material; });
     } else {
@@ -63,12 +67,14 @@ async function showModel(url) {
     scene.add(object);
 }
 
-async function open(entry) {
+async function open(entry, model = params.get("model")) {
+    Object.assign(state, { received: 0, total: 0, firstFrameBytes: null, done: false, components: 0, error: null,
+                           firstFrameMs: null, fullMs: null });
     state.title = entry.title;
     $("title").textContent = entry.title;
     document.title = `${entry.title} · mi-btf`;
     const sync = (b) => Object.assign(state, { wire: b.wire, fromCache: b.fromCache, reconnects: b.reconnects });
-    btf = await loadBTF(`materials/${entry.file}`, {
+    btf = await loadBTF(entry.blob ? entry.file : `materials/${entry.file}`, {
         onProgress: (e) => {
             Object.assign(state, { received: e.received, total: e.total, components: e.components });
             sync(e.target);
@@ -76,13 +82,24 @@ async function open(entry) {
         },
         onStatus: (e) => { Object.assign(state, { connection: e.state, attempt: e.attempt }); sync(e.target); status(); },
     });
+    if (entry.blob) {                                // a dropped file: its title from its metadata
+        state.title = btf.title;
+        $("title").textContent = btf.title;
+        document.title = `${btf.title} · mi-btf`;
+    }
     state.transport = btf.transport;
     state.firstFrameBytes = btf.firstFrameBytes;
     material = new BTFMaterial({ btf, tiling: entry.tiling || [4, 4] });
     btf.addEventListener("component", redraw);
-    await showModel(params.get("model"));
+    if (typeof model === "string" || model === null) await showModel(model);
+    else object.traverse((o) => { if (o.isMesh) o.material = material; });
     redraw();
-    btf.done.then(() => { sync(btf); Object.assign(state, { done: true, components: btf.components, connection: "done" }); status(); })
+    btf.done.then(() => {
+        sync(btf);
+        Object.assign(state, { done: true, components: btf.components, connection: "done" });
+        redraw();
+        status();
+    })
         .catch((e) => { state.error = String(e.message || e); status(); });
 }
 
@@ -93,6 +110,8 @@ function frame() {
     if (material && (dirty || moved)) {
         renderer.render(scene, camera);
         state.frames++;
+        if (state.firstFrameMs === null) state.firstFrameMs = performance.now();
+        if (state.done && state.fullMs === null) state.fullMs = performance.now();
         dirty = false;
     }
     requestAnimationFrame(frame);
@@ -144,5 +163,21 @@ async function main() {
     requestAnimationFrame(frame);
     await open(pick);
 }
+
+// Drag and drop: a .btfz replaces the material, a .glb the model.
+window.addEventListener("dragover", (e) => e.preventDefault());
+window.addEventListener("drop", async (e) => {
+    e.preventDefault();
+    for (const file of e.dataTransfer.files) {
+        try {
+            if (/\.glb$/i.test(file.name)) {
+                await showModel(null, await file.arrayBuffer());
+                redraw();
+            } else if (/\.btfz$/i.test(file.name)) {
+                await open({ name: file.name, file: URL.createObjectURL(file), title: file.name, blob: true }, object);
+            }
+        } catch (err) { state.error = `${file.name}: ${err.message || err}`; status(); }
+    }
+});
 
 main().catch((e) => { state.error = String(e.message || e); status(); console.error(e); });
