@@ -219,6 +219,8 @@ def browser_transports(btf, pngs):
     rows = []
     tmp = Path(tempfile.mkdtemp())
     site = write_site(tmp / "site", [btf])
+    from mi_btf.meshes import draped_cloth, to_glb
+    (site / "drape.glb").write_bytes(to_glb(*draped_cloth()))            # a glTF model, for the screenshot
     port = free_port()
     plain = subprocess.Popen([sys.executable, "-m", "http.server", "-b", "127.0.0.1", "-d", str(site), str(port)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -259,13 +261,27 @@ def browser_transports(btf, pngs):
                 page.wait_for_function("window.miBtf && window.miBtf.state.frames > 0 && "
                                        "window.miBtf.state.firstFrameBytes !== null", timeout=300000, polling=50)
                 first = time.perf_counter() - t0
+                shots = "Range" in label
+                if shots:
+                    page.screenshot(path=str(ROOT / "renders" / "site_midstream.png"))
                 page.wait_for_function("window.miBtf.state.done", timeout=300000, polling=50)
                 full = time.perf_counter() - t0
+                if shots:
+                    page.wait_for_timeout(200)
+                    page.screenshot(path=str(ROOT / "renders" / "site_full.png"))
                 st = page.evaluate("window.miBtf.state")
                 rows.append({"transport": label, "first_bytes": st["firstFrameBytes"],
                              "first_pct": 100 * st["firstFrameBytes"] / size, "first_s": first, "full_s": full,
                              "page_bytes": page.evaluate(PAGE_BYTES)})
                 ctx.close()
+            page = b.new_page(viewport={"width": 640, "height": 480})            # a glTF model, unthrottled
+            page.goto(f"http://127.0.0.1:{rport}/?model=drape.glb", timeout=120000)
+            page.wait_for_function("window.miBtf && window.miBtf.state.done", timeout=120000)
+            page.evaluate("(() => { const c = window.miBtf.camera; c.position.set(0, 2.2, 2.6); c.lookAt(0, 0, 0); "
+                          "window.miBtf.redraw(); })()")
+            page.wait_for_timeout(400)
+            page.screenshot(path=str(ROOT / "renders" / "site_gltf.png"))
+            page.close()
             ctx, page = _throttled_page(b)
             page.goto(f"http://127.0.0.1:{sport}/", timeout=120000)
             marks = page.evaluate("""(async (n) => {

@@ -143,7 +143,7 @@ def test_site_streams_over_either_host(served, cloth_btfz):
     b = meta["error_report"]["bytes"]
     if kind == "range":          # header (first 64 KiB asked), tables, then R[0] and L[0] only
         assert st["firstFrameBytes"] <= 65536 + b["tables"] + (b["R"] + b["L"]) / c1 + 4096, st
-        assert st["received"] <= size + 65536
+        assert st["received"] == size                     # the file's bytes, each counted once
     else:                        # file order: the tables, all of R, then L[0]
         assert st["firstFrameBytes"] >= b["tables"] + b["R"] + b["L"] / c1
         assert st["received"] == size

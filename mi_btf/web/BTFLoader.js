@@ -14,6 +14,8 @@
 // Resolves, once the tables and component 0 are in, to a BTF (a three.js EventDispatcher):
 //   btf.textures        the uniforms BTFMaterial binds (L, range, R, subset, tables, LrcpZ)
 //   btf.components      components ready so far (layers 0 .. components - 1)
+//   btf.received        bytes of the file in hand; btf.wire: bytes that crossed the network;
+//   btf.firstFrameBytes bytes crossed when component 0 was ready
 //   btf.meta            the file's metadata (title, sizes, error report)
 //   btf.done            a Promise of the whole file
 //   events              'progress' { received, total, components }, 'component' { k }, 'done', 'error',
@@ -127,7 +129,7 @@ export class BTF extends THREE.EventDispatcher {
         while (this.components < this.C1 && this.have[this.components]) this.components++;
         if (this.components > before) {
             this.skyDirty = true;
-            if (this.firstFrameBytes === null) this.firstFrameBytes = this.received;
+            if (this.firstFrameBytes === null) this.firstFrameBytes = this.wire || this.received;   // bytes crossed
             this.dispatchEvent({ type: "component", k, components: this.components });
         }
     }
@@ -256,7 +258,8 @@ async function viaRange(url, first, total, btfReady, signal) {
         extra = buf.byteLength;
     }
     const btf = await btfReady(head, total);
-    btf.received = btf.wire = firstBytes + extra;
+    btf.wire = firstBytes + extra;
+    btf.received = head.start;                     // the header; the pieces add the rest of the file
     const lay = layout(head.entries, head.start);
     const piece = async (a, b) => {
         let got = await cache.get(a, b);
