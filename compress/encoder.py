@@ -245,15 +245,14 @@ def file_job(src, tmp_dir, expect, subset_size=3, **kw):
         [[out]] = yield [Pass(None, [0], _dfmf_kernel, shared=(str(src), {**opts, "subset_size": size}),
                             weight=n_views)]
         return out
-    folder = None
-    if kind == "zip":
-        folder = Path(tempfile.mkdtemp(prefix=f".{Path(src).name}.import-", dir=tmp_dir))
-        expect(1)
-        [[raw_path]] = yield [Pass(None, [0], _import_kernel, shared=(str(src), str(folder / "raw")))]
-        src = raw_path
+    origin = src
+    folder = Path(tempfile.mkdtemp(prefix=f".{Path(src).name}.import-", dir=tmp_dir)) if kind == "zip" else None
     try:
+        if folder is not None:
+            expect(1)
+            [[src]] = yield [Pass(None, [0], _import_kernel, shared=(str(src), str(folder / "raw")))]
         raw = open_raw(src)
-        size = _subset_size(src, subset_size, raw.shape[0])
+        size = _subset_size(origin, subset_size, raw.shape[0])
         expect(reads_of(raw, kw.get("method", "randomized"), kw.get("power_iters", 2)))
         return (yield from compress_job(raw, size, **kw))
     finally:

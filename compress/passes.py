@@ -174,19 +174,23 @@ def lockstep(jobs: list[Job]) -> Job:
             pending[i] = next(j)
         except StopIteration as e:
             results[i] = e.value
-    while pending:
-        order = sorted(pending)
-        flat = [p for i in order for p in pending[i]]
-        got = yield flat
-        at = 0
-        for i in order:
-            n = len(pending[i])
-            try:
-                pending[i] = jobs[i].send(got[at:at + n])
-            except StopIteration as e:
-                results[i] = e.value
-                del pending[i]
-            at += n
+    try:
+        while pending:
+            order = sorted(pending)
+            flat = [p for i in order for p in pending[i]]
+            got = yield flat
+            at = 0
+            for i in order:
+                n = len(pending[i])
+                try:
+                    pending[i] = jobs[i].send(got[at:at + n])
+                except StopIteration as e:
+                    results[i] = e.value
+                    del pending[i]
+                at += n
+    finally:                                    # a failed round: every job's cleanup runs now
+        for j in jobs:
+            j.close()
     return results
 
 
@@ -225,6 +229,14 @@ def run_serial(job: Job, tick: Callable[[int], None] | None = None):
 
 
 def _run_serial(job, tick):
+    try:
+        return _serial_rounds(job, tick)
+    except BaseException:
+        job.close()
+        raise
+
+
+def _serial_rounds(job, tick):
     try:
         req = next(job)
         while True:
@@ -277,6 +289,14 @@ def run(job: Job, progress=None):
 
 
 def _run(job, progress, dask):
+    try:
+        return _rounds(job, progress, dask)
+    except BaseException:
+        job.close()                             # its finally blocks (temporary folders) run now
+        raise
+
+
+def _rounds(job, progress, dask):
     try:
         req = next(job)
         while True:

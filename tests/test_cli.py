@@ -54,6 +54,7 @@ CASES = [
     ("compress {root}/t.btfz -o {root}/c.btfz", "is a packed file; a raw BTF folder"),
     ("compress {root}/nothing.raw -o {root}/c.btfz", "nothing.raw: no such raw BTF folder"),
     ("compress {root}/t.raw {root}/t.raw -o {root}/b", "would write the same t.btfz in"),
+    ("compress {root}/nested.zip -o {root}/c.btfz", "the sidecar nests deeper than 32"),
     ("compress {root}/t.raw {root}/w0.btf -o {root}/a_file", "a_file: is a file; give the name of the folder"),
     ("compress {root}/t.raw {root}/a_dir -o {root}/b", "a_dir/btf.json: missing"),
     ("compress {root}/t.raw -o {root}/c.btfz --scheduler tcp://127.0.0.1:9", "no Dask scheduler answers there"),
