@@ -139,6 +139,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("mi-btf: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:                                 # 'mi-btf info F | head': the reader left
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # no second error at exit
+        return 141
     except (BackendError, *USER_ERRORS) as e:            # FormatError is a ValueError
         text = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
         print(f"mi-btf: error: {' '.join(text.split())}", file=sys.stderr)

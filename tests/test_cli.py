@@ -160,3 +160,15 @@ def test_sigkill_leaves_only_a_marked_temporary_that_the_next_write_removes(tmp_
     d = mk.directions()
     rawm.write_raw(dest, mk.values(), d, d)
     assert [f.name for f in tmp_path.iterdir()] == ["k.raw"]
+
+
+def test_a_reader_that_leaves_early_is_no_error(files):
+    """'mi-btf info F | head -1': once the pipe's reader is gone, mi-btf stops quietly (status
+    141, as a tool killed by SIGPIPE) instead of reporting the broken pipe as an error."""
+    import subprocess
+    import sys
+    p = subprocess.Popen([sys.executable, "-m", "mi_btf.cli", "info", str(files / "t.btfz")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()                                  # gone before the first line is written
+    err = p.stderr.read().decode()
+    assert p.wait(60) == 141 and err == "", err
