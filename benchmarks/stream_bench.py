@@ -333,7 +333,8 @@ def main():
             f"{shots['browser_full_s']:.2f} s."
             + f"\n\nIn headless Chromium at {THROTTLE_BPS / 1e6:g} Mbit/s (CDP throttling, 20 ms latency), one fresh "
             "page each; seconds from navigation, page and scripts included (\"page bytes\": everything but the "
-            "material; the three.js site carries three.js unminified, about 2.3 MB); material bytes at the first "
+            "material; the site's viewer is one esbuild bundle with three.js, minified, not gzipped by these hosts); "
+            "material bytes at the first "
             "preview:\n\n"
             + table(browser_rows, [("transport", "transport", "s"), ("first_bytes", "material bytes at first preview", "d"),
                                    ("first_pct", "% of the file", ".1f"), ("first_s", "s to first preview", ".1f"),

@@ -6,11 +6,17 @@ The folder holds the viewer (``index.html``, ``site.js``), the three.js material
 materials and ``materials.json``. ``index.html`` opens the first material; ``?material=NAME``
 another; ``?model=URL.glb`` shows a glTF model. The loader streams each file over plain
 HTTP: Range requests where the host answers them, else one streaming GET.
+
+Where npm installed esbuild (package.json's devDependencies), the viewer is also bundled and
+minified into ``site.min.js`` (three.js included, about 0.65 MB instead of 2.4 MB of modules),
+which ``index.html`` then loads; the modules stay for pages of one's own.
 """
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
 from pathlib import Path
 
 from .atomic import atomic_path
@@ -35,6 +41,22 @@ def find_three(explicit=None) -> Path:
             return p
     raise OSError(f"three.js is not installed at {places[0]}: run 'npm ci' in the repository root "
                   "(package.json pins it), or pass --three PATH/node_modules/three")
+
+
+def bundle(site: Path, node_modules: Path) -> bool:
+    """Bundle and minify ``site/site.js`` with its imports into ``site/site.min.js`` with the
+    npm-installed esbuild; False where there is none."""
+    esbuild = node_modules / ".bin" / "esbuild"
+    if not esbuild.is_file():
+        return False
+    out = subprocess.run([str(esbuild), str(site / "site.js"), "--bundle", "--minify", "--format=esm",
+                          "--log-level=error", f"--outfile={site / 'site.min.js'}"],
+                         env={**os.environ, "NODE_PATH": str(node_modules)}, capture_output=True, text=True)
+    if out.returncode:
+        raise OSError(f"esbuild could not bundle the viewer: {' '.join(out.stderr.split())[:300]}")
+    index = site / "index.html"
+    index.write_text(index.read_text().replace('src="./site.js"', 'src="./site.min.js"'))
+    return True
 
 
 def title_of(meta: dict, stem: str) -> str:
@@ -71,6 +93,7 @@ def write_site(out_dir, files, three=None) -> Path:
         for f in files:
             shutil.copy2(f, tmp / "materials" / Path(f).name)
         (tmp / "materials.json").write_text(json.dumps(entries, indent=1))
+        bundle(tmp, three.parent)
     return Path(out_dir)
 
 

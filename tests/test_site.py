@@ -429,3 +429,11 @@ def test_drag_and_drop_of_a_material_and_a_model(served):
     assert pg.evaluate("window.miBtf.state.transport") in ("range", "stream")
     assert not pg.errors, pg.errors
     pg.close()
+
+
+def test_site_viewer_is_bundled(site):
+    """With npm's esbuild installed (package.json devDependencies), index.html loads one
+    minified bundle instead of 2.4 MB of modules; the modules stay for pages of one's own."""
+    assert 'src="./site.min.js"' in (site / "index.html").read_text()
+    assert 100_000 < (site / "site.min.js").stat().st_size < 1_000_000
+    assert (site / "BTFMaterial.js").is_file() and (site / "vendor/three/build/three.module.js").is_file()
