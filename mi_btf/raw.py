@@ -361,7 +361,8 @@ def _open_zarr(zpath: Path, shape: list):
                                      "separator '/' or '.'")
     codecs = doc.get("codecs")
     names = [c.get("name") if isinstance(c, dict) else None for c in codecs] if isinstance(codecs, list) else None
-    endian = codecs[0].get("configuration", {}) if names and isinstance(codecs[0].get("configuration", {}), dict) else None
+    first = codecs[0] if names else None
+    endian = first.get("configuration", {}) if isinstance(first, dict) else None
     if (names is None or not names or names[0] != "bytes" or not isinstance(endian, dict)
             or endian.get("endian", "little") != "little" or any(n not in ("zstd", "crc32c") for n in names[1:])):
         raise FormatError(meta_path, f"field 'codecs' {codecs!r:.120} must be 'bytes' (little-endian), then "

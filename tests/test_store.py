@@ -96,6 +96,8 @@ ZARR_MUSTS = [
     ("unknown codec", _edit("codecs", [{"name": "transpose", "configuration": {"order": [0, 1, 2, 3, 4]}},
                                        {"name": "bytes"}]), "field 'codecs'"),
     ("no codecs", _edit("codecs", KeyError), "field 'codecs'"),
+    ("codec not an object", _edit("codecs", ["bytes"]), "field 'codecs'"),
+    ("codec configuration not an object", _edit("codecs", [{"name": "bytes", "configuration": 3}]), "field 'codecs'"),
     ("missing chunk", _remove_chunk, "chunk c/7/0/0/0/0 (views from 7, lights from 0) is missing"),
     ("truncated chunk", _truncate, "chunk c/5/0/0/0/0 is 100 bytes; its shape [1, 81, 6, 5, 3] needs 29160"),
     ("both stores", _both, "holds both values.zarr and values.npy"),
@@ -143,3 +145,30 @@ def test_generated_btf_has_its_known_quality(tmp_path):
         want = sigma * np.sqrt(1 - (c + 1) / n)
         assert meta["error_report"]["rmse"] == pytest.approx(want, rel=0.02), c
     assert meta["error_report"]["prefix"][rank - 1]["rmse"] > 1.4 * sigma     # one component short
+
+
+def test_mutated_zarr_metadata_gets_a_clean_answer(tmp_path, stores):
+    """400 random edits of zarr.json (fuzzing's JSON mutator, nested up to 3 edits): each store
+    opens and reads all its views, or is one FormatError naming the file; nothing else."""
+    import random
+
+    import fuzzing
+    base = json.loads(_zarr_meta(stores["zarr", "none"]).read_text())
+    bad = tmp_path / "f.raw"
+    shutil.copytree(stores["zarr", "none"], bad)
+    outcomes = {"clean": 0, "accepted": 0}
+    for seed in range(400):
+        rng = random.Random(seed)
+        doc = json.loads(json.dumps(base))
+        for _ in range(rng.randrange(1, 4)):                       # a copy after each edit: the
+            doc = json.loads(json.dumps(fuzzing._edit_json(rng, doc)))   # mutator shares its values
+        _zarr_meta(bad).write_text(json.dumps(doc))
+        try:
+            r = rawm.open_raw(bad)
+            for v in range(r.shape[0]):
+                r.view(v)
+            outcomes["accepted"] += 1
+        except FormatError as e:
+            assert str(bad) in str(e), (seed, e)
+            outcomes["clean"] += 1
+    assert outcomes["clean"] > 300 and outcomes["accepted"] > 0, outcomes
