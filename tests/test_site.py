@@ -280,10 +280,12 @@ class Relay:
         from aiohttp import web
         self.folder, self.allow_ranges = Path(folder), ranges
         self.ranges, self.drops = [], {}
+        self.fail_listing = 0                         # answer materials.json with 503 this many times
         self.port = _port()
         self.url = f"http://127.0.0.1:{self.port}"
         app = web.Application()
         app.router.add_get("/materials/{name}", self.material)
+        app.router.add_get("/materials.json", self.listing)
         app.router.add_get("/", lambda r: web.FileResponse(self.folder / "index.html"))
         app.router.add_static("/", str(folder))
         self.loop = asyncio.new_event_loop()
@@ -298,6 +300,13 @@ class Relay:
             self.loop.run_forever()
         threading.Thread(target=run, daemon=True).start()
         started.wait(30)
+
+    async def listing(self, request):
+        from aiohttp import web
+        if self.fail_listing > 0:
+            self.fail_listing -= 1
+            return web.Response(status=503, text="busy")
+        return web.FileResponse(self.folder / "materials.json")
 
     def drop(self, start, after=1000):
         self.drops[start] = after
@@ -437,3 +446,19 @@ def test_site_viewer_is_bundled(site):
     assert 'src="./site.min.js"' in (site / "index.html").read_text()
     assert 100_000 < (site / "site.min.js").stat().st_size < 1_000_000
     assert (site / "BTFMaterial.js").is_file() and (site / "vendor/three/build/three.module.js").is_file()
+
+
+def test_a_failing_material_list_is_retried(site, browser):
+    """The page's own files (materials.json, a model) get the loader's retries: two 503 answers
+    to materials.json, then the page loads as usual."""
+    relay = Relay(site)
+    relay.fail_listing = 2
+    pg = browser.new_page()
+    try:
+        pg.goto(f"{relay.url}/?material=lambert")
+        pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)", timeout=90000)
+        st = pg.evaluate("window.miBtf.state")
+        assert st["done"] and st["error"] is None and st["reconnects"] == 2 and relay.fail_listing == 0, st
+    finally:
+        pg.close()
+        relay.stop()

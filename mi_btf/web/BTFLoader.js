@@ -211,6 +211,14 @@ async function withRetry(fn, getBTF, signal) {
     }
 }
 
+// fetch(url) with the loader's retries (backoff on network errors and 5xx): for the files a
+// page needs besides the BTF (a material list, a model). onRetry(attempt, delay, error).
+export async function fetchWithRetry(url, init = {}, onRetry = null) {
+    const reporter = onRetry ? { reconnects: 0, dispatchEvent: (e) => e.state === "reconnecting" && onRetry(e.attempt, e.delay, e.error) }
+                             : null;
+    return withRetry(() => fetchOk(url, init), () => reporter, init.signal);
+}
+
 // Received pieces, kept across reloads in the Cache API under the file's identity (ETag or
 // Last-Modified, and size), so a reload or a resume asks the network only for what is missing.
 class PieceCache {

@@ -16,7 +16,7 @@
 
 import * as THREE from "three";
 
-export { loadBTF, BTF } from "./BTFLoader.js";
+export { loadBTF, BTF, fetchWithRetry } from "./BTFLoader.js";
 
 const SKY_VERT = "void main() { gl_Position = vec4(position.xy, 0.0, 1.0); }";
 

@@ -8,7 +8,7 @@
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
-import { BTFMaterial, loadBTF } from "./BTFMaterial.js";
+import { BTFMaterial, fetchWithRetry, loadBTF } from "./BTFMaterial.js";
 
 const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
@@ -31,6 +31,7 @@ scene.add(sun, new THREE.AmbientLight(0xffffff, 0.6));
 
 let material = null, object = null, btf = null;
 let dirty = true;                                    // draw only when something changed
+let pageRetries = 0;                                 // retries of the page's own files
 const redraw = () => { dirty = true; };
 
 function resize() {
@@ -58,7 +59,8 @@ async function showModel(url, buffer = null) {
     if (object) scene.remove(object);
     if (url || buffer) {
         const loader = new GLTFLoader();
-        const gltf = buffer ? await loader.parseAsync(buffer, "") : await loader.loadAsync(url);
+        const data = buffer || await (await fetchWithRetry(url)).arrayBuffer();
+        const gltf = await loader.parseAsync(data, new URL(".", new URL(url || ".", location.href)).href);
         object = gltf.scene;
         object.traverse((o) => { if (o.isMesh) o.material = material; });
     } else {
@@ -73,7 +75,8 @@ async function open(entry, model = params.get("model")) {
     state.title = entry.title;
     $("title").textContent = entry.title;
     document.title = `${entry.title} · mi-btf`;
-    const sync = (b) => Object.assign(state, { wire: b.wire, fromCache: b.fromCache, reconnects: b.reconnects });
+    const sync = (b) => Object.assign(state, { wire: b.wire, fromCache: b.fromCache,
+                                               reconnects: pageRetries + b.reconnects });
     btf = await loadBTF(entry.blob ? entry.file : `materials/${entry.file}`, {
         onProgress: (e) => {
             Object.assign(state, { received: e.received, total: e.total, components: e.components });
@@ -151,7 +154,12 @@ window.miBtf = { state, probePairs, redraw, renderer, scene, camera, get btf() {
 
 async function main() {
     resize();
-    const list = await (await fetch("materials.json")).json();
+    const retrying = (attempt, delay) => {
+        $("status").textContent = `connection lost, retrying in ${(delay / 1000).toFixed(1)} s (attempt ${attempt})…`;
+        pageRetries++;
+        state.reconnects = pageRetries;
+    };
+    const list = await (await fetchWithRetry("materials.json", {}, retrying)).json();
     for (const m of list) $("material").add(new Option(m.title, m.name));
     const pick = list.find((m) => m.name === params.get("material")) || list[0];
     $("material").value = pick.name;
