@@ -30,8 +30,9 @@ log = logging.getLogger("mi_btf.server")
 try:
     from aiohttp.web import AppKey
     MATERIALS = AppKey("materials", dict)
+    SITE = AppKey("site", object)
 except ImportError:                  # aiohttp < 3.9
-    MATERIALS = "materials"
+    MATERIALS, SITE = "materials", "site"
 
 
 @dataclass
@@ -206,7 +207,36 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
     app.add_routes([web.get("/", index), web.get("/web/{name}", static), web.get("/meshes/{name}.glb", mesh),
                     web.get("/materials", listing), web.get("/btf/{name}", whole), web.get("/ws", socket)])
     app[MATERIALS] = materials
+    _add_site(app, [m.path for m in materials.values()])
     return app
+
+
+def _add_site(app, paths):
+    """The three.js viewer of `mi-btf site` at /site/, streaming the materials over /ws (where
+    three.js is installed; without it /site/ answers 404 and says why)."""
+    import tempfile
+    from aiohttp import web
+    from .site import find_three, write_site
+    try:
+        three = find_three()
+    except OSError as e:
+        reason = str(e)
+
+        async def missing(request):
+            raise web.HTTPNotFound(text=reason)
+        app.router.add_get("/site/{tail:.*}", missing)
+        return
+    tmp = tempfile.TemporaryDirectory(prefix="mi-btf-site-")
+    site = write_site(Path(tmp.name) / "site", paths, three, ws="/ws")
+
+    async def site_index(request):
+        return web.FileResponse(site / "index.html")
+    async def to_site(request):
+        raise web.HTTPFound("/site/")
+    app.router.add_get("/site", to_site)
+    app.router.add_get("/site/", site_index)
+    app.router.add_static("/site/", str(site))
+    app[SITE] = tmp                             # kept with the app, removed with it
 
 
 def _meshes() -> dict[str, bytes]:
@@ -218,7 +248,7 @@ def _meshes() -> dict[str, bytes]:
 def serve(paths, host: str = "127.0.0.1", port: int = 8000, deflate: bool = True):
     from aiohttp import web
     app = make_app(paths, deflate)
-    print(f"serving {', '.join(app[MATERIALS])} at http://{host}:{port}/  (Ctrl-C stops)")
+    print(f"serving {', '.join(app[MATERIALS])} at http://{host}:{port}/ (three.js viewer: /site/)  (Ctrl-C stops)")
     web.run_app(app, host=host, port=port, print=None)
 
 

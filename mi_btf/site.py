@@ -67,8 +67,10 @@ def title_of(meta: dict, stem: str) -> str:
     return f"{name} ({meta['width']}×{meta['height']} texels, {meta['views']}×{meta['lights']} directions)"
 
 
-def write_site(out_dir, files, three=None) -> Path:
-    """Write the static site for the packed `files` into `out_dir` (atomically); returns it."""
+def write_site(out_dir, files, three=None, ws: str | None = None) -> Path:
+    """Write the static site for the packed `files` into `out_dir` (atomically); returns it.
+    ws: the WebSocket path (e.g. ``/ws``) of a stream server that will serve the materials;
+    then they are streamed from it (docs/streaming.md) instead of copied."""
     from .packed import read_packed
     three = find_three(three)
     entries, names = [], set()
@@ -79,7 +81,7 @@ def write_site(out_dir, files, three=None) -> Path:
             raise ValueError(f"{f}: another file is already named {name}.btfz in the site")
         names.add(name)
         entries.append({"name": name, "file": f.name, "title": title_of(p.meta, name), "bytes": f.stat().st_size,
-                        "components": p.meta["components"]})
+                        "components": p.meta["components"], **({"ws": ws} if ws else {})})
     with atomic_path(out_dir, directory=True) as tmp:
         for m in MODULES:
             shutil.copy2(WEB / m, tmp / m)
@@ -90,7 +92,7 @@ def write_site(out_dir, files, three=None) -> Path:
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(three / rel, dst)
         (tmp / "materials").mkdir()
-        for f in files:
+        for f in files if ws is None else []:
             shutil.copy2(f, tmp / "materials" / Path(f).name)
         (tmp / "materials.json").write_text(json.dumps(entries, indent=1))
         bundle(tmp, three.parent)

@@ -286,7 +286,9 @@ class Relay:
         app = web.Application()
         app.router.add_get("/materials/{name}", self.material)
         app.router.add_get("/materials.json", self.listing)
-        app.router.add_get("/", lambda r: web.FileResponse(self.folder / "index.html"))
+        async def index(request):
+            return web.FileResponse(self.folder / "index.html")
+        app.router.add_get("/", index)
         app.router.add_static("/", str(folder))
         self.loop = asyncio.new_event_loop()
         started = threading.Event()
@@ -462,3 +464,24 @@ def test_a_failing_material_list_is_retried(site, browser):
     finally:
         pg.close()
         relay.stop()
+
+
+def test_serve_offers_the_site_over_its_websocket(cloth_btfz, browser):
+    """`mi-btf serve` also serves the three.js viewer at /site/, which streams the material over
+    the server's WebSocket (docs/streaming.md), every byte of the file once."""
+    from conftest import ServerThread
+    srv = ServerThread([cloth_btfz])
+    pg = browser.new_page()
+    errors = []
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        pg.goto(f"{srv.url}/site/")
+        pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)", timeout=90000)
+        st = pg.evaluate("window.miBtf.state")
+        size = cloth_btfz.stat().st_size
+        assert st["done"] and st["transport"] == "websocket" and st["received"] == size, st
+        assert st["components"] == read_packed(cloth_btfz).meta["components"] + 1
+        assert not errors, errors
+    finally:
+        pg.close()
+        srv.stop()

@@ -163,7 +163,7 @@ function tablesOf(entries, names, get) {
     const t = {};
     for (const name of names) {
         const e = entries[name];
-        t[name] = typed(e.dtype, get(e.data_offsets));
+        t[name] = typed(e.dtype, get(e.data_offsets, e));
         t[name].shape = e.shape;
     }
     return t;
@@ -357,7 +357,69 @@ async function viaStream(url, response, total, btfReady, signal) {
     return btf;
 }
 
-export async function loadBTF(url, { onProgress = null, onStatus = null, signal = null } = {}) {
+// WebSocket transport (docs/streaming.md: the server of `mi-btf serve`): header, TABL, then
+// LAYR k per component; after a drop it reconnects with backoff and asks for the components
+// it lacks (from = components in hand, no tables).
+async function viaWebSocket(url, material, btfReady, signal) {
+    let btf = null, next = 0, tablesDone = false;
+    const once = () => new Promise((resolve, reject) => {
+        const ws = new WebSocket(url);
+        ws.binaryType = "arraybuffer";
+        let header = null, finished = false;
+        signal?.addEventListener("abort", () => ws.close());
+        ws.onopen = () => ws.send(JSON.stringify({ op: "open", material, from: next, tables: !tablesDone }));
+        ws.onerror = () => {};
+        ws.onclose = () => { if (!finished) reject(new Error(`${url}: the stream closed after ${next} components`)); };
+        let chain = Promise.resolve();            // one message after another (btfReady awaits)
+        ws.onmessage = (ev) => { chain = chain.then(() => handle(ev)); };
+        const handle = async (ev) => {
+            if (finished) return;
+            try {
+                if (typeof ev.data === "string") {
+                    const msg = JSON.parse(ev.data);
+                    if (msg.op === "header") {
+                        header = msg;
+                        if (!btf) {             // received counts the file's bytes: its header, then the pieces
+                            btf = await btfReady({ meta: msg.meta, entries: msg.tensors }, msg.file_bytes);
+                            btf.received = msg.file_bytes - msg.tables_bytes - msg.layer_bytes.reduce((a, b) => a + b, 0);
+                        }
+                        btf.wire += ev.data.length;
+                    } else if (msg.op === "done") {
+                        finished = true;
+                        ws.close();
+                        resolve();
+                    } else if (msg.op === "error") {
+                        finished = true;
+                        const e = new Error(`${url}: ${msg.message}`);
+                        e.permanent = true;
+                        reject(e);
+                    }
+                    return;
+                }
+                const data = new Uint8Array(ev.data);
+                const tag = new TextDecoder().decode(data.subarray(0, 4));
+                const k = new DataView(ev.data).getUint32(4, true);
+                btf.wire += data.byteLength;
+                btf.received += data.byteLength - 8;
+                if (tag === "TABL") {
+                    const names = Object.keys(header.tensors).filter((n) => n !== "L" && n !== "R");
+                    btf.setTables(tablesOf(header.tensors, names, (_, e) => data.subarray(8 + e.offset, 8 + e.offset + e.bytes)));
+                    tablesDone = true;
+                } else if (tag === "LAYR" && k === next) {
+                    const lb = header.L_layer_bytes;
+                    btf.setComponent(k, typed(header.tensors.L.dtype, data.subarray(8, 8 + lb)),
+                                     typed(header.tensors.R.dtype, data.subarray(8 + lb)));
+                    next++;
+                }
+                btf.progress();
+            } catch (e) { finished = true; reject(e); ws.close(); }
+        };
+    });
+    await withRetry(once, () => btf, signal);
+    return btf;
+}
+
+export async function loadBTF(url, { onProgress = null, onStatus = null, signal = null, material = null } = {}) {
     url = new URL(url, location.href).href;
     const shaderBase = new URL(".", import.meta.url).href;
     const shaders = Promise.all(SHADERS.map((s) => loadGLSL(shaderBase + s)));
@@ -376,6 +438,12 @@ export async function loadBTF(url, { onProgress = null, onStatus = null, signal 
         return btf;
     };
     const done = (async () => {
+        if (/^wss?:/.test(url)) {
+            transport = "websocket";
+            btf = await viaWebSocket(url, material, btfReady, signal);
+            btf.dispatchEvent({ type: "done" });
+            return btf;
+        }
         const r = await withRetry(() => fetchOk(url, { headers: { Range: "bytes=0-65535" }, signal }), () => null,
                                   signal);
         const size = r.status === 206 ? Number((r.headers.get("Content-Range") || "").split("/")[1])

@@ -77,7 +77,10 @@ async function open(entry, model = params.get("model")) {
     document.title = `${entry.title} · mi-btf`;
     const sync = (b) => Object.assign(state, { wire: b.wire, fromCache: b.fromCache,
                                                reconnects: pageRetries + b.reconnects });
-    btf = await loadBTF(entry.blob ? entry.file : `materials/${entry.file}`, {
+    const url = entry.blob ? entry.file
+        : entry.ws ? new URL(entry.ws, location.href).href.replace(/^http/, "ws") : `materials/${entry.file}`;
+    btf = await loadBTF(url, {
+        material: entry.name,
         onProgress: (e) => {
             Object.assign(state, { received: e.received, total: e.total, components: e.components });
             sync(e.target);
