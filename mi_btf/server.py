@@ -217,17 +217,18 @@ def _add_site(app, paths):
     import tempfile
     from aiohttp import web
     from .site import find_three, write_site
+    tmp = tempfile.TemporaryDirectory(prefix="mi-btf-site-")
     try:
-        three = find_three()
-    except OSError as e:
+        site = write_site(Path(tmp.name) / "site", paths, find_three(), ws="/ws")
+    except OSError as e:                        # no three.js, or esbuild failed: the rest still serves
         reason = str(e)
+        tmp.cleanup()
+        log.warning("no /site/: %s", reason)
 
         async def missing(request):
-            raise web.HTTPNotFound(text=reason)
+            raise web.HTTPNotFound(text=f"no three.js viewer here: {reason}")
         app.router.add_get("/site/{tail:.*}", missing)
         return
-    tmp = tempfile.TemporaryDirectory(prefix="mi-btf-site-")
-    site = write_site(Path(tmp.name) / "site", paths, three, ws="/ws")
 
     async def site_index(request):
         return web.FileResponse(site / "index.html")
