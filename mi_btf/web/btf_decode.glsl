@@ -68,6 +68,19 @@ vec3 cosineWeights(ivec3 idx, vec3 w, vec3 d) {
                                         texelFetch(uLRcpZ, ivec2(idx.z, 0), 0).r);
 }
 
+// L_k of subset s at uv, dequantized: offset + scale * q (the hardware filters q)
+float layerValue(vec2 uv, vec2 gx, vec2 gy, int s, int k) {
+    vec2 rg = texelFetch(uRange, ivec2(s, k), 0).xy;
+    return rg.x + rg.y * textureGrad(uL, vec3(uv, float(k * uSubsets + s)), gx, gy).r;
+}
+
+// sum_b w_b R[k, v, l_b]: the light side of component k for view v
+vec3 lightWeights(ivec3 li, vec3 w, int k, int v) {
+    return w.x * texelFetch(uR, ivec2(li.x, k * uViews + v), 0).rgb
+         + w.y * texelFetch(uR, ivec2(li.y, k * uViews + v), 0).rgb
+         + w.z * texelFetch(uR, ivec2(li.z, k * uViews + v), 0).rgb;
+}
+
 vec3 decodeBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv, vec3 wl) {
     ivec3 vi, li;
     vec3 wvw, wlw;
@@ -79,12 +92,7 @@ vec3 decodeBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv, vec3 wl) {
         int v = vi[a];
         int s = texelFetch(uSubset, ivec2(v, 0), 0).r;
         for (int k = 0; k <= uComponents; ++k) {
-            vec2 rg = texelFetch(uRange, ivec2(s, k), 0).xy;
-            float lk = rg.x + rg.y * textureGrad(uL, vec3(uv, float(k * uSubsets + s)), gx, gy).r;
-            vec3 r = wlw.x * texelFetch(uR, ivec2(li.x, k * uViews + v), 0).rgb
-                   + wlw.y * texelFetch(uR, ivec2(li.y, k * uViews + v), 0).rgb
-                   + wlw.z * texelFetch(uR, ivec2(li.z, k * uViews + v), 0).rgb;
-            acc += wvw[a] * lk * r;
+            acc += wvw[a] * layerValue(uv, gx, gy, s, k) * lightWeights(li, wlw, k, v);
         }
     }
     return acc;
@@ -100,9 +108,7 @@ vec3 skyBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv) {
         int v = vi[a];
         int s = texelFetch(uSubset, ivec2(v, 0), 0).r;
         for (int k = 0; k <= uComponents; ++k) {
-            vec2 rg = texelFetch(uRange, ivec2(s, k), 0).xy;
-            float lk = rg.x + rg.y * textureGrad(uL, vec3(uv, float(k * uSubsets + s)), gx, gy).r;
-            acc += wvw[a] * lk * texelFetch(uSky, ivec2(v, k), 0).rgb;
+            acc += wvw[a] * layerValue(uv, gx, gy, s, k) * texelFetch(uSky, ivec2(v, k), 0).rgb;
         }
     }
     return acc;

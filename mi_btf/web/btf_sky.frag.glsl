@@ -32,10 +32,7 @@ void main() {
             ivec3 li;
             vec3 w;
             lookupDir(uLPlanes, uLIndex, uLAdj, uLGrid, wl, li, w);
-            w = cosineWeights(li, w, wl);
-            acc += w.x * texelFetch(uR, ivec2(li.x, k * uViews + v), 0).rgb
-                 + w.y * texelFetch(uR, ivec2(li.y, k * uViews + v), 0).rgb
-                 + w.z * texelFetch(uR, ivec2(li.z, k * uViews + v), 0).rgb;
+            acc += lightWeights(li, cosineWeights(li, w, wl), k, v);
         }
     }
     pc_fragColor = vec4(acc * (2.0 * PI / float(SKY_N * SKY_N)), 1.0);
