@@ -212,8 +212,7 @@ def browser_transports(btf, pngs):
     import shutil
     import subprocess
     import tempfile
-    import threading
-    from conftest import ServerThread, launch_chromium
+    from conftest import AppThread, ServerThread, launch_chromium, static_app
     from playwright.sync_api import sync_playwright
     from mi_btf.site import write_site
     rows = []
@@ -225,27 +224,14 @@ def browser_transports(btf, pngs):
     plain = subprocess.Popen([sys.executable, "-m", "http.server", "-b", "127.0.0.1", "-d", str(site), str(port)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     from aiohttp import web
-    loop = asyncio.new_event_loop()
-    rport, sport = free_port(), free_port()
+    ranged = AppThread(static_app(site))                                # aiohttp: answers Range requests
 
-    async def index(request):
-        return web.FileResponse(site / "index.html")
-    rapp = web.Application()
-    rapp.router.add_get("/", index)
-    rapp.router.add_static("/", str(site))
+    async def seed_page(request):
+        return web.Response(text="<!doctype html><title>seed</title>", content_type="text/html")
     sapp = seed_server(pngs)
-    sapp.router.add_get("/", lambda r: web.Response(text="<!doctype html><title>seed</title>", content_type="text/html"))
-    runners = []
-
-    def serve():
-        asyncio.set_event_loop(loop)
-        for app, p in ((rapp, rport), (sapp, sport)):
-            r = web.AppRunner(app)
-            loop.run_until_complete(r.setup())
-            loop.run_until_complete(web.TCPSite(r, "127.0.0.1", p).start())
-            runners.append(r)
-        loop.run_forever()
-    threading.Thread(target=serve, daemon=True).start()
+    sapp.router.add_get("/", seed_page)
+    seed = AppThread(sapp)
+    rport, sport = ranged.port, seed.port
     ws = ServerThread([btf])
     time.sleep(1.0)
     size = btf.stat().st_size
@@ -299,10 +285,8 @@ def browser_transports(btf, pngs):
             b.close()
     finally:
         plain.terminate()
-        ws.stop()
-        for r in runners:
-            asyncio.run_coroutine_threadsafe(r.cleanup(), loop).result(10)
-        loop.call_soon_threadsafe(loop.stop)
+        for srv in (ws, ranged, seed):
+            srv.stop()
         shutil.rmtree(tmp, ignore_errors=True)
     return rows
 

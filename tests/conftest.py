@@ -77,20 +77,18 @@ def mi_eval(bsdf, uv, wi, wo):
     return np.asarray(mi_eval_dr(bsdf, uv, wi, wo).numpy()).T
 
 
-class ServerThread:
-    """The mi-btf app on 127.0.0.1:<free port> in a background thread."""
+class AppThread:
+    """An aiohttp application on 127.0.0.1:<free port>, served from a background thread."""
 
-    def __init__(self, paths, deflate=True):
+    def __init__(self, app):
         import asyncio
         import socket
         import threading
         from aiohttp import web
-        from mi_btf.server import make_app
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             self.port = s.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        app = make_app(paths, deflate)
         self.loop = asyncio.new_event_loop()
         started = threading.Event()
 
@@ -110,6 +108,55 @@ class ServerThread:
         import asyncio
         asyncio.run_coroutine_threadsafe(self.runner.cleanup(), self.loop).result(30)
         self.loop.call_soon_threadsafe(self.loop.stop)
+
+
+def static_app(folder, routes=()):
+    """aiohttp's static files of `folder` (they answer Range requests with 206), / its index.html,
+    and `routes` (path, handler) before them."""
+    from pathlib import Path
+    from aiohttp import web
+    app = web.Application()
+
+    async def index(request):
+        return web.FileResponse(Path(folder) / "index.html")
+    for path, handler in routes:
+        app.router.add_get(path, handler)
+    app.router.add_get("/", index)
+    app.router.add_static("/", str(folder))
+    return app
+
+
+class ServerThread(AppThread):
+    """The mi-btf app (`mi-btf serve` of `paths`) in a background thread."""
+
+    def __init__(self, paths, deflate=True):
+        from mi_btf.server import make_app
+        super().__init__(make_app(paths, deflate))
+
+
+def f32_image(b64, h, w):
+    """(h, w, 3) float32 of a base64 RGBA float32 image read back from a page."""
+    import base64
+    return np.frombuffer(base64.b64decode(b64), np.float32).reshape(h, w, 4)[..., :3]
+
+
+def probe_random_pairs(page, w: int, h: int, seed: int, tiling: float = 2.3):
+    """A page's ``window.miBtf.probePairs`` at w·h random (view, light) pairs (upper hemisphere,
+    z >= 0.02 before normalising), pixel (x, y) at uv = ((x, y) + 0.5) / (w, h) · tiling.
+    Returns the probed values (w·h, 3), uv, view and light."""
+    rng = np.random.default_rng(seed)
+
+    def dirs(n):
+        d = rng.normal(size=(n, 3))
+        d[:, 2] = np.abs(d[:, 2]) + 0.02
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    view, light = dirs(w * h), dirs(w * h)
+    y, x = np.mgrid[0:h, 0:w]
+    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * tiling
+    flat = np.concatenate([view, light]).ravel().tolist()
+    got = f32_image(page.evaluate(f"window.miBtf.probePairs({w}, {h}, {flat}, [{tiling}, {tiling}])"), h, w)
+    return got.reshape(-1, 3), uv, view, light
 
 
 def launch_chromium(playwright):

@@ -1,18 +1,16 @@
 """`mi-btf site` and the three.js BTFMaterial in headless Chromium: static hosting with and without
 Range requests, parity with the numpy decoder, three's own Lambert material as the oracle of the
 lighting (sun and uniform sky), a user's glTF model, and the README's own-page snippet."""
-import base64
 import re
 import socket
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import launch_chromium
+from conftest import AppThread, launch_chromium, probe_random_pairs, static_app
 from mi_btf.decode import decode
 from mi_btf.packed import read_packed
 
@@ -48,37 +46,11 @@ class PlainServer:
         self.proc.wait(10)
 
 
-class RangeServer:
-    """aiohttp's static files, which answer Range requests (206)."""
+class RangeServer(AppThread):
+    """The site as static files on a host that answers Range requests."""
 
     def __init__(self, folder):
-        import asyncio
-        from aiohttp import web
-        self.port = _port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        app = web.Application()
-
-        async def index(request):
-            return web.FileResponse(Path(folder) / "index.html")
-        app.router.add_get("/", index)
-        app.router.add_static("/", str(folder))
-        self.loop = asyncio.new_event_loop()
-        started = threading.Event()
-
-        def run():
-            asyncio.set_event_loop(self.loop)
-            self.runner = web.AppRunner(app)
-            self.loop.run_until_complete(self.runner.setup())
-            self.loop.run_until_complete(web.TCPSite(self.runner, "127.0.0.1", self.port).start())
-            started.set()
-            self.loop.run_forever()
-        threading.Thread(target=run, daemon=True).start()
-        started.wait(30)
-
-    def stop(self):
-        import asyncio
-        asyncio.run_coroutine_threadsafe(self.runner.cleanup(), self.loop).result(10)
-        self.loop.call_soon_threadsafe(self.loop.stop)
+        super().__init__(static_app(folder))
 
 
 @pytest.fixture(scope="module")
@@ -127,10 +99,6 @@ def _open(browser, url, query=""):
     return pg
 
 
-def _f32(b64, h, w):
-    return np.frombuffer(base64.b64decode(b64), np.float32).reshape(h, w, 4)[..., :3]
-
-
 def test_site_streams_over_either_host(served, cloth_btfz):
     kind, url, browser = served
     pg = _open(browser, url)
@@ -161,18 +129,7 @@ def test_material_matches_numpy_on_random_pairs(served, cloth_btfz):
         pytest.skip("one host is enough for the decode")
     pg = _open(browser, url, "?material=cloth16")
     p = read_packed(cloth_btfz)
-    w = h = 32
-    rng = np.random.default_rng(5)
-
-    def dirs(n):
-        d = rng.normal(size=(n, 3))
-        d[:, 2] = np.abs(d[:, 2]) + 0.02
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
-    view, light = dirs(w * h), dirs(w * h)
-    y, x = np.mgrid[0:h, 0:w]
-    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * 2.3
-    flat = np.concatenate([view, light]).ravel().tolist()
-    got = _f32(pg.evaluate(f"window.miBtf.probePairs({w}, {h}, {flat}, [2.3, 2.3])"), h, w).reshape(-1, 3)
+    got, uv, view, light = probe_random_pairs(pg, 32, 32, seed=5)
     ref = decode(p, uv, view, light)
     err = np.abs(got - ref)
     assert err.max() < 2e-3 and err.max() > 0, err.max()
@@ -269,39 +226,18 @@ def test_readme_snippet_runs_on_its_own_page(served, site, tmp_path):
     (site / "own.html").unlink()
 
 
-class Relay:
+class Relay(AppThread):
     """The site over HTTP with Range requests (or without: `ranges=False`), where the material
     file's answers can be cut: `drop(start, after)` makes the next request whose range starts at
     byte `start` send `after` bytes and drop the connection. `ranges` logs every (start, end,
     complete) it served."""
 
     def __init__(self, folder, ranges=True):
-        import asyncio
-        from aiohttp import web
         self.folder, self.allow_ranges = Path(folder), ranges
         self.ranges, self.drops = [], {}
         self.fail_listing = 0                         # answer materials.json with 503 this many times
-        self.port = _port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        app = web.Application()
-        app.router.add_get("/materials/{name}", self.material)
-        app.router.add_get("/materials.json", self.listing)
-        async def index(request):
-            return web.FileResponse(self.folder / "index.html")
-        app.router.add_get("/", index)
-        app.router.add_static("/", str(folder))
-        self.loop = asyncio.new_event_loop()
-        started = threading.Event()
-
-        def run():
-            asyncio.set_event_loop(self.loop)
-            self.runner = web.AppRunner(app)
-            self.loop.run_until_complete(self.runner.setup())
-            self.loop.run_until_complete(web.TCPSite(self.runner, "127.0.0.1", self.port).start())
-            started.set()
-            self.loop.run_forever()
-        threading.Thread(target=run, daemon=True).start()
-        started.wait(30)
+        super().__init__(static_app(folder, [("/materials/{name}", self.material),
+                                             ("/materials.json", self.listing)]))
 
     async def listing(self, request):
         from aiohttp import web
@@ -335,11 +271,6 @@ class Relay:
         await resp.write(data[a:b])
         self.ranges.append((a, b, True))
         return resp
-
-    def stop(self):
-        import asyncio
-        asyncio.run_coroutine_threadsafe(self.runner.cleanup(), self.loop).result(10)
-        self.loop.call_soon_threadsafe(self.loop.stop)
 
 
 def _pieces(path):
@@ -482,6 +413,12 @@ def test_serve_offers_the_site_over_its_websocket(cloth_btfz, browser):
         assert st["done"] and st["transport"] == "websocket" and st["received"] == size, st
         assert st["components"] == read_packed(cloth_btfz).meta["components"] + 1
         assert not errors, errors
+        import urllib.error
+        import urllib.request
+        for bad in ("/site/..%2F..%2F..%2Fetc%2Fpasswd", "/site/%2Fetc%2Fpasswd", "/site/vendor"):
+            with pytest.raises(urllib.error.HTTPError) as e:          # only the site's own files
+                urllib.request.urlopen(srv.url + bad, timeout=10)
+            assert e.value.code == 404, bad
     finally:
         pg.close()
         srv.stop()

@@ -1,10 +1,8 @@
 """The WebGL2 viewer in headless Chromium: shader parity and progressive streaming."""
-import base64
-
 import numpy as np
 import pytest
 
-from conftest import ServerThread, launch_chromium, mi_eval
+from conftest import ServerThread, f32_image, launch_chromium, mi_eval, probe_random_pairs
 from mi_btf import sampling
 from mi_btf.decode import decode
 from mi_btf.packed import read_packed
@@ -36,10 +34,6 @@ def page(cloth_btfz, cloth_16bit):
     srv.stop()
 
 
-def _f32(b64, h, w):
-    return np.frombuffer(base64.b64decode(b64), np.float32).reshape(h, w, 4)[..., :3]
-
-
 @pytest.mark.parametrize("which", ["8-bit", "16-bit"])
 def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, cloth_16bit, variant, which):
     """Probe pass (flat quad, constant texture-frame directions, level-0 bilinear):
@@ -61,7 +55,7 @@ def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, cloth_16bit, variant
     for (tv, pv), (tl, pl) in angles:
         v = sampling.angles_to_dirs(np.array([tv]), np.array([pv]))[0].astype(float)
         l = sampling.angles_to_dirs(np.array([tl]), np.array([pl]))[0].astype(float)
-        got = _f32(page.evaluate(f"window.miBtf.probe({w}, {h}, {v.tolist()}, {l.tolist()}, [1.7, 1.7])"), h, w)
+        got = f32_image(page.evaluate(f"window.miBtf.probe({w}, {h}, {v.tolist()}, {l.tolist()}, [1.7, 1.7])"), h, w)
         got = got.reshape(-1, 3)
         ref = decode(p, uv, np.tile(v, (len(uv), 1)), np.tile(l, (len(uv), 1)))
         worst = max(worst, np.abs(got - ref).max())
@@ -83,19 +77,7 @@ def test_shader_random_pairs(page, cloth_btfz, cloth_16bit, which):
     path = cloth_btfz if which == "8-bit" else cloth_16bit
     page.evaluate(f"window.miBtf.loadWhole({path.stem!r})")
     p = read_packed(path)
-    w = h = 32
-    rng = np.random.default_rng(21)
-
-    def dirs(n):
-        d = rng.normal(size=(n, 3))
-        d[:, 2] = np.abs(d[:, 2]) + 0.02
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-    view, light = dirs(w * h), dirs(w * h)
-    y, x = np.mgrid[0:h, 0:w]
-    uv = np.stack([(x.ravel() + 0.5) / w, (y.ravel() + 0.5) / h], 1) * 2.3
-    flat = np.concatenate([view, light]).ravel().tolist()
-    got = _f32(page.evaluate(f"window.miBtf.probePairs({w}, {h}, {flat}, [2.3, 2.3])"), h, w).reshape(-1, 3)
+    got, uv, view, light = probe_random_pairs(page, 32, 32, seed=21)
     ref = decode(p, uv, view, light)
     tol = 1e-5 * np.abs(ref).max() + 1e-6
     err = np.abs(got - ref)
@@ -118,7 +100,7 @@ def test_stream_progress_and_final_image(page, cloth_btfz):
     page.evaluate("window.miBtf.setMesh('plane')")
     page.evaluate("window.miBtf.setControls({ltheta: 40, lphi: 120, tiling: 2})")
     page.evaluate(f"window.miBtf.loadWhole({cloth_btfz.stem!r})")
-    full = _f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96)
+    full = f32_image(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96)
     page.evaluate(f"window.miBtf.startStream({cloth_btfz.stem!r}, 0, 1)")
     st = page.evaluate("window.miBtf.state")
     assert st["components"] == 1
@@ -136,16 +118,16 @@ def test_stream_progress_and_final_image(page, cloth_btfz):
     l = sampling.angles_to_dirs(np.array([50.0]), np.array([250.0]))[0].astype(float)
 
     def probe_error(k):
-        got = _f32(page.evaluate(f"window.miBtf.probe({w}, {h}, {v.tolist()}, {l.tolist()}, [1.3, 1.3])"), h, w)
+        got = f32_image(page.evaluate(f"window.miBtf.probe({w}, {h}, {v.tolist()}, {l.tolist()}, [1.3, 1.3])"), h, w)
         ref = decode(p, uv, np.tile(v, (len(uv), 1)), np.tile(l, (len(uv), 1)), components=k)
         return np.abs(got.reshape(-1, 3) - ref).max(), np.abs(ref - decode_full).max()
 
     decode_full = decode(p, uv, np.tile(v, (len(uv), 1)), np.tile(l, (len(uv), 1)))
-    errors = [np.sqrt(np.mean((_f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2))]
+    errors = [np.sqrt(np.mean((f32_image(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2))]
     probes = [probe_error(1)]
     for k in range(2, c + 1):
         page.evaluate(f"window.miBtf.startStream({cloth_btfz.stem!r}, {k}, {k})")
-        errors.append(np.sqrt(np.mean((_f32(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2)))
+        errors.append(np.sqrt(np.mean((f32_image(page.evaluate("window.miBtf.snapshot(96, 96)"), 96, 96) - full) ** 2)))
         probes.append(probe_error(k))
     st = page.evaluate("window.miBtf.state")
     assert st["percent"] == 100 and st["received"] == total and st["components"] == c
