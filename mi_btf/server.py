@@ -212,32 +212,41 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
 
 
 def _add_site(app, paths):
-    """The three.js viewer of `mi-btf site` at /site/, streaming the materials over /ws (where
-    three.js is installed; without it /site/ answers 404 and says why)."""
+    """The three.js viewer of `mi-btf site` at /site/, streaming the materials over /ws. Built
+    into a temporary folder on the first request for it, not at start-up; where three.js is not
+    installed (or esbuild fails) /site/ answers 404 and says why."""
     import tempfile
     from aiohttp import web
     from .site import find_three, write_site
-    tmp = tempfile.TemporaryDirectory(prefix="mi-btf-site-")
-    try:
-        site = write_site(Path(tmp.name) / "site", paths, find_three(), ws="/ws")
-    except OSError as e:                        # no three.js, or esbuild failed: the rest still serves
-        reason = str(e)
-        tmp.cleanup()
-        log.warning("no /site/: %s", reason)
+    state: dict = {}
+    lock = asyncio.Lock()
 
-        async def missing(request):
-            raise web.HTTPNotFound(text=f"no three.js viewer here: {reason}")
-        app.router.add_get("/site/{tail:.*}", missing)
-        return
+    def build():
+        tmp = tempfile.TemporaryDirectory(prefix="mi-btf-site-")
+        try:
+            return tmp, write_site(Path(tmp.name) / "site", paths, find_three(), ws="/ws").resolve()
+        except OSError as e:                    # no three.js, or esbuild failed: the rest still serves
+            tmp.cleanup()
+            log.warning("no /site/: %s", e)
+            return None, str(e)
 
-    async def site_index(request):
-        return web.FileResponse(site / "index.html")
+    async def site_file(request):
+        async with lock:
+            if not state:
+                state["tmp"], state["site"] = await asyncio.get_running_loop().run_in_executor(None, build)
+                app[SITE] = state               # kept with the app, removed with it
+        site = state["site"]
+        if isinstance(site, str):
+            raise web.HTTPNotFound(text=f"no three.js viewer here: {site}")
+        f = (site / (request.match_info["tail"] or "index.html")).resolve()
+        if not f.is_relative_to(site) or not f.is_file():
+            raise web.HTTPNotFound(text="not a file of the site")
+        return web.FileResponse(f)
+
     async def to_site(request):
         raise web.HTTPFound("/site/")
     app.router.add_get("/site", to_site)
-    app.router.add_get("/site/", site_index)
-    app.router.add_static("/site/", str(site))
-    app[SITE] = tmp                             # kept with the app, removed with it
+    app.router.add_get("/site/{tail:.*}", site_file)
 
 
 def _meshes() -> dict[str, bytes]:
