@@ -50,11 +50,12 @@ lowrank_raw({path!r}, {sampling!r}, {res}, {rank}, {noise}, progress=False)
 print(json.dumps({{"wall_s": time.perf_counter() - t, "peak_rss_mb": _peak(), **_maxmem}}))
 """
 
+#: a raw folder (compress.compress_file) or a DFMF file (compress.dfmf.compress_dfmf_file) to a packed file
 COMPRESS = """
 import json, time
-from compress import compress_file
+from {module} import {fn} as convert
 t = time.perf_counter()
-meta = compress_file({src!r}, {out!r}, subset_size={subset}, components={c}, progress=False)
+meta = convert({src!r}, {out!r}, subset_size={subset}, components={c}, progress=False)
 rep = meta["error_report"]
 print(json.dumps({{"wall_s": time.perf_counter() - t, "peak_rss_mb": _peak(), **_maxmem,
                    "rmse": rep["rmse"], "psnr_db": rep["psnr_db"], "rel_rmse_pct": rep["rel_rmse_pct"]}}))
@@ -82,17 +83,6 @@ t = time.perf_counter()
 import_btf({src!r}, {out!r}, progress=False)
 print(json.dumps({{"wall_s": time.perf_counter() - t, "peak_rss_mb": _peak(), **_maxmem}}))
 """
-
-DIRECT = """
-import json, time
-from compress.dfmf import compress_dfmf_file
-t = time.perf_counter()
-meta = compress_dfmf_file({src!r}, {out!r}, subset_size={subset}, components={c}, progress=False)
-rep = meta["error_report"]
-print(json.dumps({{"wall_s": time.perf_counter() - t, "peak_rss_mb": _peak(), **_maxmem,
-                   "rmse": rep["rmse"], "psnr_db": rep["psnr_db"], "rel_rmse_pct": rep["rel_rmse_pct"]}}))
-"""
-
 
 def log(*a):
     print(*a, file=sys.stderr, flush=True)
@@ -123,7 +113,8 @@ def case_store(tmp: Path, name: str, sampling: str, res: int, repeats: int, keep
     raw, g = generated(tmp, name, sampling, res)
     runs = []
     for i in range(repeats):
-        r = run_measured(COMPRESS.format(src=str(raw), out=str(tmp / f"{name}.btfz"), subset=n, c=C_ALL),
+        r = run_measured(COMPRESS.format(module="compress", fn="compress_file", src=str(raw),
+                                         out=str(tmp / f"{name}.btfz"), subset=n, c=C_ALL),
                          sample=True)
         log(f"  compress {name} #{i}: {r}")
         runs.append(r)
@@ -230,11 +221,13 @@ def dfmf_file(path: Path, rank: int = 4, seed: int = 0) -> Path:
 
 def case_dfmf(tmp: Path) -> list[dict]:
     btf = dfmf_file(tmp / "ubo2014.btf")
-    direct = run_measured(DIRECT.format(src=str(btf), out=str(tmp / "direct.btfz"), subset=3, c=12), sample=True)
+    direct = run_measured(COMPRESS.format(module="compress.dfmf", fn="compress_dfmf_file", src=str(btf),
+                                         out=str(tmp / "direct.btfz"), subset=3, c=12), sample=True)
     log(f"  direct: {direct}")
     imp = run_measured(IMPORT.format(src=str(btf), out=str(tmp / "imported.raw")), sample=True)
     log(f"  import: {imp}")
-    comp = run_measured(COMPRESS.format(src=str(tmp / "imported.raw"), out=str(tmp / "via.btfz"), subset=3, c=12),
+    comp = run_measured(COMPRESS.format(module="compress", fn="compress_file", src=str(tmp / "imported.raw"),
+                                       out=str(tmp / "via.btfz"), subset=3, c=12),
                         sample=True)
     log(f"  compress imported: {comp}")
     shutil.rmtree(tmp / "imported.raw")
