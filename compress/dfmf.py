@@ -52,7 +52,8 @@ def _factors(path, hd):
     return out
 
 
-def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8, quant: str = "layer",
+def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: int = 8, quant: str = "layer",
+                  version: int = packed.VERSION,
                   progress: bool = True):
     """Compress a DFMF file (colour model 0) without a raw BTF. Returns (tensors, metadata)
     for :func:`mi_btf.packed.write_packed`; arguments as :func:`compress.compress`. BLAS runs
@@ -60,10 +61,11 @@ def compress_dfmf(path, subset_size: int = 3, components: int = 8, bits: int = 8
     wherever it runs."""
     from .passes import one_blas_thread
     with one_blas_thread():
-        return _compress_dfmf(path, subset_size, components, bits, quant, progress)
+        return _compress_dfmf(path, subset_size, 8 if components is None else components, bits, quant,
+                              version, progress)
 
 
-def _compress_dfmf(path, subset_size, components, bits, quant, progress):
+def _compress_dfmf(path, subset_size, components, bits, quant, version, progress):
     path = Path(path)
     check_options(bits, quant, components)
     hd = read_header(path)
@@ -93,7 +95,7 @@ def _compress_dfmf(path, subset_size, components, bits, quant, progress):
 
     groups = view_subsets(v_count, subset_size)
     n_sub, c1 = len(groups), components + 1
-    out = Subsets(components, n_sub, h, w, v_count, lt, bits, quant)
+    out = Subsets(components, n_sub, h, w, v_count, lt, bits, quant, version)
     bar = tqdm(total=n_sub + v_count, desc=f"compress {path.name}", unit="step", disable=not progress, leave=False)
     for s, views in enumerate(groups):
         b = b_of(views)
@@ -129,12 +131,12 @@ def _compress_dfmf(path, subset_size, components, bits, quant, progress):
         sum_sq += a2
         bar.update(1)
     bar.close()
-    info = dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant,
+    info = dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant, version=out.version,
                 sampling={}, encoder={"method": "exact", "power_iters": 0, "oversample": 0, "seed": 0},
                 source={"kind": "bonn-dfmf", "file": path.name, "conversion": "from the factors",
                         "colour_model": 0, "cosine_in_data": hd["cosine_in_data"],
                         "rgb_scale": hd["rgb_scale"].tolist(), "setup": hd["strings"][0]})
-    return assemble(out.L, out.L_range, R, view_subset, vd, ld, sq, sum_sq, peak, info)
+    return assemble(out, vd, ld, sq, sum_sq, peak, info)
 
 
 def compress_dfmf_file(path, out_path, **kw) -> dict:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import math
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from mi_btf.raw import COLOUR_SPACE, CONVENTION, FormatError, RawBTF, open_raw
 
 from .passes import Pass, Progress, ViewReader, lockstep, run, wave_views, waves
 from .pca import exact_job, passes, randomized_job
-from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, seed_ranges, split_seed
+from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, quantize_r, quantize_step, seed_ranges, split_seed
 from .report import prefix_sq_errors, summarize
 
 METHODS = ("randomized", "exact")
@@ -39,21 +40,36 @@ def check_options(bits: int, quant: str, components: int):
 
 class Subsets:
     """The tensors a packed file is filled with, subset by subset: L (C+1, S, H, W)
-    quantized, L_range (C+1, S, 2), R (C+1, V, Lt, 3) float16, view_subset (V,), and the
-    decoded layers of each subset, lhat[s] (H·W, C+1) float32, for the error report."""
+    quantized, L_range (C+1, S, 2), R (C+1, V, Lt, 3) float16 as the readers see it,
+    view_subset (V,), and the decoded layers of each subset, lhat[s] (H·W, C+1) float32,
+    for the error report. Version 2 also keeps R quantized (R_q uint8, R_range (C+1, V, 2));
+    `step` (value units) quantizes every layer with one step
+    (:func:`compress.quantize.quantize_step`) instead of a range per layer, and R with the
+    steps of :meth:`r_step`."""
 
     def __init__(self, components: int, n_sub: int, h: int, w: int, v_count: int, lt: int, bits: int,
-                 quant: str):
+                 quant: str, version: int = packed.VERSION, step: float | None = None):
         self.c1, self.lt, self.bits, self.quant = components + 1, lt, bits, quant
+        self.version, self.step = version, step
         self.L = np.zeros((self.c1, n_sub, h, w), dtype=np.uint8 if bits == 8 else np.uint16)
         self.L_range = np.zeros((self.c1, n_sub, 2), dtype=np.float32)
         self.R = np.zeros((self.c1, v_count, lt, 3), dtype=np.float16)
+        self.R_q = np.zeros((self.c1, v_count, lt, 3), dtype=np.uint8)
+        self.R_range = np.zeros((self.c1, v_count, 2), dtype=np.float32)
         self.view_subset = np.zeros(v_count, dtype=np.int32)
         self.lhat = []
 
+    def r_step(self, us, step):
+        """(C+1,) R steps under rate control (:func:`compress.rate.r_steps`)."""
+        from .rate import r_steps
+        sigma2 = np.zeros(self.c1)
+        sigma2[1:us.shape[1] + 1] = (np.asarray(us, np.float64) ** 2).sum(axis=0)
+        return r_steps(sigma2, step)
+
     def store(self, s: int, views, mean, us, vt):
         """Quantize subset s (its views, texel mean (H·W,), U_kΣ_k (H·W, k), V_kᵀ (k, cols))
-        into the tensors: L = [m | UΣ], R = [1; Vᵀ] (the thesis' split first for quant 'seed')."""
+        into the tensors: L = [m | UΣ], R = [1; Vᵀ] (the thesis' split first for quant 'seed');
+        layers beyond k are zero, in L and R."""
         c1, lt = self.c1, self.lt
         self.view_subset[views] = s
         k = us.shape[1]
@@ -63,10 +79,19 @@ class Subsets:
         layers[0], layers[1:k + 1] = mean, us.T
         rmat = np.zeros((c1, len(views) * lt * 3))
         rmat[0], rmat[1:k + 1] = 1.0, vt
-        q, rng = quantize_layers(layers, self.bits, seed_ranges(c1) if self.quant == "seed" else None)
+        if self.step is not None:
+            q, rng = quantize_step(layers, self.step, self.bits)
+        else:
+            q, rng = quantize_layers(layers, self.bits, seed_ranges(c1) if self.quant == "seed" else None)
         self.L[:, s] = q.reshape(self.L.shape[:1] + self.L.shape[2:])
         self.L_range[:, s] = rng
-        self.R[:, views] = rmat.reshape(c1, len(views), lt, 3).astype(np.float16)
+        if self.version >= 2:
+            rstep = None if self.step is None else self.r_step(us, self.step)
+            rq, rr = quantize_r(rmat.reshape(c1, len(views), lt * 3), step=rstep)
+            self.R_q[:, views], self.R_range[:, views] = rq.reshape(c1, len(views), lt, 3), rr
+            self.R[:, views] = packed.dequantize_r(self.R_q[:, views], rr)
+        else:
+            self.R[:, views] = rmat.reshape(c1, len(views), lt, 3).astype(np.float16)
         self.lhat.append(dequantize_layers(q, rng, self.bits).T)        # (H·W, C+1) float32
 
 
@@ -89,47 +114,107 @@ def report_add(x, y):
     return x[0] + y[0], x[1] + y[1], max(x[2], y[2]), min(x[3], y[3])
 
 
-def compress_job(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int = 8,
+def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
                  method: str = "randomized", quant: str = "layer", power_iters: int = 2,
-                 oversample: int = 8, seed: int = 0):
+                 oversample: int = 8, seed: int = 0, version: int = packed.VERSION,
+                 target_bytes: int | None = None, target_psnr: float | None = None):
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
     then the error report's pass; returns (tensors, metadata)."""
+    rate = target_bytes is not None or target_psnr is not None
+    if components is None:
+        components = RATE_COMPONENTS if rate else 8
     check_options(bits, quant, components)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    if version not in packed.VERSIONS:
+        raise ValueError(f"format version must be one of {packed.VERSIONS}, not {version}")
+    if rate and (version < 2 or quant != "layer"):
+        raise ValueError("--bytes and --psnr write version-2 files with quant 'layer'")
+    if target_bytes is not None and target_psnr is not None:
+        raise ValueError("give --bytes or --psnr, not both")
     v_count, lt, h, w = raw.shape
     groups = view_subsets(v_count, subset_size)
-    c1 = components + 1
-    out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant)
     reader = ViewReader(raw)
     if method == "exact":
-        jobs = [exact_job(reader, views, components) for views in groups]
+        jobs = [exact_job(reader, views, components, stats=rate) for views in groups]
     else:
-        jobs = [randomized_job(reader, views, h * w, lt * 3, components, oversample, power_iters, seed + s)
-                for s, views in enumerate(groups)]
+        jobs = [randomized_job(reader, views, h * w, lt * 3, components, oversample, power_iters, seed + s,
+                               stats=rate) for s, views in enumerate(groups)]
     pcas = []
     for wave in waves([len(g) for g in groups], wave_views()):        # bounded state: a wave at a time
         pcas += yield from lockstep([jobs[s] for s in wave])
-    for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
-        out.store(s, views, mean, us, vt)
-    R, lhat = out.R, out.lhat
+    encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
+    source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
+    info = dict(subset_size=int(len(groups[0])), bits=bits, quant=quant, sampling=raw.meta.get("sampling", {}),
+                encoder=encoder, source=source, version=version)
+    if rate:
+        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr)
+    else:
+        out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant, version)
+        for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
+            out.store(s, views, mean, us, vt)
+        info["components"] = components
+    sq, sum_sq, peak = yield from report_job(raw, groups, out)
+    return assemble(out, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak, info)
 
-    # Error report: decode what the file holds (quantized L, float16 R) against the raw data.
+
+RATE_COMPONENTS = 48           #: components per subset the rate control chooses from (--components)
+
+
+def report_job(raw: RawBTF, groups, out: Subsets):
+    """Job of the error report: decode what the file holds (quantized L, R as the readers see
+    it) against the raw data; returns (prefix squared errors, Σ x², peak)."""
+    v_count, lt = raw.shape[:2]
+    c1, R, lhat = out.c1, out.R, out.lhat
     grams = [x.astype(np.float64).T @ x.astype(np.float64) for x in lhat]
-    parts = yield [Pass(reader, [int(v) for v in views], report_kernel, shared=(lhat[s], grams[s]),
+    parts = yield [Pass(ViewReader(raw), [int(v) for v in views], report_kernel, shared=(lhat[s], grams[s]),
                         per=[(int(v), np.asarray(R[:, v], np.float64).reshape(c1, lt * 3)) for v in views],
                         reduce=report_add)
                    for s, views in enumerate(groups)]
     sq, sum_sq, peak, bad = functools.reduce(report_add, parts)
     if bad < v_count:
         raise FormatError(raw.path / "values" if raw.path else "raw BTF", f"view {bad} has non-finite values")
+    return sq, sum_sq, max(peak, 0.0)
 
-    encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
-    source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
-    return assemble(out.L, out.L_range, R, out.view_subset, raw.view_dirs, raw.light_dirs, sq, sum_sq,
-                    max(peak, 0.0),
-                    dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant,
-                         sampling=raw.meta.get("sampling", {}), encoder=encoder, source=source))
+
+def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr):
+    """Subsets filled as :func:`compress.rate.plan` chooses for the target, with the byte
+    target corrected (up to 3 times) by the size the coded file actually has. A job, so
+    that it composes with the others, though it reads nothing."""
+    from . import rate
+    v_count, lt, h, w = raw.shape
+    bits = info["bits"]
+    subs = [rate.Subset(views, m, us, vt, energy, lt, bits)
+            for views, (m, us, vt, (energy, _)) in zip(groups, pcas)]
+    peak = max(p for *_, (_, p) in pcas)
+    count = v_count * lt * h * w * 3
+    fixed = 0
+    for attempt in range(5):
+        p = rate.plan(subs, count, peak, fixed, target_bytes=target_bytes, target_psnr=target_psnr)
+        c = max(p["ks"])
+        out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=p["step"])
+        for s, (views, (mean, us, vt, _)) in enumerate(zip(groups, pcas)):
+            k = p["ks"][s]
+            out.store(s, views, mean, us[:, :k], vt[:k])
+        info["components"] = c
+        info["encoder"] = {**info["encoder"], "rate": {
+            "step": p["step"], "lambda": p["lambda"], "target_bytes": target_bytes, "target_psnr": target_psnr,
+            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]]}}
+        size = file_size(out, raw.view_dirs, raw.light_dirs, info)
+        if target_bytes is None or size <= target_bytes:
+            break
+        fixed += size - p["bytes"] if attempt == 0 else size - target_bytes    # what the estimate missed
+    return out
+    yield                                                             # a generator: a job without passes
+
+
+def file_size(out: Subsets, view_dirs, light_dirs, info) -> int:
+    """Bytes of the file these subsets make (its error report estimated as a zero one of the
+    same length, which differs from the real one by some bytes of JSON)."""
+    c1 = out.c1
+    zero = np.zeros(c1)
+    tensors, meta = assemble(out, view_dirs, light_dirs, zero + 1.0, 1.0, 1.0, info)
+    return 8 + len(json.dumps(meta, sort_keys=True)) + 256 + sum(len(x) for x in tensors.values())
 
 
 def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> int:
@@ -137,36 +222,59 @@ def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> i
     return raw.shape[0] * (passes(method, power_iters) + 1)
 
 
-def compress(raw: RawBTF, subset_size: int = 3, components: int = 8, bits: int = 8,
+def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
-             oversample: int = 8, seed: int = 0, progress: bool = True):
+             oversample: int = 8, seed: int = 0, progress: bool = True, version: int = packed.VERSION,
+             target_bytes: int | None = None, target_psnr: float | None = None):
     """Compress an opened raw BTF. Returns (tensors, metadata) for :func:`packed.write_packed`.
 
     subset_size: views per PCA (1 .. V; V = all views at once).
-    components: C, principal components per subset (the mean is layer 0).
+    components: C, principal components per subset (the mean is layer 0); default 8, or
+    with a target the most any subset may get (48).
     bits: 8 or 16 bits per stored L value. method: 'randomized' (streamed) or
     'exact' (full SVD of the whole subset matrix, as the seed).
     quant: 'layer' (per-layer ranges) or 'seed' (the thesis' fixed ×10 scheme).
+    version: packed format version written (2: deflate-coded, 8-bit R; 1: as mi-btf 0.1).
+    target_bytes / target_psnr: rate control (:mod:`compress.rate`): the step and the
+    component count of every subset chosen for at most this many file bytes, or at
+    least this PSNR (dB).
     The passes run as Dask graphs on the active scheduler (:mod:`compress.passes`).
     """
-    job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed)
+    job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
+                       version, target_bytes, target_psnr)
     with Progress(reads_of(raw, method, power_iters), "compress", progress) as bar:
         return run(job, bar)
 
 
-def assemble(L, L_range, R, view_subset, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tuple[dict, dict]:
-    """(tensors, metadata) of a packed file from its quantized L, ranges, R, subset map and
-    directions, the prefix squared errors ``sq``, the raw's Σ x² and peak, and ``info``
-    (components, subset_size, bits, quant, sampling, encoder, source)."""
+def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tuple[dict, dict]:
+    """(tensors, metadata) of a packed file from the filled subsets `out`, the directions,
+    the prefix squared errors ``sq``, the raw's Σ x² and peak, and ``info`` (components,
+    subset_size, bits, quant, sampling, encoder, source, version). Version 2 tensors are
+    coded (:func:`mi_btf.packed.code_tensors`); the report's byte counts are what the file
+    holds."""
+    L = out.L
     c1, n_sub, h, w = L.shape
-    v_count, lt = R.shape[1:3]
+    v_count, lt = out.R.shape[1:3]
+    version = info.get("version", packed.VERSION)
     components = info["components"]
     view_tri, light_tri = triangulate(view_dirs), triangulate(light_dirs)
-    tensors = {"L": L, "L_range": L_range, "R": R, "view_subset": view_subset,
+    tensors = {"L": L, "L_range": out.L_range, "R": out.R, "view_subset": out.view_subset,
                "view_dirs": np.asarray(view_dirs, np.float32), "light_dirs": np.asarray(light_dirs, np.float32),
                **packed.tables_of("view", view_tri), **packed.tables_of("light", light_tri)}
-    nbytes = {"L": L.nbytes, "R": R.nbytes}
-    nbytes["payload"] = sum(t.nbytes for t in tensors.values())
+    extra = {}
+    if version >= 2:
+        factor = preview_factor(h, w)
+        tensors.update(R=out.R_q, R_range=out.R_range, preview=preview_layer(L[0], factor))
+        coded, chunks = packed.code_tensors(tensors)
+        nbytes = {"L": sum(chunks["layers"][0::2]), "R": sum(chunks["layers"][1::2])}
+        nbytes["payload"] = sum(len(x) for x in coded.values())
+        extra = {"r_bits": packed.R_BITS, "preview_factor": factor,
+                 "triangles": {"view": len(view_tri.planes), "light": len(light_tri.planes)},
+                 "coding": {"codec": packed.CODEC, "chunks": chunks}}
+        tensors = coded
+    else:
+        nbytes = {"L": L.nbytes, "R": out.R.nbytes}
+        nbytes["payload"] = sum(t.nbytes for t in tensors.values())
     nbytes["tables"] = nbytes["payload"] - nbytes["L"] - nbytes["R"]
     count = v_count * lt * h * w * 3
     prefix = summarize(sq, count, sum_sq, peak)
@@ -175,7 +283,7 @@ def assemble(L, L_range, R, view_subset, view_dirs, light_dirs, sq, sum_sq, peak
               "ratio_uint8": count / nbytes["payload"]}
     del report["components"]
     meta = {
-        "format": packed.FORMAT, "version": packed.VERSION,
+        "format": packed.FORMAT, "version": version,
         "height": h, "width": w, "views": v_count, "lights": lt,
         "components": components, "subsets": n_sub, "subset_size": info["subset_size"],
         "bits": info["bits"], "quantization": info["quant"],
@@ -186,8 +294,32 @@ def assemble(L, L_range, R, view_subset, view_dirs, light_dirs, sq, sum_sq, peak
         "encoder": info["encoder"],
         "source": info["source"],
         "error_report": report,
+        **extra,
     }
     return tensors, meta
+
+
+def preview_factor(h: int, w: int) -> int:
+    """Version 2: the preview's downsampling factor, 4 (1/16 of the mean layer's texels),
+    less for grids under 4 texels a side."""
+    f = 4
+    while f > 1 and min(h, w) < f:
+        f //= 2
+    return f
+
+
+def preview_layer(q0: np.ndarray, f: int) -> np.ndarray:
+    """(S, ⌈H/f⌉, ⌈W/f⌉) preview of the quantized mean layer q0 (S, H, W): the rounded mean
+    of each f × f block (blocks cut by the edge average the texels they hold); it decodes
+    with L_range[0] like L[0]."""
+    s, h, w = q0.shape
+    ph, pw = -(-h // f), -(-w // f)
+    acc = np.zeros((s, ph, pw))
+    cnt = np.zeros((ph, pw))
+    rows, cols = np.arange(h) // f, np.arange(w) // f
+    np.add.at(acc, (slice(None), rows[:, None], cols[None, :]), q0.astype(np.float64))
+    np.add.at(cnt, (rows[:, None], cols[None, :]), 1.0)
+    return np.rint(acc / cnt).astype(q0.dtype)
 
 
 def compress_file(raw_path, out_path, scheduler: str | None = None, **kw) -> dict:
@@ -211,7 +343,7 @@ def _import_kernel(path, out):
     return str(import_btf(path, out, progress=False))
 
 
-DFMF_OPTIONS = ("subset_size", "components", "bits", "quant")     #: the options a DFMF conversion takes
+DFMF_OPTIONS = ("subset_size", "components", "bits", "quant", "version")     #: the options a DFMF conversion takes
 
 
 def input_kind(path) -> str:
@@ -241,6 +373,9 @@ def file_job(src, tmp_dir, expect, subset_size=3, **kw):
         n_views = len(read_header(src)["views"])
         size = _subset_size(src, subset_size, n_views)
         expect(n_views)
+        if kw.get("target_bytes") is not None or kw.get("target_psnr") is not None:
+            raise ValueError(f"{src}: --bytes and --psnr need a raw BTF; a DFMF file converts from its factors "
+                             "at a fixed --components (or import it with 'mi-btf import' first)")
         opts = {k: v for k, v in kw.items() if k in DFMF_OPTIONS}
         [[out]] = yield [Pass(None, [0], _dfmf_kernel, shared=(str(src), {**opts, "subset_size": size}),
                             weight=n_views)]

@@ -31,19 +31,29 @@ import numpy as np
 from .passes import Pass, add
 
 
-def pca_exact(blocks: list[np.ndarray], k: int):
-    """Mean (R,), L-part U_kΣ_k (R, k) and V_kᵀ (k, cols) of hstack(blocks)."""
+def pca_exact(blocks: list[np.ndarray], k: int, stats: bool = False):
+    """Mean (R,), L-part U_kΣ_k (R, k) and V_kᵀ (k, cols) of hstack(blocks); with `stats`
+    also (‖A − m 1ᵀ‖², max A), what the rate control of :mod:`compress.rate` needs."""
     a = np.hstack(blocks).astype(np.float64)
+    peak = float(a.max())
     m = a.mean(axis=1)
     a -= m[:, None]
+    energy = float(np.vdot(a, a))
     u, s, vt = np.linalg.svd(a, full_matrices=False)
     k = min(k, len(s))
-    return m, u[:, :k] * s[:k], vt[:k]
+    out = m, u[:, :k] * s[:k], vt[:k]
+    return (*out, (energy, peak)) if stats else out
 
 
 def start_kernel(b: np.ndarray, omega_j: np.ndarray):
-    """Pass 1 of view block b (rows, w): (row sums (rows,), b Ω_j (rows, ell)), float64."""
-    return b.sum(axis=1, dtype=np.float64), (b @ omega_j).astype(np.float64)
+    """Pass 1 of view block b (rows, w): (row sums (rows,), b Ω_j (rows, ell), Σ b², max b), float64."""
+    b64 = b.astype(np.float64)
+    return b.sum(axis=1, dtype=np.float64), (b @ omega_j).astype(np.float64), float(np.vdot(b64, b64)), float(b.max())
+
+
+def start_add(x, y):
+    """Combine two :func:`start_kernel` results (sums, and the largest value)."""
+    return x[0] + y[0], x[1] + y[1], x[2] + y[2], max(x[3], y[3])
 
 
 def power_kernel(b: np.ndarray, qf: np.ndarray, mq: np.ndarray):
@@ -57,13 +67,13 @@ def project_kernel(b: np.ndarray, qf: np.ndarray, qm: np.ndarray):
     return (qf.T @ b).astype(np.float64) - qm[:, None]
 
 
-def exact_kernel(reader, views, k: int):
+def exact_kernel(reader, views, k: int, stats: bool = False):
     """The whole subset read and decomposed at once (:func:`pca_exact`): one task."""
-    return pca_exact([reader(v) for v in views], k)
+    return pca_exact([reader(v) for v in views], k, stats)
 
 
 def randomized_job(reader, views, rows: int, width: int, k: int, oversample: int = 8, power_iters: int = 2,
-                   seed: int = 0):
+                   seed: int = 0, stats: bool = False):
     """Job (compress.passes) of the randomized PCA of the views' column blocks ((rows, width)
     float32 each), in ``power_iters + 2`` passes; returns as :func:`pca_exact`."""
     rng = np.random.default_rng(seed)
@@ -72,7 +82,7 @@ def randomized_job(reader, views, rows: int, width: int, k: int, oversample: int
     omega = rng.standard_normal((ncols, ell)).astype(np.float32)
     per = [(omega[j * width:(j + 1) * width],) for j in range(len(views))]
     # Pass 1: row sums (the mean m) and A Ω together; then Y = B Ω = A Ω − m (1ᵀ Ω).
-    [(rowsum, y)] = yield [Pass(reader, list(views), start_kernel, per=per, reduce=add)]
+    [(rowsum, y, a2, peak)] = yield [Pass(reader, list(views), start_kernel, per=per, reduce=start_add)]
     m = rowsum / ncols
     y = y - np.outer(m, omega.sum(axis=0, dtype=np.float64))
     # Power iterations Y ← B Bᵀ Q, one pass each.
@@ -86,12 +96,13 @@ def randomized_job(reader, views, rows: int, width: int, k: int, oversample: int
     [parts] = yield [Pass(reader, list(views), project_kernel, shared=(q.astype(np.float32), q.T @ m))]
     ut, s, vt = np.linalg.svd(np.hstack(parts), full_matrices=False)
     k = min(k, len(s))
-    return m, (q @ ut[:, :k]) * s[:k], vt[:k]
+    out = m, (q @ ut[:, :k]) * s[:k], vt[:k]
+    return (*out, (max(a2 - ncols * float(m @ m), 0.0), peak)) if stats else out
 
 
-def exact_job(reader, views, k: int):
+def exact_job(reader, views, k: int, stats: bool = False):
     """Job of :func:`pca_exact` over the views: one task that reads them all."""
-    [[out]] = yield [Pass(None, [0], exact_kernel, shared=(reader, list(views), k), weight=len(views))]
+    [[out]] = yield [Pass(None, [0], exact_kernel, shared=(reader, list(views), k, stats), weight=len(views))]
     return out
 
 

@@ -54,3 +54,41 @@ def seed_ranges(n_layers: int) -> np.ndarray:
     r = np.tile(np.array([[-0.1, 0.2]], dtype=np.float32), (n_layers, 1))
     r[0] = (0.0, 1.0)
     return r
+
+
+def quantize_r(r: np.ndarray, levels: int = 255, step: np.ndarray | None = None):
+    """Version 2 weights: (C+1, V, M) float rows → q (C+1, V, M) uint8 and ranges (C+1, V, 2)
+    float32 (offset, scale) with R = offset + scale · q / 255 (:func:`mi_btf.packed.dequantize_r`).
+    Each (component, view) slice gets `levels` + 1 evenly spaced values over its [min, max],
+    or, with `step` ((C+1,) value units per component), that step where it needs at most
+    255 levels (fewer levels, fewer bytes after deflate)."""
+    r = np.asarray(r, dtype=np.float64)
+    lo, hi = r.min(axis=2), r.max(axis=2)
+    span = hi - lo
+    if step is None:
+        scale = span * (255.0 / levels)
+    else:
+        scale = 255.0 * np.maximum(np.asarray(step, np.float64)[:, None], span / 255.0)
+    scale = np.where(span > 0, scale, 0.0)
+    ranges = np.stack([lo, scale], axis=2).astype(np.float32)
+    off, sc = ranges[..., :1].astype(np.float64), ranges[..., 1:].astype(np.float64)
+    q = np.where(sc > 0, np.rint((r - off) / np.where(sc > 0, sc, 1.0) * 255.0), 0)
+    return np.clip(q, 0, 255).astype(np.uint8), ranges
+
+
+def quantize_step(layers: np.ndarray, step: float, bits: int):
+    """Quantize (K, N) layers with one uniform `step` (value units): q (K, N) and ranges (K, 2)
+    with x̂ = offset + scale · q / qmax as for :func:`quantize_layers` (scale = step · qmax).
+    The offset is a multiple of the step, so that 0 decodes to 0 up to float32 rounding (the zero layers of a
+    subset with fewer components, and the centre of every component's values). A layer
+    whose span needs more than 2^bits levels of `step` gets the coarser step span / qmax
+    from its min; a constant layer gets scale 0. (A dead zone around 0 was measured and
+    gained nothing: ±0.02 dB at equal bytes on cloth and stone.)"""
+    qmax = (1 << bits) - 1
+    x = np.asarray(layers, dtype=np.float64)
+    lo, hi = x.min(axis=1), x.max(axis=1)
+    off = step * np.floor(lo / step)
+    fits = (hi - off) / step <= qmax
+    off = np.where(fits, off, lo)
+    scale = np.where(hi > lo, np.where(fits, step * qmax, hi - lo), 0.0)
+    return quantize_layers(x, bits, np.stack([off, scale], axis=1))

@@ -12,7 +12,7 @@ import os
 import sys
 import traceback
 
-from .cliargs import HelpFormatter, add, int_range
+from .cliargs import HelpFormatter, add, float_range, int_range
 
 
 #: Modules with an ``add_commands(subparsers)`` function, in --help order.
@@ -44,7 +44,8 @@ def cmd_compress(a):
     t0 = time.perf_counter()
     metas = compress_files(a.inputs, outputs, scheduler=a.scheduler, progress=not a.quiet,
                            subset_size=a.subset, components=a.components, bits=a.bits, method=a.method,
-                           quant=a.quant, power_iters=a.power_iters, seed=a.seed)
+                           quant=a.quant, power_iters=a.power_iters, seed=a.seed, version=a.format_version,
+                           target_bytes=a.bytes, target_psnr=a.psnr)
     wall = time.perf_counter() - t0
     for out, meta in zip(outputs, metas):
         print(f"wrote {out} ({os.path.getsize(out) / 1e6:.3f} MB): {meta['subsets']} subsets of "
@@ -104,8 +105,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dask.distributed scheduler to run on, e.g. tcp://127.0.0.1:8786 (default: the local "
                         "threaded scheduler)")
     p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset (1 .. views), or 'all'")
-    p.add_argument("--components", "-C", type=int_range(0, 4096), default=8,
-                   help="principal components per subset, 0 .. 4096")
+    p.add_argument("--components", "-C", type=int_range(0, 4096), default=None,
+                   help="principal components per subset, 0 .. 4096 (default: 8; with --bytes or --psnr the "
+                        "most a subset may get, default 48)")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--bytes", type=int_range(1024, 2 ** 50), metavar="N",
+                        help="rate control: the component count of every subset and the quantization step "
+                             "that give the best PSNR in at most N file bytes (docs/format.md §3.8)")
+    target.add_argument("--psnr", type=float_range(1.0, 200.0), metavar="DB",
+                        help="rate control: the fewest bytes for at least this PSNR (dB, against the raw)")
+    p.add_argument("--format-version", type=int, choices=(1, 2), default=2,
+                   help="packed format version to write: 2 (deflate-coded, 8-bit R, a preview layer) or 1 "
+                        "(read by mi-btf 0.1)")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per stored layer value")
     p.add_argument("--method", choices=("randomized", "exact"), default="randomized",
                    help="streamed randomized SVD, or the full SVD of each subset (as in the thesis)")

@@ -34,7 +34,11 @@ from .interp import Triangulation
 from .raw import COLOUR_SPACE, CONVENTION, FormatError, is_int, parse_json
 
 FORMAT = "mi-btf"
-VERSION = 1
+VERSION = 2                      #: the version written
+VERSIONS = (1, 2)                #: the versions read
+CODEC = "deflate"                #: version 2: every tensor is zlib streams (RFC 1950), see docs/format.md §3.8
+R_BITS = 8                       #: version 2: bits per stored R value
+MAX_INFLATE = 1032               #: deflate expands at most 1032-fold (RFC 1951's longest match per 2 bits)
 SUFFIX = ".btfz"
 MAX_HEADER = 16 << 20            # bytes of JSON header a reader accepts
 _ST_DTYPES = {"U8": np.uint8, "U16": np.uint16, "I32": np.int32, "F16": np.float16, "F32": np.float32}
@@ -64,6 +68,8 @@ class PackedBTF:
     meta: dict
     offsets: dict = field(default_factory=dict)
     path: Path | None = None
+    chunks: dict = field(default_factory=dict)       #: version 2: name -> [(begin, end)] of each stream
+    preview: np.ndarray | None = None                #: version 2: (S, h, w) coarse mean layer, as L
 
     @property
     def components(self) -> int:
@@ -80,8 +86,15 @@ class PackedBTF:
         rng = np.asarray(self.L_range[: k + 1], dtype=np.float32)
         return rng[:, :, 0, None, None] + rng[:, :, 1, None, None] * (q / np.float32(self.qmax))
 
+    @property
+    def version(self) -> int:
+        return int(self.meta["version"])
+
     def component_range(self, k: int) -> tuple[int, int]:
-        """Absolute byte range of layer k (0 = mean) of every subset in the file."""
+        """Absolute byte range of layer k (0 = mean) of every subset in the file (version 2:
+        its deflate stream)."""
+        if self.version >= 2:
+            return self.chunks["layers"][2 * k]
         begin, end = self.offsets["L"]
         step = (end - begin) // self.L.shape[0]
         return begin + k * step, begin + (k + 1) * step
@@ -95,18 +108,82 @@ def tables_of(prefix: str, tri: Triangulation) -> dict[str, np.ndarray]:
     return {f"{prefix}_{t}": getattr(tri, t) for t in TABLES}
 
 
-def write_packed(path, tensors: dict[str, np.ndarray], meta: dict) -> Path:
+#: Version 2: the order of the tensors in the file, which is the order a stream sends them in:
+#: everything a first preview needs, then the layers component by component.
+V2_ORDER = ("L_range", "R_range", "view_subset", "view_dirs", "light_dirs",
+            *(f"{pre}_{t}" for pre in ("view", "light") for t in TABLES), "preview", "layers")
+
+
+def code_tensors(tensors: dict[str, np.ndarray]) -> tuple[dict[str, bytes], dict[str, list[int]]]:
+    """Version 2 coding (docs/format.md §3.8): each tensor of `tensors` (logical arrays:
+    L (C+1, S, H, W), R (C+1, V, Lt, 3) uint8, L_range, R_range, preview, the direction
+    tables) as zlib streams. L and R become one tensor ``layers`` of 2(C+1) streams, L[k]
+    then R[k] for k = 0 … C; every other tensor is one stream. Returns (name -> coded bytes
+    in file order, name -> stream sizes)."""
+    import zlib
+    parts = {}
+    for name in V2_ORDER:
+        if name == "layers":
+            L, R = tensors["L"], tensors["R"]
+            parts[name] = [x for k in range(len(L)) for x in (L[k], R[k])]
+        else:
+            parts[name] = [tensors[name]]
+    coded, chunks = {}, {}
+    for name, arrays in parts.items():
+        streams = [zlib.compress(shuffle(a), 9) for a in arrays]
+        coded[name], chunks[name] = b"".join(streams), [len(x) for x in streams]
+    return coded, chunks
+
+
+def shuffle(a: np.ndarray) -> bytes:
+    """Version 2 stream content: the little-endian bytes of `a` by byte plane (every value's
+    byte 0, then every value's byte 1, …; for one-byte types the bytes themselves), which
+    deflate codes better (the high bytes of small values are mostly equal)."""
+    b = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).view(np.uint8)
+    return np.ascontiguousarray(b.reshape(-1, a.dtype.itemsize).T).tobytes()
+
+
+def unshuffle(data: bytes, dtype) -> np.ndarray:
+    """Inverse of :func:`shuffle`: flat array of `dtype` (little-endian) from its byte planes."""
+    dt = np.dtype(dtype).newbyteorder("<")
+    planes = np.frombuffer(data, np.uint8).reshape(dt.itemsize, -1)
+    return np.ascontiguousarray(planes.T).view(dt).ravel()
+
+
+def _write_v2(path, coded: dict[str, bytes], meta: dict):
+    """A safetensors file of U8 tensors in the order of `coded` (safetensors' own writer
+    sorts them by name); the header is padded with spaces to a multiple of 8 bytes, as
+    safetensors does."""
+    header, off = {}, 0
+    for name, data in coded.items():
+        header[name] = {"dtype": "U8", "shape": [len(data)], "data_offsets": [off, off + len(data)]}
+        off += len(data)
+    header["__metadata__"] = {"mi_btf": json.dumps(meta, sort_keys=True, allow_nan=False)}
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    with open(path, "wb") as f:
+        f.write(len(text).to_bytes(8, "little"))
+        f.write(text)
+        for data in coded.values():
+            f.write(data)
+
+
+def write_packed(path, tensors: dict, meta: dict) -> Path:
     """Write tensors + metadata as a safetensors file, atomically.
 
-    The result is re-opened with :func:`read_packed` before it is renamed into
-    place, so a file that would not validate is never written.
+    Version 1: `tensors` are the arrays of docs/format.md §3.4. Version 2: the coded
+    bytes of :func:`code_tensors` (and `meta` holds their stream sizes). The result is
+    re-opened with :func:`read_packed` before it is renamed into place, so a file that
+    would not validate is never written.
     """
-    from safetensors.numpy import save_file
-
     path = Path(path)
-    arrays = {k: np.ascontiguousarray(v) for k, v in tensors.items()}
     with atomic_path(path) as tmp:
-        save_file(arrays, str(tmp), metadata={"mi_btf": json.dumps(meta, sort_keys=True, allow_nan=False)})
+        if meta.get("version") == 2:
+            _write_v2(tmp, tensors, meta)
+        else:
+            from safetensors.numpy import save_file
+            arrays = {k: np.ascontiguousarray(v) for k, v in tensors.items()}
+            save_file(arrays, str(tmp), metadata={"mi_btf": json.dumps(meta, sort_keys=True, allow_nan=False)})
         read_packed(tmp, _name=path)
     return path
 
@@ -143,7 +220,8 @@ OBJECT_FIELDS = {
     "interpolation": ({"method": _STR, "grid": _STR, "grid_size": _NAT, "walk_steps": _NAT, "extension": _STR},
                       {}),
     "encoder": ({"method": (lambda v: v in ("randomized", "exact"), "'randomized' or 'exact'"),
-                 "power_iters": _NAT, "oversample": _NAT, "seed": _INT}, {}),
+                 "power_iters": _NAT, "oversample": _NAT, "seed": _INT},
+                {"rate": (lambda v: isinstance(v, dict), "an object")}),
     "source": ({}, None),                       # free form
 }
 _REPORT_ROW = {"components": _NAT, "rmse": _NUM, "rel_rmse_pct": _NUM, "psnr_db": _NUM_OR_NULL}
@@ -178,8 +256,9 @@ def check_meta(name, meta: dict) -> dict:
     for key, want in (("format", FORMAT), ("convention", CONVENTION), ("colour_space", COLOUR_SPACE)):
         if meta.get(key) != want or not isinstance(meta.get(key), str):
             _fail(name, f"metadata field '{key}' is {_short(meta.get(key))}, expected {want!r}")
-    if not is_int(meta.get("version")) or meta["version"] != VERSION:
-        _fail(name, f"metadata field 'version' is {_short(meta.get('version'))}; this reader reads version {VERSION}")
+    if not is_int(meta.get("version")) or meta["version"] not in VERSIONS:
+        _fail(name, f"metadata field 'version' is {_short(meta.get('version'))}; this reader reads versions "
+                    f"{', '.join(map(str, VERSIONS))}")
     if not is_int(meta.get("bits")) or meta["bits"] not in (8, 16):
         _fail(name, f"metadata field 'bits' is {_short(meta.get('bits'))}, expected the integer 8 or 16")
     if meta.get("quantization") not in ("layer", "seed"):
@@ -207,7 +286,48 @@ def check_meta(name, meta: dict) -> dict:
             if row["components"] != k:
                 _fail(name, f"metadata field 'error_report.prefix[{k}].components' is {row['components']}")
         _check_object(name, "error_report.bytes", rep["bytes"], {b: _COUNT for b in _REPORT_BYTES}, {})
+    if meta["version"] >= 2:
+        _check_v2(name, meta, c)
+    elif "rate" in meta["encoder"]:
+        _fail(name, "metadata field 'encoder.rate' is a version 2 field, in a version 1 file")
     return meta
+
+
+_SIZES = (lambda v: isinstance(v, list) and 1 <= len(v) <= 8194 and all(is_int(x) and 1 <= x < 1 << 40 for x in v),
+          "a list of 1 to 8194 stream sizes >= 1")
+_TRI = (lambda v: is_int(v) and 1 <= v <= 1 << 20, "an integer in 1 .. 2^20")
+_RATE = {"step": _NUM, "lambda": _NUM_OR_NULL, "target_bytes": (lambda v: v is None or is_int(v), "an integer or null"),
+         "target_psnr": _NUM_OR_NULL, "r_scale": _NUM,
+         "subset_components": (lambda v: isinstance(v, list) and all(is_int(x) and x >= 0 for x in v),
+                               "a list of integers >= 0")}
+
+
+def _check_v2(name, meta: dict, c: int):
+    """The metadata fields of version 2 (docs/format.md §3.8)."""
+    if not is_int(meta.get("r_bits")) or meta["r_bits"] != R_BITS:
+        _fail(name, f"metadata field 'r_bits' is {_short(meta.get('r_bits'))}, expected the integer {R_BITS}")
+    f = meta.get("preview_factor")
+    if not is_int(f) or f not in (1, 2, 4, 8, 16, 32, 64):
+        _fail(name, f"metadata field 'preview_factor' is {_short(f)}, expected a power of two 1 .. 64")
+    _check_object(name, "triangles", meta.get("triangles"), {"view": _TRI, "light": _TRI}, {})
+    coding = _check_object(name, "coding", meta.get("coding"),
+                           {"codec": (lambda v: v == CODEC, repr(CODEC)),
+                            "chunks": (lambda v: isinstance(v, dict), "an object")}, {})
+    chunks = coding["chunks"]
+    for key in V2_ORDER:
+        if key not in chunks:
+            _fail(name, f"metadata field 'coding.chunks.{key}' is missing")
+    for key, sizes in chunks.items():
+        if key not in V2_ORDER:
+            _fail(name, f"metadata field 'coding.chunks' names an unknown tensor {_short(key)}")
+        if not _SIZES[0](sizes):
+            _fail(name, f"metadata field 'coding.chunks.{key}' is {_short(sizes)}; expected {_SIZES[1]}")
+        want = 2 * (c + 1) if key == "layers" else 1
+        if len(sizes) != want:
+            _fail(name, f"metadata field 'coding.chunks.{key}' has {len(sizes)} streams, expected {want}")
+    enc = meta["encoder"]
+    if "rate" in enc:
+        _check_object(name, "encoder.rate", enc["rate"], {}, _RATE)
 
 
 def read_header(path, _name=None) -> tuple[dict, dict, int]:
@@ -282,31 +402,8 @@ def read_header(path, _name=None) -> tuple[dict, dict, int]:
     return header, meta, start
 
 
-def read_packed(path, _name=None) -> PackedBTF:
-    """Open and fully validate a packed BTF file (see ``docs/format.md``)."""
-    path = Path(path)
-    name = Path(_name) if _name else path
-    if path.is_dir():
-        if (path / "btf.json").is_file():
-            _fail(name, "is a raw BTF folder, not a packed file; make one with "
-                        f"'mi-btf compress {name} -o {name.with_suffix(SUFFIX).name}'")
-        _fail(name, "is a folder, not a packed file")
-    if not path.is_file():
-        raise FormatError(name, "no such file")
-    header, meta, start = read_header(path, name)
-    check_meta(name, meta)
-    h, w, v, lt = meta["height"], meta["width"], meta["views"], meta["lights"]
-    c, s = meta["components"], meta["subsets"]
-
-    ldt = "U8" if meta["bits"] == 8 else "U16"
-    expect = {
-        "L": (ldt, [c + 1, s, h, w]),
-        "L_range": ("F32", [c + 1, s, 2]),
-        "R": ("F16", [c + 1, v, lt, 3]),
-        "view_subset": ("I32", [v]),
-        "view_dirs": ("F32", [v, 3]),
-        "light_dirs": ("F32", [lt, 3]),
-    }
+def _map_v1(path, name, header, start, expect):
+    """Version 1: check the tensors against `expect` (plus the tables' own shapes) and map them."""
     for pre in ("view", "light"):
         t = header.get(f"{pre}_planes", {}).get("shape", [None])[0]
         g = header.get(f"{pre}_grid", {}).get("shape", [None])[0]
@@ -333,12 +430,136 @@ def read_packed(path, _name=None) -> PackedBTF:
         offsets[key] = (start + b, start + e)
         dt = np.dtype(_ST_DTYPES[ent["dtype"]]).newbyteorder("<")
         arr[key] = np.frombuffer(mm, dtype=dt, count=math.prod(ent["shape"]), offset=start + b).reshape(ent["shape"])
+    return arr, offsets
 
-    for key in ("L_range", "R", "view_dirs", "light_dirs", "view_planes", "light_planes"):
+
+def _inflate_v2(path, name, header, meta, start, expect):
+    """Version 2: every tensor of `expect` is a U8 tensor of zlib streams (sizes in
+    ``coding.chunks``) that inflate to exactly the logical bytes; ``layers`` holds L[k], R[k]
+    for k = 0 … C. Nothing is allocated before the coded sizes bound it (deflate expands at
+    most 1032-fold). Returns (logical arrays, name -> [(begin, end)] absolute stream ranges)."""
+    import zlib
+    sizes = meta["coding"]["chunks"]
+    extra = sorted(set(header) - set(V2_ORDER))
+    if extra:
+        _fail(name, f"unknown tensors {_short(extra)}")
+    logical = {k: v for k, v in expect.items() if k not in ("L", "R")}
+    logical["layers"] = None
+    streams, out = {}, {}
+    for key in V2_ORDER:
+        ent = header.get(key)
+        if ent is None:
+            _fail(name, f"tensor '{key}' is missing")
+        total = sum(sizes[key])
+        if ent["dtype"] != "U8" or ent["shape"] != [total]:
+            _fail(name, f"tensor '{key}' is {ent['dtype']}{ent['shape']}, expected U8[{total}] "
+                        "(the sum of its streams in 'coding.chunks')")
+        b = start + ent["data_offsets"][0]
+        ranges = []
+        for n in sizes[key]:
+            ranges.append((b, b + n))
+            b += n
+        streams[key] = ranges
+    def nbytes(dt, shape):
+        return math.prod(shape) * np.dtype(_ST_DTYPES[dt]).itemsize
+    want = {k: [nbytes(*expect[k])] for k in logical if k != "layers"}
+    c1 = expect["L"][1][0]
+    want["layers"] = [nbytes(expect[t][0], expect[t][1][1:]) for _ in range(c1) for t in ("L", "R")]
+    for key, ranges in streams.items():
+        for i, ((b, e), n) in enumerate(zip(ranges, want[key])):
+            if n > MAX_INFLATE * (e - b) + 64:
+                _fail(name, f"tensor '{key}' stream {i}: {e - b} bytes cannot inflate to the {n} bytes "
+                            "the metadata gives")
+    with open(path, "rb") as f:
+        def inflate(key, i, b, e, n):
+            f.seek(b)
+            d = zlib.decompressobj()
+            try:
+                data = d.decompress(f.read(e - b), n)
+            except zlib.error as err:
+                _fail(name, f"tensor '{key}' stream {i} does not inflate ({err})")
+            if len(data) != n or not d.eof or d.unused_data or d.unconsumed_tail:
+                _fail(name, f"tensor '{key}' stream {i} inflates to other than the {n} bytes of its "
+                            "shape (or holds bytes after its end)")
+            return data
+        for key in want:
+            if key == "layers":
+                parts = [inflate(key, i, b, e, n) for i, ((b, e), n) in enumerate(zip(streams[key], want[key]))]
+                for j, t in enumerate(("L", "R")):
+                    dt, shape = expect[t]
+                    out[t] = np.concatenate([unshuffle(x, _ST_DTYPES[dt]) for x in parts[j::2]]).reshape(shape)
+            else:
+                (b, e), = streams[key]
+                dt, shape = expect[key]
+                out[key] = unshuffle(inflate(key, 0, b, e, want[key][0]), _ST_DTYPES[dt]).reshape(shape)
+    return out, streams
+
+
+def dequantize_r(q: np.ndarray, r_range: np.ndarray) -> np.ndarray:
+    """Version 2: (C+1, V, Lt, 3) float16 weights from stored R q (uint8) and R_range
+    (C+1, V, 2) = (offset, scale): R = float16(offset + scale · q / 255), computed in float32."""
+    qmax = np.float32((1 << R_BITS) - 1)
+    rng = np.asarray(r_range, np.float32)
+    return (rng[:, :, None, None, 0] + rng[:, :, None, None, 1] * (np.asarray(q, np.float32) / qmax)
+            ).astype(np.float16)
+
+
+def read_packed(path, _name=None) -> PackedBTF:
+    """Open and fully validate a packed BTF file (see ``docs/format.md``)."""
+    path = Path(path)
+    name = Path(_name) if _name else path
+    if path.is_dir():
+        if (path / "btf.json").is_file():
+            _fail(name, "is a raw BTF folder, not a packed file; make one with "
+                        f"'mi-btf compress {name} -o {name.with_suffix(SUFFIX).name}'")
+        _fail(name, "is a folder, not a packed file")
+    if not path.is_file():
+        raise FormatError(name, "no such file")
+    header, meta, start = read_header(path, name)
+    check_meta(name, meta)
+    h, w, v, lt = meta["height"], meta["width"], meta["views"], meta["lights"]
+    c, s = meta["components"], meta["subsets"]
+
+    ldt = "U8" if meta["bits"] == 8 else "U16"
+    expect = {
+        "L": (ldt, [c + 1, s, h, w]),
+        "L_range": ("F32", [c + 1, s, 2]),
+        "R": ("F16", [c + 1, v, lt, 3]),
+        "view_subset": ("I32", [v]),
+        "view_dirs": ("F32", [v, 3]),
+        "light_dirs": ("F32", [lt, 3]),
+    }
+    chunks = {}
+    if meta["version"] >= 2:
+        expect["R"] = ("U8", [c + 1, v, lt, 3])
+        expect["R_range"] = ("F32", [c + 1, v, 2])
+        f = meta["preview_factor"]
+        expect["preview"] = (ldt, [s, -(-h // f), -(-w // f)])
+        g = meta["interpolation"]["grid_size"]
+        if not 1 <= g <= 4096:
+            _fail(name, f"metadata field 'interpolation.grid_size' is {g}, expected 1 .. 4096")
+        for pre in ("view", "light"):
+            t = meta["triangles"][pre]
+            expect.update({f"{pre}_planes": ("F32", [t, 3, 3]), f"{pre}_index": ("I32", [t, 3]),
+                           f"{pre}_adj": ("I32", [t, 3]), f"{pre}_grid": ("I32", [g, g])})
+        arr, chunks = _inflate_v2(path, name, header, meta, start, expect)
+        offsets = {k: (start + ent["data_offsets"][0], start + ent["data_offsets"][1]) for k, ent in header.items()}
+    else:
+        arr, offsets = _map_v1(path, name, header, start, expect)
+
+    finite = ["L_range", "R", "view_dirs", "light_dirs", "view_planes", "light_planes"]
+    if meta["version"] >= 2:
+        finite[1] = "R_range"
+    for key in finite:
         if not np.all(np.isfinite(arr[key])):
             _fail(name, f"tensor '{key}' has non-finite values")
-    if np.any(arr["L_range"][..., 1] < 0):
-        _fail(name, "tensor 'L_range' has a negative scale")
+    for key in finite[:2]:
+        if key.endswith("_range") and np.any(arr[key][..., 1] < 0):
+            _fail(name, f"tensor '{key}' has a negative scale")
+    if meta["version"] >= 2:
+        arr["R"] = dequantize_r(arr["R"], arr["R_range"])
+        if not np.all(np.isfinite(arr["R"])):
+            _fail(name, "tensor 'R_range' gives weights beyond float16")
     sub = arr["view_subset"]
     if sub.min() < 0 or sub.max() >= s or len(np.unique(sub)) != s:
         _fail(name, f"tensor 'view_subset' must map views onto all of 0..{s - 1}")
@@ -362,4 +583,4 @@ def read_packed(path, _name=None) -> PackedBTF:
     return PackedBTF(L=arr["L"], L_range=arr["L_range"], R=arr["R"], view_subset=sub,
                      view_dirs=arr["view_dirs"], light_dirs=arr["light_dirs"],
                      view_tri=tri("view"), light_tri=tri("light"), meta=meta,
-                     offsets=offsets, path=name)
+                     offsets=offsets, path=name, chunks=chunks, preview=arr.get("preview"))

@@ -1,0 +1,138 @@
+r"""Rate–distortion control: the configuration of a packed file for a byte or PSNR target.
+
+Given the PCA of every subset s to C_max components (texel means m_s, L-parts
+U Σ with column energies σ²_sj, weights V_sᵀ) and the energy E_s = ‖A_s − m_s 1ᵀ‖²
+of its centred data, a configuration is a layer step Δ (value units, one for the
+whole file: equal quantization noise in every layer is what minimises the squared
+error for a given entropy) and a component count k_s per subset. Its squared error
+and size are predicted without reading the data again:
+
+.. math::
+
+    \mathrm{SSE} \approx \sum_s \Big[E_s - \sum_{j \le k_s} σ^2_{sj}
+        + \sum_{j \le k_s} \tfrac{Δ_{sj}^2}{12} N \|R_{sj}\|^2
+        + \sum_{j \le k_s} σ^2_{sj} \sum_{v} n_v \tfrac{δ_{sjv}^2}{12}\Big],
+    \qquad
+    \mathrm{bytes} \approx \sum_{s, j \le k_s} \big(N\,H_{sj}(Δ) + n\,H^R_{sj}\big)/8 + \text{tables},
+
+with N texels, Δ_sj the layer's actual step (coarser where 2^bits levels of Δ do
+not span it), ‖R_s0‖² = columns, ‖R_sj‖² = 1, δ_sjv the R step of view v
+(R_SCALE · Δ / σ_sj, coarser where 255 levels do not span the slice), H the order-0 entropies (bits per value) of the quantized
+layer and weights, which deflate reaches closely. Component j of subset s is kept
+where its gain per byte is at least λ; λ is bisected for the target, for every Δ of
+a half-octave grid, and the best Δ is kept (:func:`plan`). The encoder then codes the
+file and corrects the byte target by what the entropy estimate missed
+(:func:`compress.encoder.compress_job`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .quantize import quantize_r, quantize_step
+
+R_SCALE = 5.0                    #: R step = R_SCALE · Δ / σ_j (measured on cloth and stone: 5 beats 1, 2, 4, 8 and 63 fixed levels)
+STREAM_OVERHEAD = 24             #: bytes a zlib stream adds (header, checksum, block headers), about
+STEPS_PER_OCTAVE = 4
+
+
+def r_steps(sigma2: np.ndarray, step: float) -> np.ndarray:
+    """(1 + K,) R step of each component for layer step `step`: R_SCALE · step / σ_j (an R
+    entry multiplies a column of norm σ_j, an L value a unit row, so at R_SCALE = 1 both add
+    the same error; the measured optimum of R_SCALE is 5). The mean's R = 1 is exact."""
+    return R_SCALE * step / np.sqrt(np.maximum(sigma2, 1e-300))
+
+
+def entropy_bits(q: np.ndarray) -> float:
+    """Order-0 entropy of the integers q, in bits per value."""
+    counts = np.bincount(np.asarray(q, np.int64).ravel())
+    p = counts[counts > 0] / q.size
+    return float(-(p * np.log2(p)).sum())
+
+
+class Subset:
+    """The rate-control view of one subset: its layers and weights as the encoder would
+    store them, with their costs and gains."""
+
+    def __init__(self, views, mean, us, vt, energy, lt: int, bits: int):
+        self.views, self.energy, self.bits = np.asarray(views), float(energy), bits
+        self.layers = np.vstack([mean[None], np.asarray(us).T]).astype(np.float64)      # (1 + K, N)
+        self.sigma2 = np.concatenate([[0.0], (self.layers[1:] ** 2).sum(axis=1)])
+        n, cols = self.layers.shape[1], vt.shape[1]
+        self.rmat = np.vstack([np.ones((1, cols)), vt]).reshape(len(vt) + 1, len(views), lt * 3)
+        self.r_norm2 = np.concatenate([[cols], np.ones(len(vt))])
+        self.n = n
+
+    def at_step(self, step: float):
+        """(bytes (1 + K,), noise (1 + K,)) of each layer and its weights at layer step `step`."""
+        q, rng = quantize_step(self.layers, step, self.bits)
+        qmax = (1 << self.bits) - 1
+        actual = rng[:, 1].astype(np.float64) / qmax
+        lbytes = np.array([entropy_bits(x) * self.n / 8 for x in q])
+        rq, rr = quantize_r(self.rmat, step=r_steps(self.sigma2, step))
+        rbytes = np.array([entropy_bits(x) * x.size / 8 for x in rq])
+        delta = rr[..., 1].astype(np.float64) / 255.0                          # (1 + K, views)
+        r_noise = self.sigma2 * self.rmat.shape[2] * (delta ** 2).sum(axis=1) / 12
+        noise = actual ** 2 / 12 * self.n * self.r_norm2 + r_noise
+        return lbytes + rbytes, noise
+
+
+def _choose(costs, gains, lam):
+    """k_s per subset: the components whose gain per byte is at least λ (mean always kept)."""
+    return [int(np.sum(g[1:] >= lam * c[1:])) for c, g in zip(costs, gains)]
+
+
+def _totals(costs, gains, noises, subsets, ks):
+    nbytes = sum(c[0] + c[1:k + 1].sum() for c, k in zip(costs, ks))
+    sse = sum(s.energy - s.sigma2[1:k + 1].sum() + nz[:k + 1].sum() for s, nz, k in zip(subsets, noises, ks))
+    return nbytes + STREAM_OVERHEAD * 2 * (max(ks) + 1), max(sse, 0.0)
+
+
+def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, target_bytes: int | None = None,
+         target_psnr: float | None = None) -> dict:
+    """The step Δ and counts k_s for a target: at most `target_bytes` (best predicted PSNR)
+    or at least `target_psnr` dB (fewest predicted bytes). count: values in the BTF; peak:
+    its largest value; fixed_bytes: the file's bytes besides layers and weights.
+
+    Returns {"step", "lambda", "ks", "bytes", "psnr"} (predicted bytes and PSNR)."""
+    if (target_bytes is None) == (target_psnr is None):
+        raise ValueError("give exactly one of target_bytes and target_psnr")
+    spread = max(float(np.abs(s.layers).max()) for s in subsets) or 1.0
+    steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
+    best = None
+    for step in steps:
+        costs, noises = zip(*(s.at_step(step) for s in subsets))
+        gains = [s.sigma2 - nz for s, nz in zip(subsets, noises)]
+        ratios = np.concatenate([g[1:] / np.maximum(c[1:], 1e-9) for g, c in zip(gains, costs)])
+        lo, hi = -1.0, float(ratios.max(initial=0.0)) + 1.0       # λ = lo keeps every component, hi none
+
+        def at(lam):
+            ks = _choose(costs, gains, lam)
+            nbytes, sse = _totals(costs, gains, noises, subsets, ks)
+            psnr = 20 * math.log10(peak / math.sqrt(sse / count)) if sse > 0 and peak > 0 else math.inf
+            return ks, nbytes + fixed_bytes, psnr
+
+        def fits(r):
+            return r[1] <= target_bytes if target_bytes is not None else r[2] >= target_psnr
+        if not fits(at(lo)) and target_psnr is not None:
+            cand = (lo, *at(lo))                                   # the target is out of reach: all components
+        elif not fits(at(hi)) and target_bytes is not None:
+            continue                                               # even the means do not fit at this step
+        else:
+            # bisection: fits(at(hi)) for bytes targets; fits(at(lo)) for PSNR targets
+            for _ in range(40):
+                mid = (lo + hi) / 2
+                if fits(at(mid)) == (target_bytes is not None):
+                    hi = mid
+                else:
+                    lo = mid
+            lam = hi if target_bytes is not None else lo
+            cand = (lam, *at(lam))
+        key = -cand[3] if target_bytes is not None else (not fits(cand[1:]), cand[2], -cand[3])
+        if best is None or (key < best[0]):
+            best = (key, step, cand)
+    if best is None:
+        raise ValueError(f"no configuration fits in {target_bytes} bytes: the mean layers alone need more")
+    _, step, (lam, ks, nbytes, psnr) = best
+    return {"step": step, "lambda": lam, "ks": ks, "bytes": int(nbytes), "psnr": psnr}
