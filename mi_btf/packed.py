@@ -70,6 +70,7 @@ class PackedBTF:
     path: Path | None = None
     chunks: dict = field(default_factory=dict)       #: version 2: name -> [(begin, end)] of each stream
     preview: np.ndarray | None = None                #: version 2: (S, h, w) coarse mean layer, as L
+    R_range: np.ndarray | None = None                #: version 2: (C+1, V, 2) (offset, scale) of the stored R
 
     @property
     def components(self) -> int:
@@ -500,8 +501,9 @@ def dequantize_r(q: np.ndarray, r_range: np.ndarray) -> np.ndarray:
     (C+1, V, 2) = (offset, scale): R = float16(offset + scale · q / 255), computed in float32."""
     qmax = np.float32((1 << R_BITS) - 1)
     rng = np.asarray(r_range, np.float32)
-    return (rng[:, :, None, None, 0] + rng[:, :, None, None, 1] * (np.asarray(q, np.float32) / qmax)
-            ).astype(np.float16)
+    with np.errstate(over="ignore"):                  # beyond float16: inf, which the reader refuses
+        return (rng[:, :, None, None, 0] + rng[:, :, None, None, 1] * (np.asarray(q, np.float32) / qmax)
+                ).astype(np.float16)
 
 
 def read_packed(path, _name=None) -> PackedBTF:
@@ -583,4 +585,5 @@ def read_packed(path, _name=None) -> PackedBTF:
     return PackedBTF(L=arr["L"], L_range=arr["L_range"], R=arr["R"], view_subset=sub,
                      view_dirs=arr["view_dirs"], light_dirs=arr["light_dirs"],
                      view_tri=tri("view"), light_tri=tri("light"), meta=meta,
-                     offsets=offsets, path=name, chunks=chunks, preview=arr.get("preview"))
+                     offsets=offsets, path=name, chunks=chunks, preview=arr.get("preview"),
+                     R_range=arr.get("R_range"))

@@ -52,31 +52,48 @@ class Material:
         return {"op": "header", "material": self.name, "meta": self.meta, "tensors": self.tensors,
                 "file_bytes": self.size, "tables_bytes": small_bytes,
                 "layer_bytes": [sum(e - b for b, e in r) for r in self.layers],
+                "L_bytes": [r[0][1] - r[0][0] for r in self.layers],
                 "L_layer_bytes": self.layers[0][0][1] - self.layers[0][0][0], "components": len(self.layers) - 1}
 
 
 def load_material(path) -> Material:
-    """Validate a packed file and index its byte ranges (nothing is decoded)."""
-    from .packed import _NP_TO_ST, read_packed, tables_of
+    """Validate a packed file and index its byte ranges (nothing is decoded). Version 2: the
+    ranges are the coded streams, sent as they are; ``tensors`` gives each table's logical
+    dtype and shape besides its coded bytes."""
+    from .packed import _NP_TO_ST, V2_ORDER, read_packed, tables_of
     p = read_packed(path)
     st = lambda a: _NP_TO_ST[a.dtype.newbyteorder("<")]
     path = Path(path)
-    order = sorted((k for k in p.offsets if k not in ("L", "R")), key=lambda k: p.offsets[k][0])
-    tensors, small, off = {}, [], 0
     arrays = {"L_range": p.L_range, "view_subset": p.view_subset, "view_dirs": p.view_dirs,
               "light_dirs": p.light_dirs}
     arrays.update(tables_of("view", p.view_tri) | tables_of("light", p.light_tri))
-    for k in order:
-        b, e = p.offsets[k]
-        a = arrays[k]
-        tensors[k] = {"dtype": st(a), "shape": list(a.shape), "offset": off, "bytes": e - b}
-        small.append((b, e))
-        off += e - b
-    tensors["L"] = {"dtype": st(p.L), "shape": list(p.L.shape)}
-    tensors["R"] = {"dtype": st(p.R), "shape": list(p.R.shape)}
-    r0, r1 = p.offsets["R"]
-    rk = (r1 - r0) // (p.components + 1)                 # R is component-major too
-    layers = [[p.component_range(k), (r0 + k * rk, r0 + (k + 1) * rk)] for k in range(p.components + 1)]
+    tensors, small, off = {}, [], 0
+    if p.version >= 2:
+        arrays["preview"] = p.preview
+        order = [k for k in V2_ORDER if k != "layers"]
+        for k in order:
+            b, e = p.offsets[k]
+            dt = "F32" if k == "R_range" else st(arrays[k])
+            shape = [p.components + 1, p.meta["views"], 2] if k == "R_range" else list(arrays[k].shape)
+            tensors[k] = {"dtype": dt, "shape": shape, "offset": off, "bytes": e - b, "codec": "deflate"}
+            small.append((b, e))
+            off += e - b
+        tensors["R"] = {"dtype": "U8", "shape": list(p.R.shape), "codec": "deflate"}
+        lr = p.chunks["layers"]
+        layers = [[lr[2 * k], lr[2 * k + 1]] for k in range(p.components + 1)]
+    else:
+        order = sorted((k for k in p.offsets if k not in ("L", "R")), key=lambda k: p.offsets[k][0])
+        for k in order:
+            b, e = p.offsets[k]
+            a = arrays[k]
+            tensors[k] = {"dtype": st(a), "shape": list(a.shape), "offset": off, "bytes": e - b}
+            small.append((b, e))
+            off += e - b
+        tensors["R"] = {"dtype": st(p.R), "shape": list(p.R.shape)}
+        r0, r1 = p.offsets["R"]
+        rk = (r1 - r0) // (p.components + 1)                 # R is component-major too
+        layers = [[p.component_range(k), (r0 + k * rk, r0 + (k + 1) * rk)] for k in range(p.components + 1)]
+    tensors["L"] = {"dtype": st(p.L), "shape": list(p.L.shape)} | ({"codec": "deflate"} if p.version >= 2 else {})
     return Material(path.stem, path, p.meta, tensors, small, layers, path.stat().st_size)
 
 

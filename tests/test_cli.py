@@ -40,7 +40,7 @@ def files(tmp_path_factory):
 
 #: (arguments with {root} for the fixture folder, text the one error line must contain)
 CASES = [
-    ("info {root}/bad.btfz", "bad.btfz: tensor 'L': data_offsets"),
+    ("info {root}/bad.btfz", "bad.btfz: tensor 'layers': data_offsets"),
     ("info {root}/a_dir", "a_dir: is a folder"),
     ("info {root}/t.raw", "is a raw BTF folder, not a packed file"),
     ("info {root}/missing.btfz", "missing.btfz: no such file"),
@@ -64,7 +64,7 @@ CASES = [
     ("generate -o {root}/g.raw --noise nan", "argument --noise: nan is outside"),
     ("generate -o {root}/a_file", "a_file: is a file; give the name of the folder"),
     ("site {root}/site {root}/missing.btfz", "missing.btfz: no such file"),
-    ("site {root}/site {root}/bad.btfz", "bad.btfz: tensor 'L': data_offsets"),
+    ("site {root}/site {root}/bad.btfz", "bad.btfz: tensor 'layers': data_offsets"),
     ("site {root}/a_file {root}/t.btfz", "a_file: is a file; give the name of the folder"),
     ("synth cloth -o {root}/s.raw --mesh-res 0", "argument --mesh-res: 0 is outside"),
     ("synth -o {root}/s.raw --res 16", "synth: give a material name"),
@@ -86,7 +86,7 @@ CASES = [
     ("render scenes/preview_sphere.xml -o {root}/r.exr -D btf", "-D expects name=value"),
     ("render scenes/preview_sphere.xml -o {root}/r.exr --spp 0", "argument --spp: 0 is outside"),
     ("compare {root}/t.btfz --tiles 4", "argument --tiles: invalid choice: 4"),
-    ("compare {root}/bad.btfz", "bad.btfz: tensor 'L': data_offsets"),
+    ("compare {root}/bad.btfz", "bad.btfz: tensor 'layers': data_offsets"),
     ("serve {root}/t.raw", "is a raw BTF folder, not a packed file; make one with 'mi-btf compress"),
     ("serve {root}/t.btfz --port 70000", "argument --port: 70000 is outside"),
     ("demo --subset 0", "argument --subset: 0 is outside"),

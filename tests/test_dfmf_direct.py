@@ -83,7 +83,7 @@ def test_memory_follows_the_factors(tmp_path):
     path.write_bytes(dfmf_bytes(d, 256, 256, f))
     out = tmp_path / "big.btfz"
     code = ("import sys, json\nfrom mi_btf.cli import main\n"
-            f"rc = main(['compress', {str(path)!r}, '-o', {str(out)!r}, '-C', '12', '--bits', '16', '-q'])\n"
+            f"rc = main(['compress', {str(path)!r}, '-o', {str(out)!r}, '-C', '12', '--bits', '16', '--format-version', '1', '-q'])\n"
             "hwm = [int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')][0] / 1024\n"
             "print(json.dumps({'rc': rc, 'hwm_mb': hwm}))\n")
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},

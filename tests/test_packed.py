@@ -15,7 +15,14 @@ from conftest import low_rank_values
 @pytest.fixture(scope="module")
 def packed_path(tmp_path_factory, low_rank_raw):
     out = tmp_path_factory.mktemp("p") / "lr.btfz"
-    compress_file(low_rank_raw, out, subset_size=3, components=3, bits=16, progress=False)
+    compress_file(low_rank_raw, out, subset_size=3, components=3, bits=16, progress=False, version=1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def packed_v2(tmp_path_factory, low_rank_raw):
+    out = tmp_path_factory.mktemp("p2") / "lr2.btfz"
+    compress_file(low_rank_raw, out, subset_size=3, components=3, bits=8, progress=False)
     return out
 
 
@@ -31,7 +38,7 @@ def test_raw_round_trip(tmp_path, ubo):
 
 def test_file_round_trip_bit_exact(tmp_path, low_rank_raw):
     raw = rawm.open_raw(low_rank_raw)
-    tensors, meta = compress(raw, subset_size=5, components=2, progress=False)
+    tensors, meta = compress(raw, subset_size=5, components=2, progress=False, version=1)
     packed.write_packed(tmp_path / "a.btfz", tensors, meta)
     p = packed.read_packed(tmp_path / "a.btfz")
     for k, v in tensors.items():
@@ -61,24 +68,29 @@ def test_exact_at_full_rank(low_rank_raw):
     step and fails."""
     raw = rawm.open_raw(low_rank_raw)
     vals = raw.array().astype(np.float64)
-    for bits in (16, 8):
-        tensors, meta = compress(raw, subset_size=81, components=4, bits=bits, progress=False)
+    for bits, version in ((16, 1), (8, 1), (16, 2), (8, 2)):
+        tensors, meta = compress(raw, subset_size=81, components=4, bits=bits, progress=False, version=version)
         p = _as_packed(tensors, meta)
         lay = p.layers().astype(np.float64)                              # (k+1, S, H, W)
         half_step = np.asarray(p.L_range, np.float64)[..., 1] / (2 * p.qmax)   # (k+1, S)
         r = np.abs(np.asarray(p.R, np.float64))                          # (k+1, V, Lt, 3)
+        if version >= 2:          # R quantized: half its step (R_range scale / 255), then float16
+            r_half = np.asarray(p.R_range, np.float64)[..., 1] / (2 * 255)      # (k+1, V)
+        else:
+            r_half = np.zeros(r.shape[:2])
         worst = 0.0
         for v in range(0, 81, 8):
             s_ = int(p.view_subset[v])
             for l in range(0, 81, 5):
                 err = np.abs(decode.decode_image(p, v, l) - vals[v, l])   # (H, W, 3)
-                bound = (np.einsum("k,kc->c", half_step[:, s_], r[:, v, l])
-                         + np.einsum("khw,kc->hwc", np.abs(lay[:, s_]), r[:, v, l]) * 2.0 ** -11
+                rr = r[:, v, l] + r_half[:, v, None]
+                bound = (np.einsum("k,kc->c", half_step[:, s_], rr)
+                         + np.einsum("khw,kc->hwc", np.abs(lay[:, s_]), rr * 2.0 ** -11 + r_half[:, v, None])
                          + 1e-6 * np.abs(vals[v, l]).max())
-                assert np.all(err <= bound), (bits, v, l, (err / bound).max())
+                assert np.all(err <= bound), (bits, version, v, l, (err / bound).max())
                 worst = max(worst, (err / bound).max())
         assert worst > 0.05, worst            # the bound is tight enough to mean something
-        assert meta["error_report"]["rel_rmse_pct"] < (0.01 if bits == 16 else 1.0)
+        assert meta["error_report"]["rel_rmse_pct"] < (0.01 if (bits, version) == (16, 1) else 1.0)
 
 
 def _as_packed(tensors, meta, tmp=[]):
@@ -206,7 +218,7 @@ def test_semantic_checks(tmp_path, packed_path):
             m[key] = value
             h["__metadata__"]["mi_btf"] = json.dumps(m)
         return edit
-    for key, value, pattern in (("version", 2, "version"), ("components", 5, "error_report.prefix. has 4 rows"),
+    for key, value, pattern in (("version", 3, "version"), ("components", 5, "error_report.prefix. has 4 rows"),
                                 ("bits", 12, "bits"), ("convention", "brdf", "convention")):
         _rewrite_header(packed_path, tmp_path / "m.btfz", meta_edit(key, value))
         with pytest.raises(FormatError, match=pattern):
@@ -225,7 +237,7 @@ def test_failed_write_keeps_old_file(tmp_path, packed_path, low_rank_raw):
     out = tmp_path / "keep.btfz"
     out.write_bytes(packed_path.read_bytes())
     raw = rawm.open_raw(low_rank_raw)
-    tensors, meta = compress(raw, subset_size=3, components=1, progress=False)
+    tensors, meta = compress(raw, subset_size=3, components=1, progress=False, version=1)
     tensors["view_subset"] = tensors["view_subset"] + 100            # invalid
     with pytest.raises(FormatError):
         packed.write_packed(out, tensors, meta)
@@ -334,3 +346,191 @@ def test_reader_rejects_each_tensor_must(case, tmp_path, packed_path):
     assert re.search(pattern, str(e.value)), (case, str(e.value))
     save_file(load_file(str(packed_path)), str(tmp_path / "good.btfz"), metadata={"mi_btf": json.dumps(meta)})
     packed.read_packed(tmp_path / "good.btfz")
+
+
+# --- version 2 (docs/format.md §3.8) ----------------------------------------------------------
+
+def _v2_parts(path):
+    """(meta, {name: [stream bytes]}) of a version-2 file, split with the test's own reading
+    of the container (8-byte length, JSON header, U8 tensors in stream order)."""
+    data = path.read_bytes()
+    n = struct.unpack("<Q", data[:8])[0]
+    hdr = json.loads(data[8:8 + n])
+    meta = json.loads(hdr.pop("__metadata__")["mi_btf"])
+    parts = {}
+    for name in packed.V2_ORDER:
+        b, e = hdr[name]["data_offsets"]
+        blob, at = data[8 + n + b:8 + n + e], 0
+        parts[name] = []
+        for size in meta["coding"]["chunks"][name]:
+            parts[name].append(blob[at:at + size])
+            at += size
+    return meta, parts
+
+
+def _v2_write(path, meta, parts):
+    meta = json.loads(json.dumps(meta))
+    meta.setdefault("coding", {}).setdefault("chunks", {})
+    meta["coding"]["chunks"] = {k: [len(x) for x in v] for k, v in parts.items()} | {
+        k: v for k, v in meta["coding"]["chunks"].items() if k not in parts}
+    packed._write_v2(path, {k: b"".join(v) for k, v in parts.items()}, meta)
+
+
+def _planes(array):
+    """The stream content of an array as §3.8 defines it, written out independently."""
+    b = np.ascontiguousarray(array).astype(array.dtype.newbyteorder("<")).tobytes()
+    size = array.dtype.itemsize
+    return b"".join(b[j::size] for j in range(size))
+
+
+def test_v2_streams_hold_the_tensors_by_byte_plane(packed_v2):
+    """Every stream of a version-2 file inflates (with zlib, read here independently of the
+    reader) to the byte planes of the tensor the reader returns; layers are L[k], R[k] in turn;
+    R is offset + scale · q / 255 rounded to float16; the preview is the rounded block mean."""
+    import zlib
+    p = packed.read_packed(packed_v2)
+    meta, parts = _v2_parts(packed_v2)
+    assert meta["version"] == 2 and meta["coding"]["codec"] == "deflate"
+    for name, arr in (("L_range", p.L_range), ("view_subset", p.view_subset), ("view_dirs", p.view_dirs),
+                      ("view_planes", p.view_tri.planes), ("light_grid", p.light_tri.grid),
+                      ("R_range", p.R_range), ("preview", p.preview)):
+        assert zlib.decompress(parts[name][0]) == _planes(np.asarray(arr)), name
+    c1 = p.components + 1
+    assert len(parts["layers"]) == 2 * c1
+    for k in range(c1):
+        assert zlib.decompress(parts["layers"][2 * k]) == _planes(np.asarray(p.L[k]))
+        q = np.frombuffer(zlib.decompress(parts["layers"][2 * k + 1]), np.uint8).reshape(p.R.shape[1:])
+        rng = np.asarray(p.R_range[k], np.float32)
+        ref = (rng[:, None, None, 0] + rng[:, None, None, 1] * (q.astype(np.float32) / np.float32(255))).astype(np.float16)
+        assert np.array_equal(np.asarray(p.R[k]), ref), k
+        assert p.component_range(k) == p.chunks["layers"][2 * k]
+    f = meta["preview_factor"]
+    l0 = np.asarray(p.L[0], np.float64)
+    s_, h, w = l0.shape
+    blocks = np.array([[[l0[i, y:y + f, x:x + f].mean() for x in range(0, w, f)] for y in range(0, h, f)]
+                       for i in range(s_)])                              # edge blocks: the texels they hold
+    assert np.array_equal(np.asarray(p.preview), np.rint(blocks).astype(p.preview.dtype))
+    assert np.all(np.asarray(p.R[0]) == 1)
+
+
+def test_v2_same_quality_as_v1_in_fewer_bytes(low_rank_raw, tmp_path):
+    """Without a target, version 2 stores the configuration of version 1: the same L, R
+    within its 8-bit quantization (relative RMSE within 2 %), in fewer bytes."""
+    reps = {}
+    for version in (1, 2):
+        out = tmp_path / f"v{version}.btfz"
+        meta = compress_file(low_rank_raw, out, subset_size=3, components=3, progress=False, version=version)
+        reps[version] = (meta["error_report"]["rel_rmse_pct"], out.stat().st_size)
+        assert packed.read_packed(out).version == version
+    assert reps[2][0] == pytest.approx(reps[1][0], rel=0.02)
+    assert reps[2][1] < reps[1][1]
+
+
+def _stream_edit(name, i, fn):
+    def edit(meta, parts):
+        parts[name][i] = fn(parts[name][i])
+    return edit
+
+
+def _logical_edit(name, dtype, fn):
+    """Inflate a one-stream tensor, edit its values, code it again."""
+    import zlib
+
+    def edit(meta, parts):
+        raw = zlib.decompress(parts[name][0])
+        size = np.dtype(dtype).itemsize
+        arr = np.frombuffer(b"".join(raw[j * (len(raw) // size):(j + 1) * (len(raw) // size)]
+                                     for j in range(size)), np.uint8)
+        vals = np.frombuffer(np.ascontiguousarray(arr.reshape(size, -1).T).tobytes(), dtype).copy()
+        fn(vals)
+        parts[name][0] = zlib.compress(_planes(vals))
+    return edit
+
+
+def _meta_edit(fn):
+    def edit(meta, parts):
+        fn(meta)
+    return edit
+
+
+def _z(data):
+    import zlib
+    return zlib.compress(data)
+
+
+#: docs/format.md §3.8, what a version-2 reader must reject: one malformed file each
+V2_MUSTS = {
+    "another codec": (_meta_edit(lambda m: m["coding"].__setitem__("codec", "zstd")), "coding.codec"),
+    "a tensor missing from the chunks": (_meta_edit(lambda m: m["coding"]["chunks"].pop("preview")),
+                                         "coding.chunks.preview' is missing"),
+    "an unknown tensor in the chunks": (_meta_edit(lambda m: m["coding"]["chunks"].__setitem__("extra", [3])),
+                                        "unknown tensor 'extra'"),
+    "a stream count other than the table's": (
+        _meta_edit(lambda m: m["coding"]["chunks"].__setitem__("view_grid", [1, 1])), "view_grid' has 2 streams"),
+    "a stream size that is not an integer >= 1": (
+        _meta_edit(lambda m: m["coding"]["chunks"].__setitem__("view_dirs", [0])), "coding.chunks.view_dirs"),
+    "a tensor that is not U8[sum of chunks]": (
+        _meta_edit(lambda m: m["coding"]["chunks"]["light_dirs"].__setitem__(0, m["coding"]["chunks"]["light_dirs"][0] + 1)),
+        "expected U8|data_offsets|gap|after the last"),
+    "triangles with another member": (_meta_edit(lambda m: m["triangles"].__setitem__("extra", 1)), "triangles"),
+    "a triangle count out of range": (_meta_edit(lambda m: m["triangles"].__setitem__("view", 0)), "triangles.view"),
+    "r_bits other than 8": (_meta_edit(lambda m: m.__setitem__("r_bits", 16)), "'r_bits'"),
+    "a preview factor that is not a power of two": (_meta_edit(lambda m: m.__setitem__("preview_factor", 3)),
+                                                    "'preview_factor'"),
+    "a stream that cannot inflate to its size": (
+        _meta_edit(lambda m: m["triangles"].__setitem__("view", 1 << 20)), "cannot inflate"),
+    "a stream that does not inflate": (_stream_edit("view_planes", 0, lambda b: b[:2] + bytes(len(b) - 2)),
+                                       "'view_planes' stream 0 does not inflate"),
+    "a stream that inflates to fewer bytes": (_stream_edit("layers", 1, lambda b: _z(np.random.default_rng(0).bytes(1000))),
+                                              "'layers' stream 1 inflates to other"),
+    "a stream that inflates to more bytes": (_stream_edit("view_subset", 0, lambda b: _z(b"\1" * 10 ** 4)),
+                                             "'view_subset' stream 0 inflates to other"),
+    "bytes after a stream's end": (_stream_edit("light_adj", 0, lambda b: b + b"junk"),
+                                   "'light_adj' stream 0 inflates to other"),
+    "non-finite R_range": (_logical_edit("R_range", "<f4", lambda a: a.__setitem__(5, np.nan)),
+                           "'R_range' has non-finite"),
+    "a negative scale in R_range": (_logical_edit("R_range", "<f4", lambda a: a.__setitem__(7, -1.0)),
+                                    "'R_range' has a negative scale"),
+    "weights beyond float16": (_logical_edit("R_range", "<f4", lambda a: a.__setitem__(slice(1, None, 2), 1e9)),
+                               "beyond float16"),
+    "an unknown member of encoder.rate": (_meta_edit(lambda m: m["encoder"].__setitem__("rate", {"speed": 1})),
+                                          "encoder.rate' has an unknown member"),
+    "non-finite planes, inflated": (_logical_edit("light_planes", "<f4", lambda a: a.__setitem__(0, np.inf)),
+                                    "'light_planes' has non-finite"),
+    "a view_subset out of range, inflated": (_logical_edit("view_subset", "<i4", lambda a: a.__setitem__(0, 99)),
+                                             "'view_subset' must map"),
+    "an unknown tensor in the file": (lambda m, parts: parts.__setitem__("extra", [b"x"]), "unknown tensor"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(V2_MUSTS))
+def test_reader_rejects_each_v2_must(case, tmp_path, packed_v2):
+    """Each line of §3.8's must-reject list, as one malformed version-2 file: one FormatError
+    naming the file and the field; the file rewritten without the edit reads."""
+    edit, pattern = V2_MUSTS[case]
+    meta, parts = _v2_parts(packed_v2)
+    good = tmp_path / "good.btfz"
+    _v2_write(good, meta, parts)
+    packed.read_packed(good)
+    edit(meta, parts)
+    bad = tmp_path / "bad.btfz"
+    if case == "an unknown tensor in the file":
+        packed._write_v2(bad, {k: b"".join(v) for k, v in parts.items()}, meta)
+    elif case.startswith(("a tensor missing", "an unknown tensor in the chunks", "a stream count", "a stream size",
+                          "a tensor that is not")):
+        packed._write_v2(bad, {k: b"".join(v) for k, v in parts.items()}, meta)   # chunks as edited
+    else:
+        _v2_write(bad, meta, parts)
+    with pytest.raises(FormatError, match="bad.btfz") as e:
+        packed.read_packed(bad)
+    assert re.search(pattern, str(e.value)), (case, str(e.value))
+
+
+def test_rate_in_a_v1_file_is_refused(tmp_path, packed_path):
+    def edit(h):
+        m = json.loads(h["__metadata__"]["mi_btf"])
+        m["encoder"]["rate"] = {"step": 0.1}
+        h["__metadata__"]["mi_btf"] = json.dumps(m)
+    _rewrite_header(packed_path, tmp_path / "r.btfz", edit)
+    with pytest.raises(FormatError, match="encoder.rate' is a version 2 field"):
+        packed.read_packed(tmp_path / "r.btfz")

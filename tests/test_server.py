@@ -43,6 +43,35 @@ async def receive_all(ws):
     return header, tables, layers, None
 
 
+def as_stored(p, blob: bytes) -> bytes:
+    """A tensor's bytes as a frame carries them, as the file defines them: a version-2 stream
+    inflated (zlib, independently of the reader)."""
+    import zlib
+    return zlib.decompress(blob) if p.version >= 2 else blob
+
+
+def planes(p, arr) -> bytes:
+    """The bytes of `arr` in the file: little-endian; version 2 by byte plane (format.md §3.8)."""
+    import numpy as np
+    b = np.ascontiguousarray(arr).tobytes()
+    n = np.asarray(arr).dtype.itemsize if p.version >= 2 else 1
+    return b"".join(b[j::n] for j in range(n))
+
+
+def r_bytes(p, k) -> bytes:
+    """R[k] as the file stores it (version 2: its stream, read from the file's bytes)."""
+    import numpy as np
+    if p.version >= 2:
+        b, e = p.chunks["layers"][2 * k + 1]
+        return p.path.read_bytes()[b:e]
+    return np.ascontiguousarray(p.R[k]).tobytes()
+
+
+def packed_dtype(arr) -> str:
+    import numpy as np
+    return {"uint8": "U8", "uint16": "U16", "int32": "I32", "float16": "F16", "float32": "F32"}[np.asarray(arr).dtype.name]
+
+
 def expected(path):
     m = load_material(path)
     data = path.read_bytes()
@@ -71,11 +100,11 @@ def test_twenty_clients_get_the_file_ranges(cloth_btfz):
         assert done["bytes"] == len(tables_ref) + sum(map(len, layers_ref))
     # the header's tensor table describes the blob exactly; layer frames are L[k] then R[k]
     p = read_packed(cloth_btfz)
-    off = header["tensors"]["L_range"]["offset"]
-    assert tables[off:off + p.L_range.nbytes] == p.L_range.tobytes()
-    lk = header["L_layer_bytes"]
+    t = header["tensors"]["L_range"]
+    assert as_stored(p, tables[t["offset"]:t["offset"] + t["bytes"]]) == planes(p, p.L_range)
     for k, data in layers.items():
-        assert data[:lk] == p.L[k].tobytes() and data[lk:] == p.R[k].tobytes()
+        lk = header["L_bytes"][k]
+        assert as_stored(p, data[:lk]) == planes(p, p.L[k]) and data[lk:] == r_bytes(p, k), k
 
 
 def test_resume_a_component_range(cloth_btfz):
@@ -182,7 +211,7 @@ def test_stalled_client_is_dropped(cloth_btfz, caplog):
         c = await _client(make_app([cloth_btfz], send_timeout=0.5))
         try:
             stalled = await _raw_ws(c.server.host, c.server.port)
-            for _ in range(8):
+            for _ in range(64):                                  # far more than the socket buffers hold
                 stalled.write(_client_frame(json.dumps({"op": "open", "material": cloth_btfz.stem}).encode()))
             await stalled.drain()
             async with c.ws_connect("/ws") as ws:
@@ -257,10 +286,11 @@ def test_protocol_promises(cloth_btfz):
     assert h["file_bytes"] == len(data) and h["meta"] == p.meta
     for k in range(c + 1):
         b, e = p.component_range(k)
-        r = np.ascontiguousarray(p.R[k]).tobytes()
-        assert h["layer_bytes"][k] == (e - b) + len(r) and h["L_layer_bytes"] == e - b
+        r = r_bytes(p, k)
+        assert h["layer_bytes"][k] == (e - b) + len(r) and h["L_bytes"][k] == e - b
         got = (layers if k <= 1 else layers2)[k]
         assert got == data[b:e] + r, k                          # L[k] of every subset, then R[k]
+        assert as_stored(p, data[b:e]) == planes(p, p.L[k])
     assert list(layers) == [0, 1] and list(layers2) == list(range(2, c + 1))
     assert len(tables) == h["tables_bytes"] and tables2 is None  # tables only with from == 0
     for name, t in h["tensors"].items():
@@ -268,7 +298,8 @@ def test_protocol_promises(cloth_btfz):
             continue
         arr = getattr(p, name) if hasattr(p, name) else getattr(getattr(p, name.split("_")[0] + "_tri"),
                                                                name.split("_", 1)[1])
-        assert tables[t["offset"]:t["offset"] + t["bytes"]] == np.ascontiguousarray(arr).tobytes(), name
+        assert as_stored(p, tables[t["offset"]:t["offset"] + t["bytes"]]) == planes(p, arr), name
+        assert [t["dtype"], t["shape"]] == [packed_dtype(arr), list(np.shape(arr))], name
     assert done == {"op": "done", "material": cloth_btfz.stem, "from": 0, "to": 1,   # payload bytes sent
                     "bytes": len(tables) + sum(len(v) for v in layers.values())}
     assert done2["from"] == 2 and done2["to"] == c

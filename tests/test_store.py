@@ -36,8 +36,8 @@ def test_every_store_holds_the_values_and_compresses_alike(stores, values):
         tensors, _ = compress(r, subset_size=9, components=3, progress=False)
         if ref is None:
             ref = tensors
-        for k in ("L", "L_range", "R"):
-            assert np.array_equal(tensors[k], ref[k]), (store, comp, k)
+        for k in ("layers", "L_range", "R_range"):                      # version 2: the coded bytes
+            assert tensors[k] == ref[k], (store, comp, k)
     zstd = sum(f.stat().st_size for f in (stores["zarr", "zstd"] / "values.zarr").rglob("*") if f.is_file())
     assert zstd < values.nbytes                                     # smooth test data does compress
 

@@ -23,6 +23,7 @@
 
 import * as THREE from "three";
 import { loadGLSL } from "./glsl.js";
+import { v2Component, v2Layout, v2Tables } from "./packed.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
 const SHADERS = ["btf_material.vert.glsl", "btf_material.frag.glsl", "btf_sky.frag.glsl"];
@@ -82,7 +83,7 @@ export class BTF extends THREE.EventDispatcher {
         for (let i = 0; i < Lt; ++i) rcpZ[i] = 1 / t.light_dirs[3 * i + 2];
         tx.LrcpZ = dataTexture(rcpZ, Lt, 1, THREE.RedFormat, THREE.FloatType);
         for (const [pre, P] of [["view", "V"], ["light", "L"]]) {
-            const T = this.entries[`${pre}_planes`].shape[0], G = this.entries[`${pre}_grid`].shape[0];
+            const T = t[`${pre}_planes`].shape[0], G = t[`${pre}_grid`].shape[0];
             tx[`${P}planes`] = dataTexture(rgba(t[`${pre}_planes`], 3 * T, 3, Float32Array), 3, T, THREE.RGBAFormat,
                                            THREE.FloatType);
             tx[`${P}index`] = dataTexture(rgba(t[`${pre}_index`], T, 3, Int32Array), 1, T, THREE.RGBAIntegerFormat,
@@ -91,9 +92,12 @@ export class BTF extends THREE.EventDispatcher {
                                         THREE.IntType, "RGBA32I");
             tx[`${P}grid`] = dataTexture(t[`${pre}_grid`], G, G, THREE.RedIntegerFormat, THREE.IntType, "R32I");
         }
-        // R: width Lt, height C1 * V, RGBA half floats (alpha unused), filled per component
-        this._R = new Uint16Array(Lt * C1 * V * 4);
-        tx.R = dataTexture(this._R, Lt, C1 * V, THREE.RGBAFormat, THREE.HalfFloatType);
+        // R: width Lt, height C1 * V, RGBA half floats (alpha unused), filled per component;
+        // version 2 weights arrive as float32 and are rounded to half by the upload
+        const v2 = m.version >= 2;
+        this._R = v2 ? new Float32Array(Lt * C1 * V * 4) : new Uint16Array(Lt * C1 * V * 4);
+        tx.R = dataTexture(this._R, Lt, C1 * V, THREE.RGBAFormat, v2 ? THREE.FloatType : THREE.HalfFloatType,
+                           v2 ? "RGBA16F" : null);
         // L: C1 * S layers of W x H; 8-bit as R8 (q / 255 by the sampler), 16-bit as R32F (q / 65535)
         const eight = m.bits === 8;
         this._L = eight ? new Uint8Array(W * H * C1 * S) : new Float32Array(W * H * C1 * S);
@@ -106,7 +110,40 @@ export class BTF extends THREE.EventDispatcher {
         L.generateMipmaps = eight;
         L.unpackAlignment = 1;
         tx.L = L;
+        if (t.preview) this.setPreview(t.preview);
     }
+
+    // Version 2: the preview (the mean layer at 1/f resolution, S x ph x pw) bilinearly
+    // upsampled (wrapping) into layer 0 with R[0] = 1, drawn until L[0] itself arrives.
+    setPreview(p) {
+        const m = this.meta, S = m.subsets, W = m.width, H = m.height, f = m.preview_factor, V = m.views, Lt = m.lights;
+        const [, ph, pw] = p.shape, per = W * H, eight = m.bits === 8;
+        for (let s = 0; s < S; ++s) {
+            const src = p.subarray(s * ph * pw, (s + 1) * ph * pw);
+            for (let y = 0; y < H; ++y) {
+                const fy = (y + 0.5) / f - 0.5, y0 = Math.floor(fy), ty = fy - y0;
+                const r0 = ((y0 % ph) + ph) % ph, r1 = (r0 + 1) % ph;
+                for (let x = 0; x < W; ++x) {
+                    const fx = (x + 0.5) / f - 0.5, x0 = Math.floor(fx), tx = fx - x0;
+                    const c0 = ((x0 % pw) + pw) % pw, c1 = (c0 + 1) % pw;
+                    const q = (1 - ty) * ((1 - tx) * src[r0 * pw + c0] + tx * src[r0 * pw + c1])
+                            + ty * ((1 - tx) * src[r1 * pw + c0] + tx * src[r1 * pw + c1]);
+                    this._L[s * per + y * W + x] = eight ? Math.round(q) : q / 65535;
+                }
+            }
+            this.textures.L.addLayerUpdate(s);
+        }
+        this.textures.L.needsUpdate = true;
+        for (let i = 0; i < V * Lt; ++i) this._R.set([1, 1, 1].map((one) => this._R instanceof Float32Array ? one : 0x3c00), 4 * i);
+        this.textures.R.needsUpdate = true;
+        this.preview = true;
+        this.skyDirty = true;
+        if (this.firstFrameBytes === null) this.firstFrameBytes = this.wire || this.received;
+        this.dispatchEvent({ type: "component", k: 0, components: 0, preview: true });
+    }
+
+    // Components to draw: those ready, or the preview before component 0.
+    get drawn() { return this.components || (this.preview ? 1 : 0); }
 
     // Component k: L[k] of every subset (S x H x W, the file's dtype) and R[k] (V x Lt x 3 float16 bits).
     setComponent(k, Lk, Rk) {
@@ -140,14 +177,28 @@ export class BTF extends THREE.EventDispatcher {
 }
 
 // Byte ranges of the pieces, relative to the file: header, tables span, R[k], L[k].
-function layout(entries, start) {
+function layout(meta, entries, start) {
+    if (meta.version >= 2) return v2Layout(meta, entries, start);
     const span = (name) => entries[name].data_offsets.map((o) => o + start);
     const tables = Object.keys(entries).filter((n) => n !== "L" && n !== "R");
     const lo = Math.min(...tables.map((n) => span(n)[0])), hi = Math.max(...tables.map((n) => span(n)[1]));
     const [l0, l1] = span("L"), [r0, r1] = span("R");
     const C1 = entries.L.shape[0];
     const piece = (a, b, k) => [a + ((b - a) / C1) * k, a + ((b - a) / C1) * (k + 1)];
-    return { tables, lo, hi, L: (k) => piece(l0, l1, k), R: (k) => piece(r0, r1, k), C1 };
+    return { tables, lo, hi, L: (k) => piece(l0, l1, k), R: (k) => piece(r0, r1, k), C1,
+             ranges: Object.fromEntries(tables.map((n) => [n, [span(n)]])) };
+}
+
+// The tables from the file's bytes: at(a, b) -> bytes a..b of the file (absolute offsets).
+async function decodeTables(meta, entries, lay, at) {
+    if (meta.version >= 2) return v2Tables(meta, (name) => at(...lay.ranges[name][0]));
+    return tablesOf(entries, lay.tables, (name) => at(...lay.ranges[name][0]));
+}
+
+// Component k from the bytes of L[k] and R[k] (coded in version 2).
+async function decodeComponent(meta, entries, k, lk, rk, tables) {
+    if (meta.version >= 2) return v2Component(meta, k, lk, rk, tables.R_range);
+    return [typed(entries.L.dtype, lk), typed(entries.R.dtype, rk)];
 }
 
 function parseHeader(bytes) {
@@ -163,7 +214,7 @@ function tablesOf(entries, names, get) {
     const t = {};
     for (const name of names) {
         const e = entries[name];
-        t[name] = typed(e.dtype, get(e.data_offsets, e));
+        t[name] = typed(e.dtype, get(name, e));
         t[name].shape = e.shape;
     }
     return t;
@@ -268,7 +319,7 @@ async function viaRange(url, first, total, btfReady, signal) {
     const btf = await btfReady(head, total);
     btf.wire = firstBytes + extra;
     btf.received = head.start;                     // the header; the pieces add the rest of the file
-    const lay = layout(head.entries, head.start);
+    const lay = layout(head.meta, head.entries, head.start);
     const piece = async (a, b) => {
         let got = await cache.get(a, b);
         if (got) {
@@ -292,11 +343,13 @@ async function viaRange(url, first, total, btfReady, signal) {
         return got;
     };
     const tb = await piece(lay.lo, lay.hi);
-    btf.setTables(tablesOf(head.entries, lay.tables, ([a, b]) => tb.subarray(a + head.start - lay.lo, b + head.start - lay.lo)));
+    const tables = await decodeTables(head.meta, head.entries, lay, (a, b) => tb.subarray(a - lay.lo, b - lay.lo));
+    btf.setTables(tables);
+    btf.progress();
     for (let k = 0; k < lay.C1; ++k) {
         const [[ra, rb], [la, lb]] = [lay.R(k), lay.L(k)];
         const [rk, lk] = await Promise.all([piece(ra, rb), piece(la, lb)]);
-        btf.setComponent(k, typed(head.entries.L.dtype, lk), typed(head.entries.R.dtype, rk));
+        btf.setComponent(k, ...(await decodeComponent(head.meta, head.entries, k, lk, rk, tables)));
         btf.progress();
     }
     return btf;
@@ -306,7 +359,7 @@ async function viaRange(url, first, total, btfReady, signal) {
 // the GET starts again (a host without Range cannot resume mid-file); components already
 // handed over are skipped, not uploaded twice.
 async function viaStream(url, response, total, btfReady, signal) {
-    let btf = null, head = null, lay = null, tablesDone = false, next = 0;
+    let btf = null, head = null, lay = null, tablesDone = false, next = 0, tables = null;
     const once = async (resp) => {
         const reader = resp.body.getReader();
         let buf = new Uint8Array(total || 1 << 20), n = 0;
@@ -327,19 +380,20 @@ async function viaStream(url, response, total, btfReady, signal) {
                 if (head) {
                     btf = await btfReady(head, total);
                     btf.wire = n;
-                    lay = layout(head.entries, head.start);
+                    lay = layout(head.meta, head.entries, head.start);
                 }
             }
             if (btf) {
                 btf.received = Math.max(btf.received, n);
                 if (!tablesDone && n >= lay.hi) {
-                    btf.setTables(tablesOf(head.entries, lay.tables, ([a, b]) => buf.subarray(a + head.start, b + head.start)));
+                    tables = await decodeTables(head.meta, head.entries, lay, (a, b) => buf.subarray(a, b));
+                    btf.setTables(tables);
                     tablesDone = true;
                 }
                 while (tablesDone && next < lay.C1 && n >= Math.max(lay.R(next)[1], lay.L(next)[1])) {
                     const [la, lb] = lay.L(next), [ra, rb] = lay.R(next);
-                    btf.setComponent(next, typed(head.entries.L.dtype, buf.subarray(la, lb)),
-                                     typed(head.entries.R.dtype, buf.subarray(ra, rb)));
+                    btf.setComponent(next, ...(await decodeComponent(head.meta, head.entries, next, buf.subarray(la, lb),
+                                                                     buf.subarray(ra, rb), tables)));
                     next++;
                 }
                 btf.progress();
@@ -361,7 +415,7 @@ async function viaStream(url, response, total, btfReady, signal) {
 // LAYR k per component; after a drop it reconnects with backoff and asks for the components
 // it lacks (from = components in hand, no tables).
 async function viaWebSocket(url, material, btfReady, signal) {
-    let btf = null, next = 0, tablesDone = false;
+    let btf = null, next = 0, tablesDone = false, tables = null;
     const once = () => new Promise((resolve, reject) => {
         const ws = new WebSocket(url);
         ws.binaryType = "arraybuffer";
@@ -403,12 +457,15 @@ async function viaWebSocket(url, material, btfReady, signal) {
                 btf.received += data.byteLength - 8;
                 if (tag === "TABL") {
                     const names = Object.keys(header.tensors).filter((n) => n !== "L" && n !== "R");
-                    btf.setTables(tablesOf(header.tensors, names, (_, e) => data.subarray(8 + e.offset, 8 + e.offset + e.bytes)));
+                    const at = (e) => data.subarray(8 + e.offset, 8 + e.offset + e.bytes);
+                    tables = header.meta.version >= 2 ? await v2Tables(header.meta, (name) => at(header.tensors[name]))
+                                                      : tablesOf(header.tensors, names, (_, e) => at(e));
+                    btf.setTables(tables);
                     tablesDone = true;
                 } else if (tag === "LAYR" && k === next) {
-                    const lb = header.L_layer_bytes;
-                    btf.setComponent(k, typed(header.tensors.L.dtype, data.subarray(8, 8 + lb)),
-                                     typed(header.tensors.R.dtype, data.subarray(8 + lb)));
+                    const lb = header.L_bytes[k];
+                    btf.setComponent(k, ...(await decodeComponent(header.meta, header.tensors, k, data.subarray(8, 8 + lb),
+                                                                  data.subarray(8 + lb), tables)));
                     next++;
                 }
                 btf.progress();

@@ -93,12 +93,12 @@ export class BTFMaterial extends THREE.ShaderMaterial {
         if (!skies.has(btf)) skies.set(btf, new SkyTable(btf));
         const sky = skies.get(btf);
         if (btf.skyDirty) {
-            sky.material.uniforms.uComponents.value = btf.components - 1;
+            sky.material.uniforms.uComponents.value = btf.drawn - 1;
             sky.render(renderer);
             btf.skyDirty = false;
         }
         this.uniforms.uSky.value = sky.target.texture;
-        const have = btf.components - 1;
+        const have = btf.drawn - 1;
         this.uniforms.uComponents.value = this.maxComponents === null ? have : Math.min(have, this.maxComponents);
     }
 }

@@ -1,9 +1,13 @@
 // Packed BTF data in the browser: the stream client and the one-piece file reader
 // produce the same pieces: the tables (every tensor but L and R) and, per component k,
-// L[k] of every subset with R[k] (both contiguous in the component-major file).
+// L[k] of every subset with R[k]. Version 1 pieces are the file's bytes (R as float16
+// bits); version 2 pieces are zlib streams (docs/format.md §3.8), inflated here with the
+// browser's DecompressionStream, their bytes put back from byte planes, R dequantized to
+// float32 (uploaded into a half-float texture, as the other decoders round it).
 
 // safetensors dtype names (F16 stays as raw bits, uploaded as HALF_FLOAT)
 const TYPES = { U8: Uint8Array, U16: Uint16Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
+const SIZE = { U8: 1, U16: 2, I32: 4, F16: 2, F32: 4 };
 
 function typed(dtype, buffer, offset, bytes) {
     const T = TYPES[dtype];
@@ -11,18 +15,94 @@ function typed(dtype, buffer, offset, bytes) {
     return new T(buffer.slice(offset, offset + bytes));          // copy: aligned
 }
 
+// One zlib stream (RFC 1950) -> its bytes.
+export async function inflate(bytes) {
+    const out = new Blob([bytes]).stream().pipeThrough(new DecompressionStream("deflate"));
+    return new Uint8Array(await new Response(out).arrayBuffer());
+}
+
+// Byte planes (every value's byte 0, then byte 1, ...) -> a typed array of dtype.
+export function unshuffle(planes, dtype) {
+    const size = SIZE[dtype], n = planes.byteLength / size, out = new Uint8Array(planes.byteLength);
+    if (size === 1) out.set(planes);
+    else for (let b = 0; b < size; ++b) for (let i = 0; i < n; ++i) out[i * size + b] = planes[b * n + i];
+    return new TYPES[dtype](out.buffer);
+}
+
+// Version 2: logical dtype and shape of every tensor but the layers, from the metadata.
+export function v2Tensors(meta) {
+    const C1 = meta.components + 1, S = meta.subsets, V = meta.views, Lt = meta.lights, f = meta.preview_factor;
+    const G = meta.interpolation.grid_size, ld = meta.bits === 8 ? "U8" : "U16";
+    const t = {
+        L_range: ["F32", [C1, S, 2]], R_range: ["F32", [C1, V, 2]], view_subset: ["I32", [V]],
+        view_dirs: ["F32", [V, 3]], light_dirs: ["F32", [Lt, 3]],
+        preview: [ld, [S, Math.ceil(meta.height / f), Math.ceil(meta.width / f)]],
+    };
+    for (const pre of ["view", "light"]) {
+        const T = meta.triangles[pre];
+        Object.assign(t, { [`${pre}_planes`]: ["F32", [T, 3, 3]], [`${pre}_index`]: ["I32", [T, 3]],
+                           [`${pre}_adj`]: ["I32", [T, 3]], [`${pre}_grid`]: ["I32", [G, G]] });
+    }
+    return t;
+}
+
+// Version 2 byte ranges relative to `start` (the byte after the header): every table's
+// stream, and per component k the streams of L[k] and R[k] (in file order: L[0], R[0], L[1], ...).
+export function v2Layout(meta, entries, start) {
+    const chunks = meta.coding.chunks, ranges = {};
+    for (const [name, e] of Object.entries(entries)) {
+        let a = e.data_offsets[0] + start;
+        ranges[name] = chunks[name].map((n) => [a, (a += n)]);
+    }
+    const tables = Object.keys(v2Tensors(meta));
+    return { tables, ranges, lo: Math.min(...tables.map((n) => ranges[n][0][0])),
+             hi: Math.max(...tables.map((n) => ranges[n][0][1])),
+             L: (k) => ranges.layers[2 * k], R: (k) => ranges.layers[2 * k + 1], C1: meta.components + 1 };
+}
+
+// Version 2 tables from their streams: get(name) -> the coded bytes.
+export async function v2Tables(meta, get) {
+    const out = {};
+    await Promise.all(Object.entries(v2Tensors(meta)).map(async ([name, [dtype, shape]]) => {
+        out[name] = unshuffle(await inflate(get(name)), dtype);
+        out[name].shape = shape;
+    }));
+    return out;
+}
+
+// Version 2 component k from its two streams: [L[k] (S·H·W, the file's dtype), R[k] (V·Lt·3
+// float32: R = offset + scale · q / 255 with R_range[k, v], docs/format.md §3.8)].
+export async function v2Component(meta, k, lBytes, rBytes, rRange) {
+    const [lq, rq] = await Promise.all([inflate(lBytes), inflate(rBytes)]);
+    const V = meta.views, per = meta.lights * 3, r = new Float32Array(V * per);
+    for (let v = 0; v < V; ++v) {
+        const off = rRange[2 * (k * V + v)], scale = rRange[2 * (k * V + v) + 1];
+        for (let i = 0; i < per; ++i) r[v * per + i] = Math.fround(off + Math.fround(scale * Math.fround(rq[v * per + i] / 255)));
+    }
+    return [unshuffle(lq, meta.bits === 8 ? "U8" : "U16"), r];
+}
+
 // Parse a whole .btfz (safetensors) file: the same layout the stream sends in pieces.
-export function parsePacked(buffer) {
+// Resolves to { meta, tensors, layers: [[L[k], R[k]], ...], Ldtype }.
+export async function parsePacked(buffer) {
     const view = new DataView(buffer);
     const n = Number(view.getBigUint64(0, true));
     if (n > buffer.byteLength - 8) throw new Error("truncated packed file");
     const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, 8, n)));
     const meta = JSON.parse(header.__metadata__.mi_btf);
+    delete header.__metadata__;
     const start = 8 + n;
+    if (meta.version >= 2) {
+        const lay = v2Layout(meta, header, start);
+        const bytes = ([a, b]) => new Uint8Array(buffer, a, b - a);
+        const tensors = await v2Tables(meta, (name) => bytes(lay.ranges[name][0]));
+        const layers = await Promise.all(Array.from({ length: lay.C1 }, (_, k) =>
+            v2Component(meta, k, bytes(lay.L(k)), bytes(lay.R(k)), tensors.R_range)));
+        return { meta, tensors, layers, Ldtype: meta.bits === 8 ? "U8" : "U16" };
+    }
     const tensors = {};
     let L = null;
     for (const [name, t] of Object.entries(header)) {
-        if (name === "__metadata__") continue;
         const [b, e] = t.data_offsets;
         const arr = typed(t.dtype, buffer, start + b, e - b);
         arr.shape = t.shape;
@@ -70,6 +150,11 @@ export class BTFStream {
     }
 
     _message(data) {
+        this._chain = (this._chain || Promise.resolve()).then(() => this._handle(data))
+            .catch((e) => this.emit("error", { message: String(e.message || e) }));
+    }
+
+    async _handle(data) {
         if (typeof data === "string") {
             const msg = JSON.parse(data);
             if (msg.op === "header") { this.header = msg; this.emit("header", msg); }
@@ -80,19 +165,34 @@ export class BTFStream {
         const tag = new TextDecoder().decode(new Uint8Array(data, 0, 4));
         const index = new DataView(data).getUint32(4, true);
         this.received += data.byteLength - 8;
+        const h = this.header, meta = h.meta;
         if (tag === "TABL") {
             const tensors = {};
-            for (const [name, t] of Object.entries(this.header.tensors)) {
-                if (name === "L") continue;
-                const arr = typed(t.dtype, data, 8 + t.offset, t.bytes);
-                arr.shape = t.shape;
-                tensors[name] = arr;
+            if (meta.version >= 2) {
+                Object.assign(tensors, await v2Tables(meta, (name) => {
+                    const t = h.tensors[name];
+                    return new Uint8Array(data, 8 + t.offset, t.bytes);
+                }));
+            } else {
+                for (const [name, t] of Object.entries(h.tensors)) {
+                    if (name === "L" || name === "R") continue;
+                    const arr = typed(t.dtype, data, 8 + t.offset, t.bytes);
+                    arr.shape = t.shape;
+                    tensors[name] = arr;
+                }
             }
+            this.tables = tensors;
             this.emit("tables", tensors);
         } else if (tag === "LAYR") {              // L[k] of every subset, then R[k]
-            const h = this.header, lb = h.L_layer_bytes;
-            this.emit("layer", index, typed(h.tensors.L.dtype, data, 8, lb),
-                      typed(h.tensors.R.dtype, data, 8 + lb, data.byteLength - 8 - lb));
+            const lb = h.L_bytes[index];
+            if (meta.version >= 2) {
+                const [l, r] = await v2Component(meta, index, new Uint8Array(data, 8, lb),
+                                                 new Uint8Array(data, 8 + lb), this.tables.R_range);
+                this.emit("layer", index, l, r);
+            } else {
+                this.emit("layer", index, typed(h.tensors.L.dtype, data, 8, lb),
+                          typed(h.tensors.R.dtype, data, 8 + lb, data.byteLength - 8 - lb));
+            }
         }
     }
 }

@@ -103,7 +103,8 @@ export class Renderer {
         const gl = this.gl, b = this.btf;
         gl.bindTexture(gl.TEXTURE_2D, this.tex.R);
         gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-        gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, k * b.V, b.Lt, b.V, gl.RGB, gl.HALF_FLOAT, r);
+        gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, k * b.V, b.Lt, b.V, gl.RGB,
+                       r instanceof Float32Array ? gl.FLOAT : gl.HALF_FLOAT, r);     // v2: float32, rounded to half
         gl.bindTexture(gl.TEXTURE_2D_ARRAY, this.tex.L);
         gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
         const W = b.meta.width, H = b.meta.height;
