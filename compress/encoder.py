@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import functools
-import json
 import math
 from pathlib import Path
 
@@ -188,33 +187,42 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr):
             for views, (m, us, vt, (energy, _)) in zip(groups, pcas)]
     peak = max(p for *_, (_, p) in pcas)
     count = v_count * lt * h * w * 3
-    fixed = 0
-    for attempt in range(5):
+    fixed, best = 0, None
+    for attempt in range(6):
         p = rate.plan(subs, count, peak, fixed, target_bytes=target_bytes, target_psnr=target_psnr)
         c = max(p["ks"])
         out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=p["step"])
         for s, (views, (mean, us, vt, _)) in enumerate(zip(groups, pcas)):
             k = p["ks"][s]
             out.store(s, views, mean, us[:, :k], vt[:k])
-        info["components"] = c
-        info["encoder"] = {**info["encoder"], "rate": {
+        chosen = {"components": c, "encoder": {**info["encoder"], "rate": {
             "step": p["step"], "lambda": p["lambda"], "target_bytes": target_bytes, "target_psnr": target_psnr,
-            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]]}}
-        size = file_size(out, raw.view_dirs, raw.light_dirs, info)
-        if target_bytes is None or size <= target_bytes:
+            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]]}}}
+        if target_bytes is None:
+            best = (out, chosen)
             break
-        fixed += size - p["bytes"] if attempt == 0 else size - target_bytes    # what the estimate missed
+        size = file_size(out, raw.view_dirs, raw.light_dirs, info | chosen)
+        if size <= target_bytes and (best is None or size > best[2]):
+            best = (out, chosen, size)
+        if 0.99 * target_bytes <= size <= target_bytes:
+            break
+        fixed += size - p["bytes"]                   # what the entropy estimate missed, either way
+    if best is None:
+        raise ValueError(f"no configuration of this raw BTF fits in {target_bytes} bytes")
+    info.update(best[1])
+    out = best[0]
     return out
     yield                                                             # a generator: a job without passes
 
 
 def file_size(out: Subsets, view_dirs, light_dirs, info) -> int:
-    """Bytes of the file these subsets make (its error report estimated as a zero one of the
-    same length, which differs from the real one by some bytes of JSON)."""
-    c1 = out.c1
-    zero = np.zeros(c1)
-    tensors, meta = assemble(out, view_dirs, light_dirs, zero + 1.0, 1.0, 1.0, info)
-    return 8 + len(json.dumps(meta, sort_keys=True)) + 256 + sum(len(x) for x in tensors.values())
+    """Bytes of the version-2 file these subsets make, with its error report stood in for by
+    one of the same shape (its numbers' digits may differ: REPORT_SLACK bytes are added)."""
+    tensors, meta = assemble(out, view_dirs, light_dirs, np.full(out.c1, 1 / 3), 1 / 3, 1 / 3, info)
+    return 8 + len(packed.v2_header(tensors, meta)) + REPORT_SLACK + sum(len(x) for x in tensors.values())
+
+
+REPORT_SLACK = 64              #: bytes the real error report's JSON may be longer than file_size's stand-in
 
 
 def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> int:

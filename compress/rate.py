@@ -89,6 +89,9 @@ def _totals(costs, gains, noises, subsets, ks):
     return nbytes + STREAM_OVERHEAD * 2 * (max(ks) + 1), max(sse, 0.0)
 
 
+PSNR_MARGIN = 0.1              #: dB a PSNR target is planned above, for what the prediction misses
+
+
 def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, target_bytes: int | None = None,
          target_psnr: float | None = None) -> dict:
     """The step Δ and counts k_s for a target: at most `target_bytes` (best predicted PSNR)
@@ -98,6 +101,8 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     Returns {"step", "lambda", "ks", "bytes", "psnr"} (predicted bytes and PSNR)."""
     if (target_bytes is None) == (target_psnr is None):
         raise ValueError("give exactly one of target_bytes and target_psnr")
+    if target_psnr is not None:
+        target_psnr += PSNR_MARGIN
     spread = max(float(np.abs(s.layers).max()) for s in subsets) or 1.0
     steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
     best = None

@@ -151,17 +151,21 @@ def unshuffle(data: bytes, dtype) -> np.ndarray:
     return np.ascontiguousarray(planes.T).view(dt).ravel()
 
 
-def _write_v2(path, coded: dict[str, bytes], meta: dict):
-    """A safetensors file of U8 tensors in the order of `coded` (safetensors' own writer
-    sorts them by name); the header is padded with spaces to a multiple of 8 bytes, as
-    safetensors does."""
+def v2_header(coded: dict[str, bytes], meta: dict) -> bytes:
+    """The safetensors header of a version-2 file: U8 tensors in the order of `coded`
+    (safetensors' own writer sorts them by name), padded with spaces to a multiple of 8
+    bytes, as safetensors does."""
     header, off = {}, 0
     for name, data in coded.items():
         header[name] = {"dtype": "U8", "shape": [len(data)], "data_offsets": [off, off + len(data)]}
         off += len(data)
     header["__metadata__"] = {"mi_btf": json.dumps(meta, sort_keys=True, allow_nan=False)}
     text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
+    return text + b" " * (-len(text) % 8)
+
+
+def _write_v2(path, coded: dict[str, bytes], meta: dict):
+    text = v2_header(coded, meta)
     with open(path, "wb") as f:
         f.write(len(text).to_bytes(8, "little"))
         f.write(text)

@@ -109,12 +109,12 @@ def test_site_streams_over_either_host(served, cloth_btfz):
     meta = read_packed(cloth_btfz).meta
     c1 = meta["components"] + 1
     b = meta["error_report"]["bytes"]
-    if kind == "range":          # header (first 64 KiB asked), tables, then R[0] and L[0] only
-        assert st["firstFrameBytes"] <= 65536 + b["tables"] + (b["R"] + b["L"]) / c1 + 4096, st
-        assert st["received"] == size                     # the file's bytes, each counted once
-    else:                        # file order: the tables, all of R, then L[0]
-        assert st["firstFrameBytes"] >= b["tables"] + b["R"] + b["L"] / c1
-        assert st["received"] == size
+    preview_end = read_packed(cloth_btfz).offsets["preview"][1]      # version 2: draws from the preview
+    if kind == "range":          # the header (first 16 KiB asked), then the tables, which end with the preview
+        assert st["firstFrameBytes"] == PROBE + b["tables"], st
+    else:                        # file order: header, tables, preview, then the components
+        assert st["firstFrameBytes"] >= preview_end, st
+    assert st["received"] == size                         # the file's bytes, each counted once
     assert st["title"].startswith("cloth (16×16 texels")
     assert pg.title().startswith("cloth")
     assert not pg.errors, pg.errors
@@ -273,9 +273,19 @@ class Relay(AppThread):
         return resp
 
 
+PROBE = 16384                    #: BTFLoader.js: bytes of the first request
+
+
 def _pieces(path):
-    """Byte ranges (start, end) of the tables, R[k] and L[k] in a packed file, as the loader asks."""
-    from mi_btf.packed import read_header
+    """Byte ranges (start, end) of the tables, R[k] and L[k] in a packed file, as the loader asks
+    (version 2: the streams of docs/format.md §3.8, the tables first, as one span)."""
+    from mi_btf.packed import read_header, read_packed
+    p = read_packed(path)
+    if p.version >= 2:
+        tables = [r for n, rs in p.chunks.items() if n != "layers" for r in rs]
+        lr = p.chunks["layers"]
+        return ([(min(a for a, _ in tables), max(b for _, b in tables))]
+                + [lr[2 * k + (n == "R")] for k in range(p.components + 1) for n in ("R", "L")])
     entries, meta, start = read_header(path)
     tables = [e["data_offsets"] for n, e in entries.items() if n not in ("L", "R")]
     c1 = entries["L"]["shape"][0]
@@ -308,13 +318,13 @@ def test_drop_then_resume_and_reload_from_cache(site, cloth_btfz, browser):
             assert (cut[0], cut[1], False) in relay.ranges
             for piece in pieces:
                 assert served.count(piece) == 1, (piece, relay.ranges)   # once each, the cut one included
-            assert st["wire"] == 65536 + sum(b - a for a, b in pieces), st      # the cut piece's part is lost
+            assert st["wire"] == PROBE + sum(b - a for a, b in pieces), st      # the cut piece's part is lost
             relay.ranges.clear()
             pg.reload()
             pg.wait_for_function("window.miBtf && window.miBtf.state.done", timeout=90000)
             st = pg.evaluate("window.miBtf.state")
-            assert [(a, b) for a, b, _ in relay.ranges] in ([], [(0, 65536)]), relay.ranges   # the probe, or
-            assert st["fromCache"] == sum(b - a for a, b in pieces) and st["wire"] == 65536, st  # its HTTP cache
+            assert [(a, b) for a, b, _ in relay.ranges] in ([], [(0, PROBE)]), relay.ranges   # the probe, or
+            assert st["fromCache"] == sum(b - a for a, b in pieces) and st["wire"] == PROBE, st  # its HTTP cache
     finally:
         ctx.close()
         relay.stop()
@@ -324,7 +334,7 @@ def test_drop_without_range_support_reconnects(site, cloth_btfz, browser):
     """A host without Range requests, dropping the one GET mid-file: the loader reconnects, reads
     the file again and finishes (the components it had are not uploaded twice)."""
     relay = Relay(site, ranges=False)
-    relay.drop(0, after=200_000)                                    # after the tables and part of R
+    relay.drop(0, after=120_000)                                    # after the tables and some components
     pg = browser.new_page()
     try:
         if True:
@@ -443,4 +453,52 @@ def test_serve_without_three_still_serves_and_says_why(cloth_btfz, monkeypatch):
             urllib.request.urlopen(srv.url + "/site/", timeout=10)
         assert e.value.code == 404 and "npm ci" in e.value.read().decode()
     finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def big_site(tmp_path_factory):
+    """A 64² file of the seed configuration's size (1.41 MB, a low-rank BTF plus noise, rate
+    controlled), in a site of its own: the size at which the 5 % first preview is promised."""
+    from compress import compress_file
+    from mi_btf.cli import main
+    from mi_btf.synth.lowrank import lowrank_raw
+    root = tmp_path_factory.mktemp("big")
+    lowrank_raw(root / "big.raw", res=64, rank=8, noise=0.01)
+    compress_file(root / "big.raw", root / "big.btfz", target_bytes=1411954, progress=False)
+    assert main(["site", str(root / "site"), str(root / "big.btfz")]) == 0
+    return root / "big.btfz", root / "site"
+
+
+def _throttled(browser):
+    ctx = browser.new_context(viewport={"width": 640, "height": 480})
+    pg = ctx.new_page()
+    cdp = ctx.new_cdp_session(pg)
+    cdp.send("Network.enable")
+    cdp.send("Network.emulateNetworkConditions", {"offline": False, "latency": 20,
+                                                  "downloadThroughput": 2e6 / 8, "uploadThroughput": 2e6 / 8})
+    return ctx, pg
+
+
+@pytest.mark.parametrize("transport", ["range", "stream", "websocket"])
+def test_first_preview_within_five_percent(big_site, browser, transport):
+    """docs/streaming.md: a version-2 file draws its first preview (the coarse mean layer)
+    before 5 % of its bytes have crossed the wire, over every transport, at 2 Mbit/s."""
+    from conftest import ServerThread
+    btfz, site = big_site
+    srv = (ServerThread([btfz]) if transport == "websocket"
+           else RangeServer(site) if transport == "range" else PlainServer(site))
+    ctx, pg = _throttled(browser)
+    try:
+        pg.goto(f"{srv.url}/site/" if transport == "websocket" else f"{srv.url}/")
+        pg.wait_for_function("window.miBtf && window.miBtf.state.firstFrameBytes !== null", timeout=90000)
+        st = pg.evaluate("window.miBtf.state")
+        size = btfz.stat().st_size
+        assert st["transport"] == transport and st["error"] is None, st
+        assert st["firstFrameBytes"] <= 0.05 * size, (st["firstFrameBytes"], size)
+        assert not st["done"]                              # the preview came long before the file
+        pg.wait_for_function("window.miBtf.state.done", timeout=90000)
+        assert pg.evaluate("window.miBtf.state.received") == size
+    finally:
+        ctx.close()
         srv.stop()

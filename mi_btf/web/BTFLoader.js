@@ -27,6 +27,7 @@ import { v2Component, v2Layout, v2Tables } from "./packed.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
 const SHADERS = ["btf_material.vert.glsl", "btf_material.frag.glsl", "btf_sky.frag.glsl"];
+export const PROBE = 16384;       // bytes of the first request: the header (a longer one is asked for again)
 
 function typed(dtype, bytes) {
     const T = TYPES[dtype];
@@ -501,7 +502,7 @@ export async function loadBTF(url, { onProgress = null, onStatus = null, signal 
             btf.dispatchEvent({ type: "done" });
             return btf;
         }
-        const r = await withRetry(() => fetchOk(url, { headers: { Range: "bytes=0-65535" }, signal }), () => null,
+        const r = await withRetry(() => fetchOk(url, { headers: { Range: `bytes=0-${PROBE - 1}` }, signal }), () => null,
                                   signal);
         const size = r.status === 206 ? Number((r.headers.get("Content-Range") || "").split("/")[1])
                                       : Number(r.headers.get("Content-Length"));

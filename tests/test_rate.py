@@ -1,0 +1,113 @@
+"""Rate control (compress/rate.py, docs/format.md §3.8): byte and PSNR targets, the predicted
+error against the measured one, the layout of subsets with fewer components."""
+import numpy as np
+import pytest
+
+from compress import compress_file
+from compress.quantize import quantize_step
+from mi_btf import decode, packed, raw as rawm
+
+from conftest import low_rank_values
+
+
+@pytest.fixture(scope="module")
+def noisy_raw(tmp_path_factory, ubo):
+    """A BTF of rank 12 per subset-ish structure plus 2 % noise, 16² texels: compressible, not exactly."""
+    rng = np.random.default_rng(3)
+    vals = low_rank_values(12, 81, 81, 16, 16, seed=11)
+    vals = (vals * (1 + 0.02 * rng.standard_normal(vals.shape))).astype(np.float32)
+    path = tmp_path_factory.mktemp("rate") / "noisy.raw"
+    rawm.write_raw(path, vals, ubo, ubo)
+    return path
+
+
+def _seed_file(raw, out):
+    meta = compress_file(raw, out, subset_size=3, components=8, method="exact", quant="seed", version=1,
+                         progress=False)
+    return out.stat().st_size, meta["error_report"]["psnr_db"]
+
+
+def test_bytes_target_fits_and_beats_the_seed_configuration(noisy_raw, tmp_path):
+    """--bytes N: a file of at most N bytes that uses most of them, with a clearly better PSNR
+    than the seed configuration's file of N bytes (the independent reference)."""
+    n, seed_db = _seed_file(noisy_raw, tmp_path / "seed.btfz")
+    meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=n, progress=False)
+    size = (tmp_path / "r.btfz").stat().st_size
+    assert 0.95 * n <= size <= n, (size, n)
+    assert meta["error_report"]["psnr_db"] > seed_db + 1.0, (meta["error_report"]["psnr_db"], seed_db)
+    rate = meta["encoder"]["rate"]
+    assert rate["target_bytes"] == n and rate["target_psnr"] is None
+    assert max(rate["subset_components"]) == meta["components"]
+
+
+@pytest.mark.parametrize("scale", [0.3, 1.5])
+def test_prediction_matches_the_measured_error(noisy_raw, tmp_path, scale):
+    """The plan's predicted PSNR (from the PCA's energies and the quantization noise model) is
+    within 0.5 dB of the error report, measured against the raw; smaller targets, lower PSNR."""
+    from compress import rate
+    n, _ = _seed_file(noisy_raw, tmp_path / "seed.btfz")
+    seen = {}
+    real_plan = rate.plan
+
+    def spy(*a, **kw):
+        seen["plan"] = real_plan(*a, **kw)
+        return seen["plan"]
+    rate.plan = spy
+    try:
+        meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=int(n * scale), progress=False)
+    finally:
+        rate.plan = real_plan
+    assert seen["plan"]["psnr"] == pytest.approx(meta["error_report"]["psnr_db"], abs=0.5)
+
+
+def test_psnr_target_is_reached_with_few_bytes(noisy_raw, tmp_path):
+    """--psnr X: the measured PSNR reaches X (within 0.05 dB); a file 20 % smaller, chosen for
+    its byte count, does not."""
+    meta = compress_file(noisy_raw, tmp_path / "p.btfz", target_psnr=40.0, progress=False)
+    assert meta["error_report"]["psnr_db"] >= 40.0 - 0.05
+    size = (tmp_path / "p.btfz").stat().st_size
+    small = compress_file(noisy_raw, tmp_path / "s.btfz", target_bytes=int(0.8 * size), progress=False)
+    assert small["error_report"]["psnr_db"] < 40.0
+
+
+def test_subsets_with_fewer_components_are_zero_beyond(noisy_raw, tmp_path):
+    """A subset with k_s < C components holds zero layers beyond k_s (scale 0, R = 0), so a
+    decode of the whole file equals a decode of its first k_s components for that subset."""
+    n, _ = _seed_file(noisy_raw, tmp_path / "seed.btfz")
+    meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=n // 2, progress=False)
+    p = packed.read_packed(tmp_path / "r.btfz")
+    ks = meta["encoder"]["rate"]["subset_components"]
+    assert min(ks) < max(ks)                    # the allocation differs between subsets
+    for s, k in enumerate(ks):
+        assert np.all(p.L_range[k + 1:, s, 1] == 0)
+        views = np.flatnonzero(p.view_subset == s)
+        assert np.all(np.asarray(p.R[k + 1:, views]) == 0)
+        v = int(views[0])
+        np.testing.assert_array_equal(decode.decode_image(p, v, 7), decode.decode_image(p, v, 7, components=k))
+
+
+def test_quantize_step_uses_one_step_from_a_multiple():
+    """quantize_step: offsets are multiples of the step, every value within half a step, a
+    layer whose span needs more levels than 2^bits falls back to its own range."""
+    rng = np.random.default_rng(0)
+    layers = np.vstack([rng.random(500) * 0.2, rng.standard_normal(500) * 0.01, rng.standard_normal(500) * 5])
+    step = 0.002
+    q, rng_ = quantize_step(layers, step, 8)
+    off, scale = rng_[:, 0].astype(np.float64), rng_[:, 1].astype(np.float64)
+    for j in (0, 1):
+        assert off[j] / step == pytest.approx(round(off[j] / step), abs=1e-3)
+        assert scale[j] == pytest.approx(step * 255, rel=1e-6)
+        back = off[j] + scale[j] * q[j] / 255.0
+        assert np.abs(back - layers[j]).max() <= step / 2 * (1 + 1e-4)
+    assert scale[2] == pytest.approx(np.ptp(layers[2]), rel=1e-6)       # 30 / 0.002 levels: its own range
+
+
+def test_cli_refuses_targets_it_cannot_honour(tmp_path, noisy_raw, capsys):
+    from mi_btf.cli import main
+    with pytest.raises(SystemExit) as e:
+        main(["compress", str(noisy_raw), "-o", str(tmp_path / "a.btfz"), "--bytes", "5000", "--psnr", "30"])
+    assert e.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
+    assert main(["compress", str(noisy_raw), "-o", str(tmp_path / "b.btfz"), "--bytes", "50000",
+                 "--format-version", "1", "-q"]) == 2
+    assert "write version-2 files" in capsys.readouterr().err
+    assert not (tmp_path / "b.btfz").exists()
