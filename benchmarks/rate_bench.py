@@ -14,7 +14,6 @@ Usage: python benchmarks/rate_bench.py [--materials cloth,stone,embossed,leather
        [--spp 64] [--twin]
 """
 import argparse
-import json
 import math
 import sys
 import tempfile

@@ -107,7 +107,6 @@ def test_site_streams_over_either_host(served, cloth_btfz):
     assert st["error"] is None and st["done"] and st["total"] == size and st["components"] == 9
     assert st["transport"] == ("range" if kind == "range" else "stream")
     meta = read_packed(cloth_btfz).meta
-    c1 = meta["components"] + 1
     b = meta["error_report"]["bytes"]
     preview_end = read_packed(cloth_btfz).offsets["preview"][1]      # version 2: draws from the preview
     if kind == "range":          # the header (first 16 KiB asked), then the tables, which end with the preview
