@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from _common import ROOT, sample_btfz, save, table  # noqa: E402
+from _common import ROOT, sample_raw, save, table  # noqa: E402
 
 REPEAT = 5
 
@@ -291,9 +291,15 @@ def browser_transports(btf, pngs):
     return rows
 
 
+SEED_BYTES = 1411954          #: the seed configuration's file size at 64² (the size the issue measured)
+
+
 def main():
+    from compress import compress_file
     from mi_btf.server import make_app
-    btf = sample_btfz("cloth", 64)
+    btf = sample_raw("cloth", 64).with_name("cloth64_seedsize.btfz")
+    if not btf.is_file():               # version 2, rate controlled to the seed configuration's size
+        compress_file(sample_raw("cloth", 64), btf, target_bytes=SEED_BYTES, progress=False)
     name = btf.stem
     rows = []
     for deflate in (False, True):
@@ -305,7 +311,11 @@ def main():
     shots = screenshots(btf)
     browser_rows = browser_transports(btf, pngs)
     size = btf.stat().st_size
-    text = (f"`cloth` 64², subsets of 3, C = 8, 8-bit ({size / 1e6:.2f} MB file), loopback, median of {REPEAT}; "
+    from mi_btf.packed import read_packed
+    meta = read_packed(btf).meta
+    text = (f"`cloth` 64² (4 spp), format version {meta['version']}, `compress --bytes {SEED_BYTES}` (the seed "
+            f"configuration's size; subsets of 3, up to C = {meta['components']}), {size / 1e6:.2f} MB file, "
+            f"loopback, median of {REPEAT}; "
             f"bytes are counted on the wire by a relay (framing, HTTP headers and compression included):\n\n"
             + table(rows, [("scheme", "scheme", "s"), ("mean_bytes", "wire bytes to mean", "d"),
                            ("mean_ms", "ms to mean", ".1f"), ("k1_bytes", "bytes to k = 1", "d"),
