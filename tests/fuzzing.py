@@ -23,7 +23,7 @@ import zipfile
 from pathlib import Path
 
 CORPUS = Path(__file__).resolve().parent / "corpus"
-READERS = {"packed": "tiny.btfz", "dfmf": "tiny.btf", "zip": "tiny.zip"}
+READERS = {"packed": "tiny.btfz", "packed2": "tiny2.btfz", "dfmf": "tiny.btf", "zip": "tiny.zip"}
 OUTCOMES = ("clean error", "accepted", "other exception", "left behind")
 
 INTERESTING_INTS = [0, 1, 2, 3, -1, 7, 8, 255, 256, 65535, 65536, 1 << 31, (1 << 32) - 1, 1 << 40, 1 << 62,
@@ -118,8 +118,10 @@ def _packed(rng: random.Random, data: bytes) -> bytes:
         if rng.random() < 0.5:
             meta_text = meta_text.replace('"bits": 16', f'"bits": {_deep(rng)}', 1)
         else:
-            meta_text = meta_text.replace('"version": 1', rng.choice(['"version": true', '"version": 1.0',
-                                                                      '"version": ' + "1" * 5000]), 1)
+            v = str(meta.get("version", 1)) if isinstance(meta, dict) else "1"
+            meta_text = meta_text.replace(f'"version": {v}', rng.choice(['"version": true', '"version": 1.0',
+                                                                         '"version": 2', '"version": 1',
+                                                                         '"version": ' + "1" * 5000]), 1)
         hdr["__metadata__"]["mi_btf"] = meta_text
         head = json.dumps(hdr).encode()
         return struct.pack("<Q", len(head)) + head + body
@@ -205,7 +207,7 @@ def _zip(rng: random.Random, data: bytes) -> bytes:
     return bytes(blob)
 
 
-MUTATORS = {"packed": _packed, "dfmf": _dfmf, "zip": _zip}
+MUTATORS = {"packed": _packed, "packed2": _packed, "dfmf": _dfmf, "zip": _zip}   # packed2: format version 2
 
 
 def mutate(reader: str, seed: int, base: bytes | None = None) -> bytes:
@@ -218,7 +220,7 @@ def mutate(reader: str, seed: int, base: bytes | None = None) -> bytes:
 
 def read(reader: str, path: Path, out: Path):
     """Run `reader` on `path` the way the CLI does; raise whatever it raises."""
-    if reader == "packed":
+    if reader.startswith("packed"):
         from compress.report import format_report
         from mi_btf.packed import read_packed
         p = read_packed(path)

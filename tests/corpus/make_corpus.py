@@ -3,7 +3,8 @@
     .venv/bin/python tests/corpus/make_corpus.py
 
 4 views x 4 lights (θ 0°, 30°, 60°, 60°), 4 x 3 texels, a rank-2 BTF: a packed
-file (``tiny.btfz``, 16-bit, C = 2), a DFMF file (``tiny.btf``, colour model 0,
+file of each format version (``tiny.btfz``: version 1, ``tiny2.btfz``: version 2, both 16-bit,
+C = 2), a DFMF file (``tiny.btf``, colour model 0,
 float32 factors) and a UBO2003 zip (``tiny.zip``, 16 JPEGs and the sidecar).
 """
 from __future__ import annotations
@@ -39,11 +40,12 @@ def main():
     d = directions()
     with tempfile.TemporaryDirectory() as tmp:
         raw = write_raw(Path(tmp) / "tiny.raw", values(), d, d, meta={"source": {"kind": "corpus"}})
-        compress_file(raw, HERE / "tiny.btfz", subset_size=2, components=2, bits=16, progress=False)
+        compress_file(raw, HERE / "tiny.btfz", subset_size=2, components=2, bits=16, progress=False, version=1)
+        compress_file(raw, HERE / "tiny2.btfz", subset_size=2, components=2, bits=16, progress=False, version=2)
         write_bonn_btf(raw, HERE / "tiny.btf", components=2, scalar_size=4, progress=False)
         write_ubo2003(raw, HERE / "tiny.zip", progress=False)
         shutil.rmtree(raw)
-    for f in ("tiny.btfz", "tiny.btf", "tiny.zip"):
+    for f in ("tiny.btfz", "tiny2.btfz", "tiny.btf", "tiny.zip"):
         print(f, (HERE / f).stat().st_size, "bytes")
 
 
