@@ -46,13 +46,29 @@ new ResizeObserver(resize).observe(renderer.domElement);
 function status() {
     const mb = (x) => (x / 1e6).toFixed(2);
     const rep = btf?.meta.error_report?.prefix?.[Math.max(state.components - 1, 0)];
-    const db = rep?.psnr_db ? ` · ${rep.psnr_db.toFixed(1)} dB` : "";
+    const db = state.components === 0 && btf?.preview ? ` · preview (1/${btf.meta.preview_factor} resolution)`
+        : rep?.psnr_db ? ` · ${rep.psnr_db.toFixed(1)} dB` : "";
     $("fill").style.width = `${state.total ? (100 * state.received) / state.total : 0}%`;
     const conn = state.connection === "reconnecting" ? ` · connection lost, retrying (attempt ${state.attempt})…`
         : state.fromCache ? ` · ${mb(state.fromCache)} MB from cache` : "";
     $("status").textContent = state.error ? `error: ${state.error}`
         : `${mb(state.received)} / ${mb(state.total)} MB · components ${state.components} / ${btf ? btf.C1 : "?"}${db}`
           + conn + (state.done ? " · done" : "");
+}
+
+// The default model: a box's six faces pushed onto the unit sphere, each face a quarter of a
+// texture tile per side (the density of a latitude-longitude sphere with 4 tiles around), so
+// that nothing pinches: a UV sphere squeezes a whole row of tiles into each pole.
+function cubeSphere(n = 48) {
+    const g = new THREE.BoxGeometry(2, 2, 2, n, n, n);
+    const p = g.attributes.position, uv = g.attributes.uv, v = new THREE.Vector3();
+    for (let i = 0; i < p.count; ++i) {
+        v.fromBufferAttribute(p, i).normalize();
+        p.setXYZ(i, v.x, v.y, v.z);
+        uv.setXY(i, uv.getX(i) / 4, uv.getY(i) / 4);
+    }
+    g.setAttribute("normal", p.clone());
+    return g;
 }
 
 async function showModel(url, buffer = null) {
@@ -64,7 +80,7 @@ async function showModel(url, buffer = null) {
         object = gltf.scene;
         object.traverse((o) => { if (o.isMesh) o.material = material; });
     } else {
-        object = new THREE.Mesh(new THREE.SphereGeometry(1, 128, 64), material);
+        object = new THREE.Mesh(cubeSphere(), material);
     }
     scene.add(object);
 }
