@@ -65,7 +65,7 @@ def main():
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--twin", action="store_true", help="also render a second raw: noise floor and ground truth")
-    a = ap.parse_args()
+    a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
     from compress import compress_file
     from mi_btf.packed import read_packed
     from mi_btf.raw import open_raw

@@ -169,13 +169,13 @@ def screenshots(btf):
             b = launch_chromium(p)
             page = b.new_page(viewport={"width": 900, "height": 660})
             t0 = time.perf_counter()
-            page.goto(f"{srv.url}/?material={btf.stem}")
+            page.goto(f"{srv.url}/classic?material={btf.stem}")
             page.wait_for_function("window.miBtf && window.miBtf.state.frames > 0", timeout=60000)
             out["browser_first_frame_s"] = time.perf_counter() - t0
             page.wait_for_function("window.miBtf.state.done", timeout=60000)
             out["browser_full_s"] = time.perf_counter() - t0
             out["browser_first_frame_bytes"] = page.evaluate("window.miBtf.state.firstFrameBytes")
-            page.goto(f"{srv.url}/?material={btf.stem}&autostart=0")
+            page.goto(f"{srv.url}/classic?material={btf.stem}&autostart=0")
             page.wait_for_function("window.miBtf && window.miBtf.state.ready", timeout=60000)
             page.evaluate(f"window.miBtf.startStream({btf.stem!r}, 0, 1)")
             page.wait_for_timeout(300)
@@ -238,7 +238,10 @@ def browser_transports(btf, pngs):
     try:
         with sync_playwright() as p:
             b = launch_chromium(p)
-            for label, url, kind in (("WebSocket (mi-btf serve viewer)", f"{ws.url}/?material={btf.stem}", "ws"),
+            for label, url, kind in (("WebSocket (mi-btf serve, classic viewer)", f"{ws.url}/classic?material={btf.stem}",
+                                      "ws"),
+                                     ("WebSocket (mi-btf serve, three.js viewer)", f"{ws.url}/site/?material={btf.stem}",
+                                      "site"),
                                      ("static site, streaming GET (no Range)", f"http://127.0.0.1:{port}/", "site"),
                                      ("static site, Range requests", f"http://127.0.0.1:{rport}/", "site")):
                 ctx, page = _throttled_page(b)

@@ -2,7 +2,9 @@
 
 One aiohttp process serves
 
-- ``/`` and ``/web/NAME``: the viewer page and its files (``mi_btf/web``, listed at start);
+- ``/``: the three.js viewer of ``mi-btf site`` at ``/site/`` (built on the first request), or
+  where three.js is not installed the classic WebGL2 viewer, which is always at ``/classic``
+  with its files at ``/web/NAME`` (``mi_btf/web``, listed at start);
 - ``/meshes/NAME.glb``: the plane, sphere and cloth meshes (built at start with trimesh);
 - ``/materials``: JSON list of the materials it was started with;
 - ``/btf/NAME``: a packed file in one piece;
@@ -31,8 +33,9 @@ try:
     from aiohttp.web import AppKey
     MATERIALS = AppKey("materials", dict)
     SITE = AppKey("site", object)
+    SITE_BUILD = AppKey("site_build", object)
 except ImportError:                  # aiohttp < 3.9
-    MATERIALS, SITE = "materials", "site"
+    MATERIALS, SITE, SITE_BUILD = "materials", "site", "site_build"
 
 
 @dataclass
@@ -171,8 +174,13 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
     web_files = {f.name: f for f in WEB.iterdir() if f.is_file()}
     meshes = _meshes()
 
-    async def index(request):
+    async def classic(request):
         return web.FileResponse(WEB / "index.html")
+
+    async def index(request):                 # the three.js viewer where it builds, else the classic one
+        if isinstance(await app[SITE_BUILD](), str):
+            return web.FileResponse(WEB / "index.html")
+        raise web.HTTPFound("/site/" + (f"?{request.query_string}" if request.query_string else ""))
 
     async def static(request):
         f = web_files.get(request.match_info["name"])
@@ -221,7 +229,8 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
         return ws
 
     app = web.Application(client_max_size=MAX_REQUEST)
-    app.add_routes([web.get("/", index), web.get("/web/{name}", static), web.get("/meshes/{name}.glb", mesh),
+    app.add_routes([web.get("/", index), web.get("/classic", classic), web.get("/web/{name}", static),
+                    web.get("/meshes/{name}.glb", mesh),
                     web.get("/materials", listing), web.get("/btf/{name}", whole), web.get("/ws", socket)])
     app[MATERIALS] = materials
     _add_site(app, [m.path for m in materials.values()])
@@ -247,12 +256,16 @@ def _add_site(app, paths):
             log.warning("no /site/: %s", e)
             return None, str(e)
 
-    async def site_file(request):
+    async def built():
+        """The built site's folder, or why there is none (a string)."""
         async with lock:
             if not state:
                 state["tmp"], state["site"] = await asyncio.get_running_loop().run_in_executor(None, build)
                 app[SITE] = state               # kept with the app, removed with it
-        site = state["site"]
+        return state["site"]
+
+    async def site_file(request):
+        site = await built()
         if isinstance(site, str):
             raise web.HTTPNotFound(text=f"no three.js viewer here: {site}")
         f = (site / (request.match_info["tail"] or "index.html")).resolve()
@@ -262,6 +275,7 @@ def _add_site(app, paths):
 
     async def to_site(request):
         raise web.HTTPFound("/site/")
+    app[SITE_BUILD] = built
     app.router.add_get("/site", to_site)
     app.router.add_get("/site/{tail:.*}", site_file)
 
@@ -275,7 +289,8 @@ def _meshes() -> dict[str, bytes]:
 def serve(paths, host: str = "127.0.0.1", port: int = 8000, deflate: bool = True):
     from aiohttp import web
     app = make_app(paths, deflate)
-    print(f"serving {', '.join(app[MATERIALS])} at http://{host}:{port}/ (three.js viewer: /site/)  (Ctrl-C stops)")
+    print(f"serving {', '.join(app[MATERIALS])} at http://{host}:{port}/ (the three.js viewer; classic WebGL2 "
+          "viewer: /classic)  (Ctrl-C stops)")
     web.run_app(app, host=host, port=port, print=None)
 
 

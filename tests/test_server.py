@@ -236,7 +236,7 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
         c = await _client(make_app([cloth_btfz]))
         try:
             out = {}
-            for url in ("/", "/web/viewer.js", "/web/btf.frag.glsl", "/web/..%2F..%2Fpacked.py",
+            for url in ("/", "/classic", "/web/viewer.js", "/web/btf.frag.glsl", "/web/..%2F..%2Fpacked.py",
                         "/web/../server.py", "/btf/" + cloth_btfz.stem, "/btf/..%2Fcloth16", "/meshes/sphere.glb",
                         "/meshes/../x.glb", "/materials"):
                 r = await c.get(url)
@@ -246,7 +246,8 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
             await c.close()
 
     out = run(main())
-    assert out["/"][0] == 200 and b"viewer.js" in out["/"][1]
+    assert out["/classic"][0] == 200 and b"viewer.js" in out["/classic"][1]
+    assert out["/"][0] == 200 and b"site" in out["/"][1] and b"viewer.js" not in out["/"][1]   # -> /site/
     assert out["/web/viewer.js"][0] == 200 and out["/web/btf.frag.glsl"][0] == 200
     assert out["/btf/" + cloth_btfz.stem][1] == cloth_btfz.read_bytes()
     assert out["/meshes/sphere.glb"][1][:4] == b"glTF"

@@ -190,13 +190,24 @@ def test_lighting_matches_threes_own_lambert(served, lambert_btfz):
     pg.close()
 
 
+def served_site_file(url, name) -> bytes:
+    import urllib.request
+    with urllib.request.urlopen(f"{url}/{name}", timeout=10) as r:
+        return r.read()
+
+
 def test_user_gltf_model_loads(served):
     kind, url, browser = served
     if kind != "range":
         pytest.skip("one host is enough")
     pg = _open(browser, url, "?material=lambert&model=model.glb")
+    pg.wait_for_function("window.miBtf.scene.children.some((o) => o.isGroup || o.type === 'Group')", timeout=30000)
     n = pg.evaluate("(() => { let n = 0; window.miBtf.scene.traverse((o) => { if (o.isMesh && o.material.isBTFMaterial) n++; }); return n; })()")
     assert n >= 1
+    st = pg.evaluate("window.miBtf.state")
+    glb = served_site_file(url, "model.glb")
+    assert st["model"] == {"received": len(glb), "total": len(glb)}, st["model"]   # counted in the bar
+    assert "model " in pg.evaluate("document.getElementById('status').textContent")
     assert not pg.errors
     pg.close()
 

@@ -26,7 +26,7 @@ def page(cloth_btfz, cloth_16bit):
         pg = browser.new_page(viewport={"width": 900, "height": 660})
         errors = []
         pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"{srv.url}/?autostart=0")
+        pg.goto(f"{srv.url}/classic?autostart=0")
         pg.wait_for_function("window.miBtf && window.miBtf.state.ready", timeout=60000)
         pg.errors = errors
         yield pg

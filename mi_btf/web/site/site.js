@@ -14,7 +14,8 @@ const $ = (id) => document.getElementById(id);
 const params = new URLSearchParams(location.search);
 const state = { received: 0, total: 0, firstFrameBytes: null, frames: 0, done: false, transport: null,
                 title: null, components: 0, error: null, wire: 0, fromCache: 0, reconnects: 0, connection: "connecting",
-                firstFrameMs: null, fullMs: null };     // ms since navigation start
+                firstFrameMs: null, fullMs: null,        // ms since navigation start
+                model: { received: 0, total: 0 } };      // the glTF model's bytes, in the bar too
 
 const renderer = new THREE.WebGLRenderer({ canvas: $("view"), antialias: true, preserveDrawingBuffer: true });
 renderer.setPixelRatio(window.devicePixelRatio);
@@ -48,12 +49,14 @@ function status() {
     const rep = btf?.meta.error_report?.prefix?.[Math.max(state.components - 1, 0)];
     const db = state.components === 0 && btf?.preview ? ` · preview (1/${btf.meta.preview_factor} resolution)`
         : rep?.psnr_db ? ` · ${rep.psnr_db.toFixed(1)} dB` : "";
-    $("fill").style.width = `${state.total ? (100 * state.received) / state.total : 0}%`;
+    const all = state.total + state.model.total, got = state.received + state.model.received;
+    $("fill").style.width = `${all ? (100 * got) / all : 0}%`;
+    const model = state.model.total ? ` · model ${mb(state.model.received)} / ${mb(state.model.total)} MB` : "";
     const conn = state.connection === "reconnecting" ? ` · connection lost, retrying (attempt ${state.attempt})…`
         : state.fromCache ? ` · ${mb(state.fromCache)} MB from cache` : "";
     $("status").textContent = state.error ? `error: ${state.error}`
         : `${mb(state.received)} / ${mb(state.total)} MB · components ${state.components} / ${btf ? btf.C1 : "?"}${db}`
-          + conn + (state.done ? " · done" : "");
+          + model + conn + (state.done ? " · done" : "");
 }
 
 // The default model: a box's six faces pushed onto the unit sphere, each face a quarter of a
@@ -71,11 +74,27 @@ function cubeSphere(n = 48) {
     return g;
 }
 
+// The model's bytes, counted into state.model as they arrive (the progress bar shows them).
+async function fetchCounted(url) {
+    const r = await fetchWithRetry(url);
+    state.model = { received: 0, total: Number(r.headers.get("Content-Length")) || 0 };
+    const reader = r.body.getReader(), parts = [];
+    for (;;) {
+        const { done, value } = await reader.read();
+        if (done) break;
+        parts.push(value);
+        state.model.received += value.byteLength;
+        state.model.total = Math.max(state.model.total, state.model.received);
+        status();
+    }
+    return new Blob(parts).arrayBuffer();
+}
+
 async function showModel(url, buffer = null) {
     if (object) scene.remove(object);
     if (url || buffer) {
         const loader = new GLTFLoader();
-        const data = buffer || await (await fetchWithRetry(url)).arrayBuffer();
+        const data = buffer || await fetchCounted(url);
         const gltf = await loader.parseAsync(data, new URL(".", new URL(url || ".", location.href)).href);
         object = gltf.scene;
         object.traverse((o) => { if (o.isMesh) o.material = material; });
