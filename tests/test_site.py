@@ -512,3 +512,98 @@ def test_first_preview_within_five_percent(big_site, browser, transport):
     finally:
         ctx.close()
         srv.stop()
+
+
+class TCPRelay:
+    """A TCP relay in front of `port` that cuts the first connection whose request is the
+    WebSocket upgrade of /ws once `limit` bytes have gone from the server to the client."""
+
+    def __init__(self, port, limit):
+        import threading
+        self.target, self.limit, self.cut, self.log = port, limit, False, []
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(64)
+        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self):
+        import threading
+        while True:
+            try:
+                c, _ = self.sock.accept()
+            except OSError:
+                return
+            threading.Thread(target=self._pair, args=(c,), daemon=True).start()
+
+    def _pair(self, c):
+        import threading
+        s = socket.create_connection(("127.0.0.1", self.target))
+        first = c.recv(65536)
+        self.log.append(first[:40])
+        ws = first.startswith(b"GET /ws") and not self.cut
+        if ws:
+            self.cut = True
+        s.sendall(first)
+
+        def up():
+            try:
+                while (data := c.recv(65536)):
+                    s.sendall(data)
+            except OSError:
+                pass
+        threading.Thread(target=up, daemon=True).start()
+        sent = 0
+        try:
+            while (data := s.recv(8192)):
+                if ws and sent + len(data) > self.limit:
+                    c.sendall(data[:self.limit - sent])
+                    break                                   # the drop, mid-frame
+                c.sendall(data)
+                sent += len(data)
+        except OSError:
+            pass
+        for x in (c, s):
+            try:
+                x.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            x.close()
+
+    def stop(self):
+        self.sock.close()
+
+
+def test_websocket_drop_resumes_without_resending(cloth_btfz, browser, monkeypatch):
+    """docs/streaming.md: the site over `mi-btf serve`'s WebSocket, its connection cut in the
+    middle of the stream: the loader reconnects and asks for the components it lacks (from =
+    those it has, no tables); the server sends each component once, apart from the one cut."""
+    from conftest import ServerThread
+    import mi_btf.server as server
+    calls = []
+    real = server.stream
+
+    async def recording(ws, m, first, last, tables, timeout=server.SEND_TIMEOUT):
+        calls.append((first, last, tables))
+        return await real(ws, m, first, last, tables, timeout)
+    monkeypatch.setattr(server, "stream", recording)
+    srv = ServerThread([cloth_btfz])
+    size = cloth_btfz.stat().st_size
+    relay = TCPRelay(srv.port, limit=size // 2)
+    pg = browser.new_page()
+    try:
+        pg.goto(f"{relay.url}/site/")
+        pg.wait_for_function("window.miBtf && (window.miBtf.state.done || window.miBtf.state.error)", timeout=90000)
+        st = pg.evaluate("window.miBtf.state")
+        c = read_packed(cloth_btfz).components
+        assert relay.cut and len(calls) == 2, (calls, relay.log)
+        assert st["done"] and st["error"] is None and st["reconnects"] >= 1, st
+        (f0, l0, t0), (f1, l1, t1) = calls
+        assert (f0, l0, t0) == (0, c, True) and l1 == c and t1 is False and 1 <= f1 <= c, calls
+        # every byte of the file counted once; the wire: the cut connection's half, then the rest
+        assert st["received"] == size, st
+        assert st["wire"] < 1.5 * size, st
+    finally:
+        pg.close()
+        relay.stop()
+        srv.stop()

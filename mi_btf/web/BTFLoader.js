@@ -436,6 +436,7 @@ async function viaWebSocket(url, material, btfReady, signal) {
                         header = msg;
                         if (!btf) {             // received counts the file's bytes: its header, then the pieces
                             btf = await btfReady({ meta: msg.meta, entries: msg.tensors }, msg.file_bytes);
+                            btf.reconnects += early.reconnects;
                             btf.received = msg.file_bytes - msg.tables_bytes - msg.layer_bytes.reduce((a, b) => a + b, 0);
                         }
                         btf.wire += ev.data.length;
@@ -473,7 +474,10 @@ async function viaWebSocket(url, material, btfReady, signal) {
             } catch (e) { finished = true; reject(e); ws.close(); }
         };
     });
-    await withRetry(once, () => btf, signal);
+    // A drop before the header was handled (messages are handled in order, after the shaders
+    // load) still counts: `early` holds those retries until the BTF exists.
+    const early = { reconnects: 0, dispatchEvent: () => {} };
+    await withRetry(once, () => btf || early, signal);
     return btf;
 }
 
