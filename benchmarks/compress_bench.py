@@ -97,7 +97,7 @@ def plot_curves(curves, seed_row, raw_bytes, title):
     ax.set_title(f"{title}: quality per byte (raw {raw_bytes / 1e6:.0f} MB)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
-    out = ROOT / "renders" / "compress_psnr_vs_bytes.png"
+    out = ROOT / "renders" / "compress_subsets_psnr_vs_bytes.png"
     fig.tight_layout()
     fig.savefig(out)
     return out

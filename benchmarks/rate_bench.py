@@ -8,7 +8,7 @@ follows from E‖c − B‖² = E‖c − GT‖² + σ² (c made from A, B indep
 Then: the seed configuration (subsets of 3, exact SVD, the thesis' ×10 quantization, C = 8,
 version 1) gives the byte count N; ``compress --bytes N`` (version 2) the new file. The
 quality-per-byte curve of each: the seed configuration's prefixes, and rate control at
-N / 4 … 2 N. Results: benchmarks/results/rate.{json,md}, renders/compress_psnr_vs_bytes.png.
+N / 4 … 2 N. Results: benchmarks/results/rate64.{json,md}, renders/compress_psnr_vs_bytes.png.
 
 Usage: python benchmarks/rate_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
        [--spp 64] [--twin]
@@ -118,7 +118,7 @@ def main():
             "every measured value against the raw" + (", and against the ground truth (from a second raw "
                                                        "with another sampling seed)" if a.twin else "")
             + f":\n\n{table(rows, cols)}\n\nCurves: [{plot.name}](../../renders/{plot.name})")
-    save(f"rate{a.res}", rows, text)
+    save(f"rate{a.res}", rows + [{"curves": {m: {"seed": c[0], "v2": c[1]} for m, c in curves.items()}}], text)
 
 
 def _sum_sq(raw) -> float:
@@ -129,12 +129,15 @@ def plot_curves(curves, res):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
     fig, axs = plt.subplots(1, len(curves), figsize=(3.6 * len(curves), 3.4), dpi=110, squeeze=False)
     for ax, (m, (seed, new)) in zip(axs[0], curves.items()):
         for pts, label, style in ((seed, "seed (prefixes of C = 8)", "o-"), (new, "v2 --bytes", "s-")):
             b, p = zip(*pts)
             ax.plot(np.asarray(b) / 1e6, p, style, ms=3, label=label)
         ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(f"{m} {res}²")
         ax.set_xlabel("file size (MB)")
         ax.grid(True, which="both", alpha=0.3)
