@@ -117,7 +117,7 @@ def main():
             f"`compress --bytes N` (version 2) at the seed file's size, {a.res}² raws at {a.spp} spp. PSNR over "
             "every measured value against the raw" + (", and against the ground truth (from a second raw "
                                                        "with another sampling seed)" if a.twin else "")
-            + f":\n\n{table(rows, cols)}\n\nCurves: [{plot.name}](../../renders/{plot.name})")
+            + f":\n\n{table(rows, cols)}\n\nCurves: [{plot.name}](renders/{plot.name})")
     save(f"rate{a.res}", rows + [{"curves": {m: {"seed": c[0], "v2": c[1]} for m, c in curves.items()}}], text)
 
 

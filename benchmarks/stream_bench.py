@@ -270,6 +270,10 @@ def browser_transports(btf, pngs):
                           "window.miBtf.redraw(); })()")
             page.wait_for_timeout(400)
             page.screenshot(path=str(ROOT / "renders" / "site_gltf.png"))
+            page.goto(f"http://127.0.0.1:{rport}/?sun=0&sky=2.5", timeout=120000)     # the uniform sky alone
+            page.wait_for_function("window.miBtf && window.miBtf.state.done", timeout=120000)
+            page.wait_for_timeout(400)
+            page.screenshot(path=str(ROOT / "renders" / "site_sky.png"))
             page.close()
             ctx, page = _throttled_page(b)
             page.goto(f"http://127.0.0.1:{sport}/", timeout=120000)

@@ -607,3 +607,70 @@ def test_websocket_drop_resumes_without_resending(cloth_btfz, browser, monkeypat
         pg.close()
         relay.stop()
         srv.stop()
+
+
+VIEWER_PLANE = """
+(async ([n, tiling, light, E]) => {
+    const THREE = await import("three");
+    const { BTFMaterial } = await import("./BTFMaterial.js");
+    const { renderer, btf } = window.miBtf;
+    const scene = new THREE.Scene();
+    const plane = new THREE.Mesh(new THREE.PlaneGeometry(2, 2), new BTFMaterial({ btf, tiling: [tiling, tiling] }));
+    const sun = new THREE.DirectionalLight(0xffffff, E);
+    sun.position.set(...light);                  // towards the light, as Mitsuba's -direction
+    scene.add(plane, sun);
+    const camera = new THREE.OrthographicCamera(-1, 1, 1, -1, 0.1, 10);
+    camera.position.set(0, 0, 5);
+    camera.lookAt(0, 0, 0);
+    const t = new THREE.WebGLRenderTarget(n, n, { type: THREE.FloatType });
+    const tone = renderer.toneMapping;
+    renderer.toneMapping = THREE.NoToneMapping;
+    renderer.setRenderTarget(t);
+    renderer.render(scene, camera);
+    const out = new Float32Array(n * n * 4);
+    renderer.readRenderTargetPixels(t, 0, 0, n, n, out);
+    renderer.setRenderTarget(null);
+    renderer.toneMapping = tone;
+    return Array.from(out);
+})
+"""
+
+
+def test_viewer_matches_a_mitsuba_render(served, cloth_btfz, variant):
+    """The viewer's image of a BTF plane (orthographic camera from above, a sun, tiling 2)
+    against Mitsuba's render of the same scene with the `btf` BSDF (a rectangle, a
+    directional emitter of the same irradiance, an orthographic sensor), pixel by pixel. The
+    viewer renders at 4 × 4 samples per pixel (box-averaged), Mitsuba at 256; both average
+    the pixel's footprint of the texture. (It found BTFMaterial taking an orthographic
+    camera's view direction as a perspective one's.)"""
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough")
+    import mitsuba as mi
+    import mi_btf
+    mi_btf.register()
+    n, sub, tiling, E = 32, 4, 2.0, 1.5
+    light = np.array([0.5, -0.3, 0.8])
+    pg = _open(browser, url, "?material=cloth16")
+    vals = np.asarray(pg.evaluate(VIEWER_PLANE + f"([{n * sub}, {tiling}, {light.tolist()}, {E}])"), np.float32)
+    img = vals.reshape(n * sub, n * sub, 4)[::-1, :, :3]                 # row 0 at the top, as Mitsuba
+    viewer = img.reshape(n, sub, n, sub, 3).mean(axis=(1, 3))
+    pg.close()
+    T = mi.ScalarTransform4f
+    scene = mi.load_dict({
+        "type": "scene", "integrator": {"type": "direct"},
+        "sensor": {"type": "orthographic", "to_world": T().look_at(origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": n, "height": n, "rfilter": {"type": "box"},
+                            "pixel_format": "rgb"},
+                   "sampler": {"type": "independent", "sample_count": 256}},
+        "plane": {"type": "rectangle",
+                  "bsdf": {"type": "btf", "filename": str(cloth_btfz), "to_uv": T().scale([tiling, tiling, 1])}},
+        "sun": {"type": "directional", "direction": (-light).tolist(), "irradiance": {"type": "rgb", "value": E}},
+    })
+    ref = np.asarray(mi.render(scene), np.float32)[..., :3]
+    diff = viewer - ref
+    rel = np.sqrt(np.mean(diff ** 2)) / np.sqrt(np.mean(ref ** 2))
+    # measured: 0.5 % relative RMSE, largest pixel difference 1.4 % of the peak (with the view
+    # direction of a perspective camera on this orthographic one: 8 %)
+    assert ref.mean() > 0.02 and rel < 0.015, (rel, ref.mean(), viewer.mean())
+    assert np.abs(diff).max() < 0.04 * ref.max(), (np.abs(diff).max(), ref.max())

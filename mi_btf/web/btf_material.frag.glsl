@@ -46,7 +46,7 @@ void main() {
 #endif
     t = normalize(t - n * dot(n, t));
     vec3 b = cross(n, t) * hand;
-    vec3 toEye = normalize(-vViewPosition);
+    vec3 toEye = isOrthographic ? vec3(0.0, 0.0, 1.0) : normalize(-vViewPosition);   // three's own rule
     vec3 wv = vec3(dot(toEye, t), dot(toEye, b), dot(toEye, n));
     vec3 radiance = vec3(0.0);
     if (wv.z > 0.0) {

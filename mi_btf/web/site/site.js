@@ -26,9 +26,12 @@ const camera = new THREE.PerspectiveCamera(35, 1, 0.05, 100);
 camera.position.set(0, 0.9, 3.2);
 const controls = new OrbitControls(camera, renderer.domElement);
 controls.enableDamping = true;
-const sun = new THREE.DirectionalLight(0xffffff, 2.5);
+// A sun and a uniform sky (BTFMaterial lights an AmbientLight exactly, from the BTF's own
+// light integral); ?sun=I&sky=I set their intensities (?sun=0: the sky alone).
+const light = (name, value) => (params.has(name) && Number.isFinite(Number(params.get(name))) ? Number(params.get(name)) : value);
+const sun = new THREE.DirectionalLight(0xffffff, light("sun", 2.5));
 sun.position.set(2, 3, 2);
-scene.add(sun, new THREE.AmbientLight(0xffffff, 0.6));
+scene.add(sun, new THREE.AmbientLight(0xffffff, light("sky", 0.6)));
 
 let material = null, object = null, btf = null;
 let dirty = true;                                    // draw only when something changed
