@@ -1,4 +1,5 @@
-"""Compression: the seed configuration against randomized configurations, same raw BTF, one run.
+"""Compression: the seed configuration against randomized configurations, same raw BTF, one run
+(format version 1; version 2 and rate control: benchmarks/rate_bench.py).
 
 Each configuration runs in its own interpreter, so the peak resident memory is its own.
 Usage: python benchmarks/compress_bench.py [--material cloth] [--res 64]
@@ -54,7 +55,7 @@ def main():
     raw_bytes = sum(p.stat().st_size for p in raw.iterdir())
     rows = []
     for name, kw in CONFIGS:
-        kw = {"components": 8, "bits": 8, **kw}
+        kw = {"components": 8, "bits": 8, "version": 1, **kw}          # the version-1 configurations
         r = run_measured(CODE.format(kw=json.dumps(kw), raw=str(raw)))
         r["config"] = name
         r["ratio"] = raw_bytes / r["bytes"]
@@ -72,7 +73,7 @@ def main():
                                           ("db_vs_seed", "dB vs seed", "+.2f"), ("rel_rmse_pct", "rel. RMSE %", ".2f")]))
     curves = []
     for size, c in CURVES:
-        kw = {"components": c, "bits": 8, "subset_size": size}
+        kw = {"components": c, "bits": 8, "subset_size": size, "version": 1}
         r = run_measured(CODE.format(kw=json.dumps(kw), raw=str(raw)))
         curves.append((size, r["curve"]))
         print(f"  curve: subsets of {size}, C = {c}: {r['seconds']:.1f} s", file=sys.stderr)

@@ -79,6 +79,9 @@ def tiled_btfz(btf: Path, times: int) -> Path:
     p = read_packed(btf)
     meta = dict(p.meta, height=p.meta["height"] * times, width=p.meta["width"] * times)
     meta.pop("error_report", None)
+    for key in ("coding", "triangles", "r_bits", "preview_factor"):     # written as version 1: plain tensors
+        meta.pop(key, None)
+    meta.update(version=1, encoder={k: v for k, v in meta["encoder"].items() if k != "rate"})
     meta["source"] = dict(meta.get("source", {}), note=f"{btf.name} layers tiled {times} x {times} (benchmark)")
     tensors = {"L": np.tile(np.asarray(p.L), (1, 1, times, times)), "L_range": p.L_range, "R": p.R,
                "view_subset": p.view_subset, "view_dirs": p.view_dirs, "light_dirs": p.light_dirs,
