@@ -178,8 +178,9 @@ def report_job(raw: RawBTF, groups, out: Subsets):
 
 def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr):
     """Subsets filled as :func:`compress.rate.plan` chooses for the target, with the byte
-    target corrected (up to 3 times) by the size the coded file actually has. A job, so
-    that it composes with the others, though it reads nothing."""
+    estimate corrected (up to six plans) by the size the coded file actually has; the largest
+    file within the target is kept. A job, so that it composes with the others, though it
+    reads nothing."""
     from . import rate
     v_count, lt, h, w = raw.shape
     bits = info["bits"]
@@ -380,10 +381,10 @@ def file_job(src, tmp_dir, expect, subset_size=3, **kw):
         from mi_btf.formats.bonn_btf import read_header
         n_views = len(read_header(src)["views"])
         size = _subset_size(src, subset_size, n_views)
-        expect(n_views)
         if kw.get("target_bytes") is not None or kw.get("target_psnr") is not None:
             raise ValueError(f"{src}: --bytes and --psnr need a raw BTF; a DFMF file converts from its factors "
                              "at a fixed --components (or import it with 'mi-btf import' first)")
+        expect(n_views)
         opts = {k: v for k, v in kw.items() if k in DFMF_OPTIONS}
         [[out]] = yield [Pass(None, [0], _dfmf_kernel, shared=(str(src), {**opts, "subset_size": size}),
                             weight=n_views)]
