@@ -674,3 +674,27 @@ def test_viewer_matches_a_mitsuba_render(served, cloth_btfz, variant):
     # direction of a perspective camera on this orthographic one: 8 %)
     assert ref.mean() > 0.02 and rel < 0.015, (rel, ref.mean(), viewer.mean())
     assert np.abs(diff).max() < 0.04 * ref.max(), (np.abs(diff).max(), ref.max())
+
+
+def test_browser_inflate_refuses_streams_beyond_their_tensor(served):
+    """packed.js inflates a version-2 stream chunk by chunk into its tensor's size: a stream
+    that inflates to more (a 1 MiB bomb for a 1 000-byte tensor) or to fewer bytes is an
+    error, before anything larger than the tensor is allocated."""
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough")
+    pg = _open(browser, url)
+    res = pg.evaluate("""(async () => {
+        const { inflate } = await import("./packed.js");
+        const z = async (n) => new Uint8Array(await new Response(new Blob([new Uint8Array(n).fill(7)]).stream()
+            .pipeThrough(new CompressionStream("deflate"))).arrayBuffer());
+        const big = await z(1 << 20), ok = await z(1000), out = [];
+        for (const [b, e] of [[big, 1000], [ok, 1000], [ok, 2000]]) {
+            try { const r = await inflate(b, e); out.push([r.byteLength, r[999]]); } catch (err) { out.push(String(err.message)); }
+        }
+        return out;
+    })()""")
+    pg.close()
+    assert "more than the 1000 bytes" in res[0], res
+    assert res[1] == [1000, 7], res
+    assert "inflates to 1000 bytes, its tensor has 2000" in res[2], res

@@ -15,10 +15,24 @@ function typed(dtype, buffer, offset, bytes) {
     return new T(buffer.slice(offset, offset + bytes));          // copy: aligned
 }
 
-// One zlib stream (RFC 1950) -> its bytes.
-export async function inflate(bytes) {
-    const out = new Blob([bytes]).stream().pipeThrough(new DecompressionStream("deflate"));
-    return new Uint8Array(await new Response(out).arrayBuffer());
+// One zlib stream (RFC 1950) -> its `expected` bytes; a stream that inflates to more (read
+// chunk by chunk, so a hostile file cannot make it allocate more) or fewer is an error.
+export async function inflate(bytes, expected) {
+    const reader = new Blob([bytes]).stream().pipeThrough(new DecompressionStream("deflate")).getReader();
+    const out = new Uint8Array(expected);
+    let n = 0;
+    for (;;) {
+        const { done, value } = await reader.read();
+        if (done) break;
+        if (n + value.byteLength > expected) {
+            reader.cancel();
+            throw new Error(`a stream inflates to more than the ${expected} bytes of its tensor`);
+        }
+        out.set(value, n);
+        n += value.byteLength;
+    }
+    if (n !== expected) throw new Error(`a stream inflates to ${n} bytes, its tensor has ${expected}`);
+    return out;
 }
 
 // Byte planes (every value's byte 0, then byte 1, ...) -> a typed array of dtype.
@@ -64,7 +78,7 @@ export function v2Layout(meta, entries, start) {
 export async function v2Tables(meta, get) {
     const out = {};
     await Promise.all(Object.entries(v2Tensors(meta)).map(async ([name, [dtype, shape]]) => {
-        out[name] = unshuffle(await inflate(get(name)), dtype);
+        out[name] = unshuffle(await inflate(get(name), shape.reduce((a, b) => a * b, 1) * SIZE[dtype]), dtype);
         out[name].shape = shape;
     }));
     return out;
@@ -73,8 +87,9 @@ export async function v2Tables(meta, get) {
 // Version 2 component k from its two streams: [L[k] (S·H·W, the file's dtype), R[k] (V·Lt·3
 // float32: R = offset + scale · q / 255 with R_range[k, v], docs/format.md §3.8)].
 export async function v2Component(meta, k, lBytes, rBytes, rRange) {
-    const [lq, rq] = await Promise.all([inflate(lBytes), inflate(rBytes)]);
     const V = meta.views, per = meta.lights * 3, r = new Float32Array(V * per);
+    const texels = meta.subsets * meta.height * meta.width * (meta.bits === 8 ? 1 : 2);
+    const [lq, rq] = await Promise.all([inflate(lBytes, texels), inflate(rBytes, V * per)]);
     for (let v = 0; v < V; ++v) {
         const off = rRange[2 * (k * V + v)], scale = rRange[2 * (k * V + v) + 1];
         for (let i = 0; i < per; ++i) r[v * per + i] = Math.fround(off + Math.fround(scale * Math.fround(rq[v * per + i] / 255)));
