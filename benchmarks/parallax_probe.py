@@ -11,8 +11,8 @@ light-averaged, mean-normalised image with the nadir view after that shift (squa
 difference, summed over views with θ ≤ 60°, smoothed over 3 × 3 texels before the argmin).
 Then, at random (view, light) pairs with θ_view in each band: the raw BTF interpolated as
 today (`mi_btf.decode.decode_raw`) and with each view vertex fetched at the shifted uv,
-against the ground truth rendered at the same directions. Reported: relative RMSE per texel
-and of the tile mean, per θ_view band.
+against the ground truth rendered at the same directions, and with the shift rounded to whole
+texels. Reported: relative RMSE per texel and of the tile mean, per θ_view band.
 
 Usage: python benchmarks/parallax_probe.py [--res 32] [--spp 64] [--pairs 120]
 """
@@ -58,8 +58,9 @@ def estimate_height(vals, view_dirs, candidates):
     return np.asarray(candidates)[np.argmin(err, axis=0)]
 
 
-def shifted_decode(vals, view_tri, light_tri, view_dirs, light_dirs, height, uv, view, light):
-    """decode_raw with each view vertex fetched at uv + h (t(q) − t(a)) (tile units)."""
+def shifted_decode(vals, view_tri, light_tri, view_dirs, light_dirs, height, uv, view, light, whole=False):
+    """decode_raw with each view vertex fetched at uv + h (t(q) − t(a)) (tile units); with
+    `whole`, the shift rounded to whole texels (no resampling blur, at most half a texel off)."""
     from mi_btf.decode import texel_taps
     from mi_btf.interp import cosine_weights, lookup
     _, _, h, w, _ = vals.shape
@@ -72,7 +73,10 @@ def shifted_decode(vals, view_tri, light_tri, view_dirs, light_dirs, height, uv,
     for a in range(3):
         da = view_dirs[vi[:, a]]
         ta = da[:, :2] / np.maximum(da[:, 2:], 1e-6)
-        rows, cols, wts = texel_taps(uv + hq[:, None] * (tq - ta), h, w)
+        shift = hq[:, None] * (tq - ta)
+        if whole:
+            shift = np.rint(shift * [w, h]) / [w, h]
+        rows, cols, wts = texel_taps(uv + shift, h, w)
         for b in range(3):
             val = sum(wts[:, j, None] * vals[vi[:, a], li[:, b], rows[:, j], cols[:, j]] for j in range(rows.shape[1]))
             out += (wv[:, a] * wl[:, b])[:, None] * val
@@ -113,12 +117,13 @@ def main():
         view = np.stack([np.sin(tv) * np.cos(pv), np.sin(tv) * np.sin(pv), np.cos(tv)], 1)
         light = np.stack([np.sin(tl) * np.cos(pl), np.sin(tl) * np.sin(pl), np.cos(tl)], 1)
         gt = render_pairs("cloth", view, light, res=a.res, spp=a.spp, seed=3).astype(np.float64)   # (P, H, W, 3)
-        errs = {"today": [], "parallax": []}
+        errs = {"today": [], "parallax": [], "whole": []}
         for i in range(a.pairs):
             vq, lq = np.tile(view[i], (texels, 1)), np.tile(light[i], (texels, 1))
             ref = gt[i].reshape(-1, 3)
             errs["today"].append(decode_raw(raw, view_tri, light_tri, uv, vq, lq) - ref)
             errs["parallax"].append(shifted_decode(vals, view_tri, light_tri, vd, ld, height, uv, vq, lq) - ref)
+            errs["whole"].append(shifted_decode(vals, view_tri, light_tri, vd, ld, height, uv, vq, lq, True) - ref)
         ref_all = gt.reshape(a.pairs, -1, 3)
         rms = np.sqrt(np.mean(ref_all ** 2))
         rms_mean = np.sqrt(np.mean(ref_all.mean(axis=1) ** 2))
@@ -134,7 +139,9 @@ def main():
             f"(view, light) pairs against the ground truth at {a.spp} spp, relative RMSE in %:\n\n"
             + table(rows, [("band", "θ_view", "s"), ("pairs", "pairs", "d"),
                            ("today_texel", "today, per texel", ".1f"), ("parallax_texel", "with height, per texel", ".1f"),
-                           ("today_mean", "today, tile mean", ".1f"), ("parallax_mean", "with height, tile mean", ".1f")]))
+                           ("whole_texel", "whole-texel shift, per texel", ".1f"),
+                           ("today_mean", "today, tile mean", ".1f"), ("parallax_mean", "with height, tile mean", ".1f"),
+                           ("whole_mean", "whole-texel shift, tile mean", ".1f")]))
     save("parallax_probe", rows, text)
 
 
