@@ -17,6 +17,12 @@ tensor                    dtype      shape             meaning
 ``{view,light}_adj``      i32        (T, 3)            neighbour across each edge, -1 none
 ``{view,light}_grid``     i32        (G, G)            triangle at each parabolic-map cell
 ========================  =========  ================  ==========================================
+
+That is version 1. Version 2 (written by default, docs/format.md §3.8) stores every tensor
+as zlib streams of its bytes by byte plane, in stream order; L and R become one tensor
+``layers`` (L[0], R[0], L[1], …), R is 8-bit with ``R_range`` (C+1, V, 2), and a ``preview``
+(S, ⌈H/4⌉, ⌈W/4⌉) of the mean layer comes before the layers. :func:`read_packed` reads both
+and returns the same arrays (R as float16) for either.
 """
 from __future__ import annotations
 
