@@ -454,9 +454,7 @@ def _inflate_v2(path, name, header, meta, start, expect):
     extra = sorted(set(header) - set(V2_ORDER))
     if extra:
         _fail(name, f"unknown tensors {_short(extra)}")
-    logical = {k: v for k, v in expect.items() if k not in ("L", "R")}
-    logical["layers"] = None
-    streams, out = {}, {}
+    streams = {}
     for key in V2_ORDER:
         ent = header.get(key)
         if ent is None:
@@ -471,9 +469,10 @@ def _inflate_v2(path, name, header, meta, start, expect):
             ranges.append((b, b + n))
             b += n
         streams[key] = ranges
+
     def nbytes(dt, shape):
         return math.prod(shape) * np.dtype(_ST_DTYPES[dt]).itemsize
-    want = {k: [nbytes(*expect[k])] for k in logical if k != "layers"}
+    want = {k: [nbytes(*expect[k])] for k in V2_ORDER if k != "layers"}
     c1 = expect["L"][1][0]
     want["layers"] = [nbytes(expect[t][0], expect[t][1][1:]) for _ in range(c1) for t in ("L", "R")]
     for key, ranges in streams.items():
@@ -493,16 +492,12 @@ def _inflate_v2(path, name, header, meta, start, expect):
                 _fail(name, f"tensor '{key}' stream {i} inflates to other than the {n} bytes of its "
                             "shape (or holds bytes after its end)")
             return data
-        for key in want:
-            if key == "layers":
-                parts = [inflate(key, i, b, e, n) for i, ((b, e), n) in enumerate(zip(streams[key], want[key]))]
-                for j, t in enumerate(("L", "R")):
-                    dt, shape = expect[t]
-                    out[t] = np.concatenate([unshuffle(x, _ST_DTYPES[dt]) for x in parts[j::2]]).reshape(shape)
-            else:
-                (b, e), = streams[key]
-                dt, shape = expect[key]
-                out[key] = unshuffle(inflate(key, 0, b, e, want[key][0]), _ST_DTYPES[dt]).reshape(shape)
+        data = {key: [inflate(key, i, b, e, n) for i, ((b, e), n) in enumerate(zip(streams[key], want[key]))]
+                for key in V2_ORDER}
+    split = {k: (v, expect[k]) for k, v in data.items() if k != "layers"}
+    split.update(L=(data["layers"][0::2], expect["L"]), R=(data["layers"][1::2], expect["R"]))
+    out = {k: np.concatenate([unshuffle(x, _ST_DTYPES[dt]) for x in parts]).reshape(shape)
+           for k, (parts, (dt, shape)) in split.items()}
     return out, streams
 
 
