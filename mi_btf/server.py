@@ -70,33 +70,28 @@ def load_material(path) -> Material:
     arrays = {"L_range": p.L_range, "view_subset": p.view_subset, "view_dirs": p.view_dirs,
               "light_dirs": p.light_dirs}
     arrays.update(tables_of("view", p.view_tri) | tables_of("light", p.light_tri))
-    tensors, small, off = {}, [], 0
-    if p.version >= 2:
-        arrays["preview"] = p.preview
+    v2 = p.version >= 2
+    coded = {"codec": "deflate"} if v2 else {}
+    if v2:
+        arrays.update(R_range=p.R_range, preview=p.preview)
         order = [k for k in V2_ORDER if k != "layers"]
-        for k in order:
-            b, e = p.offsets[k]
-            dt = "F32" if k == "R_range" else st(arrays[k])
-            shape = [p.components + 1, p.meta["views"], 2] if k == "R_range" else list(arrays[k].shape)
-            tensors[k] = {"dtype": dt, "shape": shape, "offset": off, "bytes": e - b, "codec": "deflate"}
-            small.append((b, e))
-            off += e - b
-        tensors["R"] = {"dtype": "U8", "shape": list(p.R.shape), "codec": "deflate"}
+    else:
+        order = sorted((k for k in p.offsets if k not in ("L", "R")), key=lambda k: p.offsets[k][0])
+    tensors, small, off = {}, [], 0
+    for k in order:
+        b, e = p.offsets[k]
+        tensors[k] = {"dtype": st(arrays[k]), "shape": list(arrays[k].shape), "offset": off, "bytes": e - b, **coded}
+        small.append((b, e))
+        off += e - b
+    if v2:
         lr = p.chunks["layers"]
         layers = [[lr[2 * k], lr[2 * k + 1]] for k in range(p.components + 1)]
     else:
-        order = sorted((k for k in p.offsets if k not in ("L", "R")), key=lambda k: p.offsets[k][0])
-        for k in order:
-            b, e = p.offsets[k]
-            a = arrays[k]
-            tensors[k] = {"dtype": st(a), "shape": list(a.shape), "offset": off, "bytes": e - b}
-            small.append((b, e))
-            off += e - b
-        tensors["R"] = {"dtype": st(p.R), "shape": list(p.R.shape)}
         r0, r1 = p.offsets["R"]
         rk = (r1 - r0) // (p.components + 1)                 # R is component-major too
         layers = [[p.component_range(k), (r0 + k * rk, r0 + (k + 1) * rk)] for k in range(p.components + 1)]
-    tensors["L"] = {"dtype": st(p.L), "shape": list(p.L.shape)} | ({"codec": "deflate"} if p.version >= 2 else {})
+    tensors["L"] = {"dtype": st(p.L), "shape": list(p.L.shape), **coded}
+    tensors["R"] = {"dtype": "U8" if v2 else st(p.R), "shape": list(p.R.shape), **coded}
     return Material(path.stem, path, p.meta, tensors, small, layers, path.stat().st_size)
 
 
