@@ -189,19 +189,7 @@ def screenshots(btf):
     return out
 
 
-THROTTLE_BPS = 2e6          #: emulated downlink and uplink, bit/s
-
-
-def _throttled_page(browser):
-    ctx = browser.new_context(viewport={"width": 640, "height": 480})
-    page = ctx.new_page()
-    cdp = ctx.new_cdp_session(page)
-    cdp.send("Network.enable")
-    cdp.send("Network.emulateNetworkConditions", {"offline": False, "latency": 20,
-                                                  "downloadThroughput": THROTTLE_BPS / 8,
-                                                  "uploadThroughput": THROTTLE_BPS / 8})
-    return ctx, page
-
+THROTTLE_BPS = 2e6          #: emulated downlink and uplink, bit/s (conftest.throttled_page, 20 ms latency)
 
 PAGE_BYTES = """(() => performance.getEntriesByType("resource").concat(performance.getEntriesByType("navigation"))
     .filter((e) => !/\\.btfz|\\.png/.test(e.name)).reduce((a, e) => a + (e.transferSize || 0), 0))()"""
@@ -212,7 +200,7 @@ def browser_transports(btf, pngs):
     import shutil
     import subprocess
     import tempfile
-    from conftest import AppThread, ServerThread, launch_chromium, static_app
+    from conftest import AppThread, ServerThread, launch_chromium, static_app, throttled_page
     from playwright.sync_api import sync_playwright
     from mi_btf.site import write_site
     rows = []
@@ -244,7 +232,7 @@ def browser_transports(btf, pngs):
                                       "site"),
                                      ("static site, streaming GET (no Range)", f"http://127.0.0.1:{port}/", "site"),
                                      ("static site, Range requests", f"http://127.0.0.1:{rport}/", "site")):
-                ctx, page = _throttled_page(b)
+                ctx, page = throttled_page(b, THROTTLE_BPS)
                 t0 = time.perf_counter()
                 page.goto(url, timeout=120000)
                 page.wait_for_function("window.miBtf && window.miBtf.state.frames > 0 && "
@@ -275,7 +263,7 @@ def browser_transports(btf, pngs):
             page.wait_for_timeout(400)
             page.screenshot(path=str(ROOT / "renders" / "site_sky.png"))
             page.close()
-            ctx, page = _throttled_page(b)
+            ctx, page = throttled_page(b, THROTTLE_BPS)
             page.goto(f"http://127.0.0.1:{sport}/", timeout=120000)
             marks = page.evaluate("""(async (n) => {
                 const out = []; let bytes = 0;

@@ -159,6 +159,19 @@ def probe_random_pairs(page, w: int, h: int, seed: int, tiling: float = 2.3):
     return got.reshape(-1, 3), uv, view, light
 
 
+def throttled_page(browser, bits_per_s: float = 2e6, latency_ms: float = 20):
+    """(context, page) of a fresh 640 × 480 browser context whose network is throttled to
+    `bits_per_s` both ways with `latency_ms` (CDP Network.emulateNetworkConditions)."""
+    ctx = browser.new_context(viewport={"width": 640, "height": 480})
+    page = ctx.new_page()
+    cdp = ctx.new_cdp_session(page)
+    cdp.send("Network.enable")
+    cdp.send("Network.emulateNetworkConditions", {"offline": False, "latency": latency_ms,
+                                                  "downloadThroughput": bits_per_s / 8,
+                                                  "uploadThroughput": bits_per_s / 8})
+    return ctx, page
+
+
 def launch_chromium(playwright):
     """Debian's chromium, WebGL2 on SwiftShader (never --disable-software-rasterizer)."""
     return playwright.chromium.launch(executable_path="/usr/bin/chromium",

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import AppThread, launch_chromium, probe_random_pairs, static_app
+from conftest import AppThread, launch_chromium, probe_random_pairs, static_app, throttled_page
 from mi_btf.decode import decode
 from mi_btf.packed import read_packed
 
@@ -139,7 +139,7 @@ def test_material_matches_numpy_on_random_pairs(served, cloth_btfz):
 LAMBERT_VIEW = """
 (async () => {
     const THREE = await import("three");
-    const { renderer, scene, camera, material } = window.miBtf;
+    const { renderFloat, scene, camera, material } = window.miBtf;
     const sphere = scene.children.find((o) => o.isMesh);
     const rho = %r, E = 2.0, A = 0.7;
     scene.children.filter((o) => o.isLight).forEach((l) => scene.remove(l));
@@ -151,16 +151,7 @@ LAMBERT_VIEW = """
     camera.updateMatrixWorld();
     const shot = (m) => {
         sphere.material = m;
-        const t = new THREE.WebGLRenderTarget(96, 96, { type: THREE.FloatType });
-        const tone = renderer.toneMapping;
-        renderer.toneMapping = THREE.NoToneMapping;
-        renderer.setRenderTarget(t);
-        renderer.render(scene, camera);
-        const out = new Float32Array(96 * 96 * 4);
-        renderer.readRenderTargetPixels(t, 0, 0, 96, 96, out);
-        renderer.setRenderTarget(null);
-        renderer.toneMapping = tone;
-        return Array.from(out);
+        return Array.from(renderFloat(scene, camera, 96, 96));
     };
     const lam = new THREE.MeshLambertMaterial({ color: new THREE.Color().setRGB(rho, rho, rho, THREE.LinearSRGBColorSpace) });
     const a = shot(material), b = shot(lam);
@@ -480,16 +471,6 @@ def big_site(tmp_path_factory):
     return root / "big.btfz", root / "site"
 
 
-def _throttled(browser):
-    ctx = browser.new_context(viewport={"width": 640, "height": 480})
-    pg = ctx.new_page()
-    cdp = ctx.new_cdp_session(pg)
-    cdp.send("Network.enable")
-    cdp.send("Network.emulateNetworkConditions", {"offline": False, "latency": 20,
-                                                  "downloadThroughput": 2e6 / 8, "uploadThroughput": 2e6 / 8})
-    return ctx, pg
-
-
 @pytest.mark.parametrize("transport", ["range", "stream", "websocket"])
 def test_first_preview_within_five_percent(big_site, browser, transport):
     """docs/streaming.md: a version-2 file draws its first preview (the coarse mean layer)
@@ -498,7 +479,7 @@ def test_first_preview_within_five_percent(big_site, browser, transport):
     btfz, site = big_site
     srv = (ServerThread([btfz]) if transport == "websocket"
            else RangeServer(site) if transport == "range" else PlainServer(site))
-    ctx, pg = _throttled(browser)
+    ctx, pg = throttled_page(browser, 2e6)
     try:
         pg.goto(f"{srv.url}/site/" if transport == "websocket" else f"{srv.url}/")
         pg.wait_for_function("window.miBtf && window.miBtf.state.firstFrameBytes !== null", timeout=90000)
@@ -613,7 +594,7 @@ VIEWER_PLANE = """
 (async ([n, tiling, light, E]) => {
     const THREE = await import("three");
     const { BTFMaterial } = await import("./BTFMaterial.js");
-    const { renderer, btf } = window.miBtf;
+    const { renderFloat, btf } = window.miBtf;
     const scene = new THREE.Scene();
     const plane = new THREE.Mesh(new THREE.PlaneGeometry(2, 2), new BTFMaterial({ btf, tiling: [tiling, tiling] }));
     const sun = new THREE.DirectionalLight(0xffffff, E);
@@ -622,16 +603,7 @@ VIEWER_PLANE = """
     const camera = new THREE.OrthographicCamera(-1, 1, 1, -1, 0.1, 10);
     camera.position.set(0, 0, 5);
     camera.lookAt(0, 0, 0);
-    const t = new THREE.WebGLRenderTarget(n, n, { type: THREE.FloatType });
-    const tone = renderer.toneMapping;
-    renderer.toneMapping = THREE.NoToneMapping;
-    renderer.setRenderTarget(t);
-    renderer.render(scene, camera);
-    const out = new Float32Array(n * n * 4);
-    renderer.readRenderTargetPixels(t, 0, 0, n, n, out);
-    renderer.setRenderTarget(null);
-    renderer.toneMapping = tone;
-    return Array.from(out);
+    return Array.from(renderFloat(scene, camera, n, n));
 })
 """
 

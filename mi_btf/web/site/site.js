@@ -161,6 +161,22 @@ function frame() {
     requestAnimationFrame(frame);
 }
 
+// `scn` seen by `cam` into a w x h float target: linear RGBA (no tone mapping), row 0 at the
+// bottom, as a Float32Array (w·h·4). For the probes and for tests that compare images.
+function renderFloat(scn, cam, w, h, depthBuffer = true) {
+    const target = new THREE.WebGLRenderTarget(w, h, { type: THREE.FloatType, depthBuffer });
+    const tone = renderer.toneMapping;
+    renderer.toneMapping = THREE.NoToneMapping;
+    renderer.setRenderTarget(target);
+    renderer.render(scn, cam);
+    const out = new Float32Array(w * h * 4);
+    renderer.readRenderTargetPixels(target, 0, 0, w, h, out);
+    renderer.setRenderTarget(null);
+    renderer.toneMapping = tone;
+    target.dispose();
+    return out;
+}
+
 // Parity probe: one (view, light) pair per pixel in the texture frame, linear float output.
 function probePairs(w, h, dirs, tiling = [1, 1]) {
     const rgba = new Float32Array(2 * w * h * 4);
@@ -174,23 +190,15 @@ function probePairs(w, h, dirs, tiling = [1, 1]) {
     quad.frustumCulled = false;
     const s = new THREE.Scene();
     s.add(quad);
-    const target = new THREE.WebGLRenderTarget(w, h, { type: THREE.FloatType, depthBuffer: false });
-    const tone = renderer.toneMapping;
-    renderer.toneMapping = THREE.NoToneMapping;
-    renderer.setRenderTarget(target);
-    renderer.render(s, camera);
-    const out = new Float32Array(w * h * 4);
-    renderer.readRenderTargetPixels(target, 0, 0, w, h, out);
-    renderer.setRenderTarget(null);
-    renderer.toneMapping = tone;
-    target.dispose(); tex.dispose(); m.dispose();
+    const out = renderFloat(s, camera, w, h, false);
+    tex.dispose(); m.dispose();
     const bytes = new Uint8Array(out.buffer);
     let bin = "";
     for (let i = 0; i < bytes.length; i += 0x8000) bin += String.fromCharCode(...bytes.subarray(i, i + 0x8000));
     return btoa(bin);
 }
 
-window.miBtf = { state, probePairs, redraw, renderer, scene, camera, get btf() { return btf; },
+window.miBtf = { state, probePairs, renderFloat, redraw, renderer, scene, camera, get btf() { return btf; },
                  get material() { return material; } };
 
 async function main() {
