@@ -57,6 +57,7 @@ class Subsets:
         self.R_range = np.zeros((self.c1, v_count, 2), dtype=np.float32)
         self.view_subset = np.zeros(v_count, dtype=np.int32)
         self.lhat = []
+        self.coded = None          #: version 2: (coded tensors, stream sizes), made once by assemble
 
     def r_step(self, us, step):
         """(C+1,) R steps under rate control (:func:`compress.rate.r_steps`)."""
@@ -70,6 +71,7 @@ class Subsets:
         into the tensors: L = [m | UΣ], R = [1; Vᵀ] (the thesis' split first for quant 'seed');
         layers beyond k are zero, in L and R."""
         c1, lt = self.c1, self.lt
+        self.coded = None
         self.view_subset[views] = s
         k = us.shape[1]
         if self.quant == "seed":
@@ -274,7 +276,9 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
     if version >= 2:
         factor = preview_factor(h, w)
         tensors.update(R=out.R_q, R_range=out.R_range, preview=preview_layer(L[0], factor))
-        coded, chunks = packed.code_tensors(tensors)
+        if out.coded is None:               # rate control sized the file already: the same bytes
+            out.coded = packed.code_tensors(tensors)
+        coded, chunks = out.coded
         nbytes = {"L": sum(chunks["layers"][0::2]), "R": sum(chunks["layers"][1::2])}
         nbytes["payload"] = sum(len(x) for x in coded.values())
         extra = {"r_bits": packed.R_BITS, "preview_factor": factor,

@@ -56,7 +56,7 @@ class Subset:
     store them, with their costs and gains."""
 
     def __init__(self, views, mean, us, vt, energy, lt: int, bits: int):
-        self.views, self.energy, self.bits = np.asarray(views), float(energy), bits
+        self.energy, self.bits = float(energy), bits
         self.layers = np.vstack([mean[None], np.asarray(us).T]).astype(np.float64)      # (1 + K, N)
         self.sigma2 = np.concatenate([[0.0], (self.layers[1:] ** 2).sum(axis=1)])
         n, cols = self.layers.shape[1], vt.shape[1]
@@ -79,11 +79,12 @@ class Subset:
 
 
 def _choose(costs, gains, lam):
-    """k_s per subset: the components whose gain per byte is at least λ (mean always kept)."""
+    """k_s per subset: as many leading components as the subset has components whose gain
+    per byte is at least λ (the mean is always kept)."""
     return [int(np.sum(g[1:] >= lam * c[1:])) for c, g in zip(costs, gains)]
 
 
-def _totals(costs, gains, noises, subsets, ks):
+def _totals(costs, noises, subsets, ks):
     nbytes = sum(c[0] + c[1:k + 1].sum() for c, k in zip(costs, ks))
     sse = sum(s.energy - s.sigma2[1:k + 1].sum() + nz[:k + 1].sum() for s, nz, k in zip(subsets, noises, ks))
     return nbytes + STREAM_OVERHEAD * 2 * (max(ks) + 1), max(sse, 0.0)
@@ -114,7 +115,7 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
 
         def at(lam):
             ks = _choose(costs, gains, lam)
-            nbytes, sse = _totals(costs, gains, noises, subsets, ks)
+            nbytes, sse = _totals(costs, noises, subsets, ks)
             psnr = 20 * math.log10(peak / math.sqrt(sse / count)) if sse > 0 and peak > 0 else math.inf
             return ks, nbytes + fixed_bytes, psnr
 
