@@ -135,7 +135,8 @@ export class BTF extends THREE.EventDispatcher {
             this.textures.L.addLayerUpdate(s);
         }
         this.textures.L.needsUpdate = true;
-        for (let i = 0; i < V * Lt; ++i) this._R.set([1, 1, 1].map((one) => this._R instanceof Float32Array ? one : 0x3c00), 4 * i);
+        const one = this._R instanceof Float32Array ? 1 : 0x3c00;                 // 1 (float16 bits in v1)
+        for (let i = 0; i < V * Lt; ++i) this._R.fill(one, 4 * i, 4 * i + 3);
         this.textures.R.needsUpdate = true;
         this.preview = true;
         this.skyDirty = true;
