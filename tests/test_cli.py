@@ -121,7 +121,8 @@ def test_every_command_and_option_is_described():
         text = p.format_help()
         for act in p._actions:                      # a default that matters is shown
             if act.option_strings and act.default not in (None, False) and act.dest != "help":
-                assert f"(default: {act.default})" in " ".join(text.split()), (name, act.dest)
+                # whitespace dropped: argparse breaks a long default path across lines
+                assert f"(default:{act.default})".replace(" ", "") in "".join(text.split()), (name, act.dest)
     assert "``" not in ap.format_help()
 
 

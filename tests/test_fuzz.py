@@ -163,7 +163,8 @@ def test_exact_prefix_has_null_psnr(tmp_path, low_rank_raw):
 # --- DFMF regressions -----------------------------------------------------------------------
 
 def _dfmf_fields():
-    """Byte offsets of the corpus DFMF file's fields (it has 4 views x 4 lights, 4 x 3 texels)."""
+    """Byte offsets of the corpus DFMF file's fields (header version 5, 4 views x 4 lights, 4 x 3
+    texels); `header` is the header size field's value."""
     data = fuzzing.corpus("dfmf")
     head = 10 + int.from_bytes(data[10:14], "little")
     views = head + 4                      # first view's θ
@@ -171,8 +172,10 @@ def _dfmf_fields():
     texels = head + 4 + 4 * per_view
     model = texels + 8 + 4 + 4            # w, h, rotation count, component count
     channel = model + 4 + 12 + 36         # colour model, mean, transform
-    return data, {"view0_theta": views, "view0_lights": views + 8, "width": texels, "height": texels + 4,
-                  "model": model, "transform": model + 16, "channel0": channel}
+    return data, {"view0_theta": views, "view0_lights": views + 8, "view1_lights": views + per_view + 12,
+                  "width": texels, "height": texels + 4, "model": model, "transform": model + 16,
+                  "channel0": channel, "header": head - 10, "rgb_scale": 10 + 8 + 240 + 4,
+                  "channels": 10 + 8 + 240 + 4 + 12 + 4 + 4}
 
 
 def _patch(data, at, blob):
@@ -201,7 +204,26 @@ def _dfmf_cases():
                                "light count of view 0 is 0"),
         "NaN factor": (data[:-4] + nan, "channel 2: non-finite factor"),
         "inf factor": (data[:-8] + struct.pack("<f", float("inf")) + data[-4:], "non-finite factor"),
+        "header size field off by 4": (_patch(data, 10, struct.pack("<I", f["header"] + 4)),
+                                       f"header size field says {f['header'] + 4} bytes, the fields take"),
+        "2 colour channels": (_two_channels(data, f), "2 colour channels; only 3"),
+        "2 views": (_patch(data, f["view0_theta"] - 4, struct.pack("<I", 2)), "the view count is 2, outside"),
+        "θ beyond π/2": (_patch(data, f["view0_theta"], struct.pack("<f", 1.6)), "view 0: angles must be finite"),
+        "negative θ": (_patch(data, f["view0_lights"] + 4, struct.pack("<f", -0.1)), "lights of view 0: angles"),
+        "other lights in view 1": (_patch(data, f["view1_lights"] + 4, struct.pack("<f", 0.3)),
+                                   "view 1 has other light directions than view 0"),
+        "NaN RGB scale": (_patch(data, f["rgb_scale"], nan), "the RGB scale .* is not finite"),
+        "scalar size 3": (_patch(data, f["channel0"], b"\x03"), "channel 0: scalar size 3, expected 2, 4 or 8"),
+        "rows against the sampling": (_patch(data, f["channel0"] + 5, struct.pack("<I", 17)),
+                                      "channel 0: factor sizes 17 x 12 do not match 4 views x 4 lights"),
     }
+
+
+def _two_channels(data, f):
+    """The corpus file with its channel names R, G only (count 2, header size 5 bytes less)."""
+    at = data.index(b"\x01\x00\x00\x00B", 10)
+    out = _patch(data[:at] + data[at + 5:], f["channels"], struct.pack("<I", 2))
+    return _patch(out, 10, struct.pack("<I", f["header"] - 5))
 
 
 @pytest.mark.parametrize("case", sorted(_dfmf_cases()))

@@ -1,5 +1,5 @@
 """Raw value stores (docs/format.md §2): values.zarr and values.npy hold the same BTF, the zarr
-reader's musts one malformed store each, and the low-rank generator's known quality."""
+reader's and the folder's musts one malformed store each, and the low-rank generator's known quality."""
 import json
 import shutil
 
@@ -109,6 +109,92 @@ ZARR_MUSTS = [
 def test_zarr_reader_musts(tmp_path, stores, case, edit, message):
     bad = tmp_path / "bad.raw"
     shutil.copytree(stores["zarr", "none"], bad)
+    edit(bad)
+    with pytest.raises(FormatError) as e:
+        rawm.open_raw(bad)
+    assert message in str(e.value) and str(bad) in str(e.value), str(e.value)
+
+
+def _doc(key, value):
+    """Set btf.json's `key` to `value` (KeyError: remove it)."""
+    def go(p):
+        d = json.loads((p / "btf.json").read_text())
+        if value is KeyError:
+            del d[key]
+        else:
+            d[key] = value(d) if callable(value) else value
+        (p / "btf.json").write_text(json.dumps(d))
+    return go
+
+
+def _npy(edit):
+    """Rewrite values.npy's bytes with `edit(bytes)`."""
+    def go(p):
+        f = p / "values.npy"
+        f.write_bytes(edit(f.read_bytes()))
+    return go
+
+
+def _npy_header(old, new):
+    return _npy(lambda b: b.replace(old, new, 1))
+
+
+def _dirs(edit):
+    return lambda d: [edit(i, r) for i, r in enumerate(d["view_dirs"])]
+
+
+#: docs/format.md §2, one case per clause of the folder's "a reader MUST reject" list, on a
+#: values.npy store (the zarr store's own lines are ZARR_MUSTS): (case, edit, message)
+RAW_MUSTS = [
+    ("no btf.json", lambda p: (p / "btf.json").unlink(), "btf.json: missing"),
+    ("no value store", lambda p: (p / "values.npy").unlink(), "values.zarr or values.npy missing"),
+    ("btf.json not JSON", lambda p: (p / "btf.json").write_text("[1,"), "btf.json: the file is not valid JSON"),
+    ("btf.json NaN", lambda p: (p / "btf.json").write_text('{"format": NaN}'), "NaN is not a JSON number"),
+    ("btf.json nested 40 deep", lambda p: (p / "btf.json").write_text("[" * 40 + "]" * 40), "nests deeper than 32"),
+    ("btf.json over 64 MiB", lambda p: (p / "btf.json").write_bytes(b" " * ((64 << 20) + 1)),
+     "implausibly large (> 64 MiB)"),
+    ("btf.json not an object", lambda p: (p / "btf.json").write_text("[]"), "btf.json: not a JSON object"),
+    ("format", _doc("format", "mi-btf"), "field 'format'"),
+    ("version 2", _doc("version", 2), "field 'version' is 2"),
+    ("version 1.0", _doc("version", 1.0), "field 'version' is 1.0"),
+    ("version true", _doc("version", True), "field 'version' is True"),
+    ("convention", _doc("convention", "brdf"), "field 'convention'"),
+    ("colour_space", _doc("colour_space", "acescg"), "field 'colour_space'"),
+    ("dtype", _doc("dtype", "float16"), "field 'dtype'"),
+    ("sampling not an object", _doc("sampling", "ubo2003"), "field 'sampling' must be an object"),
+    ("source not an object", _doc("source", [1]), "field 'source' must be an object"),
+    ("view_dirs missing", _doc("view_dirs", KeyError), "view_dirs: expected an (N >= 3, 3) array"),
+    ("view_dirs pairs", _doc("view_dirs", _dirs(lambda i, r: r[:2])), "view_dirs: expected a list of [x, y, z]"),
+    ("view_dirs strings", _doc("view_dirs", _dirs(lambda i, r: [str(x) for x in r])),
+     "view_dirs: expected a list of [x, y, z]"),
+    ("2 light_dirs", _doc("light_dirs", lambda d: d["light_dirs"][:2]), "light_dirs: expected an (N >= 3, 3)"),
+    ("65537 light_dirs", _doc("light_dirs", lambda d: [d["light_dirs"][0]] * 65537), "more than 65536"),
+    ("not unit", _doc("view_dirs", _dirs(lambda i, r: [2 * x for x in r] if i == 5 else r)), "not unit vectors"),
+    ("on the horizon", _doc("light_dirs", lambda d: d["light_dirs"][:-1] + [[1.0, 0.0, 0.0]]),
+     "strictly above the horizon"),
+    ("shape of 4", _doc("shape", lambda d: d["shape"][:4]), "field 'shape'"),
+    ("shape 0", _doc("shape", lambda d: [81, 81, 0, 5, 3]), "field 'shape'"),
+    ("shape 2 colours", _doc("shape", lambda d: [81, 81, 6, 5, 2]), "field 'shape'"),
+    ("shape float", _doc("shape", lambda d: [81, 81, 6.0, 5, 3]), "field 'shape'"),
+    ("shape against view_dirs", _doc("shape", lambda d: [80, 81, 6, 5, 3]), "matching 81 view_dirs"),
+    ("shape beyond 32768", _doc("shape", lambda d: [81, 81, 6, 32769, 3]), "H and W <= 32768"),
+    ("npy version 3", _npy(lambda b: b[:6] + b"\x03\x00" + b[8:]), "values.npy: not a .npy file"),
+    ("npy header broken", _npy_header(b"'descr'", b"'des(r'"), "values.npy: not a .npy file"),
+    ("npy float64", _npy_header(b"'<f4'", b"'<f8'"), "array is float64"),
+    ("npy big-endian", _npy_header(b"'<f4'", b"'>f4'"), "array is >f4"),
+    ("npy Fortran order", _npy_header(b"False", b"True "), "(Fortran order)"),
+    ("npy shape differs", _npy_header(b"(81, 81, 6, 5, 3)", b"(81, 81, 5, 6, 3)"), "btf.json says <f4[81, 81, 6, 5, 3]"),
+    ("npy truncated", _npy(lambda b: b[:-4]), "the header needs"),
+    ("npy padded", _npy(lambda b: b + b"\0" * 4), "the header needs"),
+]
+
+
+@pytest.mark.parametrize("case,edit,message", RAW_MUSTS, ids=[c[0] for c in RAW_MUSTS])
+def test_raw_reader_musts(tmp_path, stores, case, edit, message):
+    """Each malformed folder is one FormatError naming the file (btf.json, values.npy or the
+    folder) and the field; none maps or reads the values first."""
+    bad = tmp_path / "bad.raw"
+    shutil.copytree(stores["npy", "none"], bad)
     edit(bad)
     with pytest.raises(FormatError) as e:
         rawm.open_raw(bad)
