@@ -82,3 +82,37 @@ def test_one_material_through_both_bonn_formats_imports_to_the_same_image(tmp_pa
     assert err.mean() < 0.01 * va.max() and err.max() < 0.05 * va.max()
     flipped = np.abs(va - vb[:, :, ::-1]).mean()                                # a row-order mix-up
     assert flipped > 5 * err.mean()
+
+
+def _sections(doc: Path) -> dict[str, str]:
+    """Section key -> text: the number of a numbered heading (`2.1`), else the heading's words."""
+    out, key = {}, "intro"
+    for line in doc.read_text().splitlines():
+        m = re.match(r"##+ (\d+(?:\.\d+)*)\.? |##+ (.*)", line)
+        if m:
+            key = m.group(1) or m.group(2).strip()
+        out[key] = out.get(key, "") + line + "\n"                # the heading belongs to its section
+    return out
+
+
+def test_every_must_of_the_docs_names_a_test_that_exists():
+    """docs/musts.md: every section of format.md and streaming.md that says "must" has a row,
+    and every test (and case table) a row names is defined in its file."""
+    import ast
+    text = (ROOT / "docs" / "musts.md").read_text()
+    tables = text.split("## streaming.md")
+    for doc, table in (("format.md", tables[0]), ("streaming.md", tables[1])):
+        listed = {row.split("|")[1].strip() for row in table.splitlines() if row.startswith("| ")
+                  and not row.startswith(("| §", "| section"))}
+        says = {k for k, body in _sections(ROOT / "docs" / doc).items()
+                if re.search(r"\bmust\b", body, re.I) and k != "intro"}
+        assert says and says <= listed, (doc, sorted(says - listed))
+    refs = re.findall(r"`(tests/\w+\.py)::(\w+)`(?: \[`(\w+)`)?", text)
+    assert len(refs) > 40
+    for path, test, case_table in refs:
+        tree = ast.parse((ROOT / path).read_text())
+        names = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
+        names |= {t.id for n in ast.walk(tree) if isinstance(n, ast.Assign) for t in n.targets
+                  if isinstance(t, ast.Name)}
+        assert test in names and test.startswith("test_"), (path, test)
+        assert not case_table or case_table in names, (path, case_table)

@@ -326,6 +326,11 @@ def _zip_cases():
         "9000 x 9000 JPEG first": (lambda: _zip_with(_first_image(lambda: _image("JPEG", (9000, 9000), "L"))),
                                    "is 9000x9000 pixels; refusing more than"),
         "fewer than 3 directions": (lambda: _zip_with(drop=("tv060", "tv030")), "need at least 3 each"),
+        "second image of another size": (lambda: _zip_with(lambda i, n, c: (n, _image("JPEG", (5, 3)) if i == 2
+                                                                                else c)),
+                                         "is 5x3, the others 4x3"),
+        "θ of 90": (lambda: _zip_with(lambda i, n, c: (n.replace("tv000", "tv090") if i == 1 else n, c)),
+                    "θ must be below 90 degrees"),
     }
 
 
