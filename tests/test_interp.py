@@ -141,3 +141,41 @@ def test_refined_grid_finds_the_same_triangles_in_fewer_steps(tri_dirs):
         s = np.einsum("nk,nik->ni", q, planes[found])
         assert s.min() > -1e-6                     # both end in a triangle that contains q
     assert steps["fine"] < 0.5 * steps["coarse"]
+
+
+def test_to_hemisphere_normalises_clamps_and_copies():
+    """Non-unit vectors are normalised, those below the horizon moved onto it, the zero
+    vector and -z go to +z, in float64 whatever the input, and the input is not touched."""
+    q = np.array([[0, 0, 0], [0, 0, -2], [3, 0, 4], [1, 2, -5], [1e-7, 0, 1]], np.float32)
+    want = np.array([[0, 0, 1], [0, 0, 1], [0.6, 0, 0.8], [1 / 5 ** 0.5, 2 / 5 ** 0.5, 0], [1e-7, 0, 1]])
+    x = float(np.float32(1e-7))
+    want[4] = np.array([x, 0, 1]) / np.hypot(x, 1.0)
+    for arr in (q, q.astype(np.float64), q.tolist()):
+        before = np.array(arr, copy=True)
+        got = interp.to_hemisphere(arr)
+        assert got.dtype == np.float64 and got.shape == (5, 3)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+        assert np.array_equal(np.asarray(arr), before)                       # the caller's array is untouched
+    assert interp.to_hemisphere([0.0, 0.0, 2.0]).tolist() == [[0.0, 0.0, 1.0]]
+
+
+def test_parabolic_map_is_float64_and_inverts():
+    """(x, y) / (1 + z) mapped to [0, 1]², computed in float64 from float32 input, and
+    :func:`from_parabolic` is its inverse (points outside the disk go to the horizon)."""
+    d = hemisphere(1000, seed=5).astype(np.float32)
+    uv = interp.parabolic(d)
+    d64 = d.astype(np.float64)
+    assert uv.dtype == np.float64
+    np.testing.assert_allclose(uv, 0.5 + 0.5 * d64[:, :2] / (1 + d64[:, 2:3]), rtol=0, atol=1e-15)
+    unit = hemisphere(1000, seed=5)
+    np.testing.assert_allclose(interp.from_parabolic(interp.parabolic(unit)), unit, atol=1e-12)
+    far = interp.from_parabolic([[1.0, 0.5], [0.5, -3.0]])
+    np.testing.assert_allclose(far, [[1, 0, 0], [0, -1, 0]], atol=1e-12)
+
+
+def test_refined_grid_is_int32_and_coarser_sizes_keep_the_grid(tri_dirs):
+    tri, _ = tri_dirs
+    g = tri.grid.shape[0]
+    fine = interp.refine_grid(tri, 2 * g)
+    assert fine.grid.dtype == np.int32 and fine.grid.shape == (2 * g, 2 * g)
+    assert interp.refine_grid(tri, g // 2) is tri

@@ -1,0 +1,287 @@
+"""Mutation testing of the core modules with mutmut: the share of planted bugs the suite kills.
+
+    .venv/bin/python benchmarks/mutation_bench.py [--modules interp packed ...] [--sample N | --sample 0]
+    .venv/bin/python benchmarks/mutation_bench.py --rerun        # the survivors again, with today's tests
+
+mutmut (>= 3.10) makes every mutant of every function of the listed modules (an operator,
+a constant, a comparison, a call argument changed or dropped...; 11 700 of them in the nine
+modules), runs against each one, in a process forked from a server that has collected the
+tests, those of the module's test files (``MODULES``) that call the mutated function (it
+traces which ones do), and counts the mutant *killed* when a test fails or times out. Each
+module runs in its own copy of the working tree under ``out/mutation/`` and never touches
+the checkout. One mutant takes about 4 s on one core (the tests' fixtures are rebuilt in
+every fork), so by default a seeded random sample of ``--sample`` mutants per module is run
+and the score comes with its 95 % Wilson interval; ``--sample 0`` runs them all (hours).
+
+An *equivalent* mutant is one no test can kill because the program behaves the same: each
+is listed in ``benchmarks/mutation_equivalent.json`` with the function, the line it changes
+(before and after) and the reason. An entry that no mutant of today's code matches is
+reported as stale and counts for nothing. The score is
+
+.. math::  \\text{score} = \\frac{\\text{killed}}{\\text{run} - \\text{equivalent}},
+
+so a mutant no test reaches counts against it. Goal: >= 90 % in every module. Results go to
+``benchmarks/results/mutation.{json,md}`` with every surviving, non-equivalent mutant's change,
+which is the list of tests still to write. The browser tests (``test_site``, ``test_web``) are
+left out: they cover the GLSL and JS, which mutmut does not mutate.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import difflib
+import json
+import os
+import random
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, save, table  # noqa: E402
+
+def _glob(folder: str) -> list[str]:
+    return [str(p.relative_to(ROOT)) for p in sorted((ROOT / folder).glob("*.py")) if p.name != "__init__.py"]
+
+
+#: module -> (files mutated, test files that may kill them). The issue's list: interp,
+#: decode, drdecode, packed, compress/*, bsdf, server, formats/*, synth/render. mutmut
+#: runs, per mutant, only those of the tests that call the mutated function; the browser
+#: tests (test_site, test_web) are left out: they cover the GLSL and JS, which mutmut
+#: does not mutate.
+MODULES = {
+    "interp": (["mi_btf/interp.py"], ["test_interp", "test_horizon", "test_packed"]),
+    "decode": (["mi_btf/decode.py"], ["test_packed", "test_bsdf", "test_horizon"]),
+    "drdecode": (["mi_btf/drdecode.py"], ["test_kernel", "test_bsdf", "test_horizon"]),
+    "packed": (["mi_btf/packed.py"], ["test_packed", "test_fuzz"]),
+    "compress": (_glob("compress"), ["test_packed", "test_rate", "test_store", "test_dask", "test_dfmf_direct"]),
+    "bsdf": (["mi_btf/bsdf.py"], ["test_bsdf", "test_horizon", "test_sampling", "test_kernel"]),
+    "server": (["mi_btf/server.py"], ["test_server"]),
+    "formats": (["mi_btf/formats/__init__.py"] + _glob("mi_btf/formats"),
+                ["test_formats", "test_fuzz", "test_dfmf_direct"]),
+    "synth/render": (["mi_btf/synth/render.py"], ["test_synth", "test_render"]),
+}
+EQUIVALENT = ROOT / "benchmarks" / "mutation_equivalent.json"
+WORK = ROOT / "out" / "mutation"
+KILLED = {"killed", "timeout", "segfault", "caught by type check"}
+
+
+def _worktree(work: Path, files: list[str], tests: list[str]) -> Path:
+    """A copy of the tracked files (plus uncommitted edits) in `work` with mutmut's configuration."""
+    if work.exists():
+        shutil.rmtree(work)
+    _sync(work, everything=True)
+    conf = {
+        "source_paths": ["mi_btf", "compress"],
+        "only_mutate": files,
+        "also_copy": ["scenes/", "docs/", "benchmarks/", "README.md"],
+        "pytest_add_cli_args_test_selection": [f"tests/{t}.py" for t in tests],
+        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-o", "addopts="],
+        # Dr.Jit's thread pool does not survive a fork: fork the mutants from a server that
+        # has collected the tests but run none of them.
+        "process_isolation": "forkserver",
+    }
+    lines = ["", "[tool.mutmut]"] + [f"{k} = {json.dumps(v)}" for k, v in conf.items()]
+    with open(work / "pyproject.toml", "a") as f:
+        f.write("\n".join(lines) + "\n")
+    # mutmut puts mutants/ first on sys.path; children that start a fresh interpreter (the CLI
+    # tests) find it through PYTHONPATH, which must name a folder that exists at start-up.
+    (work / "mutants").mkdir()
+    if (ROOT / "node_modules").is_dir():
+        (work / "mutants" / "node_modules").symlink_to(ROOT / "node_modules")
+    return work
+
+
+def _sync(work: Path, everything: bool = False):
+    """Copy the tracked files (or, for a rerun, only tests/) into `work` and its mutants/."""
+    tracked = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
+                             text=True, check=True).stdout.split()
+    for rel in tracked:
+        src = ROOT / rel
+        if not src.is_file() or rel.startswith(("out/", "renders/")):
+            continue
+        if everything or rel.startswith("tests/"):
+            for dst in [work / rel] + ([] if everything else [work / "mutants" / rel]):
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(src, dst)
+
+
+def mutant_names(work: Path, files: list[str]) -> list[str]:
+    """Every mutant mutmut makes of `files` (``pkg.mod.x_f__mutmut_3``), in file order."""
+    code = ("import json, sys\nfrom mutmut.mutation.file_mutation import mutate_file_contents\n"
+            "out = []\nfor rel in sys.argv[1:]:\n"
+            "    mod = rel[:-3].replace('/', '.').removesuffix('.__init__')\n"
+            "    out += [mod + '.' + n for n in mutate_file_contents(rel, open(rel).read()).mutant_names]\n"
+            "print(json.dumps(out))")
+    out = subprocess.run([sys.executable, "-c", code, *files], cwd=work, capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _mutmut(work: Path, names: list[str], max_children: int):
+    env = {**os.environ, "PYTHONPATH": str(work / "mutants")}
+    mutmut = Path(sys.executable).with_name("mutmut")
+    subprocess.run([str(mutmut), "run", "--max-children", str(max_children), *names], cwd=work, env=env,
+                   check=True)
+
+
+def _functions(path: Path) -> dict[str, str]:
+    """name -> source of every function in a mutated module (trampolined copies included)."""
+    text = path.read_text()
+    out = {}
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            out[node.name] = ast.get_source_segment(text, node)
+    return out
+
+
+def change(funcs: dict[str, str], key: str) -> dict:
+    """The lines mutant ``key`` (``pkg.mod.x_f__mutmut_3``) changes: {'function', 'minus', 'plus'}."""
+    local = key.rsplit(".", 1)[1]
+    base, _ = local.rsplit("__mutmut_", 1)
+    orig = funcs.get(base + "__mutmut_orig", "")
+    mutant = funcs.get(local, "")
+    mutant = mutant.replace(local, base + "__mutmut_orig", 1)
+    minus, plus = [], []
+    for d in difflib.ndiff(orig.splitlines(), mutant.splitlines()):
+        if d.startswith("- "):
+            minus.append(d[2:].strip())
+        elif d.startswith("+ "):
+            plus.append(d[2:].strip())
+    return {"function": base[2:].replace("ǁ", "."), "minus": " / ".join(minus), "plus": " / ".join(plus)}
+
+
+def _match(equivalent: list[dict], c: dict, skip=()) -> int | None:
+    return next((i for i, e in enumerate(equivalent) if i not in skip and e["module"] == c["module"]
+                 and e["function"] == c["function"] and e["minus"] == c["minus"] and e["plus"] == c["plus"]), None)
+
+
+def results(work: Path, name: str, files: list[str], equivalent: list[dict], used: set,
+            present: set | None = None) -> tuple[dict, list]:
+    """The row of module `name` and its surviving mutants (with their changes). Marks in
+    `used` the equivalence entries that matched a surviving mutant, and in `present` those
+    that match any mutant of the module (checked or outside the sample)."""
+    from mutmut.stats import status_by_exit_code
+    row = {"module": name, "of": 0, "mutants": 0, "killed": 0, "survived": 0, "equivalent": 0, "no_tests": 0}
+    survivors = []
+    for rel in files:
+        meta = work / "mutants" / (rel + ".meta")
+        if not meta.is_file():
+            continue
+        funcs = _functions(work / "mutants" / rel)
+        modname = rel[:-3].replace("/", ".").removesuffix(".__init__")
+        for key, code in json.loads(meta.read_text())["exit_code_by_key"].items():
+            status = status_by_exit_code[code]
+            c = {"module": modname, **change(funcs, key), "mutant": key, "status": status}
+            if present is not None:
+                hit = _match(equivalent, c, present)
+                if hit is not None:
+                    present.add(hit)
+            row["of"] += 1
+            if status == "not checked":                     # outside the sample
+                continue
+            row["mutants"] += 1
+            if status in KILLED:
+                row["killed"] += 1
+                continue
+            hit = _match(equivalent, c, used)
+            if hit is not None:
+                used.add(hit)
+                row["equivalent"] += 1
+                continue
+            row["no_tests" if status == "no tests" else "survived"] += 1
+            survivors.append(c)
+    live = row["mutants"] - row["equivalent"]
+    row["score"] = 100.0 * row["killed"] / live if live else float("nan")
+    lo, hi = wilson(row["killed"], live)
+    row["interval"] = f"{100 * lo:.0f}–{100 * hi:.0f}"
+    return row, survivors
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a proportion k / n (the score of a sample of mutants)."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    mid, half = p + z * z / (2 * n), z * (p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5
+    return (mid - half) / (1 + z * z / n), (mid + half) / (1 + z * z / n)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--modules", nargs="+", choices=list(MODULES), default=list(MODULES))
+    ap.add_argument("--max-children", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--sample", type=int, default=150,
+                    help="mutants drawn at random per module (0: every mutant)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the sample")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--rerun", action="store_true",
+                      help="keep the last run's copies, take the current tests and rerun its survivors")
+    mode.add_argument("--report-only", action="store_true", help="re-read the last run in out/mutation/")
+    args = ap.parse_args()
+    equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.is_file() else []
+    used, present, rows, survivors = set(), set(), [], []
+    for name in args.modules:
+        files, tests = MODULES[name]
+        work = WORK / name.replace("/", "_")
+        t0 = time.time()
+        if args.rerun:
+            _sync(work)
+            _, left = results(work, name, files, equivalent, set())
+            if left:
+                _mutmut(work, [s["mutant"] for s in left], args.max_children)
+        elif not args.report_only:
+            _worktree(work, files, tests)
+            names = mutant_names(work, files)
+            if args.sample and len(names) > args.sample:
+                names = sorted(random.Random(args.seed).sample(names, args.sample))
+            _mutmut(work, names, args.max_children)
+        sys.path.insert(0, str(work))
+        row, left = results(work, name, files, equivalent, used, present)
+        row["tests"] = ", ".join(tests)
+        row["seconds"] = time.time() - t0
+        rows.append(row)
+        survivors += left
+    total = {k: sum(r[k] for r in rows) for k in ("of", "mutants", "killed", "survived", "equivalent", "no_tests")}
+    total["score"] = 100.0 * total["killed"] / max(1, total["mutants"] - total["equivalent"])
+    lo, hi = wilson(total["killed"], total["mutants"] - total["equivalent"])
+    total["interval"] = f"{100 * lo:.0f}–{100 * hi:.0f}"
+    rows.append({"module": "**all**", **total})
+    checked = {f[:-3].replace("/", ".").removesuffix(".__init__") for m in args.modules for f in MODULES[m][0]}
+    stale = [e for i, e in enumerate(equivalent) if i not in present and e["module"] in checked]
+    cols = [("module", "module", ""), ("of", "mutants made", "d"), ("mutants", "run", "d"), ("killed", "killed", "d"),
+            ("survived", "survived", "d"), ("no_tests", "not covered", "d"),
+            ("equivalent", "equivalent", "d"), ("score", "score (%)", ".1f"), ("interval", "95 % interval", ""),
+            ("tests", "tests run", "")]
+    drawn = (f"a random sample of {args.sample} mutants per module (seed {args.seed}; the interval is the "
+             "score's 95 % Wilson interval)" if args.sample else "every mutant")
+    text = [f"Mutation score (`benchmarks/mutation_bench.py`, mutmut {_version()}, {os.cpu_count()} cores), "
+            f"{drawn}. score = killed / (run − equivalent); a mutant no test reaches counts as not killed.", "",
+            table(rows, cols), ""]
+    mine = [e for e in equivalent if e["module"] in checked]
+    if mine:
+        text += ["Equivalent mutants (`benchmarks/mutation_equivalent.json`):", ""]
+        text += [f"- `{e['module']}.{e['function']}`: `{e['minus']}` → `{e['plus']}`: {e['reason']}" for e in mine]
+        text.append("")
+    if stale:
+        text += ["Stale equivalence entries (no mutant of today's code matches them):", ""]
+        text += [f"- `{e['module']}.{e['function']}`: `{e['minus']}` → `{e['plus']}`" for e in stale]
+        text.append("")
+    if survivors:
+        text += ["Surviving mutants:", ""]
+        text += [f"- `{s['module']}.{s['function']}` ({s['status']}): `{s['minus']}` → `{s['plus']}`"
+                 for s in survivors]
+    name = "mutation" if args.modules == list(MODULES) else "mutation_" + "_".join(
+        m.replace("/", "_") for m in args.modules)
+    save(name, rows + [{"survivors": survivors, "stale": stale}], "\n".join(text))
+
+
+def _version() -> str:
+    from importlib.metadata import version
+    return version("mutmut")
+
+
+if __name__ == "__main__":
+    main()
