@@ -169,6 +169,10 @@ def test_parabolic_map_is_float64_and_inverts():
     np.testing.assert_allclose(uv, 0.5 + 0.5 * d64[:, :2] / (1 + d64[:, 2:3]), rtol=0, atol=1e-15)
     unit = hemisphere(1000, seed=5)
     np.testing.assert_allclose(interp.from_parabolic(interp.parabolic(unit)), unit, atol=1e-12)
+    back = interp.from_parabolic(uv.astype(np.float32))
+    assert back.dtype == np.float64
+    np.testing.assert_allclose(back, interp.from_parabolic(uv.astype(np.float32).astype(np.float64)), rtol=0,
+                               atol=1e-15)
     far = interp.from_parabolic([[1.0, 0.5], [0.5, -3.0]])
     np.testing.assert_allclose(far, [[1, 0, 0], [0, -1, 0]], atol=1e-12)
 
@@ -179,3 +183,87 @@ def test_refined_grid_is_int32_and_coarser_sizes_keep_the_grid(tri_dirs):
     fine = interp.refine_grid(tri, 2 * g)
     assert fine.grid.dtype == np.int32 and fine.grid.shape == (2 * g, 2 * g)
     assert interp.refine_grid(tri, g // 2) is tri
+
+
+def _random_cap(rng, n):
+    """n random directions down to 1° above the horizon, with a ring at 80° around the normal."""
+    q = rng.normal(size=(n, 3))
+    q[:, 2] = np.abs(q[:, 2]) + 0.02
+    ring = rng.uniform(0, 2 * np.pi) + np.arange(5) * 2 * np.pi / 5
+    r = np.stack([np.sin(np.radians(80)) * np.cos(ring), np.sin(np.radians(80)) * np.sin(ring),
+                  np.full(5, np.cos(np.radians(80)))], axis=1)
+    q = np.vstack([q, r])
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def _solid_angle(v):
+    """Solid angles (T,) of spherical triangles with unit vertices v (T, 3, 3) (Van Oosterom–Strackee)."""
+    a, b, c = v[:, 0], v[:, 1], v[:, 2]
+    num = np.abs(np.einsum("ij,ij->i", a, np.cross(b, c)))
+    den = 1 + np.einsum("ij,ij->i", a, b) + np.einsum("ij,ij->i", b, c) + np.einsum("ij,ij->i", c, a)
+    return 2 * np.arctan2(num, den)
+
+
+def test_triangulation_against_its_definition():
+    """An oracle that shares nothing with the construction, on 30 random direction sets
+    reaching 1° above the horizon: the triangles tile the hemisphere (solid angles sum to
+    2π, every edge shared by two triangles or on the horizon), the measured ones are Delaunay
+    (no measured direction inside any triangle's circumcircle), the horizon vertices lie at
+    z = 0 under their measured twins, and each cell of the grid holds the triangle that
+    contains the cell's centre."""
+    rng = np.random.default_rng(11)
+    for trial in range(30):
+        d = _random_cap(rng, int(rng.integers(6, 40)))
+        tri = interp.triangulate(d)
+        v = tri.verts.astype(np.float64)
+        assert _solid_angle(v).sum() == pytest.approx(2 * np.pi, rel=1e-5), trial
+        # edges: each interior one twice, the horizon ones (both ends at z = 0) once
+        hor = np.abs(v[:, :, 2]) < 1e-6
+        for t in range(len(v)):
+            for i in range(3):
+                a, b = (i + 1) % 3, (i + 2) % 3
+                if hor[t, a] and hor[t, b]:
+                    assert tri.adj[t, i] == -1
+                else:
+                    u = tri.adj[t, i]
+                    assert u >= 0 and {tuple(v[t, a].round(6)), tuple(v[t, b].round(6))} <= {
+                        tuple(x) for x in v[u].round(6)}, (trial, t, i)
+        # horizon vertices: their measured twin's azimuth, z = 0
+        twin = d[tri.index]
+        flat = twin.copy()
+        flat[..., 2] = 0
+        flat /= np.linalg.norm(flat, axis=-1, keepdims=True)
+        np.testing.assert_allclose(v[hor], flat[hor], atol=1e-6)
+        np.testing.assert_allclose(v[~hor], twin[~hor], atol=1e-6)
+        # Delaunay: the plane through a measured triangle has every direction on its far side
+        cap = ~hor.any(axis=1)
+        n = np.cross(v[cap, 1] - v[cap, 0], v[cap, 2] - v[cap, 0])
+        n *= np.sign(np.einsum("ij,ij->i", n, v[cap, 0]))[:, None]
+        assert (d @ n.T - np.einsum("ij,ij->i", n, v[cap, 0])).max() < 1e-6, trial
+        # grid cells: the triangle that holds the cell centre (up to float32 rounding on an edge)
+        g = tri.grid.shape[0]
+        c = (np.arange(g) + 0.5) / g
+        cu, cv = np.meshgrid(c, c)
+        centres = interp.from_parabolic(np.stack([cu.ravel(), cv.ravel()], axis=1))
+        s = np.einsum("nk,nik->ni", centres, tri.planes[tri.grid.ravel()].astype(np.float64))
+        assert s.min() > -1e-6, trial
+
+
+def test_grid_cell_is_the_cell_of_the_parabolic_map():
+    """Directions at the centres of the cells of an 8 x 8 parabolic map (row = y, column = x),
+    border cells included, land in those cells."""
+    g = 8
+    c = (np.arange(g) + 0.5) / g
+    cu, cv = np.meshgrid(c, c)
+    inside = (2 * cu - 1) ** 2 + (2 * cv - 1) ** 2 < 1
+    d = interp.from_parabolic(np.stack([cu[inside], cv[inside]], axis=1))
+    row, col = interp.grid_cell(g, d)
+    rows, cols = np.nonzero(inside)
+    assert np.array_equal(row, rows) and np.array_equal(col, cols) and row.min() == 0 and col.min() == 0
+
+
+def test_duplicate_direction_is_named():
+    d = sampling.directions("ubo2003").copy()
+    d[5] = d[6]
+    with pytest.raises(ValueError, match="some measured directions are not hull vertices"):
+        interp.triangulate(d)
