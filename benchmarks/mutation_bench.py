@@ -237,6 +237,7 @@ def main():
             names = mutant_names(work, files)
             if args.sample and len(names) > args.sample:
                 names = sorted(random.Random(args.seed).sample(names, args.sample))
+            (work / "sample.json").write_text(json.dumps({"sample": args.sample, "seed": args.seed}))
             _mutmut(work, names, args.max_children)
         sys.path.insert(0, str(work))
         row, left = results(work, name, files, equivalent, used, present)
@@ -255,8 +256,11 @@ def main():
             ("survived", "survived", "d"), ("no_tests", "not covered", "d"),
             ("equivalent", "equivalent", "d"), ("score", "score (%)", ".1f"), ("interval", "95 % interval", ""),
             ("tests", "tests run", "")]
-    drawn = (f"a random sample of {args.sample} mutants per module (seed {args.seed}; the interval is the "
-             "score's 95 % Wilson interval)" if args.sample else "every mutant")
+    samples = {json.loads((WORK / m.replace("/", "_") / "sample.json").read_text())["sample"]
+               for m in args.modules if (WORK / m.replace("/", "_") / "sample.json").is_file()}
+    drawn = ("every mutant" if samples == {0} else
+             f"a seeded random sample of mutants per module (`run`; --sample {', '.join(map(str, sorted(samples)))}"
+             f"), the interval is the score's 95 % Wilson interval")
     text = [f"Mutation score (`benchmarks/mutation_bench.py`, mutmut {_version()}, {os.cpu_count()} cores), "
             f"{drawn}. score = killed / (run − equivalent); a mutant no test reaches counts as not killed.", "",
             table(rows, cols), ""]
