@@ -130,10 +130,11 @@ def _mutmut(work: Path, names: list[str], max_children: int):
 def _functions(path: Path) -> dict[str, str]:
     """name -> source of every function in a mutated module (trampolined copies included)."""
     text = path.read_text()
+    lines = text.splitlines()
     out = {}
     for node in ast.walk(ast.parse(text)):
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-            out[node.name] = ast.get_source_segment(text, node)
+            out[node.name] = "\n".join(lines[node.lineno - 1:node.end_lineno])
     return out
 
 
@@ -144,12 +145,12 @@ def change(funcs: dict[str, str], key: str) -> dict:
     orig = funcs.get(base + "__mutmut_orig", "")
     mutant = funcs.get(local, "")
     mutant = mutant.replace(local, base + "__mutmut_orig", 1)
+    a, b = orig.splitlines(), mutant.splitlines()
     minus, plus = [], []
-    for d in difflib.ndiff(orig.splitlines(), mutant.splitlines()):
-        if d.startswith("- "):
-            minus.append(d[2:].strip())
-        elif d.startswith("+ "):
-            plus.append(d[2:].strip())
+    for op, i0, i1, j0, j1 in difflib.SequenceMatcher(None, a, b, autojunk=False).get_opcodes():
+        if op != "equal":
+            minus += [x.strip() for x in a[i0:i1]]
+            plus += [x.strip() for x in b[j0:j1]]
     return {"function": base[2:].replace("ǁ", "."), "minus": " / ".join(minus), "plus": " / ".join(plus)}
 
 

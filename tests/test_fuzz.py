@@ -124,6 +124,15 @@ PACKED_CASES["encoder.method = 5"] = (_packed_variant(meta_edit=lambda m: m["enc
                                       r"'encoder.method' is 5")
 PACKED_CASES["error_report.prefix[1] = []"] = (_packed_variant(
     meta_edit=lambda m: m["error_report"]["prefix"].__setitem__(1, [])), r"'error_report.prefix\[1\]' is \[\]")
+PACKED_CASES["error_report.prefix one row short"] = (_packed_variant(
+    meta_edit=lambda m: m["error_report"]["prefix"].pop()), r"'error_report.prefix' has \d+ rows, expected \d+")
+PACKED_CASES["error_report.prefix[1].components = 5"] = (_packed_variant(
+    meta_edit=lambda m: m["error_report"]["prefix"][1].update(components=5)),
+    r"'error_report.prefix\[1\].components' is 5")
+PACKED_CASES["__metadata__ value not a string"] = (_packed_variant(edit=lambda h: h["__metadata__"].update(x=5)),
+                                                   "'__metadata__' values must all be strings")
+PACKED_CASES["byte length against dtype x shape"] = (_packed_variant(_tensor("R", "shape", [1, 2, 3])),
+                                                     r"tensor 'R': shape \[1, 2, 3\] of F16 needs 12 bytes")
 PACKED_CASES["sampling.views = 3"] = (_packed_variant(meta_edit=lambda m: m["sampling"].update(views=3)),
                                       r"'sampling.views' is 3")
 

@@ -326,6 +326,10 @@ TENSOR_MUSTS = {
     "adj out of range": (_set_item("light_adj", (0, 0), 10 ** 6), "'light_adj' refers to triangles outside"),
     "adj below -1": (_set_item("light_adj", (0, 1), -2), "'light_adj' refers to triangles outside"),
     "grid out of range": (_set_item("view_grid", (0, 0), -1), "'view_grid' refers to triangles outside"),
+    "grid one past the last triangle": (lambda t: _set_item("view_grid", (3, 4), len(t["view_planes"]))(t),
+                                        "'view_grid' refers to triangles outside"),
+    "index one past the last direction": (lambda t: _set_item("light_index", (2, 1), len(t["light_dirs"]))(t),
+                                          "'light_index' refers to directions outside"),
 }
 
 
@@ -534,3 +538,74 @@ def test_rate_in_a_v1_file_is_refused(tmp_path, packed_path):
     _rewrite_header(packed_path, tmp_path / "r.btfz", edit)
     with pytest.raises(FormatError, match="encoder.rate' is a version 2 field"):
         packed.read_packed(tmp_path / "r.btfz")
+
+
+def _metadata_string(path) -> str:
+    n = struct.unpack("<Q", path.read_bytes()[:8])[0]
+    return json.loads(path.read_bytes()[8:8 + n])["__metadata__"]["mi_btf"]
+
+
+def test_metadata_is_written_sorted_and_strict(tmp_path, packed_path, packed_v2):
+    """Both writers store the metadata with sorted keys (the same input gives the same bytes)
+    and refuse a NaN (strict JSON, §3.3.1) before anything is written."""
+    for path in (packed_path, packed_v2):
+        text = _metadata_string(path)
+        assert text == json.dumps(json.loads(text), sort_keys=True, allow_nan=False), path.name
+        assert list(json.loads(text)) == sorted(json.loads(text))
+    from safetensors.numpy import load_file
+    raw = packed_v2.read_bytes()
+    n = struct.unpack("<Q", raw[:8])[0]
+    header = json.loads(raw[8:8 + n])
+    coded = {k: raw[8 + n + v["data_offsets"][0]:8 + n + v["data_offsets"][1]] for k, v in header.items()
+             if k != "__metadata__"}
+    for path, tensors in ((packed_v2, coded), (packed_path, load_file(str(packed_path)))):
+        meta = json.loads(_metadata_string(path))
+        with pytest.raises(ValueError, match="JSON compliant"):
+            packed.write_packed(tmp_path / "nan.btfz", tensors, {**meta, "source": {"x": float("nan")}})
+        assert list(tmp_path.iterdir()) == []
+
+
+def test_preview_factor_powers_of_two(packed_v2):
+    meta = packed.read_packed(packed_v2).meta
+    c = meta["components"]
+    for f in (1, 2, 4, 8, 16, 32, 64):
+        packed._check_v2("x.btfz", {**meta, "preview_factor": f}, c)
+    for f in (0, 3, 9, 128, 8.0, True):
+        with pytest.raises(FormatError, match=r"x.btfz: metadata field 'preview_factor' is"):
+            packed._check_v2("x.btfz", {**meta, "preview_factor": f}, c)
+
+
+def test_r_dequantization_is_float32_then_float16():
+    """§3.8: R = float16(offset + scale · q / 255) computed in float32; a float64 computation
+    rounds differently for about 1 value in 4000, which every decoder would then disagree on."""
+    rng = np.random.default_rng(9)
+    r_range = np.stack([rng.normal(size=(4, 100)), rng.uniform(0, 3, size=(4, 100))], axis=-1).astype(np.float32)
+    q = rng.integers(0, 256, size=(4, 100, 250, 3)).astype(np.uint8)
+    got = packed.dequantize_r(q, r_range)
+    f = np.float32
+    want = (r_range[:, :, None, None, 0] + r_range[:, :, None, None, 1] * (q.astype(f) / f(255))).astype(np.float16)
+    assert got.dtype == np.float16 and np.array_equal(got, want)
+
+
+def test_reader_names_what_it_was_given(tmp_path, packed_path, low_rank_raw):
+    """A raw folder, a plain folder and a missing path each get their own error naming the
+    path; a file read keeps its path."""
+    with pytest.raises(FormatError, match=rf"{low_rank_raw.name}: is a raw BTF folder, not a packed file; "
+                                          rf"make one with 'mi-btf compress .*{low_rank_raw.stem}.btfz'"):
+        packed.read_packed(low_rank_raw)
+    with pytest.raises(FormatError, match=rf"{tmp_path.name}: is a folder, not a packed file"):
+        packed.read_packed(tmp_path)
+    with pytest.raises(FormatError, match="nothing.btfz: no such file"):
+        packed.read_packed(tmp_path / "nothing.btfz")
+    assert packed.read_packed(packed_path).path == packed_path
+
+
+def test_view_subset_error_names_the_subsets(tmp_path, packed_path):
+    from safetensors.numpy import load_file, save_file
+    p = packed.read_packed(packed_path)
+    t = load_file(str(packed_path))
+    t["view_subset"] = np.zeros_like(t["view_subset"])
+    save_file(t, str(tmp_path / "bad.btfz"), metadata={"mi_btf": json.dumps(p.meta)})
+    with pytest.raises(FormatError, match=rf"bad.btfz: tensor 'view_subset' must map views onto all of "
+                                          rf"0\.\.{p.meta['subsets'] - 1}$"):
+        packed.read_packed(tmp_path / "bad.btfz")
