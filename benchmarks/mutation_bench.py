@@ -68,26 +68,16 @@ WORK = ROOT / "out" / "mutation"
 KILLED = {"killed", "timeout", "segfault", "caught by type check"}
 
 
-def _worktree(work: Path, files: list[str], tests: list[str]) -> Path:
+def _worktree(work: Path, files: list[str]) -> Path:
     """A copy of the tracked files (plus uncommitted edits) in `work` with mutmut's configuration."""
     if work.exists():
         shutil.rmtree(work)
     _sync(work, everything=True)
-    conf = {
-        "source_paths": ["mi_btf", "compress"],
-        "only_mutate": files,
-        "also_copy": ["scenes/", "docs/", "benchmarks/", "README.md"],
-        "pytest_add_cli_args_test_selection": [f"tests/{t}.py" for t in tests],
-        "pytest_add_cli_args": ["-p", "no:cacheprovider", "-o", "addopts="],
-        # Dr.Jit's thread pool does not survive a fork: fork the mutants from a server that
-        # has collected the tests but run none of them.
-        "process_isolation": "forkserver",
-    }
+    conf = {"source_paths": ["mi_btf", "compress"], "only_mutate": files,
+            "also_copy": ["scenes/", "docs/", "benchmarks/", "README.md"]}
     lines = ["", "[tool.mutmut]"] + [f"{k} = {json.dumps(v)}" for k, v in conf.items()]
     with open(work / "pyproject.toml", "a") as f:
         f.write("\n".join(lines) + "\n")
-    # mutmut puts mutants/ first on sys.path; children that start a fresh interpreter (the CLI
-    # tests) find it through PYTHONPATH, which must name a folder that exists at start-up.
     (work / "mutants").mkdir()
     if (ROOT / "node_modules").is_dir():
         (work / "mutants" / "node_modules").symlink_to(ROOT / "node_modules")
@@ -108,23 +98,51 @@ def _sync(work: Path, everything: bool = False):
                 shutil.copy2(src, dst)
 
 
-def mutant_names(work: Path, files: list[str]) -> list[str]:
-    """Every mutant mutmut makes of `files` (``pkg.mod.x_f__mutmut_3``), in file order."""
-    code = ("import json, sys\nfrom mutmut.mutation.file_mutation import mutate_file_contents\n"
-            "out = []\nfor rel in sys.argv[1:]:\n"
-            "    mod = rel[:-3].replace('/', '.').removesuffix('.__init__')\n"
-            "    out += [mod + '.' + n for n in mutate_file_contents(rel, open(rel).read()).mutant_names]\n"
-            "print(json.dumps(out))")
-    out = subprocess.run([sys.executable, "-c", code, *files], cwd=work, capture_output=True, text=True,
-                         check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
+def generate(work: Path) -> list[str]:
+    """mutmut's mutants of the configured files, written under work/mutants/ (every function
+    gets a trampoline that runs the mutant named by ``MUTANT_UNDER_TEST``); returns their
+    names (``pkg.mod.x_f__mutmut_3``) in file order."""
+    code = ("import json, os\nimport mutmut.__main__ as m\n"
+            "m.set_mutant_under_test('mutant_generation')\nm.config()\n"
+            "os.makedirs(m.get_mutants_dir(), exist_ok=True)\n"
+            "m.copy_src_dir(); m.copy_also_copy_files(); m.setup_source_paths(); m.create_mutants(2)\n")
+    subprocess.run([sys.executable, "-c", code], cwd=work, check=True, capture_output=True, text=True)
+    names = []
+    for meta in sorted((work / "mutants").rglob("*.py.meta")):
+        names += list(json.loads(meta.read_text())["exit_code_by_key"])
+    return names
 
 
-def _mutmut(work: Path, names: list[str], max_children: int):
-    env = {**os.environ, "PYTHONPATH": str(work / "mutants")}
-    mutmut = Path(sys.executable).with_name("mutmut")
-    subprocess.run([str(mutmut), "run", "--max-children", str(max_children), *names], cwd=work, env=env,
-                   check=True)
+def _pytest(work: Path, tests: list[str], mutant: str, timeout: float) -> tuple[int, float]:
+    """Exit code of the module's test files (``-x``: up to the first failure) with `mutant`
+    active, and the seconds taken; 36 for a run past `timeout` (mutmut's code for a timeout)."""
+    env = {**os.environ, "PYTHONPATH": str(work / "mutants"), "MUTANT_UNDER_TEST": mutant}
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
+           *[f"tests/{t}.py" for t in tests]]
+    t0 = time.time()
+    try:
+        rc = subprocess.run(cmd, cwd=work / "mutants", env=env, capture_output=True, timeout=timeout).returncode
+    except subprocess.TimeoutExpired:
+        rc = 36
+    return rc, time.time() - t0
+
+
+def run_mutants(work: Path, tests: list[str], names: list[str], jobs: int):
+    """Run `names` against the tests, `jobs` at a time, after checking that the tests pass
+    clean and fail when every trampoline raises; exit codes go to work/results.json."""
+    from concurrent.futures import ThreadPoolExecutor
+    from tqdm import tqdm
+    rc, clean = _pytest(work, tests, "", 3600)
+    if rc != 0:
+        raise SystemExit(f"{work.name}: the tests fail without a mutant (exit {rc})")
+    if _pytest(work, tests, "fail", 3600)[0] == 0:
+        raise SystemExit(f"{work.name}: the tests pass with every function failing: they do not reach the mutants")
+    done = json.loads((work / "results.json").read_text()) if (work / "results.json").is_file() else {}
+    with ThreadPoolExecutor(jobs) as pool, tqdm(total=len(names), desc=work.name, unit="mutant") as bar:
+        for name, (code, _) in zip(names, pool.map(lambda n: _pytest(work, tests, n, 3 * clean + 30), names)):
+            done[name] = code
+            bar.update()
+            (work / "results.json").write_text(json.dumps(done, indent=0))
 
 
 def _functions(path: Path) -> dict[str, str]:
@@ -167,14 +185,15 @@ def results(work: Path, name: str, files: list[str], equivalent: list[dict], use
     from mutmut.stats import status_by_exit_code
     row = {"module": name, "of": 0, "mutants": 0, "killed": 0, "survived": 0, "equivalent": 0, "no_tests": 0}
     survivors = []
+    codes = json.loads((work / "results.json").read_text()) if (work / "results.json").is_file() else {}
     for rel in files:
         meta = work / "mutants" / (rel + ".meta")
         if not meta.is_file():
             continue
         funcs = _functions(work / "mutants" / rel)
         modname = rel[:-3].replace("/", ".").removesuffix(".__init__")
-        for key, code in json.loads(meta.read_text())["exit_code_by_key"].items():
-            status = status_by_exit_code[code]
+        for key in json.loads(meta.read_text())["exit_code_by_key"]:
+            status = status_by_exit_code[codes.get(key)]
             c = {"module": modname, **change(funcs, key), "mutant": key, "status": status}
             if present is not None:
                 hit = _match(equivalent, c, present)
@@ -213,7 +232,7 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--modules", nargs="+", choices=list(MODULES), default=list(MODULES))
-    ap.add_argument("--max-children", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 2, help="mutants run at a time")
     ap.add_argument("--sample", type=int, default=150,
                     help="mutants drawn at random per module (0: every mutant)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the sample")
@@ -232,14 +251,14 @@ def main():
             _sync(work)
             _, left = results(work, name, files, equivalent, set())
             if left:
-                _mutmut(work, [s["mutant"] for s in left], args.max_children)
+                run_mutants(work, tests, [s["mutant"] for s in left], args.jobs)
         elif not args.report_only:
-            _worktree(work, files, tests)
-            names = mutant_names(work, files)
+            _worktree(work, files)
+            names = generate(work)
             if args.sample and len(names) > args.sample:
                 names = sorted(random.Random(args.seed).sample(names, args.sample))
             (work / "sample.json").write_text(json.dumps({"sample": args.sample, "seed": args.seed}))
-            _mutmut(work, names, args.max_children)
+            run_mutants(work, tests, names, args.jobs)
         sys.path.insert(0, str(work))
         row, left = results(work, name, files, equivalent, used, present)
         row["tests"] = ", ".join(tests)
