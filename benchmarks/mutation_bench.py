@@ -3,15 +3,18 @@
     .venv/bin/python benchmarks/mutation_bench.py [--modules interp packed ...] [--sample N | --sample 0]
     .venv/bin/python benchmarks/mutation_bench.py --rerun        # the survivors again, with today's tests
 
-mutmut (>= 3.10) makes every mutant of every function of the listed modules (an operator,
-a constant, a comparison, a call argument changed or dropped...; 11 700 of them in the nine
-modules), runs against each one, in a process forked from a server that has collected the
-tests, those of the module's test files (``MODULES``) that call the mutated function (it
-traces which ones do), and counts the mutant *killed* when a test fails or times out. Each
-module runs in its own copy of the working tree under ``out/mutation/`` and never touches
-the checkout. One mutant takes about 4 s on one core (the tests' fixtures are rebuilt in
-every fork), so by default a seeded random sample of ``--sample`` mutants per module is run
-and the score comes with its 95 % Wilson interval; ``--sample 0`` runs them all (hours).
+mutmut (3.10) makes every mutant of every function of the listed modules (an operator, a
+constant, a comparison, a call argument changed or dropped...; 11 700 of them in the nine
+modules) and a trampoline in each function that runs the mutant ``MUTANT_UNDER_TEST`` names.
+The bench then runs the module's test files (``MODULES``, ``pytest -x``) against each mutant
+in a fresh interpreter, ``--jobs`` at a time, and counts it *killed* when a test fails or the
+run takes over 3× the clean run + 30 s. (mutmut's own runner runs only the tests it saw call
+the function, and it credits a module-scoped fixture's calls to the first test that used it,
+so it misses the kills of every later test.) Before the mutants, the tests must pass clean and
+fail when every trampoline raises. Each module runs in its own copy of the working tree under
+``out/mutation/`` and never touches the checkout. One mutant takes 4–10 s on one core, so a
+seeded random sample of ``--sample`` mutants per module is run and the score comes with its
+95 % Wilson interval; ``--sample 0`` runs them all (hours).
 
 An *equivalent* mutant is one no test can kill because the program behaves the same: each
 is listed in ``benchmarks/mutation_equivalent.json`` with the function, the line it changes
@@ -101,7 +104,8 @@ def _sync(work: Path, everything: bool = False):
 def generate(work: Path) -> list[str]:
     """mutmut's mutants of the configured files, written under work/mutants/ (every function
     gets a trampoline that runs the mutant named by ``MUTANT_UNDER_TEST``); returns their
-    names (``pkg.mod.x_f__mutmut_3``) in file order."""
+    names (``pkg.mod.x_f__mutmut_3``) in file order. These are the steps of ``mutmut run``
+    before it runs anything (mutmut's internals: pyproject.toml pins mutmut 3.10.0)."""
     code = ("import json, os\nimport mutmut.__main__ as m\n"
             "m.set_mutant_under_test('mutant_generation')\nm.config()\n"
             "os.makedirs(m.get_mutants_dir(), exist_ok=True)\n"

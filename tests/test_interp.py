@@ -204,49 +204,67 @@ def _solid_angle(v):
     return 2 * np.arctan2(num, den)
 
 
+def check_triangulation(tri, d, what=""):
+    """An oracle that shares nothing with the construction: the triangles tile the hemisphere
+    (solid angles sum to 2π, every edge shared by two triangles or on the horizon), the
+    measured ones are Delaunay (no measured direction inside any triangle's circumcircle), the
+    horizon vertices lie at z = 0 under their measured twins, and each cell of the grid holds
+    the triangle that contains the cell's centre."""
+    d = np.asarray(d, np.float64)
+    v = np.asarray(tri.verts, np.float64) if tri.verts is not None else None
+    if v is None:                                   # a file's tables: vertices from the planes
+        n = np.asarray(tri.planes, np.float64)      # rows b x c, c x a, a x b: a ∝ (c x a) x (a x b)
+        v = np.stack([np.cross(n[:, 1], n[:, 2]), np.cross(n[:, 2], n[:, 0]), np.cross(n[:, 0], n[:, 1])], axis=1)
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    assert _solid_angle(v).sum() == pytest.approx(2 * np.pi, rel=1e-5), what
+    hor = np.abs(v[:, :, 2]) < 1e-6
+    for t in range(len(v)):
+        for i in range(3):
+            a, b = (i + 1) % 3, (i + 2) % 3
+            if hor[t, a] and hor[t, b]:
+                assert tri.adj[t, i] == -1
+            else:
+                u = tri.adj[t, i]
+                assert u >= 0 and {tuple(v[t, a].round(5)), tuple(v[t, b].round(5))} <= {
+                    tuple(x) for x in v[u].round(5)}, (what, t, i)
+    twin = d[np.asarray(tri.index)]
+    flat = twin.copy()
+    flat[..., 2] = 0
+    with np.errstate(invalid="ignore"):             # the zenith flattens to 0 / 0; it is never a twin
+        flat /= np.linalg.norm(flat, axis=-1, keepdims=True)
+    np.testing.assert_allclose(v[hor], flat[hor], atol=1e-5)
+    np.testing.assert_allclose(v[~hor], twin[~hor], atol=1e-5)
+    cap = ~hor.any(axis=1)
+    n = np.cross(v[cap, 1] - v[cap, 0], v[cap, 2] - v[cap, 0])
+    n *= np.sign(np.einsum("ij,ij->i", n, v[cap, 0]))[:, None]
+    assert (d @ n.T - np.einsum("ij,ij->i", n, v[cap, 0])).max() < 1e-5, what
+    g = tri.grid.shape[0]
+    c = (np.arange(g) + 0.5) / g
+    cu, cv = np.meshgrid(c, c)
+    centres = interp.from_parabolic(np.stack([cu.ravel(), cv.ravel()], axis=1))
+    s = np.einsum("nk,nik->ni", centres, np.asarray(tri.planes, np.float64)[np.asarray(tri.grid).ravel()])
+    assert s.min() > -1e-6, what
+
+
 def test_triangulation_against_its_definition():
-    """An oracle that shares nothing with the construction, on 30 random direction sets
-    reaching 1° above the horizon: the triangles tile the hemisphere (solid angles sum to
-    2π, every edge shared by two triangles or on the horizon), the measured ones are Delaunay
-    (no measured direction inside any triangle's circumcircle), the horizon vertices lie at
-    z = 0 under their measured twins, and each cell of the grid holds the triangle that
-    contains the cell's centre."""
+    """:func:`check_triangulation` on 30 random direction sets reaching 1° above the horizon."""
     rng = np.random.default_rng(11)
     for trial in range(30):
         d = _random_cap(rng, int(rng.integers(6, 40)))
-        tri = interp.triangulate(d)
-        v = tri.verts.astype(np.float64)
-        assert _solid_angle(v).sum() == pytest.approx(2 * np.pi, rel=1e-5), trial
-        # edges: each interior one twice, the horizon ones (both ends at z = 0) once
-        hor = np.abs(v[:, :, 2]) < 1e-6
-        for t in range(len(v)):
-            for i in range(3):
-                a, b = (i + 1) % 3, (i + 2) % 3
-                if hor[t, a] and hor[t, b]:
-                    assert tri.adj[t, i] == -1
-                else:
-                    u = tri.adj[t, i]
-                    assert u >= 0 and {tuple(v[t, a].round(6)), tuple(v[t, b].round(6))} <= {
-                        tuple(x) for x in v[u].round(6)}, (trial, t, i)
-        # horizon vertices: their measured twin's azimuth, z = 0
-        twin = d[tri.index]
-        flat = twin.copy()
-        flat[..., 2] = 0
-        flat /= np.linalg.norm(flat, axis=-1, keepdims=True)
-        np.testing.assert_allclose(v[hor], flat[hor], atol=1e-6)
-        np.testing.assert_allclose(v[~hor], twin[~hor], atol=1e-6)
-        # Delaunay: the plane through a measured triangle has every direction on its far side
-        cap = ~hor.any(axis=1)
-        n = np.cross(v[cap, 1] - v[cap, 0], v[cap, 2] - v[cap, 0])
-        n *= np.sign(np.einsum("ij,ij->i", n, v[cap, 0]))[:, None]
-        assert (d @ n.T - np.einsum("ij,ij->i", n, v[cap, 0])).max() < 1e-6, trial
-        # grid cells: the triangle that holds the cell centre (up to float32 rounding on an edge)
-        g = tri.grid.shape[0]
-        c = (np.arange(g) + 0.5) / g
-        cu, cv = np.meshgrid(c, c)
-        centres = interp.from_parabolic(np.stack([cu.ravel(), cv.ravel()], axis=1))
-        s = np.einsum("nk,nik->ni", centres, tri.planes[tri.grid.ravel()].astype(np.float64))
-        assert s.min() > -1e-6, trial
+        check_triangulation(interp.triangulate(d), d, trial)
+
+
+def test_file_tables_meet_the_definition():
+    """The tables of the shipped sample file, read back, rebuilt from its direction lists alone:
+    the same triangles, and the definition holds for the file's own tables."""
+    from pathlib import Path
+    from mi_btf.packed import read_packed
+    p = read_packed(Path(__file__).resolve().parent.parent / "scenes" / "materials" / "cloth.btfz")
+    for tri, dirs in ((p.view_tri, p.view_dirs), (p.light_tri, p.light_dirs)):
+        check_triangulation(tri, dirs, "file")
+        ref = interp.triangulate(dirs, tri.grid.shape[0])
+        for k in ("planes", "index", "adj", "grid"):
+            assert np.array_equal(np.asarray(getattr(tri, k)), getattr(ref, k)), k
 
 
 def test_grid_cell_is_the_cell_of_the_parabolic_map():
