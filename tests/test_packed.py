@@ -609,3 +609,28 @@ def test_view_subset_error_names_the_subsets(tmp_path, packed_path):
     with pytest.raises(FormatError, match=rf"bad.btfz: tensor 'view_subset' must map views onto all of "
                                           rf"0\.\.{p.meta['subsets'] - 1}$"):
         packed.read_packed(tmp_path / "bad.btfz")
+
+
+def test_triangle_count_beyond_2_20_is_refused_from_the_header(tmp_path, packed_path):
+    """A version-1 file whose view triangulation claims 2^20 + 1 triangles, consistent in every
+    size (a sparse file of 100 MB on disk): refused on the count before anything is mapped."""
+    raw = packed_path.read_bytes()
+    n = struct.unpack("<Q", raw[:8])[0]
+    header = json.loads(raw[8:8 + n])
+    t = (1 << 20) + 1
+    header["view_planes"]["shape"] = [t, 3, 3]
+    header["view_index"]["shape"] = [t, 3]
+    header["view_adj"]["shape"] = [t, 3]
+    at = 0
+    for key in sorted((k for k in header if k != "__metadata__"), key=lambda k: header[k]["data_offsets"][0]):
+        size = np.dtype({"F32": "f4", "F16": "f2", "I32": "i4", "U16": "u2", "U8": "u1"}[header[key]["dtype"]]
+                        ).itemsize * int(np.prod(header[key]["shape"]))
+        header[key]["data_offsets"] = [at, at + size]
+        at += size
+    head = json.dumps(header).encode()
+    path = tmp_path / "huge.btfz"
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(head)) + head)
+        f.truncate(8 + len(head) + at)
+    with pytest.raises(FormatError, match="huge.btfz: tensors 'view_planes' / 'view_grid' missing or of bad shape"):
+        packed.read_packed(path)
