@@ -115,6 +115,7 @@ def test_every_command_and_option_is_described():
                                 "site", "compress", "info"}
     for name, p in sub.choices.items():
         assert p.description and len(p.description) > 40, name
+        assert p.description[0].isupper() and p.description.rstrip().endswith("."), name     # sentences
         for act in p._actions:
             if act.dest != "help":
                 assert act.help, f"{name} {act.option_strings or act.dest} has no help"

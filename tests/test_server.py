@@ -256,12 +256,25 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
         assert out[bad][0] == 404, bad
 
 
-def test_protocol_promises(cloth_btfz):
-    """docs/streaming.md, message by message, against the file read independently:
-    the header's sizes and tensor offsets, TABL by default only from 0, LAYR k = L[k] of
-    every subset then R[k], the done message, an error for a request that is not an open,
-    and a closed socket for a request over 4096 bytes."""
+@pytest.fixture(scope="module", params=[2, 1], ids=["v2", "v1"])
+def either_version(request, cloth_btfz, cloth_raw, tmp_path_factory):
+    """The cloth file in format version 2 (the default) and in version 1."""
+    if request.param == 2:
+        return cloth_btfz
+    from compress import compress_file
+    path = tmp_path_factory.mktemp("v1") / cloth_btfz.name
+    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False, version=1)
+    return path
+
+
+def test_protocol_promises(either_version):
+    """docs/streaming.md, message by message, against the file read independently, for both
+    format versions: the header's sizes and tensor offsets, TABL (the tensors but L and R, in
+    file order) by default only from 0, LAYR k = L[k] of every subset then R[k], the done
+    message, an error for a request that is not an open and for a binary message, and a
+    closed socket for a request over 4096 bytes."""
     import numpy as np
+    cloth_btfz = either_version
     p = read_packed(cloth_btfz)
     data = cloth_btfz.read_bytes()
     c = p.components
@@ -276,13 +289,18 @@ def test_protocol_promises(cloth_btfz):
                 second = await receive_all(ws)
                 await ws.send_str(json.dumps({"op": "close", "material": cloth_btfz.stem}))
                 not_open = json.loads((await ws.receive()).data)
+                await ws.send_bytes(b"TABL\0\0\0\0")
+                binary = json.loads((await ws.receive()).data)
                 await ws.send_str(json.dumps({"op": "open", "material": "x" * 5000}))
                 big = await ws.receive()
-            return first, second, not_open, big
+            return first, second, not_open, binary, big
         finally:
             await cl.close()
 
-    (h, tables, layers, done), (h2, tables2, layers2, done2), not_open, big = run(main())
+    (h, tables, layers, done), (h2, tables2, layers2, done2), not_open, binary, big = run(main())
+    small = [k for k in sorted(p.offsets, key=lambda k: p.offsets[k][0]) if k not in ("L", "R", "layers")]
+    assert sorted(small, key=lambda k: h["tensors"][k]["offset"]) == small          # file order
+    assert set(h["tensors"]) == set(small) | {"L", "R"}
     assert h["op"] == "header" and h["material"] == cloth_btfz.stem and h["components"] == c
     assert h["file_bytes"] == len(data) and h["meta"] == p.meta
     for k in range(c + 1):
@@ -304,7 +322,8 @@ def test_protocol_promises(cloth_btfz):
     assert done == {"op": "done", "material": cloth_btfz.stem, "from": 0, "to": 1,   # payload bytes sent
                     "bytes": len(tables) + sum(len(v) for v in layers.values())}
     assert done2["from"] == 2 and done2["to"] == c
-    assert not_open["op"] == "error"
+    assert not_open["op"] == "error" and "open" in not_open["message"]
+    assert binary == {"op": "error", "message": "binary requests are not understood"}
     assert big.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.CLOSING)
 
 
