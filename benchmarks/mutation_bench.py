@@ -61,7 +61,7 @@ MODULES = {
     "packed": (["mi_btf/packed.py"], ["test_packed", "test_fuzz"]),
     "compress": (_glob("compress"), ["test_packed", "test_rate", "test_store", "test_dask", "test_dfmf_direct"]),
     "bsdf": (["mi_btf/bsdf.py"], ["test_bsdf", "test_horizon", "test_sampling", "test_kernel"]),
-    "server": (["mi_btf/server.py"], ["test_server"]),
+    "server": (["mi_btf/server.py"], ["test_server", "test_cli"]),
     "formats": (["mi_btf/formats/__init__.py"] + _glob("mi_btf/formats"),
                 ["test_formats", "test_fuzz", "test_dfmf_direct"]),
     "synth/render": (["mi_btf/synth/render.py"], ["test_synth", "test_render"]),

@@ -256,7 +256,6 @@ def _add_site(app, paths):
         async with lock:
             if not state:
                 state["tmp"], state["site"] = await asyncio.get_running_loop().run_in_executor(None, build)
-                app[SITE] = state               # kept with the app, removed with it
         return state["site"]
 
     async def site_file(request):
@@ -271,6 +270,7 @@ def _add_site(app, paths):
     async def to_site(request):
         raise web.HTTPFound("/site/")
     app[SITE_BUILD] = built
+    app[SITE] = state                           # the build's folder lives as long as the app
     app.router.add_get("/site", to_site)
     app.router.add_get("/site/{tail:.*}", site_file)
 

@@ -241,11 +241,15 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
                         "/meshes/../x.glb", "/materials"):
                 r = await c.get(url)
                 out[url] = (r.status, await r.read())
-            return out
+            types = {u: (await c.get(u)).headers["Content-Type"] for u in ("/web/viewer.js", "/web/btf.frag.glsl",
+                                                                         "/web/index.html", "/btf/" + cloth_btfz.stem)}
+            return out, types
         finally:
             await c.close()
 
-    out = run(main())
+    out, types = run(main())
+    assert types == {"/web/viewer.js": "text/javascript", "/web/btf.frag.glsl": "text/plain",
+                     "/web/index.html": "text/html", "/btf/" + cloth_btfz.stem: "application/octet-stream"}
     assert out["/classic"][0] == 200 and b"viewer.js" in out["/classic"][1]
     assert out["/"][0] == 200 and b"site" in out["/"][1] and b"viewer.js" not in out["/"][1]   # -> /site/
     assert out["/web/viewer.js"][0] == 200 and out["/web/btf.frag.glsl"][0] == 200
@@ -360,3 +364,36 @@ def test_serve_listens_on_loopback_only(cloth_btfz, tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_parse_request_answers(cloth_btfz):
+    """Each kind of request (docs/streaming.md, client -> server) gets its own answer: the
+    defaults (from 0, to C, tables when from is 0), and one message per kind of error."""
+    from mi_btf.server import parse_request
+    m = load_material(cloth_btfz)
+    mats, c, name = {m.name: m}, len(m.layers) - 1, m.name
+
+    def req(**kw):
+        return json.dumps({"op": "open", "material": name, **kw})
+
+    assert parse_request(req(), mats) == (m, 0, c, True)
+    assert parse_request(req(**{"from": 2}), mats) == (m, 2, c, False)
+    assert parse_request(req(**{"from": 1, "to": 3, "tables": True}), mats) == (m, 1, 3, True)
+    assert parse_request(req(**{"to": 0, "tables": False}), mats) == (m, 0, 0, False)
+    bad = {
+        "nope": r"^request is not JSON of at most 32 levels \(request: it is not valid JSON",
+        "[" * 40 + "]" * 40: r"^request is not JSON of at most 32 levels \(request: it nests deeper than 32",
+        "[1]": r'^expected \{"op": "open", "material": NAME, \.\.\.\}$',
+        json.dumps({"op": "close", "material": name}): r'^expected \{"op": "open"',
+        json.dumps({"op": "open", "material": "x"}): rf"^unknown material 'x'; this server has \['{name}'\]$",
+        json.dumps({"op": "open"}): r"^unknown material None",
+        req(**{"from": 3, "to": 2}): rf"^component range must satisfy 0 <= from <= to <= {c}$",
+        req(**{"from": -1}): "component range",
+        req(**{"to": c + 1}): "component range",
+        req(**{"from": True}): "component range",
+        req(**{"to": 2.0}): "component range",
+        req(tables="yes"): r"^'tables' must be true or false$",
+    }
+    for text, pattern in bad.items():
+        with pytest.raises(ValueError, match=pattern):
+            parse_request(text, mats)
