@@ -218,6 +218,8 @@ def _dfmf_cases():
         "2 colour channels": (_two_channels(data, f), "2 colour channels; only 3"),
         "2 views": (_patch(data, f["view0_theta"] - 4, struct.pack("<I", 2)), "the view count is 2, outside"),
         "θ beyond π/2": (_patch(data, f["view0_theta"], struct.pack("<f", 1.6)), "view 0: angles must be finite"),
+        "θ of float32(π/2)": (_patch(data, f["view0_theta"], struct.pack("<f", np.pi / 2)),
+                              "directions at or below the horizon"),
         "negative θ": (_patch(data, f["view0_lights"] + 4, struct.pack("<f", -0.1)), "lights of view 0: angles"),
         "other lights in view 1": (_patch(data, f["view1_lights"] + 4, struct.pack("<f", 0.3)),
                                    "view 1 has other light directions than view 0"),
