@@ -1,4 +1,5 @@
 """Bonn formats: round trips through our writers and readers, and bad files."""
+import json
 import zipfile
 
 import numpy as np
@@ -30,6 +31,10 @@ def test_ubo2003_round_trip(small_raw, tmp_path):
     assert any(n.endswith(" tl015 pl060 tv030 pv330.jpg") for n in names)
     back = rawm.open_raw(read_ubo2003(z, tmp_path / "back.raw", progress=False))
     assert back.shape == src.shape
+    with zipfile.ZipFile(z) as zf:
+        side = json.loads(zf.read("mi-btf.json"))
+    assert back.meta["source"] == {"kind": "ubo2003-zip", "file": "m.zip", "gamma": side["gamma"],
+                                   "order": side["order"], "scale": side["scale"]}      # provenance kept
     assert np.allclose(back.view_dirs, src.view_dirs, atol=1e-5)
     assert np.allclose(back.light_dirs, src.light_dirs, atol=1e-5)
     err = np.abs(back.array() - src.array())
