@@ -634,3 +634,21 @@ def test_triangle_count_beyond_2_20_is_refused_from_the_header(tmp_path, packed_
         f.truncate(8 + len(head) + at)
     with pytest.raises(FormatError, match="huge.btfz: tensors 'view_planes' / 'view_grid' missing or of bad shape"):
         packed.read_packed(path)
+
+
+def test_texel_taps_bilinear_in_float64():
+    """Bilinear taps with texel centres at (i + 1/2) / W, wrapping, weights summing to 1 and
+    computed in float64 from float32 uv (the Dr.Jit decoder's reference)."""
+    rng = np.random.default_rng(4)
+    uv = rng.uniform(-1, 2, size=(5000, 2)).astype(np.float32)
+    rows, cols, wts = decode.texel_taps(uv, 6, 5)
+    u64 = uv.astype(np.float64)
+    x, y = u64[:, 0] * 5 - 0.5, u64[:, 1] * 6 - 0.5
+    fx, fy = x - np.floor(x), y - np.floor(y)
+    assert wts.dtype == np.float64
+    np.testing.assert_allclose(wts[:, 3], fx * fy, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(wts.sum(axis=1), 1.0, atol=1e-15)
+    assert np.array_equal(cols[:, 0], np.floor(x).astype(np.int64) % 5)
+    assert np.array_equal(rows[:, 2], (np.floor(y).astype(np.int64) + 1) % 6)
+    r, c, w = decode.texel_taps(uv, 6, 5, "nearest")
+    assert np.array_equal(c[:, 0], np.floor(u64[:, 0] * 5).astype(np.int64) % 5) and np.all(w == 1)
