@@ -62,6 +62,8 @@ def test_raw_mode_matches_reference(mi, cloth_raw):
     got = mi_eval(bsdf, uv, wi, wo)
     ref = decode_raw(raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs), uv, wi, wo)
     assert np.all(np.abs(got - ref) <= 1e-5 * np.abs(ref) + 2e-7)
+    as_filename = _scene_bsdf(mi, filename=str(cloth_raw))         # a raw folder given as `filename`
+    assert as_filename.raw is not None and np.array_equal(mi_eval(as_filename, uv, wi, wo), got)
 
 
 def test_components_and_filter(mi, cloth_btfz):

@@ -95,11 +95,13 @@ def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
 def test_flags_follow_the_material(samples):
     """Glossy where the data peaks (the GGX-coated samples), diffuse elsewhere."""
     import mitsuba as mi
+    from mi_btf.bsdf import GLOSSY_PEAK
     from mi_btf.synth.materials import MATERIALS
     for name, (_, btfz) in samples.items():
         b = _bsdf({"filename": str(btfz)})
         glossy = bool(b.flags() & mi.BSDFFlags.GlossyReflection)
         assert glossy == ("ggx" in MATERIALS[name].summary.lower()), (name, b.glossiness)
+        assert (b.glossiness > GLOSSY_PEAK) == glossy, (name, b.glossiness)
         assert bool(b.flags() & mi.BSDFFlags.DiffuseReflection) != glossy
 
 
