@@ -1,7 +1,9 @@
 """Raw value stores (docs/format.md §2): values.zarr and values.npy hold the same BTF, the zarr
 reader's and the folder's musts one malformed store each, and the low-rank generator's known quality."""
 import json
+import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -258,3 +260,28 @@ def test_mutated_zarr_metadata_gets_a_clean_answer(tmp_path, stores):
             assert str(bad) in str(e), (seed, e)
             outcomes["clean"] += 1
     assert outcomes["clean"] > 300 and outcomes["accepted"] > 0, outcomes
+
+
+def test_zip_batch_import_is_hidden_beside_the_output_and_removed(tmp_path, monkeypatch):
+    """`compress_files` imports a zip into a hidden folder next to the output (same disk, not
+    mistaken for a result if the run is killed) and removes it after."""
+    import fuzzing
+    import mi_btf.formats as formats
+    from compress.encoder import compress_files
+    src = tmp_path / "in" / "tiny.zip"
+    src.parent.mkdir()
+    src.write_bytes(fuzzing.corpus("zip"))
+    seen, real = [], formats.import_btf
+    monkeypatch.setattr(formats, "import_btf", lambda path, out, **kw: (seen.append(Path(out)), real(path, out, **kw))[1])
+    out = tmp_path / "out" / "tiny.btfz"
+    out.parent.mkdir()
+    compress_files([src], [out], components=2, progress=False)
+    assert len(seen) == 1 and seen[0].parent.parent == out.parent and seen[0].parent.name.startswith(".tiny.zip.import-")
+    assert not seen[0].parent.exists() and sorted(p.name for p in out.parent.iterdir()) == ["tiny.btfz"]
+
+
+def test_compression_shows_progress_in_views(tmp_path, stores, capsys):
+    from compress import compress_file
+    compress_file(stores["npy", "none"], tmp_path / "p.btfz", subset_size=9, components=2, progress=True)
+    err = capsys.readouterr().err
+    assert re.search(r"\d+/\d+ \[[^\]]*(\bview/s|s/view\b)", err), err[-300:]          # tqdm's rate, per view
