@@ -250,7 +250,6 @@ def main():
     for name in args.modules:
         files, tests = MODULES[name]
         work = WORK / name.replace("/", "_")
-        t0 = time.time()
         if args.rerun:
             _sync(work)
             _, left = results(work, name, files, equivalent, set())
@@ -266,7 +265,6 @@ def main():
         sys.path.insert(0, str(work))
         row, left = results(work, name, files, equivalent, used, present)
         row["tests"] = ", ".join(tests)
-        row["seconds"] = time.time() - t0
         rows.append(row)
         survivors += left
     total = {k: sum(r[k] for r in rows) for k in ("of", "mutants", "killed", "survived", "equivalent", "no_tests")}
