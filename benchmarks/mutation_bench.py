@@ -278,11 +278,13 @@ def main():
             ("survived", "survived", "d"), ("no_tests", "not covered", "d"),
             ("equivalent", "equivalent", "d"), ("score", "score (%)", ".1f"), ("interval", "95 % interval", ""),
             ("tests", "tests run", "")]
-    samples = {json.loads((WORK / m.replace("/", "_") / "sample.json").read_text())["sample"]
-               for m in args.modules if (WORK / m.replace("/", "_") / "sample.json").is_file()}
-    drawn = ("every mutant" if samples == {0} else
-             f"a seeded random sample of mutants per module (`run`; --sample {', '.join(map(str, sorted(samples)))}"
-             f"), the interval is the score's 95 % Wilson interval")
+    drawn = [json.loads((WORK / m.replace("/", "_") / "sample.json").read_text())
+             for m in args.modules if (WORK / m.replace("/", "_") / "sample.json").is_file()]
+    samples = sorted({d["sample"] for d in drawn})
+    seeds = sorted({d["seed"] for d in drawn})
+    drawn = ("every mutant" if samples == [0] else
+             f"a seeded random sample of mutants per module (`run`; --sample {', '.join(map(str, samples))}, "
+             f"--seed {', '.join(map(str, seeds))}), the interval is the score's 95 % Wilson interval")
     text = [f"Mutation score (`benchmarks/mutation_bench.py`, mutmut {_version()}, {os.cpu_count()} cores), "
             f"{drawn}. score = killed / (run − equivalent); a mutant no test reaches counts as not killed.", "",
             table(rows, cols), ""]
