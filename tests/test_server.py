@@ -238,7 +238,7 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
             out = {}
             for url in ("/", "/classic", "/web/viewer.js", "/web/btf.frag.glsl", "/web/..%2F..%2Fpacked.py",
                         "/web/../server.py", "/btf/" + cloth_btfz.stem, "/btf/..%2Fcloth16", "/meshes/sphere.glb",
-                        "/meshes/../x.glb", "/materials"):
+                        "/meshes/../x.glb", "/meshes/cube.glb", "/materials"):
                 r = await c.get(url)
                 out[url] = (r.status, await r.read())
             types = {u: (await c.get(u)).headers["Content-Type"] for u in ("/web/viewer.js", "/web/btf.frag.glsl",
@@ -255,7 +255,11 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
     assert out["/web/viewer.js"][0] == 200 and out["/web/btf.frag.glsl"][0] == 200
     assert out["/btf/" + cloth_btfz.stem][1] == cloth_btfz.read_bytes()
     assert out["/meshes/sphere.glb"][1][:4] == b"glTF"
-    assert json.loads(out["/materials"][1])[0]["name"] == cloth_btfz.stem
+    p = read_packed(cloth_btfz)
+    assert json.loads(out["/materials"][1]) == [{"name": cloth_btfz.stem, "bytes": cloth_btfz.stat().st_size,
+                                                 "components": p.components, "width": p.meta["width"],
+                                                 "height": p.meta["height"], "source": p.meta.get("source", {})}]
+    assert out["/meshes/../x.glb"][0] == 404 and out["/meshes/cube.glb"] == (404, b"no such mesh")
     for bad in ("/web/..%2F..%2Fpacked.py", "/web/../server.py", "/btf/..%2Fcloth16", "/meshes/../x.glb"):
         assert out[bad][0] == 404, bad
 
@@ -306,6 +310,9 @@ def test_protocol_promises(either_version):
     assert sorted(small, key=lambda k: h["tensors"][k]["offset"]) == small          # file order
     assert set(h["tensors"]) == set(small) | {"L", "R"}
     assert h["op"] == "header" and h["material"] == cloth_btfz.stem and h["components"] == c
+    assert set(h) == {"op", "material", "meta", "tensors", "file_bytes", "tables_bytes", "layer_bytes",   # the header
+                      "L_bytes", "L_layer_bytes", "components"}
+    assert h["L_layer_bytes"] == h["L_bytes"][0]
     assert h["file_bytes"] == len(data) and h["meta"] == p.meta
     for k in range(c + 1):
         b, e = p.component_range(k)
