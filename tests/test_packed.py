@@ -167,13 +167,19 @@ def test_decode_at_measured_directions_and_bilinear(packed_path):
 
 # --- bad files ------------------------------------------------------------------------------
 
-def _rewrite_header(src, dst, edit):
-    data = src.read_bytes()
+def _container(path) -> tuple[dict, bytes]:
+    """(JSON header, data section) of a packed file, read with the test's own reading of the
+    container: an 8-byte little-endian length, then the header."""
+    data = path.read_bytes()
     n = struct.unpack("<Q", data[:8])[0]
-    hdr = json.loads(data[8:8 + n])
+    return json.loads(data[8:8 + n]), data[8 + n:]
+
+
+def _rewrite_header(src, dst, edit):
+    hdr, body = _container(src)
     edit(hdr)
     new = json.dumps(hdr).encode()
-    dst.write_bytes(struct.pack("<Q", len(new)) + new + data[8 + n:])
+    dst.write_bytes(struct.pack("<Q", len(new)) + new + body)
 
 
 def test_truncated_file(tmp_path, packed_path):
@@ -357,14 +363,12 @@ def test_reader_rejects_each_tensor_must(case, tmp_path, packed_path):
 def _v2_parts(path):
     """(meta, {name: [stream bytes]}) of a version-2 file, split with the test's own reading
     of the container (8-byte length, JSON header, U8 tensors in stream order)."""
-    data = path.read_bytes()
-    n = struct.unpack("<Q", data[:8])[0]
-    hdr = json.loads(data[8:8 + n])
+    hdr, body = _container(path)
     meta = json.loads(hdr.pop("__metadata__")["mi_btf"])
     parts = {}
     for name in packed.V2_ORDER:
         b, e = hdr[name]["data_offsets"]
-        blob, at = data[8 + n + b:8 + n + e], 0
+        blob, at = body[b:e], 0
         parts[name] = []
         for size in meta["coding"]["chunks"][name]:
             parts[name].append(blob[at:at + size])
@@ -541,8 +545,7 @@ def test_rate_in_a_v1_file_is_refused(tmp_path, packed_path):
 
 
 def _metadata_string(path) -> str:
-    n = struct.unpack("<Q", path.read_bytes()[:8])[0]
-    return json.loads(path.read_bytes()[8:8 + n])["__metadata__"]["mi_btf"]
+    return _container(path)[0]["__metadata__"]["mi_btf"]
 
 
 def test_metadata_is_written_sorted_and_strict(tmp_path, packed_path, packed_v2):
@@ -553,11 +556,8 @@ def test_metadata_is_written_sorted_and_strict(tmp_path, packed_path, packed_v2)
         assert text == json.dumps(json.loads(text), sort_keys=True, allow_nan=False), path.name
         assert list(json.loads(text)) == sorted(json.loads(text))
     from safetensors.numpy import load_file
-    raw = packed_v2.read_bytes()
-    n = struct.unpack("<Q", raw[:8])[0]
-    header = json.loads(raw[8:8 + n])
-    coded = {k: raw[8 + n + v["data_offsets"][0]:8 + n + v["data_offsets"][1]] for k, v in header.items()
-             if k != "__metadata__"}
+    header, body = _container(packed_v2)
+    coded = {k: body[slice(*v["data_offsets"])] for k, v in header.items() if k != "__metadata__"}
     for path, tensors in ((packed_v2, coded), (packed_path, load_file(str(packed_path)))):
         meta = json.loads(_metadata_string(path))
         with pytest.raises(ValueError, match="JSON compliant"):
@@ -614,17 +614,14 @@ def test_view_subset_error_names_the_subsets(tmp_path, packed_path):
 def test_triangle_count_beyond_2_20_is_refused_from_the_header(tmp_path, packed_path):
     """A version-1 file whose view triangulation claims 2^20 + 1 triangles, consistent in every
     size (a sparse file of 100 MB on disk): refused on the count before anything is mapped."""
-    raw = packed_path.read_bytes()
-    n = struct.unpack("<Q", raw[:8])[0]
-    header = json.loads(raw[8:8 + n])
+    header, _ = _container(packed_path)
     t = (1 << 20) + 1
     header["view_planes"]["shape"] = [t, 3, 3]
     header["view_index"]["shape"] = [t, 3]
     header["view_adj"]["shape"] = [t, 3]
     at = 0
     for key in sorted((k for k in header if k != "__metadata__"), key=lambda k: header[k]["data_offsets"][0]):
-        size = np.dtype({"F32": "f4", "F16": "f2", "I32": "i4", "U16": "u2", "U8": "u1"}[header[key]["dtype"]]
-                        ).itemsize * int(np.prod(header[key]["shape"]))
+        size = np.dtype(packed._ST_DTYPES[header[key]["dtype"]]).itemsize * int(np.prod(header[key]["shape"]))
         header[key]["data_offsets"] = [at, at + size]
         at += size
     head = json.dumps(header).encode()

@@ -107,14 +107,19 @@ ZARR_MUSTS = [
 ]
 
 
-@pytest.mark.parametrize("case,edit,message", ZARR_MUSTS, ids=[c[0] for c in ZARR_MUSTS])
-def test_zarr_reader_musts(tmp_path, stores, case, edit, message):
+def _refused(tmp_path, good, edit, message):
+    """A copy of the raw folder `good`, edited, is one FormatError naming its path and `message`."""
     bad = tmp_path / "bad.raw"
-    shutil.copytree(stores["zarr", "none"], bad)
+    shutil.copytree(good, bad)
     edit(bad)
     with pytest.raises(FormatError) as e:
         rawm.open_raw(bad)
     assert message in str(e.value) and str(bad) in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("case,edit,message", ZARR_MUSTS, ids=[c[0] for c in ZARR_MUSTS])
+def test_zarr_reader_musts(tmp_path, stores, case, edit, message):
+    _refused(tmp_path, stores["zarr", "none"], edit, message)
 
 
 def _doc(key, value):
@@ -194,13 +199,8 @@ RAW_MUSTS = [
 @pytest.mark.parametrize("case,edit,message", RAW_MUSTS, ids=[c[0] for c in RAW_MUSTS])
 def test_raw_reader_musts(tmp_path, stores, case, edit, message):
     """Each malformed folder is one FormatError naming the file (btf.json, values.npy or the
-    folder) and the field; none maps or reads the values first."""
-    bad = tmp_path / "bad.raw"
-    shutil.copytree(stores["npy", "none"], bad)
-    edit(bad)
-    with pytest.raises(FormatError) as e:
-        rawm.open_raw(bad)
-    assert message in str(e.value) and str(bad) in str(e.value), str(e.value)
+    folder) and the field."""
+    _refused(tmp_path, stores["npy", "none"], edit, message)
 
 
 def test_corrupt_compressed_chunk_is_a_clean_error(tmp_path, stores):
