@@ -131,6 +131,12 @@ def _pytest(work: Path, tests: list[str], mutant: str, timeout: float) -> tuple[
     return rc, time.time() - t0
 
 
+def _codes(work: Path) -> dict[str, int]:
+    """Exit code per mutant run so far in `work` (work/results.json)."""
+    f = work / "results.json"
+    return json.loads(f.read_text()) if f.is_file() else {}
+
+
 def run_mutants(work: Path, tests: list[str], names: list[str], jobs: int):
     """Run `names` against the tests, `jobs` at a time, after checking that the tests pass
     clean and fail when every trampoline raises; exit codes go to work/results.json."""
@@ -141,7 +147,7 @@ def run_mutants(work: Path, tests: list[str], names: list[str], jobs: int):
         raise SystemExit(f"{work.name}: the tests fail without a mutant (exit {rc})")
     if _pytest(work, tests, "fail", 3600)[0] == 0:
         raise SystemExit(f"{work.name}: the tests pass with every function failing: they do not reach the mutants")
-    done = json.loads((work / "results.json").read_text()) if (work / "results.json").is_file() else {}
+    done = _codes(work)
     with ThreadPoolExecutor(jobs) as pool, tqdm(total=len(names), desc=work.name, unit="mutant") as bar:
         for name, (code, _) in zip(names, pool.map(lambda n: _pytest(work, tests, n, 3 * clean + 30), names)):
             done[name] = code
@@ -189,7 +195,7 @@ def results(work: Path, name: str, files: list[str], equivalent: list[dict], use
     from mutmut.stats import status_by_exit_code
     row = {"module": name, "of": 0, "mutants": 0, "killed": 0, "survived": 0, "equivalent": 0, "no_tests": 0}
     survivors = []
-    codes = json.loads((work / "results.json").read_text()) if (work / "results.json").is_file() else {}
+    codes = _codes(work)
     for rel in files:
         meta = work / "mutants" / (rel + ".meta")
         if not meta.is_file():
