@@ -63,7 +63,7 @@ MODULES = {
     "bsdf": (["mi_btf/bsdf.py"], ["test_bsdf", "test_horizon", "test_sampling", "test_kernel"]),
     "server": (["mi_btf/server.py"], ["test_server", "test_cli"]),
     "formats": (["mi_btf/formats/__init__.py"] + _glob("mi_btf/formats"),
-                ["test_formats", "test_fuzz", "test_dfmf_direct"]),
+                ["test_formats", "test_fuzz", "test_dfmf_direct", "test_cli"]),
     "synth/render": (["mi_btf/synth/render.py"], ["test_synth", "test_render"]),
 }
 EQUIVALENT = ROOT / "benchmarks" / "mutation_equivalent.json"

@@ -137,6 +137,31 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def reference(columns: int = 100) -> str:
+    """The command-line reference, ``docs/cli.md``: ``mi-btf -h`` and every ``mi-btf COMMAND -h``
+    as argparse writes them at `columns` columns, with this checkout's root written as ``./``
+    (the default paths beside the package)."""
+    from pathlib import Path
+    root = str(Path(__file__).resolve().parent.parent) + os.sep
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = str(columns)       # argparse sizes its help to the terminal
+    try:
+        ap = build_parser()
+        sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+        parts = ["# mi-btf: command-line reference", "",
+                 "Generated from the parsers (`mi_btf.cli.reference()`; `tests/test_docs.py` checks that it",
+                 "is current). Each section is what `mi-btf COMMAND -h` prints.", "",
+                 "```text", ap.format_help().rstrip(), "```", ""]
+        for name, p in sub.choices.items():
+            parts += [f"## mi-btf {name}", "", "```text", p.format_help().replace(root, "./").rstrip(), "```", ""]
+    finally:
+        if old is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = old
+    return "\n".join(parts)
+
+
 #: errors a user can fix: one line, exit status 2
 USER_ERRORS = (ValueError, OSError)
 

@@ -25,6 +25,7 @@ from pathlib import Path
 
 WEB = Path(__file__).resolve().parent / "web"
 SEND_TIMEOUT = 20.0          #: seconds a single frame may take to leave before the client is dropped
+HEARTBEAT = 30.0             #: seconds between the server's pings; a socket whose client answers none is closed
 MAX_REQUEST = 4096           #: bytes of a client message
 TAG_TABLES = b"TABL"
 TAG_LAYER = b"LAYR"
@@ -156,8 +157,10 @@ async def stream(ws, m: Material, first: int, last: int, tables: bool, timeout: 
     return sent
 
 
-def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
-    """The aiohttp application serving the packed files `paths`."""
+def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT, heartbeat: float = HEARTBEAT):
+    """The aiohttp application serving the packed files `paths`. Every frame must leave within
+    `send_timeout` seconds; every `heartbeat` seconds each socket is pinged, and one whose client
+    answers no ping is closed (docs/streaming.md, "Server behaviour")."""
     from aiohttp import WSMsgType, web
 
     materials: dict[str, Material] = {}
@@ -202,7 +205,7 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT):
         return web.FileResponse(m.path, headers={"Content-Type": "application/octet-stream"})
 
     async def socket(request):
-        ws = web.WebSocketResponse(compress=deflate, max_msg_size=MAX_REQUEST, heartbeat=30)
+        ws = web.WebSocketResponse(compress=deflate, max_msg_size=MAX_REQUEST, heartbeat=heartbeat)
         await ws.prepare(request)
         try:
             async for msg in ws:

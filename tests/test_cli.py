@@ -5,6 +5,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 
@@ -174,3 +175,19 @@ def test_a_reader_that_leaves_early_is_no_error(files):
     p.stdout.close()                                  # gone before the first line is written
     err = p.stderr.read().decode()
     assert p.wait(60) == 141 and err == "", err
+
+
+def test_the_command_line_reference_is_current():
+    """docs/cli.md is what the parsers print (`MI_BTF_WRITE_DOCS=1` rewrites it from them)."""
+    import difflib
+    import os
+    from mi_btf.cli import reference
+    doc = Path(__file__).resolve().parent.parent / "docs" / "cli.md"
+    text = reference()
+    if os.environ.get("MI_BTF_WRITE_DOCS") == "1":
+        doc.write_text(text)
+    diff = "".join(difflib.unified_diff(doc.read_text().splitlines(True), text.splitlines(True), "docs/cli.md",
+                                        "the parsers"))
+    assert not diff, ("docs/cli.md is out of date: MI_BTF_WRITE_DOCS=1 .venv/bin/python -m pytest "
+                      "tests/test_docs.py -k reference\n" + diff[:4000])
+    assert "(default: ./scenes/sample_card.xml)" in text and str(doc.parent.parent) not in text

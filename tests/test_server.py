@@ -188,7 +188,25 @@ async def _raw_ws(host, port):
     await writer.drain()
     head = await reader.readuntil(b"\r\n\r\n")
     assert head.startswith(b"HTTP/1.1 101"), head
-    return writer
+    return reader, writer
+
+
+async def _server_frames(reader, seconds: float) -> tuple[list[int], bool]:
+    """The opcodes of the (unmasked, RFC 6455 5.2) frames the server sends within `seconds`,
+    and whether it closed the connection by then."""
+    ops = []
+    try:
+        while True:
+            head = await asyncio.wait_for(reader.readexactly(2), seconds)
+            n = head[1] & 0x7F
+            if n >= 126:
+                n = int.from_bytes(await reader.readexactly(2 if n == 126 else 8), "big")
+            await reader.readexactly(n)
+            ops.append(head[0] & 0x0F)
+    except asyncio.IncompleteReadError:
+        return ops, True
+    except asyncio.TimeoutError:
+        return ops, False
 
 
 def _client_frame(payload: bytes) -> bytes:
@@ -210,7 +228,7 @@ def test_stalled_client_is_dropped(cloth_btfz, caplog):
     async def main():
         c = await _client(make_app([cloth_btfz], send_timeout=0.5))
         try:
-            stalled = await _raw_ws(c.server.host, c.server.port)
+            _, stalled = await _raw_ws(c.server.host, c.server.port)
             for _ in range(64):                                  # far more than the socket buffers hold
                 stalled.write(_client_frame(json.dumps({"op": "open", "material": cloth_btfz.stem}).encode()))
             await stalled.drain()
@@ -229,6 +247,69 @@ def test_stalled_client_is_dropped(cloth_btfz, caplog):
     header, tables, layers, done = run(main())
     assert tables == tables_ref and list(layers.items()) == list(enumerate(layers_ref))
     assert any("dropping a client: TimeoutError" in r.getMessage() for r in caplog.records)
+
+
+def test_silent_client_is_pinged_then_closed_while_an_answering_one_streams(cloth_btfz):
+    """The heartbeat: a client that answers no ping (a raw socket) gets one and is closed within
+    1.5 heartbeats and a little slack; a client that answers (aiohttp's autoping, as browsers do)
+    outlives many heartbeats and streams in full."""
+    tables_ref, layers_ref = expected(cloth_btfz)
+
+    async def main():
+        c = await _client(make_app([cloth_btfz], heartbeat=0.4))
+        try:
+            reader, writer = await _raw_ws(c.server.host, c.server.port)
+            async with c.ws_connect("/ws") as ws:
+                silent = asyncio.create_task(_server_frames(reader, 3.0))
+                try:                                            # idle, answering pings as it waits
+                    idle = await asyncio.wait_for(ws.receive(), 2.5)
+                except asyncio.TimeoutError:
+                    idle = None
+                silent = await silent
+                writer.close()
+                await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+                return idle, silent, await receive_all(ws)
+        finally:
+            await c.close()
+
+    idle, (ops, closed), (header, tables, layers, done) = run(main())
+    assert idle is None and closed and ops[:1] == [0x9], ops                     # a ping first, then the close
+    assert tables == tables_ref and list(layers.items()) == list(enumerate(layers_ref)) and done
+
+
+def test_the_documented_timeouts_are_the_servers():
+    """streaming.md's numbers are the ones the server runs with."""
+    from pathlib import Path
+    from mi_btf.server import HEARTBEAT, SEND_TIMEOUT
+    text = " ".join((Path(__file__).parent.parent / "docs" / "streaming.md").read_text().split())
+    assert f"every frame must leave within {SEND_TIMEOUT:g} s" in text
+    assert f"Every {HEARTBEAT:g} s the server pings each socket" in text
+
+
+def test_root_serves_the_classic_viewer_where_the_site_cannot_be_built(cloth_btfz, monkeypatch, caplog):
+    """Without three.js, / is the classic viewer itself (not a redirect to a /site/ that
+    cannot be built), and /site/ answers 404 saying why."""
+    import mi_btf.site
+
+    def no_three(explicit=None):
+        raise OSError("three.js is not installed at /nowhere")
+    monkeypatch.setattr(mi_btf.site, "find_three", no_three)
+
+    async def main():
+        c = await _client(make_app([cloth_btfz]))
+        try:
+            out = {}
+            for url in ("/", "/site/", "/classic"):
+                r = await c.get(url, allow_redirects=False)
+                out[url] = (r.status, await r.text())
+            return out
+        finally:
+            await c.close()
+
+    out = run(main())
+    assert out["/"] == out["/classic"] and out["/"][0] == 200 and "viewer.js" in out["/"][1]
+    assert out["/site/"] == (404, "no three.js viewer here: three.js is not installed at /nowhere")
+    assert any("no /site/: three.js is not installed" in r.getMessage() for r in caplog.records)
 
 
 def test_http_serves_only_what_it_was_given(cloth_btfz):
