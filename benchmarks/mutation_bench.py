@@ -57,7 +57,7 @@ def _glob(folder: str) -> list[str]:
 MODULES = {
     "interp": (["mi_btf/interp.py"], ["test_interp", "test_horizon", "test_packed"]),
     "decode": (["mi_btf/decode.py"], ["test_packed", "test_bsdf", "test_horizon"]),
-    "drdecode": (["mi_btf/drdecode.py"], ["test_kernel", "test_bsdf", "test_horizon"]),
+    "drdecode": (["mi_btf/drdecode.py"], ["test_drdecode", "test_kernel", "test_bsdf", "test_horizon"]),
     "packed": (["mi_btf/packed.py"], ["test_packed", "test_fuzz"]),
     "compress": (_glob("compress"), ["test_packed", "test_rate", "test_store", "test_dask", "test_dfmf_direct"]),
     "bsdf": (["mi_btf/bsdf.py"], ["test_bsdf", "test_horizon", "test_sampling", "test_kernel"]),

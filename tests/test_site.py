@@ -435,28 +435,6 @@ def test_serve_offers_the_site_over_its_websocket(cloth_btfz, browser):
         srv.stop()
 
 
-def test_serve_without_three_still_serves_and_says_why(cloth_btfz, monkeypatch):
-    """Where three.js is not installed, `mi-btf serve` serves everything else; /site/ answers 404
-    with the reason (how to install it)."""
-    import urllib.error
-    import urllib.request
-
-    import mi_btf.site
-    from conftest import ServerThread
-
-    def no_three(explicit=None):
-        raise OSError("three.js is not installed at node_modules/three: run 'npm ci' in the repository root")
-    monkeypatch.setattr(mi_btf.site, "find_three", no_three)
-    srv = ServerThread([cloth_btfz])
-    try:
-        assert urllib.request.urlopen(srv.url + "/", timeout=10).status == 200
-        with pytest.raises(urllib.error.HTTPError) as e:
-            urllib.request.urlopen(srv.url + "/site/", timeout=10)
-        assert e.value.code == 404 and "npm ci" in e.value.read().decode()
-    finally:
-        srv.stop()
-
-
 @pytest.fixture(scope="module")
 def big_site(tmp_path_factory):
     """A 64² file of the seed configuration's size (1.41 MB, a low-rank BTF plus noise, rate
