@@ -5,6 +5,7 @@ then one regression test per failure found by the fuzzers (issue #9).
 """
 import io
 import json
+import re
 import resource
 import struct
 import zipfile
@@ -96,7 +97,7 @@ PACKED_CASES = {
         '"L":', '"deep": ' + "[" * 100_000 + "]" * 100_000 + ', "L":', 1)), "header nests deeper than 32"),
     "metadata nested 100000 deep": (_packed_variant(meta_edit=_set("source", json.loads("[]")),
                                                     text_edit=lambda t: t.replace(
-        '\\"source\\": []', '\\"source\\": ' + "[" * 100_000 + "]" * 100_000, 1)), "'mi_btf' nests deeper"),
+        '\\"source\\": []', '\\"source\\": ' + "[" * 100_000 + "]" * 100_000, 1)), "metadata 'mi_btf' nests deeper"),
     "4301-digit integer": (_packed_variant(text_edit=lambda t: t.replace('"data_offsets": [0,', '"data_offsets": ['
                                                                           + "1" * 4301 + ",", 1)),
                            "header is not valid JSON .*4300 digits"),
@@ -106,13 +107,13 @@ PACKED_CASES = {
                                             body_edit=lambda b: b + b"\0" * 8), "gap of 8 bytes before"),
     "overlapping tensors": (_packed_variant(edit=lambda h: _move_last_tensor(h, -8),
                                             body_edit=lambda b: b[:-8]), "overlaps the tensor before"),
-    "UTF-16 header": (_packed_variant(text_edit=lambda t: t.encode("utf-16")), "does not start with '{'"),
-    "byte-order mark": (_packed_variant(text_edit=lambda t: t.encode("utf-8-sig")), "does not start with '{'"),
+    "UTF-16 header": (_packed_variant(text_edit=lambda t: t.encode("utf-16")), "header does not start with '{'"),
+    "byte-order mark": (_packed_variant(text_edit=lambda t: t.encode("utf-8-sig")), "header does not start with '{'"),
     "not UTF-8": (_packed_variant(text_edit=lambda t: t.replace('"mi-btf', '"mi-btf\u00e9', 1).encode("latin-1")),
                   "header is not UTF-8"),
     "NaN in the header": (_packed_variant(text_edit=lambda t: t.replace('"data_offsets": [0,',
                                                                          '"data_offsets": [NaN,', 1)),
-                          "NaN is not a JSON number"),
+                          r"header is not valid JSON \(NaN is not a JSON number\)"),
 }
 for key, value, pattern in (("quantization", 5, "'quantization' is 5"), ("sampling", 5, "'sampling' is 5"),
                             ("interpolation", 5, "'interpolation' is 5"), ("encoder", 5, "'encoder' is 5"),
@@ -135,6 +136,14 @@ PACKED_CASES["byte length against dtype x shape"] = (_packed_variant(_tensor("R"
                                                      r"tensor 'R': shape \[1, 2, 3\] of F16 needs 12 bytes")
 PACKED_CASES["sampling.views = 3"] = (_packed_variant(meta_edit=lambda m: m["sampling"].update(views=3)),
                                       r"'sampling.views' is 3")
+PACKED_CASES["data_offsets backwards"] = (_packed_variant(_tensor("view_planes", "data_offsets", [8, 4])),
+                                          r"tensor 'view_planes': data_offsets \[8, 4\] lie outside")
+PACKED_CASES["data_offsets negative"] = (_packed_variant(edit=lambda h: _move_last_tensor(h, -(1 << 40))),
+                                         r"tensor '\w+': data_offsets \[-\d+, -?\d+\] lie outside")
+PACKED_CASES["metadata 'mi_btf' a JSON list"] = (_packed_variant(edit=lambda h: h["__metadata__"].update(mi_btf="[1]")),
+                                                 "metadata 'mi_btf' is not a JSON object$")
+PACKED_CASES["error_report.bytes = 5"] = (_packed_variant(meta_edit=lambda m: m["error_report"].update(bytes=5)),
+                                          r"'error_report.bytes' is 5")
 
 
 @pytest.mark.parametrize("case", sorted(PACKED_CASES))
@@ -142,7 +151,7 @@ def test_packed_regressions(case, tmp_path):
     data, pattern = PACKED_CASES[case]
     path = tmp_path / "bad.btfz"
     path.write_bytes(data)
-    with pytest.raises(FormatError, match=f"bad.btfz: .*{pattern}"):
+    with pytest.raises(FormatError, match=rf"^{re.escape(str(path))}: (tensor '\w+':? |metadata field )?{pattern}"):
         packed.read_packed(path)
 
 
@@ -328,7 +337,7 @@ def _zip_cases():
                               "mi-btf.json' cannot be read"),
         "nested sidecar": (lambda: _zip_with(_sidecar(b'{"scale": ' + b"[" * 20_000 + b"]" * 20_000 + b"}")),
                            "mi-btf.json': the sidecar nests deeper than 32"),
-        "sidecar scale NaN": (lambda: _zip_with(_sidecar(b'{"scale": NaN}')), "NaN is not a JSON number"),
+        "sidecar scale NaN": (lambda: _zip_with(_sidecar(b'{"scale": NaN}')), r"header is not valid JSON \(NaN is not a JSON number\)"),
         "sidecar scale -1": (lambda: _zip_with(_sidecar(b'{"scale": -1}')), "'scale' must be a finite number > 0"),
         "300 MB deflated sidecar": (lambda: _zip_with(_sidecar(b'{"scale": 1, "p": "' + b" " * (300 << 20) + b'"}'),
                                               method=zipfile.ZIP_DEFLATED), "mi-btf.json' claims"),

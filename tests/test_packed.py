@@ -60,6 +60,20 @@ def test_file_round_trip_bit_exact(tmp_path, low_rank_raw):
         assert data[b:e] == np.ascontiguousarray(tensors["L"][k]).tobytes()
 
 
+@pytest.mark.parametrize("version", [1, 2])
+def test_a_one_texel_file_is_written_read_and_decoded(tmp_path, version):
+    """The smallest BTF the format allows (height = width = 1, format.md §3.3) goes through the
+    writer and the reader, and decodes to the raw at measured pairs."""
+    from mi_btf.synth.lowrank import lowrank_raw
+    lowrank_raw(tmp_path / "one.raw", res=1, rank=2, noise=0.0, progress=False)
+    compress_file(tmp_path / "one.raw", tmp_path / "one.btfz", components=2, bits=16, version=version, progress=False)
+    p = packed.read_packed(tmp_path / "one.btfz")
+    vals = rawm.open_raw(tmp_path / "one.raw").array()
+    assert (p.meta["height"], p.meta["width"]) == (1, 1) == vals.shape[2:4]
+    for v, l in ((0, 0), (40, 17), (80, 80)):
+        assert np.allclose(decode.decode_image(p, v, l), vals[v, l], rtol=1e-2, atol=1e-3 * vals.max())
+
+
 def test_exact_at_full_rank(low_rank_raw):
     """A low-rank BTF compressed at full rank decodes at every measured pair within the
     quantisation bound that the file's own ranges give: half a step d_k / (2 qmax) of each
