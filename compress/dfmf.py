@@ -30,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mi_btf import packed
-from mi_btf.formats.bonn_btf import BLOCK_BYTES, _to_dirs, read_header
+from mi_btf.formats.bonn_btf import BLOCK_BYTES, header_dirs, read_header
 from mi_btf.raw import FormatError
 
 from .encoder import Subsets, assemble, check_options, view_subsets
@@ -42,12 +42,12 @@ def _factors(path, hd):
     mm = np.memmap(path, np.uint8, "r")
     out = []
     rows, cols = len(hd["views"]) * len(hd["lights"]), hd["width"] * hd["height"]
-    for f in hd["factors"]:
+    for c, f in enumerate(hd["factors"]):
         dt = np.dtype(f["dtype"]).newbyteorder("<")
         u = np.frombuffer(mm, dt, count=rows * f["k"], offset=f["U"]).reshape(rows, f["k"])
         sv = np.frombuffer(mm, dt, count=cols * f["k"], offset=f["SV"]).reshape(cols, f["k"])
         if not (np.all(np.isfinite(u)) and np.all(np.isfinite(sv))):
-            raise FormatError(path, "non-finite factor values")
+            raise FormatError(path, f"channel {c}: non-finite factor values")
         out.append((u.astype(np.float64), sv.astype(np.float64)))
     return out
 
@@ -72,9 +72,7 @@ def _compress_dfmf(path, subset_size, components, bits, quant, version, progress
     if hd["colour_model"] != 0:
         raise FormatError(path, f"colour model {hd['colour_model']} is not linear in its factors; convert it "
                                 "with 'mi-btf import' and compress the raw BTF")
-    vd, ld = _to_dirs(hd["views"]), _to_dirs(hd["lights"])
-    if vd[:, 2].min() <= 1e-4 or ld[:, 2].min() <= 1e-4:
-        raise FormatError(path, "directions at or below the horizon")
+    vd, ld = header_dirs(path, hd)
     v_count, lt, h, w = len(vd), len(ld), hd["height"], hd["width"]
     fac = _factors(path, hd)
     cos_l = np.ones(lt) if hd["cosine_in_data"] else ld[:, 2].astype(np.float64)

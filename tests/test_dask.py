@@ -108,6 +108,23 @@ def test_progress_counts_every_view_read(cloth_raw, monkeypatch):
         assert sum(ticks) == reads_of(raw, method, iters) == 81 * (1 + (1 if method == "exact" else iters + 2))
 
 
+def test_views_in_flight_follow_the_schedulers_threads(monkeypatch):
+    """wave_views: 4 views per thread of the active scheduler (a cluster's, else this
+    machine's), at least 16."""
+    from compress import passes
+
+    class Cluster:
+        def nthreads(self):
+            return {"tcp://a": 8, "tcp://b": 12}
+    monkeypatch.setattr(passes.os, "cpu_count", lambda: 6)
+    monkeypatch.setattr(passes, "_client", lambda: Cluster())
+    assert passes.wave_views() == 80
+    monkeypatch.setattr(passes, "_client", lambda: None)
+    assert passes.wave_views() == 24
+    monkeypatch.setattr(passes.os, "cpu_count", lambda: 2)
+    assert passes.wave_views() == 16
+
+
 def test_dask_passes_agree_with_the_serial_driver(cloth_raw):
     """randomized_job on Dask (tree reduction) and in process (running sums): the same PCA
     up to float rounding."""

@@ -257,6 +257,18 @@ def test_dfmf_regressions(case, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
 
 
+@pytest.mark.parametrize("case", sorted(_dfmf_cases()))
+def test_dfmf_regressions_through_direct_compression(case, tmp_path):
+    """`mi-btf compress bad.btf` (straight from the factors, no import) refuses each file the
+    same way, and writes nothing."""
+    from compress.encoder import compress_files
+    data, pattern = _dfmf_cases()[case]
+    (tmp_path / "bad.btf").write_bytes(data)
+    with pytest.raises(FormatError, match=f"bad.btf: .*{pattern}"):
+        compress_files([tmp_path / "bad.btf"], [tmp_path / "out.btfz"], progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
+
+
 def test_dfmf_singular_transform_decodes_with_btflib_matrix(tmp_path):
     """Colour model 11 ignores the stored transform (btflib): a zero matrix warns, decodes."""
     data, f = _dfmf_fields()

@@ -285,3 +285,6 @@ def test_compression_shows_progress_in_views(tmp_path, stores, capsys):
     compress_file(stores["npy", "none"], tmp_path / "p.btfz", subset_size=9, components=2, progress=True)
     err = capsys.readouterr().err
     assert re.search(r"\d+/\d+ \[[^\]]*(\bview/s|s/view\b)", err), err[-300:]          # tqdm's rate, per view
+    assert re.search(r"(^|\r)compress: +\d+%", err), err[-300:]                          # and its label
+    compress_file(stores["npy", "none"], tmp_path / "q.btfz", subset_size=9, components=2, progress=False)
+    assert capsys.readouterr().err == ""

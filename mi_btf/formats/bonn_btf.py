@@ -192,6 +192,15 @@ def _to_dirs(a) -> np.ndarray:
     return angles_to_dirs(*np.degrees(a).T)
 
 
+def header_dirs(path, hd) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) view and (L, 3) light unit directions of the header `hd` of DFMF file `path`;
+    refuses a set with a direction within cos θ <= 1e-4 of the horizon."""
+    vd, ld = _to_dirs(hd["views"]), _to_dirs(hd["lights"])
+    if vd[:, 2].min() <= 1e-4 or ld[:, 2].min() <= 1e-4:
+        raise FormatError(path, "directions at or below the horizon")
+    return vd, ld
+
+
 def _to_angles(d) -> np.ndarray:
     """(N, 2) little-endian float32 (θ, φ) in radians, φ in [0, 2π), of (N, 3) vectors."""
     return np.radians(np.stack(dirs_to_angles(d), -1)).astype("<f4")
@@ -224,9 +233,7 @@ def read_bonn_btf(path, out, progress: bool = True, store: str = "zarr", compres
     from tqdm import tqdm
     path = Path(path)
     hd = read_header(path)
-    vd, ld = _to_dirs(hd["views"]), _to_dirs(hd["lights"])
-    if vd[:, 2].min() <= 1e-4 or ld[:, 2].min() <= 1e-4:
-        raise FormatError(path, "directions at or below the horizon")
+    vd, ld = header_dirs(path, hd)
     lt, h, w = len(ld), hd["height"], hd["width"]
     if hd["colour_model"] == 11 and np.abs(hd["colour_transform"] - RGB_TO_YUV).max() > 1e-3:
         warnings.warn(f"{path}: the stored colour transform is not the BT.601 RGB -> YUV matrix; decoding "
