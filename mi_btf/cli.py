@@ -153,7 +153,10 @@ def reference(columns: int = 100) -> str:
                  "is current). Each section is what `mi-btf COMMAND -h` prints.", "",
                  "```text", ap.format_help().rstrip(), "```", ""]
         for name, p in sub.choices.items():
-            parts += [f"## mi-btf {name}", "", "```text", p.format_help().replace(root, "./").rstrip(), "```", ""]
+            for act in p._actions:              # before formatting: argparse wraps the text it is given
+                if isinstance(act.default, str) and act.default.startswith(root):
+                    act.default = "./" + act.default[len(root):]
+            parts += [f"## mi-btf {name}", "", "```text", p.format_help().rstrip(), "```", ""]
     finally:
         if old is None:
             del os.environ["COLUMNS"]
