@@ -275,7 +275,8 @@ def test_register_needs_jit_variant():
             "for v in ('llvm_ad_spectral', 'llvm_ad_mono'):\n mi.set_variant(v)\n"
             " try:\n  mi_btf.register()\n except Exception as e: print('C', e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout
-    assert "A mi_btf.register(): no Mitsuba variant is set" in out
+    assert ("A mi_btf.register(): no Mitsuba variant is set; call mi.set_variant('llvm_ad_rgb') "
+            "(or mi_btf.env.set_variant()) first\n") in out
     assert "B the btf BSDF needs an RGB JIT variant (llvm_ad_rgb or cuda_ad_rgb), not 'scalar_rgb'" in out
     for v in ("llvm_ad_spectral", "llvm_ad_mono"):     # refused in one line, not std::bad_cast at render
         assert f"C the btf BSDF needs an RGB JIT variant (llvm_ad_rgb or cuda_ad_rgb), not '{v}'" in out
@@ -292,6 +293,30 @@ def test_bad_parameters(mi, cloth_btfz, tmp_path):
     bad.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}")
     with pytest.raises(Exception, match="bad.btfz"):
         mi.load_dict({"type": "btf", "filename": str(bad)})
+    with pytest.raises(Exception, match=r"btf: to_uv is singular"):
+        mi.load_dict({"type": "btf", "filename": str(cloth_btfz), "to_uv": mi.ScalarTransform4f().scale([1, 0, 1])})
+
+
+def test_an_update_to_other_shapes_is_refused_and_the_render_copy_rebuilt(mi, cloth_btfz):
+    """params.update() with R of another component count names both shapes; a plain update of
+    L rebuilds the packet copy that renders use (eval then reads the new values from it)."""
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz), precision="single")
+    params = mi.traverse(bsdf)
+    kind_l, kind_r = type(params["L"]), type(params["R"])
+    lay, r = np.asarray(params["L"].numpy()).copy(), np.asarray(params["R"].numpy()).copy()
+    params["R"] = kind_r(r[:, :, :-1].copy())
+    with pytest.raises(ValueError) as e:
+        params.update()
+    v, lt, k1, _ = r.shape
+    assert str(e.value) == f"btf: L {lay.shape} and R {(v, lt, k1 - 1, 3)} do not agree"
+    params["R"] = kind_r(r)
+    params.update()
+    uv, wi, wo = random_queries(64, seed=12)
+    once = mi_eval(bsdf, uv, wi, wo)
+    params["L"] = kind_l(lay * 2)
+    params.update()
+    assert bsdf._packets is not None
+    assert np.allclose(mi_eval(bsdf, uv, wi, wo), 2 * once, rtol=1e-5)      # eval is linear in L
 
 
 def test_file_is_read_once_and_kept_compact(mi, cloth_btfz):
