@@ -37,6 +37,7 @@ async def receive_all(ws):
         else:
             tag, k = msg.data[:4], struct.unpack("<I", msg.data[4:8])[0]
             if tag == b"TABL":
+                assert k == 0, k                                # streaming.md: index 0 for TABL
                 tables = msg.data[8:]
             else:
                 layers[k] = msg.data[8:]
@@ -404,6 +405,9 @@ def test_protocol_promises(either_version):
         assert as_stored(p, data[b:e]) == planes(p, p.L[k])
     assert list(layers) == [0, 1] and list(layers2) == list(range(2, c + 1))
     assert len(tables) == h["tables_bytes"] and tables2 is None  # tables only with from == 0
+    coded = {"codec": "deflate"} if p.version >= 2 else {}
+    assert h["tensors"]["L"] == {"dtype": packed_dtype(p.L), "shape": list(p.L.shape), **coded}
+    assert h["tensors"]["R"] == {"dtype": "U8" if p.version >= 2 else "F16", "shape": list(p.R.shape), **coded}
     for name, t in h["tensors"].items():
         if name in ("L", "R"):
             continue
