@@ -147,6 +147,8 @@ def test_dfmf_hand_built_bytes(tmp_path):
     btf.write_bytes(b"!DFMF08FCR" + head + sampling_ + body)
     raw = rawm.open_raw(read_bonn_btf(btf, tmp_path / "hand.raw", progress=False))
     assert raw.shape == (3, 3, 1, 2)
+    assert raw.meta["source"] == {"kind": "bonn-dfmf", "file": "hand.btf", "colour_model": 0,   # provenance
+                                  "cosine_in_data": True, "rgb_scale": [1.0, 1.0, 1.0], "setup": "hand-built"}
     vals = raw.array()
     for v in range(3):
         for l in range(3):

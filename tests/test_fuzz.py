@@ -219,9 +219,9 @@ def _dfmf_cases():
         "width 0": (_patch(data, f["width"], struct.pack("<I", 0)), "the width is 0"),
         "NaN angle": (_patch(data, f["view0_theta"], nan), "view 0: angles must be finite"),
         "view with 0 lights": (_patch(data, f["view0_lights"], struct.pack("<I", 0)),
-                               "light count of view 0 is 0"),
+                               "the light count of view 0 is 0"),
         "NaN factor": (data[:-4] + nan, "channel 2: non-finite factor"),
-        "inf factor": (data[:-8] + struct.pack("<f", float("inf")) + data[-4:], "non-finite factor"),
+        "inf factor": (data[:-8] + struct.pack("<f", float("inf")) + data[-4:], r"channel \d: non-finite factor"),
         "header size field off by 4": (_patch(data, 10, struct.pack("<I", f["header"] + 4)),
                                        f"header size field says {f['header'] + 4} bytes, the fields take"),
         "2 colour channels": (_two_channels(data, f), "2 colour channels; only 3"),
@@ -229,7 +229,7 @@ def _dfmf_cases():
         "θ beyond π/2": (_patch(data, f["view0_theta"], struct.pack("<f", 1.6)), "view 0: angles must be finite"),
         "θ of float32(π/2)": (_patch(data, f["view0_theta"], struct.pack("<f", np.pi / 2)),
                               "directions at or below the horizon"),
-        "negative θ": (_patch(data, f["view0_lights"] + 4, struct.pack("<f", -0.1)), "lights of view 0: angles"),
+        "negative θ": (_patch(data, f["view0_lights"] + 4, struct.pack("<f", -0.1)), "the lights of view 0: angles"),
         "other lights in view 1": (_patch(data, f["view1_lights"] + 4, struct.pack("<f", 0.3)),
                                    "view 1 has other light directions than view 0"),
         "NaN RGB scale": (_patch(data, f["rgb_scale"], nan), "the RGB scale .* is not finite"),
@@ -251,7 +251,7 @@ def test_dfmf_regressions(case, tmp_path):
     data, pattern = _dfmf_cases()[case]
     (tmp_path / "bad.btf").write_bytes(data)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(FormatError, match=f"bad.btf: .*{pattern}"):
+    with pytest.raises(FormatError, match=rf"^{re.escape(str(tmp_path / 'bad.btf'))}: {pattern}"):
         read_bonn_btf(tmp_path / "bad.btf", tmp_path / "out.raw", progress=False)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50_000        # KiB
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
@@ -264,7 +264,7 @@ def test_dfmf_regressions_through_direct_compression(case, tmp_path):
     from compress.encoder import compress_files
     data, pattern = _dfmf_cases()[case]
     (tmp_path / "bad.btf").write_bytes(data)
-    with pytest.raises(FormatError, match=f"bad.btf: .*{pattern}"):
+    with pytest.raises(FormatError, match=rf"^{re.escape(str(tmp_path / 'bad.btf'))}: {pattern}"):
         compress_files([tmp_path / "bad.btf"], [tmp_path / "out.btfz"], progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
 
