@@ -233,6 +233,7 @@ def _dfmf_cases():
         "other lights in view 1": (_patch(data, f["view1_lights"] + 4, struct.pack("<f", 0.3)),
                                    "view 1 has other light directions than view 0"),
         "NaN RGB scale": (_patch(data, f["rgb_scale"], nan), "the RGB scale .* is not finite"),
+        "cut inside the RGB scale": (data[:f["rgb_scale"] + 4], r"truncated while reading the RGB scale \(needs 12 "),
         "scalar size 3": (_patch(data, f["channel0"], b"\x03"), "channel 0: scalar size 3, expected 2, 4 or 8"),
         "rows against the sampling": (_patch(data, f["channel0"] + 5, struct.pack("<I", 17)),
                                       "channel 0: factor sizes 17 x 12 do not match 4 views x 4 lights"),
