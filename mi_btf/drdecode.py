@@ -150,6 +150,8 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
         c = _mod(mi.Int32(dr.floor(uv.x * width)), width)
         r = _mod(mi.Int32(dr.floor(uv.y * height)), height)
         return [mi.UInt32(r * width + c)], [mi.Float(1.0)]
+    if filter != "bilinear":
+        raise ValueError(f"filter must be 'bilinear' or 'nearest', not {filter!r}")
     x = uv.x * width - 0.5
     y = uv.y * height - 0.5
     x0, y0 = dr.floor(x), dr.floor(y)

@@ -87,6 +87,14 @@ def test_raw_decoder_matches_numpy(dd, cloth_raw):
           ref.decode_raw(raw, vt, lt, uv, wv, wl, filter="nearest"))
 
 
+def test_an_unknown_filter_is_refused_as_by_the_reference(dd):
+    import mitsuba as mi
+    for call in (lambda: dd.texel_taps(mi.Point2f(0.5, 0.5), 4, 4, "cubic"),
+                 lambda: ref.texel_taps(np.zeros((1, 2)), 4, 4, "cubic")):
+        with pytest.raises(ValueError, match="filter must be 'bilinear' or 'nearest', not 'cubic'"):
+            call()
+
+
 def test_device_walk_stops_after_as_many_steps_as_the_reference(dd, cloth_btfz):
     """From one start triangle for every direction (a 1 × 1 grid), most walks need more than
     WALK_STEPS steps; the device walk ends where the numpy walk of WALK_STEPS steps does,
