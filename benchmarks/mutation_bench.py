@@ -87,18 +87,20 @@ def _worktree(work: Path, files: list[str]) -> Path:
     return work
 
 
-def _sync(work: Path, everything: bool = False):
-    """Copy the tracked files (or, for a rerun, only tests/) into `work` and its mutants/."""
+def _sync(work: Path, everything: bool = False, mutated: tuple = ()):
+    """Copy the tracked files into `work`; for a rerun, every one but the `mutated` files
+    (whose copies in mutants/ hold the mutants) into `work` and its mutants/, so that the
+    survivors meet today's tests and today's other modules."""
     tracked = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
                              text=True, check=True).stdout.split()
     for rel in tracked:
         src = ROOT / rel
-        if not src.is_file() or rel.startswith(("out/", "renders/")):
+        if not src.is_file() or rel.startswith(("out/", "renders/")) or rel in mutated or (
+                not everything and rel == "pyproject.toml"):           # the copy's has mutmut's configuration
             continue
-        if everything or rel.startswith("tests/"):
-            for dst in [work / rel] + ([] if everything else [work / "mutants" / rel]):
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copy2(src, dst)
+        for dst in [work / rel] + ([] if everything else [work / "mutants" / rel]):
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst)
 
 
 def generate(work: Path) -> list[str]:
@@ -248,7 +250,7 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="seed of the sample")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--rerun", action="store_true",
-                      help="keep the last run's copies, take the current tests and rerun its survivors")
+                      help="keep the last run's mutants, take the current tests and other files and rerun its survivors")
     mode.add_argument("--report-only", action="store_true", help="re-read the last run in out/mutation/")
     args = ap.parse_args()
     equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.is_file() else []
@@ -257,7 +259,7 @@ def main():
         files, tests = MODULES[name]
         work = WORK / name.replace("/", "_")
         if args.rerun:
-            _sync(work)
+            _sync(work, mutated=tuple(files))
             _, left = results(work, name, files, equivalent, set())
             if left:
                 run_mutants(work, tests, [s["mutant"] for s in left], args.jobs)
