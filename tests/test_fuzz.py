@@ -144,6 +144,8 @@ PACKED_CASES["metadata 'mi_btf' a JSON list"] = (_packed_variant(edit=lambda h: 
                                                  "metadata 'mi_btf' is not a JSON object$")
 PACKED_CASES["error_report.bytes = 5"] = (_packed_variant(meta_edit=lambda m: m["error_report"].update(bytes=5)),
                                           r"'error_report.bytes' is 5")
+PACKED_CASES["error_report.bytes without R"] = (_packed_variant(
+    meta_edit=lambda m: m["error_report"]["bytes"].pop("R")), r"'error_report.bytes.R' is missing")
 
 
 @pytest.mark.parametrize("case", sorted(PACKED_CASES))
