@@ -96,7 +96,7 @@ def _sync(work: Path, everything: bool = False, mutated: tuple = ()):
     for rel in tracked:
         src = ROOT / rel
         if not src.is_file() or rel.startswith(("out/", "renders/")) or rel in mutated or (
-                not everything and rel == "pyproject.toml"):           # the copy's has mutmut's configuration
+                not everything and rel == "pyproject.toml"):           # the copy's own holds mutmut's configuration
             continue
         for dst in [work / rel] + ([] if everything else [work / "mutants" / rel]):
             dst.parent.mkdir(parents=True, exist_ok=True)
@@ -250,7 +250,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="seed of the sample")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--rerun", action="store_true",
-                      help="keep the last run's mutants, take the current tests and other files and rerun its survivors")
+                      help="keep the last run's mutants, take the current tests and other files and rerun "
+                           "its survivors")
     mode.add_argument("--report-only", action="store_true", help="re-read the last run in out/mutation/")
     args = ap.parse_args()
     equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.is_file() else []

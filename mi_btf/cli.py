@@ -149,7 +149,7 @@ def reference(columns: int = 100) -> str:
         ap = build_parser()
         sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
         parts = ["# mi-btf: command-line reference", "",
-                 "Generated from the parsers (`mi_btf.cli.reference()`; `tests/test_docs.py` checks that it",
+                 "Generated from the parsers (`mi_btf.cli.reference()`; `tests/test_cli.py` checks that it",
                  "is current). Each section is what `mi-btf COMMAND -h` prints.", "",
                  "```text", ap.format_help().rstrip(), "```", ""]
         for name, p in sub.choices.items():

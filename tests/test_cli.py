@@ -189,5 +189,5 @@ def test_the_command_line_reference_is_current():
     diff = "".join(difflib.unified_diff(doc.read_text().splitlines(True), text.splitlines(True), "docs/cli.md",
                                         "the parsers"))
     assert not diff, ("docs/cli.md is out of date: MI_BTF_WRITE_DOCS=1 .venv/bin/python -m pytest "
-                      "tests/test_docs.py -k reference\n" + diff[:4000])
+                      "tests/test_cli.py -k reference\n" + diff[:4000])
     assert "(default: ./scenes/sample_card.xml)" in text and str(doc.parent.parent) not in text
