@@ -35,7 +35,7 @@ def queries(mi, n, seed):
 
 
 def host(c) -> np.ndarray:
-    return np.stack([np.asarray(c.x), np.asarray(c.y), np.asarray(c.z)], axis=1).astype(np.float64)
+    return np.asarray(c.numpy(), np.float64).T
 
 
 def close(got, want, rtol=1e-5):

@@ -148,12 +148,18 @@ PACKED_CASES["error_report.bytes without R"] = (_packed_variant(
     meta_edit=lambda m: m["error_report"]["bytes"].pop("R")), r"'error_report.bytes.R' is missing")
 
 
+def _file_then(path, pattern: str, field: str = "") -> str:
+    """The regex of a refusal that names `path` first, then (after an optional `field` prefix)
+    matches `pattern`."""
+    return rf"^{re.escape(str(path))}: {field}{pattern}"
+
+
 @pytest.mark.parametrize("case", sorted(PACKED_CASES))
 def test_packed_regressions(case, tmp_path):
     data, pattern = PACKED_CASES[case]
     path = tmp_path / "bad.btfz"
     path.write_bytes(data)
-    with pytest.raises(FormatError, match=rf"^{re.escape(str(path))}: (tensor '\w+':? |metadata field )?{pattern}"):
+    with pytest.raises(FormatError, match=_file_then(path, pattern, r"(tensor '\w+':? |metadata field )?")):
         packed.read_packed(path)
 
 
@@ -254,7 +260,7 @@ def test_dfmf_regressions(case, tmp_path):
     data, pattern = _dfmf_cases()[case]
     (tmp_path / "bad.btf").write_bytes(data)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(FormatError, match=rf"^{re.escape(str(tmp_path / 'bad.btf'))}: {pattern}"):
+    with pytest.raises(FormatError, match=_file_then(tmp_path / "bad.btf", pattern)):
         read_bonn_btf(tmp_path / "bad.btf", tmp_path / "out.raw", progress=False)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50_000        # KiB
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
@@ -267,7 +273,7 @@ def test_dfmf_regressions_through_direct_compression(case, tmp_path):
     from compress.encoder import compress_files
     data, pattern = _dfmf_cases()[case]
     (tmp_path / "bad.btf").write_bytes(data)
-    with pytest.raises(FormatError, match=rf"^{re.escape(str(tmp_path / 'bad.btf'))}: {pattern}"):
+    with pytest.raises(FormatError, match=_file_then(tmp_path / "bad.btf", pattern)):
         compress_files([tmp_path / "bad.btf"], [tmp_path / "out.btfz"], progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
 
