@@ -60,12 +60,16 @@ def test_synth_raw_file(cloth_raw, ubo):
 
 
 def test_pairs_match_views(variant, ubo):
-    """Ground truth at arbitrary pairs equals the per-view renderer at the same directions."""
+    """Ground truth at arbitrary pairs equals the per-view renderer at the same directions,
+    and by default at the sampling of `mi-btf synth` (so that a default ground truth and a
+    default raw compare like with like)."""
+    from mi_btf.cli import build_parser
+    spp = build_parser().parse_args(["synth", "cloth"]).spp
     vs, ls = ubo[[5, 60, 5, 33]], ubo[[7, 7, 70, 50]]          # views in two groups, interleaved
-    gt = R.render_pairs("cloth", vs, ls, res=8, spp=4, mesh_res=64)
+    gt = R.render_pairs("cloth", vs, ls, res=8, mesh_res=64)
     ss = R.build_scene("cloth", 64)
     for i, (v, l) in enumerate(zip([5, 60, 5, 33], [7, 7, 70, 50])):
-        ref = R.render_view(ss, ubo[v], ubo[[l]], res=8, spp=4)[0]
+        ref = R.render_view(ss, ubo[v], ubo[[l]], res=8, spp=spp)[0]
         assert np.array_equal(gt[i], ref), (v, l)
     assert not np.allclose(gt[0], gt[1], rtol=0.05)               # the views differ: a real check
 
@@ -141,3 +145,65 @@ def test_sampling_seed_keeps_the_geometry(variant):
     rel = lambda a, b: np.sqrt(np.mean((a - b) ** 2)) / np.sqrt(np.mean(b ** 2))
     assert np.array_equal(base, again)
     assert 0 < rel(other, base) < 0.5 * rel(geom, base), (rel(other, base), rel(geom, base))
+
+
+def _wrapped_hits(si, hit):
+    """(n, 3) hit points and (n,) hit flags as numpy."""
+    return np.asarray(si.p.numpy()).reshape(3, -1).T, np.asarray(hit.numpy())
+
+
+@pytest.mark.parametrize("name", ["cloth", "stone", "embossed"])
+def test_periodic_trace_equals_a_trace_through_a_large_patch(variant, name):
+    """Grazing rays (θ 60–86°, any azimuth) from the top of the central tile: the wrapping
+    tracer on the 3 × 3 patch finds, modulo the tile, the same first hit as a plain trace
+    through an 11 × 11 patch of the same tile, for every ray whose reference hit lies within
+    4.9 tiles (the wrapper's reach is WRAP_STEPS steps of just under one tile)."""
+    import mitsuba as mi
+
+    n, rng = 20000, np.random.default_rng(1)
+    th, ph = np.radians(rng.uniform(60, 86, n)), rng.uniform(0, 2 * np.pi, n)
+    d = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), -np.cos(th)], 1)
+    xy = rng.random((n, 2))
+    o = mi.Point3f(mi.Float(xy[:, 0]), mi.Float(xy[:, 1]), mi.Float(np.full(n, R.TOP)))
+    dv = mi.Vector3f(*(mi.Float(d[:, k]) for k in range(3)))
+    p, hit = _wrapped_hits(*R._trace_periodic(R.build_scene(name, 32).scene, o, dv, mi.Bool(True)))
+    big = mi.load_dict({"type": "scene", "tile": R.microgeometry_mesh(name, 32, copies=5)})
+    ref = big.ray_intersect(mi.Ray3f(o, dv))
+    rp, rhit = _wrapped_hits(ref, ref.is_valid())
+    reach = rhit & (np.abs(rp[:, :2] - xy).max(1) < 4.9)
+    assert reach.mean() > 0.99 and np.abs(rp[reach, :2] - xy[reach]).max(1).max() > 2   # grazing far
+    assert hit[reach].all(), int((~hit[reach]).sum())
+    dp = rp - p
+    dp[:, :2] -= np.round(dp[:, :2])
+    assert np.abs(dp[reach]).max() < 2e-5
+
+
+def test_primary_rays_that_slip_through_an_edge_are_retried(variant, ubo):
+    """About one rectified ray in a million passes between two triangles of the watertight
+    mesh; `_primary` retries those a hair's breadth aside. Every ray then hits, each hit lies
+    on its ray (within the nudge), and rays that hit at once keep their first hit."""
+    import drjit as dr
+    import mitsuba as mi
+
+    ss = R.build_scene("embossed", 128)
+    h = w = 128
+    spp, missed = 16, 0
+    y, x = np.divmod(R.morton_order(h, w), w)
+    for v in ubo[::4]:
+        jit = R._stratified(h * w, spp, np.random.default_rng(0))
+        px, py = ((x[:, None] + jit[..., 0]) / w).ravel(), ((y[:, None] + jit[..., 1]) / h).ravel()
+        wv = mi.Vector3f(*(float(c) for c in v))                      # the docstring's ray, in float32
+        t = R.TOP / wv.z
+        org = R._wrap(mi.Point3f(mi.Float(px) + wv.x * t, mi.Float(py) + wv.y * t, R.TOP))
+        first = ss.scene.ray_intersect(mi.Ray3f(org, -wv))
+        p0, ok0 = _wrapped_hits(first, first.is_valid())
+        o = np.asarray(org.numpy()).reshape(3, -1).T[:, :2]
+        si, valid = R._primary(ss.scene, v, h, w, spp, np.random.default_rng(0))
+        p, ok = _wrapped_hits(si, valid)
+        assert ok.all(), int((~ok).sum())
+        assert np.array_equal(p[ok0], p0[ok0])
+        rel = np.concatenate([o, np.full((len(o), 1), R.TOP)], 1) - p
+        off = rel - np.outer(rel @ v, v)                                 # distance from the ray
+        assert np.linalg.norm(off, axis=1).max() < 1e-4
+        missed += int((~ok0).sum())
+    assert missed > 0, "no ray slipped through: the retry went untested"
