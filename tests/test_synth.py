@@ -54,6 +54,9 @@ def test_synth_raw_file(cloth_raw, ubo):
     raw = rawm.open_raw(cloth_raw)
     assert raw.shape == (81, 81, 16, 16)
     assert raw.meta["material"] == "cloth"
+    # the provenance that compress copies into the packed file (conftest's call)
+    assert raw.meta["source"] == {"kind": "mi-btf synth", "material": "cloth", "res": 16, "spp": 4, "seed": 1,
+                                  "geometry_seed": 0, "mesh_res": 64}
     assert np.isfinite(raw.array()).all() and raw.array().min() >= 0
     # the measured convention: the light's cos factor is in the data, so grazing light is darker
     assert raw.array()[0, 80].mean() < raw.array()[0, 0].mean()
@@ -64,12 +67,12 @@ def test_pairs_match_views(variant, ubo):
     and by default at the sampling of `mi-btf synth` (so that a default ground truth and a
     default raw compare like with like)."""
     from mi_btf.cli import build_parser
-    spp = build_parser().parse_args(["synth", "cloth"]).spp
+    cli = build_parser().parse_args(["synth", "cloth"])
     vs, ls = ubo[[5, 60, 5, 33]], ubo[[7, 7, 70, 50]]          # views in two groups, interleaved
-    gt = R.render_pairs("cloth", vs, ls, res=8, mesh_res=64)
-    ss = R.build_scene("cloth", 64)
+    gt = R.render_pairs("cloth", vs, ls, res=8)
+    ss = R.build_scene("cloth", cli.mesh_res, cli.geometry_seed)
     for i, (v, l) in enumerate(zip([5, 60, 5, 33], [7, 7, 70, 50])):
-        ref = R.render_view(ss, ubo[v], ubo[[l]], res=8, spp=spp)[0]
+        ref = R.render_view(ss, ubo[v], ubo[[l]], res=8, spp=cli.spp, seed=cli.seed)[0]
         assert np.array_equal(gt[i], ref), (v, l)
     assert not np.allclose(gt[0], gt[1], rtol=0.05)               # the views differ: a real check
 
@@ -207,3 +210,38 @@ def test_primary_rays_that_slip_through_an_edge_are_retried(variant, ubo):
         assert np.linalg.norm(off, axis=1).max() < 1e-4
         missed += int((~ok0).sum())
     assert missed > 0, "no ray slipped through: the retry went untested"
+
+
+@pytest.mark.parametrize("name", ["cloth", "stone", "leather"])
+def test_stored_values_integrate_to_the_white_furnace(variant, name):
+    """Integrated over every light direction, the stored value of the white material is the
+    radiance under a unit sky: ∫ L(ω_v; ω_l) dω_l (a stratified 24 × 24 quadrature of the
+    hemisphere) equals the independent path-traced furnace (direct + one bounce) within
+    2 %. The direct term alone falls short by 7–17 %: the one bounce is in the default."""
+    n = 24
+    u = (np.arange(n) + 0.5) / n
+    z, ph = (a.ravel() for a in np.meshgrid(u, 2 * np.pi * u))
+    lights = np.stack([np.sqrt(1 - z * z) * np.cos(ph), np.sqrt(1 - z * z) * np.sin(ph), z], 1)
+    ss = R.build_scene(name, 64, white=True)
+    for th in (0.0, 60.0):
+        v = np.array([np.sin(np.radians(th)), 0.0, np.cos(np.radians(th))])
+        integral = lambda img: img.mean(axis=(1, 2, 3)).sum() * 2 * np.pi / len(lights)
+        full = integral(R.render_view(ss, v, lights, res=8, spp=16))
+        direct = integral(R.render_view(ss, v, lights, res=8, spp=16, bounce=False))
+        furnace = R.render_furnace(ss, v, res=8, spp=256).mean()
+        assert abs(full / furnace - 1) < 0.02, (name, th, full, furnace)
+        assert 1 - direct / furnace > 0.05, (name, th, direct, furnace)
+
+
+def test_lanes_marked_invalid_give_zero(variant, ubo):
+    """`_direct_all_lights` zeroes every lane its mask marks invalid, even where the
+    interaction holds a real hit, and leaves the others as they are."""
+    import mitsuba as mi
+
+    ss = R.build_scene("stone", 32)
+    si, valid = R._primary(ss.scene, ubo[0], 8, 8, 1, np.random.default_rng(0))
+    mask = np.arange(64) % 3 != 0
+    full = R._direct_all_lights(ss.scene, si, valid, ubo[[0, 40]].astype(np.float32))
+    part = R._direct_all_lights(ss.scene, si, valid & mi.Bool(mask), ubo[[0, 40]].astype(np.float32))
+    assert (full[:, ~mask].sum(-1) > 0).mean() > 0.9 and not part[:, ~mask].any()
+    assert np.array_equal(part[:, mask], full[:, mask])
