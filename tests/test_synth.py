@@ -245,3 +245,40 @@ def test_lanes_marked_invalid_give_zero(variant, ubo):
     part = R._direct_all_lights(ss.scene, si, valid & mi.Bool(mask), ubo[[0, 40]].astype(np.float32))
     assert (full[:, ~mask].sum(-1) > 0).mean() > 0.9 and not part[:, ~mask].any()
     assert np.array_equal(part[:, mask], full[:, mask])
+
+
+def test_lights_in_several_batches_give_the_same_image(variant, ubo, monkeypatch):
+    """Lights are batched so that no batch exceeds MAX_LANES lanes: batches of 3, 3 and 2
+    lights give exactly the image of one batch."""
+    ss = R.build_scene("stone", 32)
+    lights = ubo[::10]                                           # 9 lights
+    one = R.render_view(ss, ubo[30], lights, res=8, spp=4)
+    monkeypatch.setattr(R, "MAX_LANES", 3 * 8 * 8 * 4 + 5)
+    assert np.array_equal(R.render_view(ss, ubo[30], lights, res=8, spp=4), one)
+
+
+def test_stratified_jitter_puts_one_sample_in_every_cell():
+    """spp = k²: each texel's samples fall one in each cell of the k × k grid; any other
+    spp: plain uniform samples in [0, 1)²."""
+    u = R._stratified(500, 16, np.random.default_rng(0))
+    assert u.shape == (500, 16, 2) and u.min() >= 0 and u.max() < 1
+    cells = np.floor(u[..., 1] * 4) * 4 + np.floor(u[..., 0] * 4)
+    assert (np.sort(cells, axis=1) == np.arange(16)).all()
+    u = R._stratified(4000, 5, np.random.default_rng(0))
+    assert u.shape == (4000, 5, 2) and u.min() >= 0 and u.max() < 1
+    assert abs(u.mean() - 0.5) < 0.01 and abs(u.var() - 1 / 12) < 0.002
+
+
+@pytest.mark.parametrize("h, w", [(8, 8), (16, 16), (6, 10)])
+def test_morton_order_visits_squares_one_after_another(h, w):
+    """A permutation of the texels, read-only; on a 2^n grid every run of 4^j consecutive
+    texels (aligned) is a 2^j × 2^j square, and the first four are the top-left 2 × 2."""
+    order = R.morton_order(h, w)
+    assert np.array_equal(np.sort(order), np.arange(h * w)) and not order.flags.writeable
+    y, x = np.divmod(order, w)
+    assert set(zip(y[:4], x[:4])) == {(0, 0), (0, 1), (1, 0), (1, 1)}
+    if h == w and h & (h - 1) == 0:
+        for j in range(1, int(np.log2(h)) + 1):
+            sy, sx = y.reshape(-1, 4 ** j), x.reshape(-1, 4 ** j)
+            assert ((sy.max(1) - sy.min(1) == 2 ** j - 1) & (sx.max(1) - sx.min(1) == 2 ** j - 1)).all()
+            assert (sy.min(1) % 2 ** j == 0).all() and (sx.min(1) % 2 ** j == 0).all()
