@@ -134,26 +134,30 @@ def parse_request(text: str, materials: dict) -> tuple[Material, int, int, bool]
     return m, first, last, tables
 
 
-async def _send(ws, data, timeout):
-    if isinstance(data, bytes):
-        await asyncio.wait_for(ws.send_bytes(data), timeout)
-    else:
-        await asyncio.wait_for(ws.send_str(json.dumps(data)), timeout)
+def sender(ws, timeout: float = SEND_TIMEOUT):
+    """``send(data)`` for the socket `ws`: one frame (bytes: binary, else a JSON text message)
+    that must leave within `timeout` seconds (asyncio.TimeoutError otherwise). Every frame of a
+    socket goes through its one sender, so none escapes the timeout."""
+    async def send(data):
+        out = ws.send_bytes(data) if isinstance(data, bytes) else ws.send_str(json.dumps(data))
+        await asyncio.wait_for(out, timeout)
+    return send
 
 
-async def stream(ws, m: Material, first: int, last: int, tables: bool, timeout: float = SEND_TIMEOUT) -> int:
-    """Send the header, optionally the tables blob, then layers first..last; returns bytes sent."""
+async def stream(send, m: Material, first: int, last: int, tables: bool) -> int:
+    """Send (with `send`, see :func:`sender`) the header, optionally the tables blob, then
+    layers first..last; returns bytes sent."""
     sent = 0
-    await _send(ws, m.header(), timeout)
+    await send(m.header())
     if tables:
         blob = await asyncio.to_thread(_read, m.path, m.small)
-        await _send(ws, frame(TAG_TABLES, 0, blob), timeout)
+        await send(frame(TAG_TABLES, 0, blob))
         sent += len(blob)
     for k in range(first, last + 1):
         data = await asyncio.to_thread(_read, m.path, m.layers[k])
-        await _send(ws, frame(TAG_LAYER, k, data), timeout)
+        await send(frame(TAG_LAYER, k, data))
         sent += len(data)
-    await _send(ws, {"op": "done", "material": m.name, "from": first, "to": last, "bytes": sent}, timeout)
+    await send({"op": "done", "material": m.name, "from": first, "to": last, "bytes": sent})
     return sent
 
 
@@ -207,17 +211,18 @@ def make_app(paths, deflate: bool = True, send_timeout: float = SEND_TIMEOUT, he
     async def socket(request):
         ws = web.WebSocketResponse(compress=deflate, max_msg_size=MAX_REQUEST, heartbeat=heartbeat)
         await ws.prepare(request)
+        send = sender(ws, send_timeout)
         try:
             async for msg in ws:
                 if msg.type == WSMsgType.TEXT:
                     try:
                         m, first, last, tables = parse_request(msg.data, materials)
                     except ValueError as e:
-                        await _send(ws, {"op": "error", "message": str(e)}, send_timeout)
+                        await send({"op": "error", "message": str(e)})
                         continue
-                    await stream(ws, m, first, last, tables, send_timeout)
+                    await stream(send, m, first, last, tables)
                 elif msg.type == WSMsgType.BINARY:
-                    await _send(ws, {"op": "error", "message": "binary requests are not understood"}, send_timeout)
+                    await send({"op": "error", "message": "binary requests are not understood"})
                 elif msg.type == WSMsgType.ERROR:
                     break
         except (asyncio.TimeoutError, ConnectionResetError, RuntimeError) as e:

@@ -237,7 +237,7 @@ def test_stalled_client_is_dropped(cloth_btfz, caplog):
                 await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
                 res = await receive_all(ws)
             for _ in range(40):                                 # the drop: within 0.5 s + slack
-                if any("dropping a client: TimeoutError" in r.getMessage() for r in caplog.records):
+                if any(r.getMessage() == "dropping a client: TimeoutError" for r in caplog.records):
                     break
                 await asyncio.sleep(0.1)
             stalled.close()
@@ -247,7 +247,7 @@ def test_stalled_client_is_dropped(cloth_btfz, caplog):
 
     header, tables, layers, done = run(main())
     assert tables == tables_ref and list(layers.items()) == list(enumerate(layers_ref))
-    assert any("dropping a client: TimeoutError" in r.getMessage() for r in caplog.records)
+    assert any(r.getMessage() == "dropping a client: TimeoutError" for r in caplog.records)
 
 
 def test_silent_client_is_pinged_then_closed_while_an_answering_one_streams(cloth_btfz):
@@ -320,7 +320,7 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
             out = {}
             for url in ("/", "/classic", "/web/viewer.js", "/web/btf.frag.glsl", "/web/..%2F..%2Fpacked.py",
                         "/web/../server.py", "/btf/" + cloth_btfz.stem, "/btf/..%2Fcloth16", "/meshes/sphere.glb",
-                        "/meshes/../x.glb", "/meshes/cube.glb", "/materials"):
+                        "/meshes/../x.glb", "/meshes/cube.glb", "/materials", "/btf/nope"):
                 r = await c.get(url)
                 out[url] = (r.status, await r.read())
             types = {u: (await c.get(u)).headers["Content-Type"] for u in ("/web/viewer.js", "/web/btf.frag.glsl",
@@ -342,8 +342,27 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
                                                  "components": p.components, "width": p.meta["width"],
                                                  "height": p.meta["height"], "source": p.meta.get("source", {})}]
     assert out["/meshes/../x.glb"][0] == 404 and out["/meshes/cube.glb"] == (404, b"no such mesh")
+    assert out["/btf/nope"] == out["/btf/..%2Fcloth16"] == (404, b"unknown material")
     for bad in ("/web/..%2F..%2Fpacked.py", "/web/../server.py", "/btf/..%2Fcloth16", "/meshes/../x.glb"):
         assert out[bad][0] == 404, bad
+
+
+def test_a_whole_file_is_binary_whatever_its_name(cloth_btfz, tmp_path):
+    """/btf/NAME sends the packed bytes as application/octet-stream even where the file's
+    suffix would make a guesser say otherwise (here .json)."""
+    import shutil
+    copy = tmp_path / "swatch.json"
+    shutil.copyfile(cloth_btfz, copy)
+
+    async def main():
+        c = await _client(make_app([copy]))
+        try:
+            r = await c.get("/btf/swatch")
+            return r.status, r.headers["Content-Type"], await r.read()
+        finally:
+            await c.close()
+
+    assert run(main()) == (200, "application/octet-stream", cloth_btfz.read_bytes())
 
 
 @pytest.fixture(scope="module", params=[2, 1], ids=["v2", "v1"])

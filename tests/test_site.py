@@ -542,9 +542,9 @@ def test_websocket_drop_resumes_without_resending(cloth_btfz, browser, monkeypat
     calls = []
     real = server.stream
 
-    async def recording(ws, m, first, last, tables, timeout=server.SEND_TIMEOUT):
+    async def recording(send, m, first, last, tables):
         calls.append((first, last, tables))
-        return await real(ws, m, first, last, tables, timeout)
+        return await real(send, m, first, last, tables)
     monkeypatch.setattr(server, "stream", recording)
     srv = ServerThread([cloth_btfz])
     size = cloth_btfz.stat().st_size
