@@ -310,7 +310,7 @@ def test_root_serves_the_classic_viewer_where_the_site_cannot_be_built(cloth_btf
     out = run(main())
     assert out["/"] == out["/classic"] and out["/"][0] == 200 and "viewer.js" in out["/"][1]
     assert out["/site/"] == (404, "no three.js viewer here: three.js is not installed at /nowhere")
-    assert any("no /site/: three.js is not installed" in r.getMessage() for r in caplog.records)
+    assert any(r.getMessage() == "no /site/: three.js is not installed at /nowhere" for r in caplog.records)
 
 
 def test_http_serves_only_what_it_was_given(cloth_btfz):
@@ -343,8 +343,9 @@ def test_http_serves_only_what_it_was_given(cloth_btfz):
                                                  "height": p.meta["height"], "source": p.meta.get("source", {})}]
     assert out["/meshes/../x.glb"][0] == 404 and out["/meshes/cube.glb"] == (404, b"no such mesh")
     assert out["/btf/nope"] == out["/btf/..%2Fcloth16"] == (404, b"unknown material")
-    for bad in ("/web/..%2F..%2Fpacked.py", "/web/../server.py", "/btf/..%2Fcloth16", "/meshes/../x.glb"):
-        assert out[bad][0] == 404, bad
+    for bad, body in (("/web/..%2F..%2Fpacked.py", b"not a viewer file"), ("/web/../server.py", b"404: Not Found"),
+                      ("/meshes/../x.glb", b"404: Not Found")):
+        assert out[bad] == (404, body), bad
 
 
 def test_a_whole_file_is_binary_whatever_its_name(cloth_btfz, tmp_path):

@@ -429,7 +429,7 @@ def test_serve_offers_the_site_over_its_websocket(cloth_btfz, browser):
         for bad in ("/site/..%2F..%2F..%2Fetc%2Fpasswd", "/site/%2Fetc%2Fpasswd", "/site/vendor"):
             with pytest.raises(urllib.error.HTTPError) as e:          # only the site's own files
                 urllib.request.urlopen(srv.url + bad, timeout=10)
-            assert e.value.code == 404, bad
+            assert (e.value.code, e.value.read()) == (404, b"not a file of the site"), bad
     finally:
         pg.close()
         srv.stop()
