@@ -82,6 +82,33 @@ def test_below_horizon_and_back_faces_are_black(mi, cloth_btfz):
     assert np.all(mi_eval(bsdf, uv, wi * [1, 1, -1], wo) == 0)
 
 
+def _si(mi, wi, uv):
+    """A surface interaction with local incident directions `wi` (n, 3) at `uv` (n, 2)."""
+    import drjit as dr
+    si = dr.zeros(mi.SurfaceInteraction3f, len(wi))
+    si.wi, si.uv = mi.Vector3f(*wi.T.astype(np.float32)), mi.Point2f(*uv.T.astype(np.float32))
+    return si
+
+
+def test_a_view_or_light_on_the_horizon_is_black(mi, cloth_btfz):
+    """cos θ = 0 exactly counts as below the surface, as in Mitsuba's own BSDFs: eval, pdf
+    and sample give 0 for a view on the horizon, eval and pdf for a light there (every
+    azimuth), while the same pairs a little above the horizon are not black."""
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz))
+    ph = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    flat = np.stack([np.cos(ph), np.sin(ph), np.zeros_like(ph)], 1)
+    up = np.tile([[0.3, 0.2, 0.93]], (64, 1)) / np.linalg.norm([0.3, 0.2, 0.93])
+    lifted = flat + [0, 0, 0.05]
+    uv = np.full((64, 2), 0.3)
+    assert not mi_eval(bsdf, uv, flat, up).any() and not mi_eval(bsdf, uv, up, flat).any()
+    assert (mi_eval(bsdf, uv, lifted, up).sum(1) > 0).all() and (mi_eval(bsdf, uv, up, lifted).sum(1) > 0).all()
+    ctx = mi.BSDFContext()
+    for wi, wo in ((flat, up), (up, flat)):
+        assert not np.asarray(bsdf.pdf(ctx, _si(mi, wi, uv), mi.Vector3f(*wo.T.astype(np.float32))).numpy()).any()
+    bs, w = bsdf.sample(ctx, _si(mi, flat, uv), mi.Float(0.5), mi.Point2f(0.3, 0.6))
+    assert not np.asarray(bs.pdf.numpy()).any() and not np.asarray(w.numpy()).any()
+
+
 def test_to_uv_rotation_rotates_appearance(mi, cloth_btfz):
     """to_uv = rotate 90°: eval(uv, wi, wo) == eval_identity(A uv, T wi, T wo) with the
     texture u axis A⁻¹ e_x = -y, i.e. T(x, y, z) = (-y, x, z)."""
@@ -333,7 +360,7 @@ def test_file_is_read_once_and_kept_compact(mi, cloth_btfz):
     assert type(ls[0]).__name__ == "TensorXf16" and tuple(ls[0].shape) == (p.L.shape[1], *p.L.shape[2:], p.L.shape[0])
 
 
-def test_parity_many_components_16_bit(mi, cloth_raw, tmp_path):
+def test_parity_many_components_16_bit(mi, cloth_raw, cloth_btfz, tmp_path):
     """C = 12 at 16 bits: float32 layers, the 13 values of a texel split 8 + 4 + 1 and a
     pair's 39 weights over five packets, each prefix of components still exact."""
     from compress import compress_file
@@ -345,3 +372,6 @@ def test_parity_many_components_16_bit(mi, cloth_raw, tmp_path):
         bsdf = _scene_bsdf(mi, filename=str(path), components=k)
         ref = np.maximum(decode(p, uv, wi, wo, components=k), 0)
         assert np.all(np.abs(mi_eval(bsdf, uv, wi, wo) - ref) <= 1e-5 * np.abs(ref) + 2e-7)
+    # precision "auto" (load_packed's default, the plugin's too) keeps 16-bit layers in float32
+    import mi_btf.bsdf as B
+    assert [type(B.load_packed(f)[0].L).__name__ for f in (path, cloth_btfz)] == ["TensorXf", "TensorXf16"]
