@@ -35,6 +35,7 @@ def test_ubo2003_round_trip(small_raw, tmp_path):
         side = json.loads(zf.read("mi-btf.json"))
     assert back.meta["source"] == {"kind": "ubo2003-zip", "file": "m.zip", "gamma": side["gamma"],
                                    "order": side["order"], "scale": side["scale"]}      # provenance kept
+    assert side["scale"] == float(src.array().max())                  # the default: nothing clips
     assert np.allclose(back.view_dirs, src.view_dirs, atol=1e-5)
     assert np.allclose(back.light_dirs, src.light_dirs, atol=1e-5)
     err = np.abs(back.array() - src.array())
@@ -67,6 +68,44 @@ def test_ubo2003_bgr_order(small_raw, tmp_path):
     assert np.abs(px[..., 0] - expected[..., 0]).mean() > 3 * np.abs(px[..., 0] - expected[..., 2]).mean()
 
 
+def _hand_built_zip(path, colours, sidecar=None):
+    """A UBO2003-style zip built with Pillow alone (not our writer): 3 views × 3 lights,
+    each image 4 × 4 of one 8-bit colour colours[(view, light)], named as Bonn's
+    ("NNNNN tlTTT plPPP tvTTT pvPPP.jpg", light angles first) under a folder."""
+    import io
+    from PIL import Image
+    views, lights = [(0, 0), (30, 90), (60, 200)], [(15, 0), (45, 120), (75, 300)]
+    with zipfile.ZipFile(path, "w") as zf:
+        if sidecar is not None:
+            zf.writestr("mi-btf.json", json.dumps(sidecar))
+        for i, (tv, pv) in enumerate(views):
+            for j, (tl, pl) in enumerate(lights):
+                buf = io.BytesIO()
+                Image.new("RGB", (4, 4), colours[i, j]).save(buf, "JPEG", quality=100, subsampling=0)
+                zf.writestr(f"images/{3 * i + j:05d} tl{tl:03d} pl{pl:03d} tv{tv:03d} pv{pv:03d}.jpg", buf.getvalue())
+    return views, lights
+
+
+def test_ubo2003_hand_built_zip(tmp_path):
+    """The smallest zip a reader takes (3 views, 3 lights) imported with the defaults
+    (format by content, gamma 2.2, rgb): value = (byte / 255)^2.2 per channel, the
+    directions from the names; with a scale, every value times it."""
+    colours = np.random.default_rng(0).integers(20, 236, (3, 3, 3))
+    colours = {(i, j): tuple(int(c) for c in colours[i, j]) for i in range(3) for j in range(3)}
+    views, lights = _hand_built_zip(tmp_path / "hand.zip", colours)
+    got = rawm.open_raw(import_btf(tmp_path / "hand.zip", tmp_path / "hand.raw", progress=False))
+    assert got.shape == (3, 3, 4, 4)
+    ang = lambda a: sampling.angles_to_dirs(np.array([t for t, _ in a], float), np.array([p for _, p in a], float))
+    np.testing.assert_allclose(got.view_dirs, ang(views), atol=1e-6)
+    np.testing.assert_allclose(got.light_dirs, ang(lights), atol=1e-6)
+    want = np.array([[(np.array(colours[i, j]) / 255.0) ** 2.2 for j in range(3)] for i in range(3)])
+    vals = got.array().astype(np.float64)
+    np.testing.assert_allclose(vals, np.broadcast_to(want[:, :, None, None], vals.shape), rtol=0.02, atol=1e-3)
+    scaled = rawm.open_raw(read_ubo2003(tmp_path / "hand.zip", tmp_path / "x3.raw", scale=3.0, progress=False))
+    np.testing.assert_allclose(scaled.array(), 3 * got.array(), rtol=1e-6)
+    assert scaled.meta["source"]["scale"] == 3.0 and got.meta["source"]["scale"] == 1.0
+
+
 def test_ubo2003_bad_files(small_raw, tmp_path):
     z = write_ubo2003(small_raw, tmp_path / "m.zip", progress=False)
     cut = tmp_path / "missing.zip"
@@ -89,15 +128,19 @@ def test_ubo2003_bad_files(small_raw, tmp_path):
         read_ubo2003(junk, tmp_path / "z.raw", progress=False)
 
 
-@pytest.mark.parametrize("model,size", [(0, 4), (11, 8), (0, 2)])
-def test_dfmf_round_trip(tmp_path, ubo, model, size):
-    """Write DFMF with full rank, read back value by value (float16 factors: 1e-3)."""
+@pytest.mark.parametrize("model,size,rotations", [(0, 4, True), (11, 8, True), (0, 2, True), (0, 4, False)])
+def test_dfmf_round_trip(tmp_path, ubo, model, size, rotations):
+    """Write DFMF with full rank, read back value by value (float16 factors: 1e-3); also the
+    9-byte signature !DFMF08FC of a file without rotations."""
     vals = low_rank_values(2, 81, 81, 6, 5, seed=4) + 0.05
     src = rawm.write_raw(tmp_path / "s.raw", vals, ubo, ubo)
     btf = write_bonn_btf(src, tmp_path / "s.btf", components=30, colour_model=model, scalar_size=size,
-                         progress=False)
+                         progress=False, rotations=rotations)
     hd = read_header(btf)
-    assert hd["signature"] == "!DFMF08FCR" and hd["colour_model"] == model
+    data = btf.read_bytes()
+    sig = b"!DFMF08FCR" if rotations else b"!DFMF08FC"                  # then the header size
+    assert data[:len(sig)] == sig and hd["version"] == 5                  # read right after the signature
+    assert hd["signature"] == ("!DFMF08FCR" if rotations else "!DFMF08FC") and hd["colour_model"] == model
     back = rawm.open_raw(read_bonn_btf(btf, tmp_path / "b.raw", progress=False))
     assert np.allclose(back.view_dirs, ubo, atol=1e-6) and np.allclose(back.light_dirs, ubo, atol=1e-6)
     rel = np.abs(back.array() - vals).max() / vals.max()

@@ -243,6 +243,12 @@ def _dfmf_cases():
         "NaN RGB scale": (_patch(data, f["rgb_scale"], nan), "the RGB scale .* is not finite"),
         "cut inside the RGB scale": (data[:f["rgb_scale"] + 4], r"truncated while reading the RGB scale \(needs 12 "),
         "scalar size 3": (_patch(data, f["channel0"], b"\x03"), "channel 0: scalar size 3, expected 2, 4 or 8"),
+        "cut inside the signature": (data[:6], r"truncated while reading the signature \(needs 10 bytes at offset 0, "
+                                               r"file has 6\)"),
+        "cut inside the header strings": (data[:10 + 8 + 100], r"truncated while reading the header strings "
+                                                               r"\(needs 80 bytes at offset 98, file has 118\)"),
+        "another DFMF signature": (data[:7] + b"FX" + data[9:],
+                                   r"signature b'!DFMF08FXR' is not a DFMF BTF \(expected !DFMF08FCR\)"),
         "rows against the sampling": (_patch(data, f["channel0"] + 5, struct.pack("<I", 17)),
                                       "channel 0: factor sizes 17 x 12 do not match 4 views x 4 lights"),
     }
