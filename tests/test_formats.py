@@ -1,5 +1,6 @@
 """Bonn formats: round trips through our writers and readers, and bad files."""
 import json
+import re
 import zipfile
 
 import numpy as np
@@ -104,6 +105,18 @@ def test_ubo2003_hand_built_zip(tmp_path):
     scaled = rawm.open_raw(read_ubo2003(tmp_path / "hand.zip", tmp_path / "x3.raw", scale=3.0, progress=False))
     np.testing.assert_allclose(scaled.array(), 3 * got.array(), rtol=1e-6)
     assert scaled.meta["source"]["scale"] == 3.0 and got.meta["source"]["scale"] == 1.0
+
+
+def test_entry_names_carry_the_angles_to_a_tenth_of_a_degree():
+    """The writer's angle in an entry name: 3 digits, a decimal only where the angle has one
+    (23.5 -> "023.5", 7 -> "007"), and the reader's name pattern gives it back."""
+    from mi_btf.formats.ubo2003 import NAME, _deg
+    a = np.concatenate([[0.0, 7.0, 23.5, 89.9, 100.0, 359.9], np.round(np.random.default_rng(1).uniform(0, 360, 300), 1)])
+    for x in a:
+        s = _deg(x)
+        assert re.fullmatch(r"\d{3}(\.\d)?", s) and float(s) == x and ("." in s) == (x % 1 != 0), (x, s)
+    m = NAME.search(f"00001 tl{_deg(23.5)} pl{_deg(7.0)} tv{_deg(89.9)} pv{_deg(359.9)}.jpg")
+    assert [float(g) for g in m.groups()] == [23.5, 7.0, 89.9, 359.9]
 
 
 def test_ubo2003_bad_files(small_raw, tmp_path):

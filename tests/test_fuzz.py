@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import fuzzing
-from mi_btf import packed
+from mi_btf import packed, sampling
 from mi_btf.formats import read_bonn_btf, read_ubo2003
 from mi_btf.raw import FormatError
 
@@ -282,6 +282,65 @@ def test_dfmf_regressions_through_direct_compression(case, tmp_path):
     with pytest.raises(FormatError, match=_file_then(tmp_path / "bad.btf", pattern)):
         compress_files([tmp_path / "bad.btf"], [tmp_path / "out.btfz"], progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
+
+
+def _dfmf_layout(views: int, lights: int, xml: int):
+    """[(label, bytes)] of every field of a DFMF file before the factors, spelled out from
+    the layout table of docs/format.md §5.2 and the reader's field names (header version
+    5 with `xml` bytes of XML and channel names R, G, B, a rotation count of 0)."""
+    out = [("the signature", 10), ("the header size", 4), ("the header version", 4)]
+    out += [("the header strings", 80)] * 3 + [("ppmm", 4), ("the RGB scale", 12), ("the cosine flag", 4),
+                                               ("the XML size", 4), ("the XML", xml), ("the channel count", 4)]
+    out += [("a channel name length", 4), ("a channel name", 1)] * 3 + [("the view count", 4)]
+    for v in range(views):
+        out += [(f"view {v}", 8), (f"the light count of view {v}", 4), (f"the lights of view {v}", 8 * lights)]
+    out += [("the width", 4), ("the height", 4), ("the rotation count", 4), ("the component count", 4),
+            ("the colour model", 4), ("the colour mean", 12), ("the colour transform", 36)]
+    return out
+
+
+def test_dfmf_cut_inside_any_field_names_that_field(tmp_path):
+    """A DFMF file cut at the first, a middle and the last byte of any field is refused with
+    "truncated while reading FIELD (needs N bytes at offset O, file has S)", every number
+    from the layout; cut inside a channel's factors, with the bytes that channel needs."""
+    from mi_btf.formats.bonn_btf import read_header, write_bonn_btf
+    from mi_btf.raw import write_raw
+    d = sampling.angles_to_dirs(np.array([0.0, 30.0, 60.0]), np.array([0.0, 90.0, 200.0]))
+    raw = write_raw(tmp_path / "t.raw", np.random.default_rng(0).random((3, 3, 2, 2, 3)).astype(np.float32), d, d)
+    data = write_bonn_btf(raw, tmp_path / "t.btf", components=2, progress=False).read_bytes()
+    xml = b"<btf>hand</btf>"
+    at = 10 + 4 + 4 + 240 + 4 + 12 + 4                                  # the XML size field
+    data = data[:10] + struct.pack("<I", int.from_bytes(data[10:14], "little") + len(xml)) + data[14:at] \
+        + struct.pack("<I", len(xml)) + xml + data[at + 4:]
+    layout = _dfmf_layout(3, 3, len(xml))
+    (tmp_path / "whole.btf").write_bytes(data)
+    assert read_header(tmp_path / "whole.btf")["xml"] == xml.decode()
+    off = 0
+    for label, n in layout:
+        for cut in sorted({off, off + n // 2, off + n - 1}) if n else ():
+            if cut == 0:
+                continue                                                # an empty file has its own message
+            (tmp_path / "cut.btf").write_bytes(data[:cut])
+            want = f"truncated while reading {label} (needs {n} bytes at offset {off}, file has {cut})"
+            with pytest.raises(FormatError, match=_file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
+                read_header(tmp_path / "cut.btf")
+        off += n
+    for c in range(3):                                                  # per channel: a header, then S, U, SV
+        ss, k, rows, cols = struct.unpack("<BIII", data[off:off + 13])
+        assert (rows, cols) == (9, 4) and ss in (2, 4, 8)
+        for label, n, at in ((f"channel {c} scalar size", 1, off), (f"channel {c} components", 4, off + 1),
+                             (f"channel {c} rows", 4, off + 5), (f"channel {c} columns", 4, off + 9)):
+            (tmp_path / "cut.btf").write_bytes(data[:at + n - 1])
+            want = f"truncated while reading {label} (needs {n} bytes at offset {at}, file has {at + n - 1})"
+            with pytest.raises(FormatError, match=_file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
+                read_header(tmp_path / "cut.btf")
+        need = ss * k * (1 + rows + cols)
+        (tmp_path / "cut.btf").write_bytes(data[:off + 13 + need - 1])
+        want = f"truncated: channel {c} needs {need} bytes at offset {off + 13}, file has {off + 13 + need - 1}"
+        with pytest.raises(FormatError, match=_file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
+            read_header(tmp_path / "cut.btf")
+        off += 13 + need
+    assert off == len(data)
 
 
 def test_dfmf_singular_transform_decodes_with_btflib_matrix(tmp_path):
