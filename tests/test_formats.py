@@ -99,12 +99,41 @@ def test_ubo2003_hand_built_zip(tmp_path):
     ang = lambda a: sampling.angles_to_dirs(np.array([t for t, _ in a], float), np.array([p for _, p in a], float))
     np.testing.assert_allclose(got.view_dirs, ang(views), atol=1e-6)
     np.testing.assert_allclose(got.light_dirs, ang(lights), atol=1e-6)
-    want = np.array([[(np.array(colours[i, j]) / 255.0) ** 2.2 for j in range(3)] for i in range(3)])
+    byte = np.array([[colours[i, j] for j in range(3)] for i in range(3)], np.float64)[:, :, None, None]
     vals = got.array().astype(np.float64)
-    np.testing.assert_allclose(vals, np.broadcast_to(want[:, :, None, None], vals.shape), rtol=0.02, atol=1e-3)
+    assert np.abs(255 * vals ** (1 / 2.2) - byte).max() <= 1.5                # within one JPEG level
+    assert np.abs(255 * vals ** (1 / 2.0) - byte).max() > 3                   # (the gamma matters)
     scaled = rawm.open_raw(read_ubo2003(tmp_path / "hand.zip", tmp_path / "x3.raw", scale=3.0, progress=False))
     np.testing.assert_allclose(scaled.array(), 3 * got.array(), rtol=1e-6)
     assert scaled.meta["source"]["scale"] == 3.0 and got.meta["source"]["scale"] == 1.0
+    # import_btf hands its options to the zip reader: linear, channels swapped, stored as npy
+    lin = rawm.open_raw(import_btf(tmp_path / "hand.zip", tmp_path / "lin.raw", fmt="ubo2003", gamma=1.0,
+                                   order="bgr", progress=False, store="npy"))
+    assert np.abs(255 * lin.array() - byte[..., ::-1]).max() <= 1.5
+    assert lin.meta["source"]["gamma"] == 1.0 and lin.meta["source"]["order"] == "bgr"
+    assert (tmp_path / "lin.raw" / "values.npy").is_file() and not (tmp_path / "lin.raw" / "values.zarr").exists()
+
+
+def test_detect_names_what_it_found(tmp_path):
+    """The format comes from the first bytes; anything else gets one error naming the file."""
+    (tmp_path / "z.bin").write_bytes(b"PK\x03\x04rest")
+    (tmp_path / "d.bin").write_bytes(b"!DFMF08FCR...")
+    (tmp_path / "fmf.btf").write_bytes(b"!FMF08FCR and more")
+    (tmp_path / "pvf.btf").write_bytes(b"!PVF0123456789")
+    (tmp_path / "x.btf").write_bytes(b"hello, world")
+    (tmp_path / "dir").mkdir()
+    assert [detect(tmp_path / n) for n in ("z.bin", "d.bin")] == ["ubo2003", "dfmf"]
+    for name, message in (("fmf.btf", "Bonn format b'!FMF08FCR ' is not supported (only DFMF, !DFMF08FCR)"),
+                          ("pvf.btf", "Bonn format b'!PVF012345' is not supported (only DFMF, !DFMF08FCR)"),
+                          ("x.btf", "unknown BTF format (starts with b'hello, wor'); expected a UBO2003 zip or "
+                                    "a DFMF .btf"),
+                          ("dir", "is a folder; expected a UBO2003 zip or a DFMF .btf file"),
+                          ("nothing.zip", "no such file")):
+        with pytest.raises(FormatError, match="^" + re.escape(f"{tmp_path / name}: {message}") + "$"):
+            detect(tmp_path / name)
+    with pytest.raises(ValueError, match="^unknown format 'tiff'$"):
+        import_btf(tmp_path / "x.btf", tmp_path / "o.raw", fmt="tiff", progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.bin", "dir", "fmf.btf", "pvf.btf", "x.btf", "z.bin"]
 
 
 def test_entry_names_carry_the_angles_to_a_tenth_of_a_degree():
