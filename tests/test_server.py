@@ -443,6 +443,27 @@ def test_protocol_promises(either_version):
     assert big.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED, aiohttp.WSMsgType.CLOSING)
 
 
+@pytest.mark.parametrize("deflate", [True, False])
+def test_permessage_deflate_is_offered_unless_turned_off(cloth_btfz, deflate):
+    """docs/streaming.md: the server accepts permessage-deflate (RFC 7692) from a client that
+    offers it, unless started with --no-deflate; the stream is the same either way."""
+    tables_ref, layers_ref = expected(cloth_btfz)
+
+    async def main():
+        c = await _client(make_app([cloth_btfz]) if deflate else make_app([cloth_btfz], deflate=False))
+        try:
+            async with c.ws_connect("/ws", compress=15) as ws:
+                ext = ws._response.headers.get("Sec-WebSocket-Extensions", "")
+                await ws.send_str(json.dumps({"op": "open", "material": cloth_btfz.stem}))
+                return ext, await receive_all(ws)
+        finally:
+            await c.close()
+
+    ext, (_, tables, layers, _) = run(main())
+    assert ("permessage-deflate" in ext) == deflate, ext
+    assert tables == tables_ref and list(layers.values()) == layers_ref
+
+
 def test_serve_listens_on_loopback_only(cloth_btfz, tmp_path):
     """`mi-btf serve` with no --host: the listening socket is bound to 127.0.0.1
     (read from /proc/net/tcp, the kernel's own table), and it serves the file."""
@@ -457,8 +478,8 @@ def test_serve_listens_on_loopback_only(cloth_btfz, tmp_path):
         port = s.getsockname()[1]
     root = Path(__file__).resolve().parent.parent
     proc = subprocess.Popen([sys.executable, "-m", "mi_btf.cli", "serve", str(cloth_btfz), "--port", str(port)],
-                            cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                            cwd=root, env={**os.environ, "PYTHONPATH": str(root), "PYTHONUNBUFFERED": "1"},
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         listening = []
         for _ in range(100):
@@ -473,6 +494,8 @@ def test_serve_listens_on_loopback_only(cloth_btfz, tmp_path):
         import urllib.request
         body = urllib.request.urlopen(f"http://127.0.0.1:{port}/btf/{cloth_btfz.stem}", timeout=10).read()
         assert body == cloth_btfz.read_bytes()
+        assert proc.stdout.readline() == (f"serving {cloth_btfz.stem} at http://127.0.0.1:{port}/ (the three.js "
+                                          "viewer; classic WebGL2 viewer: /classic)  (Ctrl-C stops)\n")
     finally:
         proc.terminate()
         proc.wait(timeout=10)
