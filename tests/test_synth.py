@@ -282,3 +282,15 @@ def test_morton_order_visits_squares_one_after_another(h, w):
             sy, sx = y.reshape(-1, 4 ** j), x.reshape(-1, 4 ** j)
             assert ((sy.max(1) - sy.min(1) == 2 ** j - 1) & (sx.max(1) - sx.min(1) == 2 ** j - 1)).all()
             assert (sy.min(1) % 2 ** j == 0).all() and (sx.min(1) % 2 ** j == 0).all()
+
+
+def test_microgeometry_mesh_places_the_patch_by_its_matrix(variant):
+    """`to_world` moves every vertex of the patch by the affine matrix (the compare card's
+    ground truth stands where the BTF card does)."""
+    import mitsuba as mi
+    from mi_btf.synth.materials import get, tile_mesh
+    m = np.array([[0.0, -2.0, 0.0, 5.0], [3.0, 0.0, 0.0, -1.0], [0.0, 0.0, 0.5, 0.25], [0, 0, 0, 1]])
+    mesh = R.microgeometry_mesh("stone", 16, copies=1, to_world=m)
+    got = np.asarray(mi.traverse(mesh)["vertex_positions"]).reshape(-1, 3)
+    v = tile_mesh(get("stone"), 16, copies=1)[0].astype(np.float64)
+    np.testing.assert_allclose(got, v @ m[:3, :3].T + m[:3, 3], atol=1e-5)
