@@ -48,6 +48,7 @@ class Subsets:
 
     def __init__(self, components: int, n_sub: int, h: int, w: int, v_count: int, lt: int, bits: int,
                  quant: str, version: int = packed.VERSION, step: float | None = None):
+        check_options(bits, quant, components)
         self.c1, self.lt, self.bits, self.quant = components + 1, lt, bits, quant
         self.version, self.step = version, step
         self.L = np.zeros((self.c1, n_sub, h, w), dtype=np.uint8 if bits == 8 else np.uint16)

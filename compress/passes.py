@@ -221,22 +221,21 @@ def reads(p: Pass) -> int:
     return p.weight if p.reader is None else len(p.views)
 
 
-def run_serial(job: Job, tick: Callable[[int], None] | None = None):
+def run_serial(job: Job):
     """Run `job` in this process, view after view, reducing as results arrive."""
-    tick = tick or (lambda n: None)
     with one_blas_thread():
-        return _run_serial(job, tick)
+        return _run_serial(job)
 
 
-def _run_serial(job, tick):
+def _run_serial(job):
     try:
-        return _serial_rounds(job, tick)
+        return _serial_rounds(job)
     except BaseException:
         job.close()
         raise
 
 
-def _serial_rounds(job, tick):
+def _serial_rounds(job):
     try:
         req = next(job)
         while True:
@@ -249,7 +248,6 @@ def _serial_rounds(job, tick):
                         outs.append(out)
                     else:
                         acc = out if acc is None else p.reduce(acc, out)
-                    tick(reads(p) if p.reader is None else 1)
                 got.append(outs if p.reduce is None else acc)
             req = job.send(got)
     except StopIteration as e:

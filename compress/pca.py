@@ -107,14 +107,13 @@ def exact_job(reader, views, k: int, stats: bool = False):
 
 
 def pca_randomized(get_block: Callable[[int], np.ndarray], widths: list[int], k: int,
-                   oversample: int = 8, power_iters: int = 2, seed: int = 0,
-                   tick: Callable[[int], None] | None = None):
+                   oversample: int = 8, power_iters: int = 2, seed: int = 0):
     """:func:`randomized_job` run in this process over the column blocks ``get_block(j)``
     ((rows, widths[j]) float32, all widths equal)."""
     from .passes import run_serial
     rows = get_block(0).shape[0]
     return run_serial(randomized_job(get_block, range(len(widths)), rows, widths[0], k, oversample,
-                                     power_iters, seed), tick)
+                                     power_iters, seed))
 
 
 def passes(method: str, power_iters: int) -> int:

@@ -177,3 +177,18 @@ def launch_chromium(playwright):
     return playwright.chromium.launch(executable_path="/usr/bin/chromium",
                                       args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                                             "--ignore-gpu-blocklist"])
+
+
+@pytest.fixture
+def finished_bars(monkeypatch):
+    """[(desc, n, total)] of every tqdm bar as it closes (n counts only where the bar is shown)."""
+    import tqdm
+    seen, real = [], tqdm.tqdm.close
+
+    def close(self):
+        if not getattr(self, "_seen_closed", False):
+            self._seen_closed = True
+            seen.append((self.desc, self.n, self.total))
+        real(self)
+    monkeypatch.setattr(tqdm.tqdm, "close", close)
+    return seen

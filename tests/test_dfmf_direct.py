@@ -61,6 +61,13 @@ def test_direct_equals_import_then_compress(tmp_path, cloth_raw, cosine):
     assert m_direct["source"]["conversion"] == "from the factors"
 
 
+def test_direct_compression_counts_its_steps(tmp_path, cloth_raw, finished_bars):
+    """The direct path's bar counts one step per subset and one per view and ends full."""
+    btf = write_bonn_btf(cloth_raw, tmp_path / "c.btf", components=4, progress=False)
+    compress_dfmf_file(btf, tmp_path / "d.btfz", components=2, subset_size=3, progress=True)
+    assert ("compress c.btf", 27 + 81, 27 + 81) in finished_bars, finished_bars
+
+
 def test_colour_model_11_is_refused(tmp_path):
     d = sampling.directions("ubo2003")[:9]
     rng = np.random.default_rng(0)

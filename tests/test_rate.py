@@ -1,5 +1,7 @@
 """Rate control (compress/rate.py, docs/format.md §3.8): byte and PSNR targets, the predicted
 error against the measured one, the layout of subsets with fewer components."""
+import re
+
 import numpy as np
 import pytest
 
@@ -25,6 +27,22 @@ def _seed_file(raw, out):
     meta = compress_file(raw, out, subset_size=3, components=8, method="exact", quant="seed", version=1,
                          progress=False)
     return out.stat().st_size, meta["error_report"]["psnr_db"]
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_seed_quantization_is_the_documented_fixed_range(low_rank_raw, tmp_path, version):
+    """quantization "seed" (docs/format.md §3): the mean layer over [0, 1] and 10·U over
+    [−1, 1] in every subset, i.e. L_range (offset, scale) = (0, 1), then (−0.1, 0.2); the
+    stored codes decode to those ranges."""
+    from mi_btf.packed import read_packed
+    compress_file(low_rank_raw, tmp_path / "s.btfz", subset_size=3, components=4, quant="seed", version=version,
+                  progress=False)
+    p = read_packed(tmp_path / "s.btfz")
+    assert p.meta["quantization"] == "seed"
+    want = np.broadcast_to(np.array([[0.0, 1.0]] + [[-0.1, 0.2]] * 4, np.float32)[:, None], p.L_range.shape)
+    assert np.array_equal(p.L_range, want)
+    lay = p.layers()
+    assert lay[0].min() >= 0 and lay[0].max() <= 1 and lay[1:].min() >= -0.1 - 1e-7 and lay[1:].max() <= 0.1 + 1e-7
 
 
 def test_bytes_target_fits_and_beats_the_seed_configuration(noisy_raw, tmp_path):
@@ -111,3 +129,20 @@ def test_cli_refuses_targets_it_cannot_honour(tmp_path, noisy_raw, capsys):
                  "--format-version", "1", "-q"]) == 2
     assert "write version-2 files" in capsys.readouterr().err
     assert not (tmp_path / "b.btfz").exists()
+
+
+def test_options_a_packed_file_cannot_hold_are_refused(low_rank_raw, tmp_path):
+    """Bit depths other than 8 / 16, an unknown quantization and a negative component count
+    are refused before anything is read, by compress and by the tensors it fills alike."""
+    from compress.encoder import Subsets
+    for kw, message in (({"bits": 12}, "bits must be 8 or 16, not 12"),
+                        ({"quant": "log"}, "quant must be one of ('layer', 'seed'), not 'log'"),
+                        ({"components": -1}, "components must be >= 0")):
+        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+            compress_file(low_rank_raw, tmp_path / "x.btfz", progress=False, **kw)
+        args = {"components": 2, "bits": 8, "quant": "layer", **kw}
+        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+            Subsets(args["components"], 3, 4, 4, 9, 9, args["bits"], args["quant"])
+    with pytest.raises(ValueError, match="not None"):
+        Subsets(2, 3, 4, 4, 9, 9, 8, None)
+    assert not (tmp_path / "x.btfz").exists()

@@ -280,6 +280,15 @@ def test_zip_batch_import_is_hidden_beside_the_output_and_removed(tmp_path, monk
     assert not seen[0].parent.exists() and sorted(p.name for p in out.parent.iterdir()) == ["tiny.btfz"]
 
 
+@pytest.mark.parametrize("kw", [{}, {"method": "exact"}, {"target_bytes": 60000}], ids=["randomized", "exact", "rate"])
+def test_the_progress_bar_ends_full(tmp_path, stores, finished_bars, kw):
+    """Every view read the bar announced is counted, no more: it closes at n == total > 0."""
+    from compress import compress_file
+    compress_file(stores["npy", "none"], tmp_path / "p.btfz", subset_size=9, components=2, progress=True, **kw)
+    bars = [b for b in finished_bars if b[0] == "compress"]
+    assert len(bars) == 1 and bars[0][1] == bars[0][2] > 0, finished_bars
+
+
 def test_compression_shows_progress_in_views(tmp_path, stores, capsys):
     from compress import compress_file
     compress_file(stores["npy", "none"], tmp_path / "p.btfz", subset_size=9, components=2, progress=True)
