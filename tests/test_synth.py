@@ -179,6 +179,24 @@ def test_periodic_trace_equals_a_trace_through_a_large_patch(variant, name):
     dp = rp - p
     dp[:, :2] -= np.round(dp[:, :2])
     assert np.abs(dp[reach]).max() < 2e-5
+    # rays leaving those hits upwards (as bounces do), 60-88° from the zenith: the same first
+    # hit, and none where the reference escapes above the patch
+    start = (rp + np.asarray(ref.n.numpy()).reshape(3, -1).T * R.EPS)[reach]
+    start[:, :2] -= np.floor(start[:, :2])
+    m = len(start)
+    th, ph = np.radians(rng.uniform(60, 88, m)), rng.uniform(0, 2 * np.pi, m)
+    d = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
+    o = mi.Point3f(*(mi.Float(start[:, k]) for k in range(3)))
+    dv = mi.Vector3f(*(mi.Float(d[:, k]) for k in range(3)))
+    p, hit = _wrapped_hits(*R._trace_periodic(R.build_scene(name, 32).scene, o, dv, mi.Bool(True)))
+    up = big.ray_intersect(mi.Ray3f(o, dv))
+    rp, rhit = _wrapped_hits(up, up.is_valid())
+    near = rhit & (np.abs(rp[:, :2] - start[:, :2]).max(1) < 4.9)
+    assert 0.05 < near.mean() < 0.95 and not (rhit & ~near).any()          # some hit, some escape
+    assert hit[near].all() and not hit[~rhit].any(), (int((~hit[near]).sum()), int(hit[~rhit].sum()))
+    dp = rp - p
+    dp[:, :2] -= np.round(dp[:, :2])
+    assert np.abs(dp[near]).max() < 2e-5
 
 
 def test_primary_rays_that_slip_through_an_edge_are_retried(variant, ubo):
@@ -289,8 +307,26 @@ def test_microgeometry_mesh_places_the_patch_by_its_matrix(variant):
     ground truth stands where the BTF card does)."""
     import mitsuba as mi
     from mi_btf.synth.materials import get, tile_mesh
-    m = np.array([[0.0, -2.0, 0.0, 5.0], [3.0, 0.0, 0.0, -1.0], [0.0, 0.0, 0.5, 0.25], [0, 0, 0, 1]])
+    m = np.array([[0.1, -2.3, 0.0, 5.7], [3.1, 0.3, 0.0, -1.3], [0.0, 0.0, 0.47, 0.25], [0, 0, 0, 1]], np.float32)
     mesh = R.microgeometry_mesh("stone", 16, copies=1, to_world=m)
     got = np.asarray(mi.traverse(mesh)["vertex_positions"]).reshape(-1, 3)
-    v = tile_mesh(get("stone"), 16, copies=1)[0].astype(np.float64)
-    np.testing.assert_allclose(got, v @ m[:3, :3].T + m[:3, 3], atol=1e-5)
+    v, m64 = tile_mesh(get("stone"), 16, copies=1)[0].astype(np.float64), m.astype(np.float64)
+    assert np.array_equal(got, (v @ m64[:3, :3].T + m64[:3, 3]).astype(np.float32))   # in float64, then rounded
+
+
+def test_a_new_view_compiles_no_new_kernel(variant, ubo):
+    """The view direction enters the primary-ray kernel as an opaque value, not a constant
+    baked into it: twelve views reuse a handful of kernels (2–4 variants are seen in one
+    process) instead of compiling one each."""
+    import drjit as dr
+    ss = R.build_scene("stone", 16)
+    seen = set()
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        for v in ubo[::7]:
+            R._primary(ss.scene, v, 8, 8, 1, np.random.default_rng(0))
+            seen.add(tuple(k["hash"] for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT))
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(ubo[::7]) == 12 and len(seen) <= 6, len(seen)

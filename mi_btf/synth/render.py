@@ -125,7 +125,7 @@ def _trace_periodic(scene, o, d, active):
         t_side = 0.999 / lat
         t_top = dr.select(up, (TOP - o.z) / dr.maximum(d.z, 1e-6), dr.inf)
         tmax = dr.minimum(t_side, t_top)
-        ray = mi.Ray3f(o, d, tmax)
+        ray = mi.Ray3f(mi.Ray3f(o, d), tmax)          # (o, d, x) would set the time, not maxt
         s = scene.ray_intersect(ray, active & ~hit)
         new = active & ~hit & s.is_valid()
         si = dr.select(new, s, si)
@@ -207,7 +207,7 @@ def _direct_all_lights(scene, si, valid, lights, weight=None):
         ok &= dr.dot(s.n, ld) > 0                 # geometric normal must face the light
         o = _wrap(s.p) + s.n * EPS
         tmax = (TOP - o.z) / ld.z
-        ok &= ~scene.ray_test(mi.Ray3f(o, ld, tmax), ok)
+        ok &= ~scene.ray_test(mi.Ray3f(mi.Ray3f(o, ld), tmax), ok)
         bsdf = s.bsdf()
         val = bsdf.eval(ctx, s, s.to_local(ld), ok)
         if weight is not None:
