@@ -287,9 +287,21 @@ def test_cli_compress_and_info(tmp_path, low_rank_raw, capsys):
     # the table's numbers are the file's error report and byte ranges, read independently
     p = packed.read_packed(out)
     assert f"{out}: {out.stat().st_size} bytes" in text
-    for k, row in enumerate(p.meta["error_report"]["prefix"]):
+    rep = p.meta["error_report"]
+    assert re.search(r"^components +RMSE +rel\. RMSE +PSNR$", text, re.M)
+    for k, row in enumerate(rep["prefix"]):
         line = next(ln for ln in text.splitlines() if ln.split()[:1] == [str(k)])
-        assert float(line.split()[1]) == pytest.approx(row["rmse"], rel=1e-3), k
+        _, rmse, rel, db = line.split()
+        assert float(rmse) == pytest.approx(row["rmse"], rel=1e-3), k
+        assert rel.endswith("%") and float(rel[:-1]) == pytest.approx(row["rel_rmse_pct"], abs=0.006), k
+        assert db == "exact" if row["psnr_db"] is None else float(db.removesuffix("dB")) == pytest.approx(
+            row["psnr_db"], abs=0.006), k
+    m = re.search(r"^payload ([\d.]+) MB \(L ([\d.]+), R ([\d.]+), tables ([\d.]+)\); ratio ([\d.]+):1 vs "
+                  r"float32 raw, ([\d.]+):1 vs 8-bit raw$", text, re.M)
+    b = rep["bytes"]
+    assert [float(x) for x in m.groups()] == pytest.approx(
+        [b["payload"] / 1e6, b["L"] / 1e6, b["R"] / 1e6, b["tables"] / 1e6, rep["ratio_float32"],
+         rep["ratio_uint8"]], abs=0.051)
     for name, (b, e) in p.offsets.items():
         assert f"{b}..{e}" in text and f"({e - b} bytes)" in text, name
     assert main(["info", str(tmp_path / "missing.btfz")]) == 2
