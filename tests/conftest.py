@@ -188,7 +188,7 @@ def finished_bars(monkeypatch):
     def close(self):
         if not getattr(self, "_seen_closed", False):
             self._seen_closed = True
-            seen.append((self.desc, self.n, self.total))
+            seen.append((getattr(self, "desc", None), self.n, self.total))      # a disabled bar has no desc
         real(self)
     monkeypatch.setattr(tqdm.tqdm, "close", close)
     return seen

@@ -289,6 +289,24 @@ def test_the_progress_bar_ends_full(tmp_path, stores, finished_bars, kw):
     assert len(bars) == 1 and bars[0][1] == bars[0][2] > 0, finished_bars
 
 
+def test_one_bar_for_many_inputs_ends_full(tmp_path, stores, finished_bars):
+    """compress_files over a raw folder, a DFMF file and a UBO2003 zip: one bar, whose total
+    grows as each input announces its reads (a DFMF conversion counts its views, the zip's
+    import one step), ends with every announced read counted."""
+    from compress.encoder import compress_files
+    from mi_btf.formats import write_bonn_btf, write_ubo2003
+    src = stores["npy", "none"]
+    btf = write_bonn_btf(src, tmp_path / "d.btf", components=4, progress=False)
+    zp = write_ubo2003(src, tmp_path / "z.zip", progress=False)
+    compress_files([src, btf, zp], [tmp_path / f"{n}.btfz" for n in "abc"], subset_size=9, components=2,
+                   progress=True)
+    bars = [b for b in finished_bars if b[0] == "compress"]
+    # a raw: 5 passes over its 81 views (randomized PCA: start, 2 power iterations, projection;
+    # then the error report); the DFMF file: its 81 views; the zip: its import, then as a raw
+    n = 5 * 81 + 81 + 1 + 5 * 81
+    assert bars == [("compress", n, n)], finished_bars
+
+
 def test_compression_shows_progress_in_views(tmp_path, stores, capsys):
     from compress import compress_file
     compress_file(stores["npy", "none"], tmp_path / "p.btfz", subset_size=9, components=2, progress=True)
