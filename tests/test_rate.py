@@ -146,3 +146,31 @@ def test_options_a_packed_file_cannot_hold_are_refused(low_rank_raw, tmp_path):
     with pytest.raises(ValueError, match="not None"):
         Subsets(2, 3, 4, 4, 9, 9, 8, None)
     assert not (tmp_path / "x.btfz").exists()
+
+
+def test_targets_that_cannot_be_met_are_refused_word_for_word(low_rank_raw, tmp_path):
+    """Both targets at once, a byte target below what the mean layers need, a target for a
+    DFMF file (converted from its factors at a fixed C) and more views per subset than the
+    input has: each one error, naming the input where there is one; nothing written."""
+    from compress.encoder import compress_files
+    from mi_btf.formats import write_bonn_btf
+    btf = write_bonn_btf(low_rank_raw, tmp_path / "d.btf", components=2, progress=False)
+    cases = [
+        (lambda: compress_file(low_rank_raw, tmp_path / "x.btfz", target_bytes=10 ** 6, target_psnr=40,
+                               progress=False), "give --bytes or --psnr, not both"),
+        (lambda: compress_file(low_rank_raw, tmp_path / "x.btfz", target_bytes=100, progress=False),
+         "no configuration fits in 100 bytes: the mean layers alone need more"),
+        (lambda: compress_files([btf], [tmp_path / "x.btfz"], target_psnr=40, progress=False),
+         f"{btf}: --bytes and --psnr need a raw BTF; a DFMF file converts from its factors at a fixed "
+         "--components (or import it with 'mi-btf import' first)"),
+        (lambda: compress_files([low_rank_raw], [tmp_path / "x.btfz"], subset_size=82, progress=False),
+         f"--subset 82: {low_rank_raw} has only 81 views (use 1..81 or 'all')"),
+        (lambda: compress_files([btf], [tmp_path / "x.btfz"], subset_size=90, progress=False),
+         f"--subset 90: {btf} has only 81 views (use 1..81 or 'all')"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+            call()
+        assert not (tmp_path / "x.btfz").exists()
+    meta = compress_files([btf], [tmp_path / "all.btfz"], subset_size="all", components=2, progress=False)[0]
+    assert meta["subset_size"] == 81 and packed.read_packed(tmp_path / "all.btfz").L.shape[1] == 1
