@@ -168,9 +168,37 @@ def test_targets_that_cannot_be_met_are_refused_word_for_word(low_rank_raw, tmp_
         (lambda: compress_files([btf], [tmp_path / "x.btfz"], subset_size=90, progress=False),
          f"--subset 90: {btf} has only 81 views (use 1..81 or 'all')"),
     ]
+    for kw, message in (({"method": "svd"}, "method must be one of ('randomized', 'exact'), not 'svd'"),
+                        ({"version": 3}, "format version must be one of (1, 2), not 3"),
+                        ({"version": 1, "target_bytes": 10 ** 5},
+                         "--bytes and --psnr write version-2 files with quant 'layer'"),
+                        ({"quant": "seed", "target_psnr": 30}, "--bytes and --psnr write version-2 files with quant "
+                                                               "'layer'")):
+        cases.append((lambda kw=kw: compress_file(low_rank_raw, tmp_path / "x.btfz", progress=False, **kw), message))
     for call, message in cases:
         with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
             call()
         assert not (tmp_path / "x.btfz").exists()
     meta = compress_files([btf], [tmp_path / "all.btfz"], subset_size="all", components=2, progress=False)[0]
     assert meta["subset_size"] == 81 and packed.read_packed(tmp_path / "all.btfz").L.shape[1] == 1
+
+
+def test_metadata_records_the_options(low_rank_raw, tmp_path):
+    """docs/format.md §3: the metadata holds the sizes and the options the file was made
+    with, and the error report's counts and ratios follow from the raw and the file."""
+    meta = compress_file(low_rank_raw, tmp_path / "m.btfz", subset_size=7, components=3, bits=16, power_iters=3,
+                         oversample=5, seed=11, progress=False)
+    raw = rawm.open_raw(low_rank_raw)
+    v, lt, h, w = raw.shape
+    assert {k: meta[k] for k in ("version", "height", "width", "views", "lights", "components", "subsets",
+                                 "subset_size", "bits", "quantization")} == {
+        "version": 2, "height": h, "width": w, "views": v, "lights": lt, "components": 3, "subsets": -(-v // 7),
+        "subset_size": 7, "bits": 16, "quantization": "layer"}
+    assert meta["encoder"] == {"method": "randomized", "power_iters": 3, "oversample": 5, "seed": 11}
+    assert meta["source"]["raw"] == low_rank_raw.name
+    rep = meta["error_report"]
+    assert rep["values"] == v * lt * h * w * 3 and rep["bytes"]["payload"] < (tmp_path / "m.btfz").stat().st_size
+    assert rep["ratio_float32"] == pytest.approx(4 * rep["values"] / rep["bytes"]["payload"])
+    assert rep["ratio_uint8"] == pytest.approx(rep["values"] / rep["bytes"]["payload"])
+    assert rep["bytes"]["tables"] == rep["bytes"]["payload"] - rep["bytes"]["L"] - rep["bytes"]["R"] > 0
+    assert packed.read_packed(tmp_path / "m.btfz").meta == meta
