@@ -3,6 +3,8 @@ writes the same bytes as the local scheduler, batch conversion equals one file a
 the passes agree with the serial driver."""
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from compress import compress_file
 from compress.dfmf import compress_dfmf_file
@@ -141,3 +143,48 @@ def test_dask_passes_agree_with_the_serial_driver(cloth_raw):
     exact = np.linalg.svd(block - block.mean(1, keepdims=True), compute_uv=False)
     err = np.linalg.norm(block - recon) / np.linalg.norm(block - block.mean(1, keepdims=True))
     assert err < 1.02 * np.sqrt(np.sum(exact[6:] ** 2) / np.sum(exact ** 2))   # near the optimal rank-6 error
+
+
+@given(st.lists(st.integers(1, 40), max_size=30), st.integers(1, 60))
+def test_waves_are_greedy_consecutive_groups_within_the_limit(sizes, limit):
+    """waves(sizes, limit) cuts 0 .. n−1 into consecutive groups, each summing to at most
+    `limit` unless it is a single item, each as long as it can be (the next item would not fit)."""
+    from compress.passes import waves
+    groups = waves(sizes, limit)
+    assert [i for g in groups for i in g] == list(range(len(sizes))) and all(groups)
+    for a, g in enumerate(groups):
+        total = sum(sizes[i] for i in g)
+        assert total <= limit or len(g) == 1
+        if a + 1 < len(groups):
+            assert total + sizes[groups[a + 1][0]] > limit
+
+
+def test_lockstep_runs_jobs_side_by_side_and_closes_them():
+    """lockstep yields every job's passes of a round together, in job order, hands each job
+    its own results and returns their values in order; on a failure every job is closed."""
+    from compress.passes import lockstep
+    closed = []
+
+    def job(name, rounds):
+        try:
+            total = 0
+            for r in range(rounds):
+                got = yield [f"{name}{r}a", f"{name}{r}b"]
+                assert got == [f"{name}{r}a!", f"{name}{r}b!"]
+                total += 1
+            return (name, total)
+        finally:
+            closed.append(name)
+
+    lk = lockstep([job("x", 2), job("y", 1), job("z", 0)])
+    assert next(lk) == ["x0a", "x0b", "y0a", "y0b"]
+    assert lk.send(["x0a!", "x0b!", "y0a!", "y0b!"]) == ["x1a", "x1b"]
+    with pytest.raises(StopIteration) as e:
+        lk.send(["x1a!", "x1b!"])
+    assert e.value.value == [("x", 2), ("y", 1), ("z", 0)]
+    closed.clear()
+    lk = lockstep([job("p", 3), job("q", 3)])
+    next(lk)
+    with pytest.raises(ValueError):
+        lk.throw(ValueError("a worker died"))
+    assert sorted(closed) == ["p", "q"]
