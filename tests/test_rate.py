@@ -120,6 +120,64 @@ def test_quantize_step_uses_one_step_from_a_multiple():
     assert scale[2] == pytest.approx(np.ptp(layers[2]), rel=1e-6)       # 30 / 0.002 levels: its own range
 
 
+@pytest.mark.parametrize("bits", [8, 16])
+def test_quantize_layers_within_half_a_level(bits):
+    """Per-layer ranges: offset = min, scale = max − min; every value decodes (the decoders'
+    formula, dequantize_layers) within half a level, scale / (2 (2^bits − 1)), the extremes
+    exactly to the codes 0 and 2^bits − 1; a constant layer gets scale 0 and decodes exactly.
+    Fixed ranges clamp what lies outside them."""
+    from compress.quantize import dequantize_layers, quantize_layers
+    qmax = (1 << bits) - 1
+    x = np.random.default_rng(bits).normal(size=(3, 4000)) * [[1.0], [0.01], [0.0]] + [[0.5], [-2.0], [0.3]]
+    q, rng = quantize_layers(x, bits)
+    assert q.dtype == (np.uint8 if bits == 8 else np.uint16) and rng.dtype == np.float32
+    np.testing.assert_array_equal(rng, np.stack([x.min(1), np.ptp(x, 1)], 1).astype(np.float32))
+    assert (q[:2].min(1) == 0).all() and (q[:2].max(1) == qmax).all() and not q[2].any()
+    back = dequantize_layers(q, rng, bits).astype(np.float64)
+    half = rng[:, 1].astype(np.float64) / (2 * qmax)
+    assert (np.abs(back - x).max(1) <= half * (1 + 1e-3) + 1e-6 * np.abs(x).max(1)).all()
+    assert np.array_equal(back[2], np.full(4000, np.float32(0.3)))
+    fixed = np.array([[0.0, 1.0]] * 3, np.float32)
+    qf, _ = quantize_layers(np.array([[-0.5, 0.25, 2.0]] * 3), bits, fixed)
+    assert qf[0].tolist() == [0, round(0.25 * qmax), qmax]
+
+
+def test_quantize_r_per_slice_and_with_a_step():
+    """R rows per (component, view) slice: 256 levels over [min, max] (or `levels` + 1 of them,
+    codes 0 .. levels), within half a level; with a step, that step where 255 levels of it
+    cover the slice, else the slice's own range; a constant slice gets scale 0."""
+    from compress.quantize import quantize_r
+    from mi_btf.packed import dequantize_r
+    r = np.random.default_rng(4).normal(size=(3, 5, 60)) * np.array([1.0, 0.1, 0.0])[:, None, None]
+    q, rr = quantize_r(r)
+    assert q.dtype == np.uint8 and rr.shape == (3, 5, 2)
+    np.testing.assert_array_equal(rr[..., 0], r.min(2).astype(np.float32))
+    np.testing.assert_allclose(rr[..., 1], np.ptp(r, 2), rtol=1e-6)
+    back = dequantize_r(q.reshape(3, 5, 20, 3), rr).astype(np.float64).reshape(r.shape)
+    tol = (np.ptp(r, 2) / 510)[..., None] * 1.01 + 2e-3 * np.abs(r).max()          # + float16 rounding
+    assert (np.abs(back - r) <= tol).all()
+    q15, rr15 = quantize_r(r, levels=15)                                          # codes 0 .. 15 of span / 15
+    assert q15[:2].max() == 15 and q15[:2].min() == 0
+    np.testing.assert_allclose(rr15[..., 1], rr[..., 1] * 17, rtol=1e-6)
+    back15 = dequantize_r(q15.reshape(3, 5, 20, 3), rr15).astype(np.float64).reshape(r.shape)
+    assert (np.abs(back15 - r) <= (np.ptp(r, 2) / 30)[..., None] * 1.01 + 2e-3 * np.abs(r).max()).all()
+    qs, rs = quantize_r(r, step=np.array([1e-3, 0.05, 0.1]))
+    np.testing.assert_allclose(rs[0, :, 1], np.ptp(r[0], 1), rtol=1e-6)            # 1e-3 · 255 < span
+    np.testing.assert_allclose(rs[1, :, 1], 255 * 0.05, rtol=1e-6)                 # the step, 255 of it
+    assert not rs[2, :, 1].any() and not qs[2].any()                               # a constant slice
+
+
+def test_split_seed_moves_sigma_into_r():
+    """The seed's split: L = [m | U] with unit columns, R = [1; ΣVᵀ]; the product is kept."""
+    from compress.quantize import split_seed
+    rng = np.random.default_rng(5)
+    us, vt = rng.normal(size=(50, 4)) * [3.0, 1.0, 0.2, 0.0], rng.normal(size=(4, 30))
+    u, svt = split_seed(None, us, vt)
+    np.testing.assert_allclose(np.linalg.norm(u[:, :3], axis=0), 1.0)
+    assert not u[:, 3].any() and not svt[3].any()
+    np.testing.assert_allclose(u @ svt, us @ vt, atol=1e-12)
+
+
 def test_cli_refuses_targets_it_cannot_honour(tmp_path, noisy_raw, capsys):
     from mi_btf.cli import main
     with pytest.raises(SystemExit) as e:
