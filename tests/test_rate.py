@@ -260,3 +260,23 @@ def test_metadata_records_the_options(low_rank_raw, tmp_path):
     assert rep["ratio_uint8"] == pytest.approx(rep["values"] / rep["bytes"]["payload"])
     assert rep["bytes"]["tables"] == rep["bytes"]["payload"] - rep["bytes"]["L"] - rep["bytes"]["R"] > 0
     assert packed.read_packed(tmp_path / "m.btfz").meta == meta
+
+
+def test_entropy_bits_is_shannons():
+    """Order-0 entropy in bits per value, against scipy's: a uniform 16-symbol source 4 bits,
+    a constant one 0, a skewed one what scipy.stats.entropy says (base 2)."""
+    from scipy.stats import entropy
+    from compress.rate import entropy_bits
+    rng = np.random.default_rng(2)
+    q = rng.choice(40, size=(7, 999), p=np.arange(1, 41) / 820.0)
+    assert entropy_bits(q) == pytest.approx(entropy(np.bincount(q.ravel()), base=2), rel=1e-12)
+    assert entropy_bits(np.arange(16).repeat(3)) == pytest.approx(4.0) and entropy_bits(np.full(9, 3)) == 0.0
+
+
+def test_r_steps_balance_r_against_l():
+    """R step of component j = R_SCALE · Δ / σ_j (the rate model of compress.rate); σ_j = 0 stays finite."""
+    from compress.rate import R_SCALE, r_steps
+    sigma2 = np.array([0.0, 4.0, 0.25, 1e-310])
+    got = r_steps(sigma2, 0.01)
+    np.testing.assert_allclose(got[1:3], R_SCALE * 0.01 / np.array([2.0, 0.5]))
+    assert np.isfinite(got).all() and got[3] == pytest.approx(R_SCALE * 0.01 / 1e-150)
