@@ -303,3 +303,32 @@ def test_import_export_cli(small_raw, tmp_path, capsys):
     assert main(["import", str(tmp_path / "c.btf"), "-o", str(tmp_path / "c.raw"), "-q"]) == 0
     assert "81 views x 81 lights" in capsys.readouterr().out
     assert main(["import", str(tmp_path / "nope.btf"), "-o", str(tmp_path / "n.raw")]) == 2
+
+
+def test_bad_reader_and_writer_options_are_refused_word_for_word(small_raw, tmp_path):
+    """Options outside what the formats define: one ValueError each, before anything is read
+    or written."""
+    z = write_ubo2003(small_raw, tmp_path / "m.zip", progress=False)
+    cases = [
+        (lambda: read_ubo2003(z, tmp_path / "o.raw", order="grb", progress=False),
+         "channel order must be 'rgb' or 'bgr', not 'grb'"),
+        (lambda: read_ubo2003(z, tmp_path / "o.raw", gamma=0.0, progress=False), "gamma must be a number in (0, 10], not 0.0"),
+        (lambda: read_ubo2003(z, tmp_path / "o.raw", gamma=float("nan"), progress=False),
+         "gamma must be a number in (0, 10], not nan"),
+        (lambda: read_ubo2003(z, tmp_path / "o.raw", gamma=10.5, progress=False), "gamma must be a number in (0, 10], not 10.5"),
+        (lambda: read_ubo2003(z, tmp_path / "o.raw", scale=-1.0, progress=False), "scale must be a finite number > 0, not -1.0"),
+        (lambda: read_ubo2003(z, tmp_path / "o.raw", scale=float("inf"), progress=False),
+         "scale must be a finite number > 0, not inf"),
+        (lambda: write_bonn_btf(small_raw, tmp_path / "o.btf", scalar_size=3, progress=False),
+         "scalar_size must be 2, 4 or 8"),
+        (lambda: write_bonn_btf(small_raw, tmp_path / "o.btf", colour_model=3, progress=False),
+         "colour model must be 0 (RGB) or 11 (log-Y, U/Y, V/Y)"),
+        (lambda: write_bonn_btf(small_raw, tmp_path / "o.btf", colour_model=11, refine_iters=-1, progress=False),
+         "refine_iters must be >= 0"),
+    ]
+    for call, message in cases:
+        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+            call()
+    assert not (tmp_path / "o.raw").exists() and not (tmp_path / "o.btf").exists()
+    # the boundary values are taken
+    assert rawm.open_raw(read_ubo2003(z, tmp_path / "g10.raw", gamma=10.0, progress=False)).shape[0] == 81
