@@ -298,10 +298,30 @@ def test_dfmf_bad_files(tmp_path, small_raw):
 
 
 def test_import_export_cli(small_raw, tmp_path, capsys):
+    """export and import as a user runs them: each option reaches the file, one line each."""
     from mi_btf.cli import main
-    assert main(["export", str(small_raw), "--to", "dfmf", "-o", str(tmp_path / "c.btf"), "-C", "8", "-q"]) == 0
-    assert main(["import", str(tmp_path / "c.btf"), "-o", str(tmp_path / "c.raw"), "-q"]) == 0
-    assert "81 views x 81 lights" in capsys.readouterr().out
+    c, z = tmp_path / "c.btf", tmp_path / "z.zip"
+    assert main(["export", str(small_raw), "--to", "dfmf", "-o", str(c), "-C", "8", "--colour-model", "11",
+                 "--fit-iters", "0", "-q"]) == 0
+    assert main(["export", str(small_raw), "--to", "ubo2003", "-o", str(z), "--gamma", "1.8", "--order", "bgr",
+                 "-q"]) == 0
+    assert capsys.readouterr().out.splitlines() == [f"wrote {c} ({c.stat().st_size / 1e6:.2f} MB)",
+                                                    f"wrote {z} ({z.stat().st_size / 1e6:.2f} MB)"]
+    hd = read_header(c)
+    assert hd["colour_model"] == 11 and [f["k"] for f in hd["factors"]] == [8, 8, 8]
+    with zipfile.ZipFile(z) as zf:
+        assert {k: v for k, v in json.loads(zf.read("mi-btf.json")).items() if k != "scale"} == {
+            "gamma": 1.8, "order": "bgr"}
+    assert main(["import", str(c), "-o", str(tmp_path / "c.raw"), "-q"]) == 0
+    assert main(["import", str(z), "-o", str(tmp_path / "z.raw"), "--gamma", "1.8", "--order", "bgr",
+                 "--store", "npy", "-q"]) == 0
+    assert capsys.readouterr().out.splitlines() == [f"wrote {tmp_path / 'c.raw'}: 81 views x 81 lights, 5x6 texels",
+                                                    f"wrote {tmp_path / 'z.raw'}: 81 views x 81 lights, 5x6 texels"]
+    back = rawm.open_raw(tmp_path / "z.raw")
+    assert back.meta["source"]["gamma"] == 1.8 and back.meta["source"]["order"] == "bgr"
+    assert (tmp_path / "z.raw" / "values.npy").is_file()
+    src = rawm.open_raw(small_raw).array()
+    assert np.abs(back.array() - src).max() < 0.06 * src.max()         # the same gamma and order both ways
     assert main(["import", str(tmp_path / "nope.btf"), "-o", str(tmp_path / "n.raw")]) == 2
 
 
