@@ -409,35 +409,49 @@ def _central_field(data, offset, value: bytes, entry=0):
 
 
 def _zip_cases():
-    """name -> (function making the zip's bytes, expected message)."""
+    """name -> (function making the zip's bytes, regex of the whole message after the path).
+    Where the words come from Python's zipfile (bad names, methods, versions), only mi-btf's
+    own part is spelled out."""
     base = fuzzing.corpus("zip")
     bad_name = base.replace(b"tl000 pl000 tv000 pv000", b"tl000 pl000 tv000 pv\xff\xfe0")
+    e = re.escape
+    first = e("entry '00000 tl000 pl000 tv000 pv000.jpg'")
     return {
         "bad UTF-8 name flagged UTF-8": (lambda: _central_field(bad_name, 8, struct.pack("<H", 0x800), entry=1),
-                                         "not a readable zip file|cannot be read|not a JPEG"),
+                                         r"not a readable zip file \(UnicodeDecodeError: .*\)"),
         "unknown compression method": (lambda: _central_field(base, 10, struct.pack("<H", 99), entry=1),
-                                       "cannot be read|not a readable zip"),
+                                       first + r" cannot be read \(NotImplementedError: .*\)"),
         "zip version 99": (lambda: _central_field(base, 6, struct.pack("<H", 99 * 10), entry=0),
-                           "not a readable zip|cannot be read"),
+                           r"not a readable zip file \(NotImplementedError: .*\)"),
         "encrypted sidecar": (lambda: _central_field(base, 8, struct.pack("<H", 1), entry=0),
-                              "mi-btf.json' cannot be read"),
+                              e("entry 'mi-btf.json' cannot be read (RuntimeError: ") + ".*encrypted.*\\)"),
         "nested sidecar": (lambda: _zip_with(_sidecar(b'{"scale": ' + b"[" * 20_000 + b"]" * 20_000 + b"}")),
-                           "mi-btf.json': the sidecar nests deeper than 32"),
+                           e("entry 'mi-btf.json': the sidecar nests deeper than 32 levels")),
         "sidecar scale NaN": (lambda: _zip_with(_sidecar(b'{"scale": NaN}')),
-                              r"the sidecar is not valid JSON \(NaN is not a JSON number\)"),
-        "sidecar scale -1": (lambda: _zip_with(_sidecar(b'{"scale": -1}')), "'scale' must be a finite number > 0"),
+                              e("entry 'mi-btf.json': the sidecar is not valid JSON (NaN is not a JSON number)")),
+        "sidecar scale -1": (lambda: _zip_with(_sidecar(b'{"scale": -1}')),
+                             e("entry 'mi-btf.json': 'scale' must be a finite number > 0, not -1")),
+        "sidecar scale true": (lambda: _zip_with(_sidecar(b'{"scale": true}')),
+                               e("entry 'mi-btf.json': 'scale' must be a finite number > 0, not True")),
         "300 MB deflated sidecar": (lambda: _zip_with(_sidecar(b'{"scale": 1, "p": "' + b" " * (300 << 20) + b'"}'),
-                                              method=zipfile.ZIP_DEFLATED), "mi-btf.json' claims"),
-        "PNG under a .jpg name": (lambda: _zip_with(_first_image(lambda: _image("PNG"))), "is not a JPEG image"),
-        "TIFF under a .jpg name": (lambda: _zip_with(_first_image(lambda: _image("TIFF"))), "is not a JPEG image"),
+                                              method=zipfile.ZIP_DEFLATED),
+                                    e("entry 'mi-btf.json' claims 314572821 bytes uncompressed; refusing more "
+                                      "than 65536")),
+        "PNG under a .jpg name": (lambda: _zip_with(_first_image(lambda: _image("PNG"))),
+                                  first + e(" is not a JPEG image (starts with b'\\x89PNG\\r\\n\\x1a\\n')")),
+        "TIFF under a .jpg name": (lambda: _zip_with(_first_image(lambda: _image("TIFF"))),
+                                   first + e(" is not a JPEG image (starts with b'II*\\x00\\x08\\x00\\x00\\x00')")),
         "9000 x 9000 JPEG first": (lambda: _zip_with(_first_image(lambda: _image("JPEG", (9000, 9000), "L"))),
-                                   "is 9000x9000 pixels; refusing more than"),
-        "fewer than 3 directions": (lambda: _zip_with(drop=("tv060", "tv030")), "need at least 3 each"),
+                                   first + e(" is 9000x9000 pixels; refusing more than 16777216")),
+        "fewer than 3 directions": (lambda: _zip_with(drop=("tv060", "tv030")),
+                                    e("1 view and 4 light directions; need at least 3 each")),
         "second image of another size": (lambda: _zip_with(lambda i, n, c: (n, _image("JPEG", (5, 3)) if i == 2
                                                                                 else c)),
-                                         "is 5x3, the others 4x3"),
+                                         e("entry '00001 tl030 pl045 tv000 pv000.jpg' is 5x3, the others 4x3")),
         "θ of 90": (lambda: _zip_with(lambda i, n, c: (n.replace("tv000", "tv090") if i == 1 else n, c)),
-                    "θ must be below 90 degrees"),
+                    e("entry '00000 tl000 pl000 tv090 pv000.jpg': θ must be below 90 degrees")),
+        "no image names": (lambda: _zip_with(lambda i, n, c: (n.replace(".jpg", ".jpe"), c)),
+                           e("no images named like '... tl000 pl000 tv030 pv030.jpg'")),
     }
 
 
@@ -446,7 +460,7 @@ def test_zip_regressions(case, tmp_path):
     make, pattern = _zip_cases()[case]
     (tmp_path / "bad.zip").write_bytes(make())
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(FormatError, match=f"bad.zip: .*({pattern})"):
+    with pytest.raises(FormatError, match=_file_then(tmp_path / "bad.zip", pattern) + "$"):
         read_ubo2003(tmp_path / "bad.zip", tmp_path / "out.raw", progress=False)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000       # KiB
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.zip"]
