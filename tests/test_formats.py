@@ -1,6 +1,7 @@
 """Bonn formats: round trips through our writers and readers, and bad files."""
 import json
 import re
+import struct
 import zipfile
 
 import numpy as np
@@ -278,18 +279,27 @@ def test_dfmf_ubo2014_sampling_without_cosine(tmp_path):
 def test_dfmf_bad_files(tmp_path, small_raw):
     btf = write_bonn_btf(small_raw, tmp_path / "g.btf", components=4, scalar_size=4, progress=False)
     data = btf.read_bytes()
+    hd = read_header(btf)
+    model_at = hd["factors"][0]["S"] - 13 - 36 - 12 - 4                # before mean, transform, channel 0
+    need = 4 * 4 * (1 + 81 * 81 + 30)
+    e = re.escape
     cases = {
-        "sig.btf": (b"!XXXX08FCR" + data[10:], "signature"),
-        "trunc.btf": (data[:-100], "truncated"),
-        "short.btf": (data[:300], "truncated"),
-        "extra.btf": (data + b"\0" * 8, "bytes after the last factor"),
+        "sig.btf": (b"!XXXX08FCR" + data[10:], e("signature b'!XXXX08FCR' is not a DFMF BTF (expected !DFMF08FCR)")),
+        "trunc.btf": (data[:-100], e(f"truncated: channel 2 needs {need} bytes at offset {hd['factors'][2]['S']}, "
+                                     f"file has {len(data) - 100}")),
+        "short.btf": (data[:300], r"truncated while reading .* \(needs \d+ bytes at offset \d+, file has 300\)"),
+        "extra.btf": (data + b"\0" * 8, e("8 bytes after the last factor")),
+        "model5.btf": (data[:model_at] + struct.pack("<i", 5) + data[model_at + 4:],
+                       e("colour model 5 is not supported (0 = RGB, 11 = log-Y, U/Y, V/Y)")),
+        "empty.btf": (b"", e("empty file")),
     }
     # a view count claiming 2^31 views must fail on the count, not allocate
     at = 10 + int.from_bytes(data[10:14], "little")
-    cases["huge.btf"] = (data[:at] + (1 << 31).to_bytes(4, "little") + data[at + 4:], "view count")
+    cases["huge.btf"] = (data[:at] + (1 << 31).to_bytes(4, "little") + data[at + 4:],
+                         e("the view count is 2147483648, outside [3, 65536]"))
     for name, (blob, msg) in cases.items():
         (tmp_path / name).write_bytes(blob)
-        with pytest.raises(FormatError, match=f"{name}: .*{msg}"):
+        with pytest.raises(FormatError, match="^" + e(f"{tmp_path / name}: ") + msg + "$"):
             read_bonn_btf(tmp_path / name, tmp_path / "o.raw", progress=False)
         assert not (tmp_path / "o.raw").exists()
     (tmp_path / "fmf.btf").write_bytes(b"!FMF12FCER" + b"\0" * 100)
