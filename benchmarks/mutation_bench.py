@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/mutation_bench.py [--modules interp packed ...] [--sample N | --sample 0]
     .venv/bin/python benchmarks/mutation_bench.py --rerun        # the survivors again, with today's tests
+    .venv/bin/python benchmarks/mutation_bench.py --modules bsdf --sample 30 --seed 4 --tag seed4
+    .venv/bin/python benchmarks/mutation_bench.py --summary      # each module's latest seeded sample
 
 mutmut (3.10) makes every mutant of every function of the listed modules (an operator, a
 constant, a comparison, a call argument changed or dropped...; 11 700 of them in the nine
@@ -253,7 +255,13 @@ def main():
                       help="keep the last run's mutants, take the current tests and other files and rerun "
                            "its survivors")
     mode.add_argument("--report-only", action="store_true", help="re-read the last run in out/mutation/")
+    mode.add_argument("--summary", action="store_true",
+                      help="one table of every module's latest seeded sample in benchmarks/results/ "
+                           "(mutation_MODULE_seedN.json) -> mutation_summary.{json,md}")
+    ap.add_argument("--tag", default="", help="suffix of the results' name (e.g. seed4)")
     args = ap.parse_args()
+    if args.summary:
+        return summary()
     equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.is_file() else []
     used, present, rows, survivors = set(), set(), [], []
     for name in args.modules:
@@ -312,7 +320,58 @@ def main():
                  for s in survivors]
     name = "mutation" if args.modules == list(MODULES) else "mutation_" + "_".join(
         m.replace("/", "_") for m in args.modules)
+    name += f"_{args.tag}" if args.tag else ""
     save(name, rows + [{"survivors": survivors, "stale": stale}], "\n".join(text))
+
+
+def summary():
+    """mutation_summary.{json,md}: per module the row of its latest seeded sample
+    (any ``mutation_*_seedN.json`` holding it, the highest N) and the survivors those samples
+    left; a survivor found equivalent after its run (``mutation_equivalent.json``) counts as
+    equivalent."""
+    import re
+    results = ROOT / "benchmarks" / "results"
+    equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.is_file() else []
+    rows, left = [], []
+    runs = [(int(m.group(1)), f, json.loads(f.read_text())) for f in sorted(results.glob("mutation_*.json"))
+            if (m := re.search(r"_seed(\d+)\.json$", f.name))]
+    for name in MODULES:
+        found = [(seed, f, data) for seed, f, data in runs if any(r.get("module") == name for r in data)]
+        if not found:
+            rows.append({"module": name, "seed": None})
+            continue
+        seed, f, data = max(found, key=lambda x: x[0])
+        row = dict(next(r for r in data if r.get("module") == name))
+        mod = {x[:-3].replace("/", ".").removesuffix(".__init__") for x in MODULES[name][0]}
+        mine = [s for s in data[-1]["survivors"] if s["module"] in mod]
+        late = [s for s in mine if any(all(e[k] == s[k] for k in ("module", "function", "minus", "plus"))
+                                       for e in equivalent)]          # found equivalent after the run
+        row["equivalent"] += len(late)
+        for s in late:
+            row["survived" if s["status"] == "survived" else "no_tests"] -= 1
+        row["score"] = 100.0 * row["killed"] / max(1, row["mutants"] - row["equivalent"])
+        lo, hi = wilson(row["killed"], row["mutants"] - row["equivalent"])
+        row["interval"] = f"{100 * lo:.0f}–{100 * hi:.0f}"
+        rows.append({**row, "seed": seed, "file": f"[{f.stem}.md]({f.stem}.md)"})
+        left += [s for s in mine if s not in late]
+    done = [r for r in rows if r["seed"] is not None]
+    total = {k: sum(r[k] for r in done) for k in ("mutants", "killed", "survived", "equivalent", "no_tests")}
+    total["score"] = 100.0 * total["killed"] / max(1, total["mutants"] - total["equivalent"])
+    lo, hi = wilson(total["killed"], total["mutants"] - total["equivalent"])
+    rows.append({"module": "**all**", "seed": "", "interval": f"{100 * lo:.0f}–{100 * hi:.0f}", "file": "", **total})
+    cols = [("module", "module", ""), ("seed", "seed", ""), ("mutants", "run", "d"), ("killed", "killed", "d"),
+            ("survived", "survived", "d"), ("equivalent", "equivalent", "d"), ("score", "score (%)", ".1f"),
+            ("interval", "95 % interval", ""), ("file", "sample", "")]
+    below = [r["module"] for r in done if r["score"] < 90]
+    text = [f"Mutation score per module, each from its latest seeded sample (`benchmarks/mutation_bench.py "
+            f"--summary`; 30 mutants drawn per module after its tests were written, mutmut {_version()}). "
+            "score = killed / (run − equivalent); the interval is the 95 % Wilson interval. Goal: >= 90 % in "
+            "every module; " + (f"below it: {', '.join(below)}." if below else "every module meets it."), "",
+            table(rows, cols), ""]
+    if left:
+        text += ["Survivors of these samples:", ""]
+        text += [f"- `{s['module']}.{s['function']}` ({s['status']}): `{s['minus']}` → `{s['plus']}`" for s in left]
+    save("mutation_summary", rows + [{"survivors": left}], "\n".join(text))
 
 
 def _version() -> str:
