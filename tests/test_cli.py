@@ -78,6 +78,7 @@ CASES = [
     ("export {root}/t.raw --to dfmf -o {root}/e.btf --colour-model 11 --fit-iters -1", "argument --fit-iters"),
     ("import {root}/nested.zip -o {root}/i.raw", "the sidecar nests deeper than 32"),
     ("import {root}/t.btfz -o {root}/i.raw --gamma -1", "argument --gamma: -1 is outside"),
+    ("import {root}/t.btfz -o {root}/i.raw --gamma 0", "argument --gamma: 0 is outside (0, 10]"),
     ("import {root}/w0.btf -o {root}/i.raw", "w0.btf: the width is 0"),
     ("import {root}/a_dir -o {root}/i.raw", "a_dir: is a folder; expected a UBO2003 zip"),
     ("import {root}/missing.zip -o {root}/i.raw", "missing.zip: no such file"),

@@ -362,3 +362,20 @@ def test_bad_reader_and_writer_options_are_refused_word_for_word(small_raw, tmp_
     assert not (tmp_path / "o.raw").exists() and not (tmp_path / "o.btf").exists()
     # the boundary values are taken
     assert rawm.open_raw(read_ubo2003(z, tmp_path / "g10.raw", gamma=10.0, progress=False)).shape[0] == 81
+
+
+def test_import_and_export_show_progress_unless_quiet(small_raw, tmp_path, capsys, finished_bars):
+    """Without -q the conversions show their bars (the model-11 fit one per channel, counting
+    its iterations); with -q nothing is written to stderr."""
+    from mi_btf.cli import main
+    c = tmp_path / "c.btf"
+    assert main(["export", str(small_raw), "--to", "dfmf", "-o", str(c), "-C", "4", "--colour-model", "11",
+                 "--fit-iters", "3"]) == 0
+    assert main(["import", str(c), "-o", str(tmp_path / "c.raw")]) == 0
+    assert f"import {c.name}" in capsys.readouterr().err
+    fits = [b for b in finished_bars if b[0] and "linear-domain fit" in b[0]]
+    assert [b[0] for b in fits] == [f"  model 11 {ch}: linear-domain fit" for ch in "YUV"], finished_bars
+    assert all(1 <= n <= total == 3 for _, n, total in fits), fits
+    assert ("import c.btf", 81, 81) in finished_bars
+    assert main(["import", str(c), "-o", str(tmp_path / "q.raw"), "-q"]) == 0
+    assert capsys.readouterr().err == ""
