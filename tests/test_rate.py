@@ -56,6 +56,14 @@ def test_bytes_target_fits_and_beats_the_seed_configuration(noisy_raw, tmp_path)
     rate = meta["encoder"]["rate"]
     assert rate["target_bytes"] == n and rate["target_psnr"] is None
     assert max(rate["subset_components"]) == meta["components"]
+    from compress.rate import R_SCALE
+    assert rate["r_scale"] == R_SCALE and rate["lambda"] > 0 and rate["step"] > 0
+    p = packed.read_packed(tmp_path / "r.btfz")                       # the recorded step is the one used
+    sc = p.L_range[..., 1].astype(np.float64)
+    offs = p.L_range[..., 0].astype(np.float64)
+    used = sc == np.float32(rate["step"] * 255)                        # the rest: spans beyond 255 steps
+    assert used[sc > 0].mean() > 0.3 and (sc[sc > 0] >= np.float32(rate["step"] * 255)).all() and np.allclose(offs[used] / rate["step"], np.round(offs[used] / rate["step"]),
+                                             atol=1e-3)
 
 
 @pytest.mark.parametrize("scale", [0.3, 1.5])
