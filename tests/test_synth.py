@@ -330,3 +330,30 @@ def test_a_new_view_compiles_no_new_kernel(variant, ubo):
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert len(ubo[::7]) == 12 and len(seen) <= 6, len(seen)
+
+
+@pytest.mark.parametrize("store, compression", [("npy", "none"), ("zarr", "zstd")])
+def test_synth_raw_writes_the_store_asked_for_with_its_bar(variant, tmp_path, store, compression, finished_bars):
+    """synth_raw hands store and compression to the raw writer and counts one step per view;
+    the values equal render_btf's for the same seeds."""
+    import json
+    from mi_btf import sampling as S
+    path = tmp_path / "s.raw"
+    R.synth_raw("stone", path, res=4, spp=1, seed=2, sampling_name="ubo2003", mesh_res=16, progress=True,
+                store=store, compression=compression)
+    assert (path / f"values.{store}").exists() and not (path / f"values.{'zarr' if store == 'npy' else 'npy'}").exists()
+    if store == "zarr":
+        z = json.loads((path / "values.zarr" / "zarr.json").read_text())
+        assert [c["name"] for c in z["codecs"]][-1] == "zstd"
+    assert ("synth stone", 81, 81) in finished_bars
+    d = S.directions("ubo2003")
+    got = rawm.open_raw(path).array()
+    assert np.array_equal(got[[0, 40]], R.render_btf("stone", d[[0, 40]], d, res=4, spp=1, seed=2, mesh_res=16))
+
+
+def test_render_btf_fills_the_array_it_is_given(variant, ubo):
+    """`out`: a preallocated array is filled view by view and returned as it is."""
+    out = np.full((2, 3, 4, 4, 3), np.nan, np.float32)
+    got = R.render_btf("stone", ubo[[0, 9]], ubo[[0, 5, 9]], res=4, spp=1, mesh_res=16, out=out)
+    assert got is out and np.isfinite(out).all()
+    assert np.array_equal(out, R.render_btf("stone", ubo[[0, 9]], ubo[[0, 5, 9]], res=4, spp=1, mesh_res=16))
