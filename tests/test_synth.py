@@ -50,6 +50,19 @@ def test_deterministic_for_a_seed(variant, ubo):
     assert not np.array_equal(a, c)
 
 
+def test_a_view_given_in_float32_or_float64_samples_alike(variant, ubo):
+    """The sampling noise is keyed by the view rounded to 6 decimals, so a direction read as
+    float32 (a raw's directions) renders exactly as the float64 one it came from, here one
+    whose float32 rounding crosses a 7th-decimal boundary."""
+    a, b = 0.12345675, 0.2
+    v64 = np.array([a, b, np.sqrt(1 - a * a - b * b)])
+    v32 = v64.astype(np.float32)
+    assert np.round(v32.astype(np.float64), 7)[0] != np.round(v64, 7)[0]
+    ss = R.build_scene("stone", 32)
+    one = R.render_view(ss, v64, ubo[[3, 40]], res=6, spp=4)
+    assert np.array_equal(one, R.render_view(ss, v32, ubo[[3, 40]], res=6, spp=4))
+
+
 def test_synth_raw_file(cloth_raw, ubo):
     raw = rawm.open_raw(cloth_raw)
     assert raw.shape == (81, 81, 16, 16)
@@ -72,7 +85,7 @@ def test_pairs_match_views(variant, ubo):
     gt = R.render_pairs("cloth", vs, ls, res=8)
     ss = R.build_scene("cloth", cli.mesh_res, cli.geometry_seed)
     for i, (v, l) in enumerate(zip([5, 60, 5, 33], [7, 7, 70, 50])):
-        ref = R.render_view(ss, ubo[v], ubo[[l]], res=8, spp=cli.spp, seed=cli.seed)[0]
+        ref = R.render_view(ss, ubo[v], ubo[[l]], res=8, spp=cli.spp)[0]       # its default seed: synth's
         assert np.array_equal(gt[i], ref), (v, l)
     assert not np.allclose(gt[0], gt[1], rtol=0.05)               # the views differ: a real check
 
