@@ -68,6 +68,17 @@ def test_direct_compression_counts_its_steps(tmp_path, cloth_raw, finished_bars)
     assert ("compress c.btf", 27 + 81, 27 + 81) in finished_bars, finished_bars
 
 
+def test_direct_compression_defaults_are_compress_defaults(tmp_path, cloth_raw):
+    """Without options the direct path makes the file compress makes of the imported raw:
+    the same components, subsets, bits, quantization and version."""
+    btf = write_bonn_btf(cloth_raw, tmp_path / "c.btf", components=12, progress=False)
+    direct = compress_dfmf_file(btf, tmp_path / "d.btfz", progress=False)
+    via = compress_file(read_bonn_btf(btf, tmp_path / "c.raw", progress=False), tmp_path / "v.btfz", progress=False)
+    keys = ("components", "subsets", "subset_size", "bits", "quantization", "version", "views", "lights")
+    assert {k: direct[k] for k in keys} == {k: via[k] for k in keys}
+    assert direct["components"] == 8 and direct["version"] == 2
+
+
 def test_colour_model_11_is_refused(tmp_path):
     d = sampling.directions("ubo2003")[:9]
     rng = np.random.default_rng(0)
