@@ -288,3 +288,24 @@ def test_r_steps_balance_r_against_l():
     got = r_steps(sigma2, 0.01)
     np.testing.assert_allclose(got[1:3], R_SCALE * 0.01 / np.array([2.0, 0.5]))
     assert np.isfinite(got).all() and got[3] == pytest.approx(R_SCALE * 0.01 / 1e-150)
+
+
+def test_prefix_errors_equal_brute_force_reconstructions():
+    """‖A − L̂[:, :k+1] R[:k+1]‖² for every prefix k, against the reconstructions formed
+    explicitly, in both call forms (the block, or its Gram pieces); and the table made from
+    them: RMSE, % of the raw RMS, PSNR against the peak, None for an exact prefix."""
+    from compress.report import prefix_sq_errors, summarize
+    rng = np.random.default_rng(6)
+    a, lhat, r = rng.normal(size=(40, 12)), rng.normal(size=(40, 4)), rng.normal(size=(4, 12))
+    want = [float(np.sum((a - lhat[:, :k + 1] @ r[:k + 1]) ** 2)) for k in range(4)]
+    np.testing.assert_allclose(prefix_sq_errors(a, lhat, r), want, rtol=1e-10)
+    np.testing.assert_allclose(prefix_sq_errors(None, None, r, gl=lhat.T @ lhat, x=lhat.T @ a @ r.T,
+                                                a2=float(np.sum(a * a))), want, rtol=1e-10)
+    exact = prefix_sq_errors(lhat @ r, lhat, r)
+    assert exact[-1] == 0.0 and (exact >= 0).all()
+    rows = summarize(np.array([want[0], 0.0]), a.size, float(np.sum(a * a)), 3.5)
+    rmse = np.sqrt(want[0] / a.size)
+    assert rows[0] == pytest.approx({"components": 0, "rmse": rmse,
+                                     "rel_rmse_pct": 100 * rmse / np.sqrt(np.mean(a * a)),
+                                     "psnr_db": 20 * np.log10(3.5 / rmse)})
+    assert rows[1] == {"components": 1, "rmse": 0.0, "rel_rmse_pct": 0.0, "psnr_db": None}
