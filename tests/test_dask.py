@@ -188,3 +188,12 @@ def test_lockstep_runs_jobs_side_by_side_and_closes_them():
     with pytest.raises(ValueError):
         lk.throw(ValueError("a worker died"))
     assert sorted(closed) == ["p", "q"]
+
+
+def test_a_cluster_feeds_the_progress_bar(tmp_path, cluster, cloth_raw, finished_bars):
+    """On a cluster the workers report each view read (events on the progress topic) and the
+    client's bar counts them: it ends with every read counted."""
+    compress_file(cloth_raw, tmp_path / "c.btfz", scheduler=cluster.scheduler_address, subset_size=9, components=4,
+                  progress=True)
+    bars = [b for b in finished_bars if b[0] == "compress"]
+    assert len(bars) == 1 and bars[0][1] == bars[0][2] == reads_of(rawm.open_raw(cloth_raw)), finished_bars
