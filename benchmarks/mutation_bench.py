@@ -121,15 +121,19 @@ def generate(work: Path) -> list[str]:
     return names
 
 
-def _pytest(work: Path, tests: list[str], mutant: str, timeout: float) -> tuple[int, float]:
+def _pytest(work: Path, tests: list[str], mutant: str, timeout: float, show: bool = False) -> tuple[int, float]:
     """Exit code of the module's test files (``-x``: up to the first failure) with `mutant`
-    active, and the seconds taken; 36 for a run past `timeout` (mutmut's code for a timeout)."""
+    active, and the seconds taken; 36 for a run past `timeout` (mutmut's code for a timeout).
+    `show`: print the end of pytest's output when the run fails."""
     env = {**os.environ, "PYTHONPATH": str(work / "mutants"), "MUTANT_UNDER_TEST": mutant}
     cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
            *[f"tests/{t}.py" for t in tests]]
     t0 = time.time()
     try:
-        rc = subprocess.run(cmd, cwd=work / "mutants", env=env, capture_output=True, timeout=timeout).returncode
+        out = subprocess.run(cmd, cwd=work / "mutants", env=env, capture_output=True, text=True, timeout=timeout)
+        rc = out.returncode
+        if show and rc != 0:
+            print((out.stdout + out.stderr)[-4000:], file=sys.stderr)
     except subprocess.TimeoutExpired:
         rc = 36
     return rc, time.time() - t0
@@ -146,7 +150,7 @@ def run_mutants(work: Path, tests: list[str], names: list[str], jobs: int):
     clean and fail when every trampoline raises; exit codes go to work/results.json."""
     from concurrent.futures import ThreadPoolExecutor
     from tqdm import tqdm
-    rc, clean = _pytest(work, tests, "", 3600)
+    rc, clean = _pytest(work, tests, "", 3600, show=True)
     if rc != 0:
         raise SystemExit(f"{work.name}: the tests fail without a mutant (exit {rc})")
     if _pytest(work, tests, "fail", 3600)[0] == 0:
