@@ -181,14 +181,21 @@ def launch_chromium(playwright):
 
 @pytest.fixture
 def finished_bars(monkeypatch):
-    """[(desc, n, total)] of every tqdm bar as it closes (n counts only where the bar is shown)."""
+    """[(desc, n, total)] of every tqdm bar made during the test, as it closes (n counts only
+    where the bar is shown). Bars of earlier tests that the garbage collector closes now are
+    left out."""
     import tqdm
-    seen, real = [], tqdm.tqdm.close
+    seen, real_init, real_close = [], tqdm.tqdm.__init__, tqdm.tqdm.close
+
+    def init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        self._watched = True
 
     def close(self):
-        if not getattr(self, "_seen_closed", False):
-            self._seen_closed = True
+        if getattr(self, "_watched", False):
+            self._watched = False
             seen.append((getattr(self, "desc", None), self.n, self.total))      # a disabled bar has no desc
-        real(self)
+        real_close(self)
+    monkeypatch.setattr(tqdm.tqdm, "__init__", init)
     monkeypatch.setattr(tqdm.tqdm, "close", close)
     return seen
