@@ -333,6 +333,9 @@ def test_import_export_cli(small_raw, tmp_path, capsys):
     src = rawm.open_raw(small_raw).array()
     assert np.abs(back.array() - src).max() < 0.06 * src.max()         # the same gamma and order both ways
     assert main(["import", str(tmp_path / "nope.btf"), "-o", str(tmp_path / "n.raw")]) == 2
+    # the smallest rank the option takes: one component per channel
+    assert main(["export", str(small_raw), "--to", "dfmf", "-o", str(tmp_path / "k1.btf"), "-C", "1", "-q"]) == 0
+    assert [f["k"] for f in read_header(tmp_path / "k1.btf")["factors"]] == [1, 1, 1]
 
 
 def test_bad_reader_and_writer_options_are_refused_word_for_word(small_raw, tmp_path):
