@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from compress import compress_file
+from compress.encoder import compress
 from compress.quantize import quantize_step
 from mi_btf import decode, packed, raw as rawm
 
@@ -309,3 +310,18 @@ def test_prefix_errors_equal_brute_force_reconstructions():
                                      "rel_rmse_pct": 100 * rmse / np.sqrt(np.mean(a * a)),
                                      "psnr_db": 20 * np.log10(3.5 / rmse)})
     assert rows[1] == {"components": 1, "rmse": 0.0, "rel_rmse_pct": 0.0, "psnr_db": None}
+
+
+def test_an_in_memory_raw_without_metadata_compresses_to_a_readable_file(low_rank_raw, tmp_path):
+    """A RawBTF built from arrays (no btf.json: no sampling names, no source) compresses to a
+    file every reader takes: `sampling` and `source` are objects (docs/format.md §3), empty
+    but for the raw's missing name."""
+    from mi_btf.raw import RawBTF
+    src = rawm.open_raw(low_rank_raw)
+    raw = RawBTF(np.asarray(src.array()), src.view_dirs, src.light_dirs)
+    tensors, meta = compress(raw, subset_size=9, components=2, progress=False)
+    packed.write_packed(tmp_path / "m.btfz", tensors, meta)
+    p = packed.read_packed(tmp_path / "m.btfz")
+    assert p.meta["sampling"] == {} and p.meta["source"] == {"raw": None}
+    compress_file(low_rank_raw, tmp_path / "f.btfz", subset_size=9, components=2, progress=False)
+    assert np.array_equal(p.layers(), packed.read_packed(tmp_path / "f.btfz").layers())      # the same data
