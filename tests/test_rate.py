@@ -325,3 +325,25 @@ def test_an_in_memory_raw_without_metadata_compresses_to_a_readable_file(low_ran
     assert p.meta["sampling"] == {} and p.meta["source"] == {"raw": None}
     compress_file(low_rank_raw, tmp_path / "f.btfz", subset_size=9, components=2, progress=False)
     assert np.array_equal(p.layers(), packed.read_packed(tmp_path / "f.btfz").layers())      # the same data
+
+
+def test_exact_pca_keeps_memory_to_the_block():
+    """The exact PCA of a tall block (texels × a subset's columns) holds O(texels · columns):
+    never the texels × texels basis a full SVD would make (64² texels: 128 MB; 256²: 32 GB).
+    Its factors reproduce the block's best rank-k fit."""
+    import tracemalloc
+    from compress.pca import pca_exact
+    rng = np.random.default_rng(8)
+    blocks = [rng.normal(size=(6000, 10)).astype(np.float32) for _ in range(3)]
+    tracemalloc.start()
+    try:
+        m, us, vt = pca_exact(blocks, 4)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20 * 6000 * 30 * 8, peak                       # a few copies of the block, not 6000² (288 MB)
+    a = np.hstack(blocks).astype(np.float64)
+    c = a - a.mean(axis=1, keepdims=True)
+    u, s, w = np.linalg.svd(c, full_matrices=False)
+    np.testing.assert_allclose(m, a.mean(axis=1))
+    np.testing.assert_allclose(us @ vt, (u[:, :4] * s[:4]) @ w[:4], atol=1e-9)
