@@ -282,7 +282,7 @@ def test_lights_in_several_batches_give_the_same_image(variant, ubo, monkeypatch
     """Lights are batched so that no batch exceeds MAX_LANES lanes: batches of 3, 3 and 2
     lights give exactly the image of one batch."""
     ss = R.build_scene("stone", 32)
-    lights = ubo[::10]                                           # 9 lights
+    lights = ubo[::10][:8]                                       # 8 lights: batches of 3, 3, 2
     one = R.render_view(ss, ubo[30], lights, res=8, spp=4)
     monkeypatch.setattr(R, "MAX_LANES", 3 * 8 * 8 * 4 + 5)
     assert np.array_equal(R.render_view(ss, ubo[30], lights, res=8, spp=4), one)
