@@ -173,8 +173,9 @@ def test_parabolic_map_is_float64_and_inverts():
     assert back.dtype == np.float64
     np.testing.assert_allclose(back, interp.from_parabolic(uv.astype(np.float32).astype(np.float64)), rtol=0,
                                atol=1e-15)
-    far = interp.from_parabolic([[1.0, 0.5], [0.5, -3.0]])
-    np.testing.assert_allclose(far, [[1, 0, 0], [0, -1, 0]], atol=1e-12)
+    far = interp.from_parabolic([[1.0, 0.5], [0.5, -3.0], [0.95, 0.95], [0.0, 0.0]])    # on, far and just outside
+    h = np.sqrt(0.5)
+    np.testing.assert_allclose(far, [[1, 0, 0], [0, -1, 0], [h, h, 0], [-h, -h, 0]], atol=1e-12)
 
 
 def test_refined_grid_is_int32_and_coarser_sizes_keep_the_grid(tri_dirs):
