@@ -190,6 +190,21 @@ def change(funcs: dict[str, str], key: str) -> dict:
     return {"function": base[2:].replace("ǁ", "."), "minus": " / ".join(minus), "plus": " / ".join(plus)}
 
 
+def _module_name(rel: str) -> str:
+    """Dotted module name of a source file path (``mi_btf/formats/__init__.py`` -> ``mi_btf.formats``)."""
+    return rel[:-3].replace("/", ".").removesuffix(".__init__")
+
+
+def _score(row: dict) -> dict:
+    """Set the row's score, killed / (run − equivalent) in % (nan where nothing is left to
+    kill), and its 95 % Wilson interval."""
+    live = row["mutants"] - row["equivalent"]
+    row["score"] = 100.0 * row["killed"] / live if live else float("nan")
+    lo, hi = wilson(row["killed"], live)
+    row["interval"] = f"{100 * lo:.0f}–{100 * hi:.0f}"
+    return row
+
+
 def _match(equivalent: list[dict], c: dict, skip=()) -> int | None:
     return next((i for i, e in enumerate(equivalent) if i not in skip and e["module"] == c["module"]
                  and e["function"] == c["function"] and e["minus"] == c["minus"] and e["plus"] == c["plus"]), None)
@@ -209,7 +224,7 @@ def results(work: Path, name: str, files: list[str], equivalent: list[dict], use
         if not meta.is_file():
             continue
         funcs = _functions(work / "mutants" / rel)
-        modname = rel[:-3].replace("/", ".").removesuffix(".__init__")
+        modname = _module_name(rel)
         for key in json.loads(meta.read_text())["exit_code_by_key"]:
             status = status_by_exit_code[codes.get(key)]
             c = {"module": modname, **change(funcs, key), "mutant": key, "status": status}
@@ -231,11 +246,7 @@ def results(work: Path, name: str, files: list[str], equivalent: list[dict], use
                 continue
             row["no_tests" if status == "no tests" else "survived"] += 1
             survivors.append(c)
-    live = row["mutants"] - row["equivalent"]
-    row["score"] = 100.0 * row["killed"] / live if live else float("nan")
-    lo, hi = wilson(row["killed"], live)
-    row["interval"] = f"{100 * lo:.0f}–{100 * hi:.0f}"
-    return row, survivors
+    return _score(row), survivors
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -289,11 +300,8 @@ def main():
         rows.append(row)
         survivors += left
     total = {k: sum(r[k] for r in rows) for k in ("of", "mutants", "killed", "survived", "equivalent", "no_tests")}
-    total["score"] = 100.0 * total["killed"] / max(1, total["mutants"] - total["equivalent"])
-    lo, hi = wilson(total["killed"], total["mutants"] - total["equivalent"])
-    total["interval"] = f"{100 * lo:.0f}–{100 * hi:.0f}"
-    rows.append({"module": "**all**", **total})
-    checked = {f[:-3].replace("/", ".").removesuffix(".__init__") for m in args.modules for f in MODULES[m][0]}
+    rows.append({"module": "**all**", **_score(total)})
+    checked = {_module_name(f) for m in args.modules for f in MODULES[m][0]}
     stale = [e for i, e in enumerate(equivalent) if i not in present and e["module"] in checked]
     cols = [("module", "module", ""), ("of", "mutants made", "d"), ("mutants", "run", "d"), ("killed", "killed", "d"),
             ("survived", "survived", "d"), ("no_tests", "not covered", "d"),
@@ -346,29 +354,24 @@ def summary():
             continue
         seed, f, data = max(found, key=lambda x: x[0])
         row = dict(next(r for r in data if r.get("module") == name))
-        mod = {x[:-3].replace("/", ".").removesuffix(".__init__") for x in MODULES[name][0]}
+        mod = {_module_name(x) for x in MODULES[name][0]}
         mine = [s for s in data[-1]["survivors"] if s["module"] in mod]
-        late = [s for s in mine if any(all(e[k] == s[k] for k in ("module", "function", "minus", "plus"))
-                                       for e in equivalent)]          # found equivalent after the run
+        late = [s for s in mine if _match(equivalent, s) is not None]    # found equivalent after the run
         row["equivalent"] += len(late)
         for s in late:
             row["survived" if s["status"] == "survived" else "no_tests"] -= 1
-        row["score"] = 100.0 * row["killed"] / max(1, row["mutants"] - row["equivalent"])
-        lo, hi = wilson(row["killed"], row["mutants"] - row["equivalent"])
-        row["interval"] = f"{100 * lo:.0f}–{100 * hi:.0f}"
-        rows.append({**row, "seed": seed, "file": f"[{f.stem}.md]({f.stem}.md)"})
+        rows.append({**_score(row), "seed": seed, "file": f"[{f.stem}.md]({f.stem}.md)"})
         left += [s for s in mine if s not in late]
     done = [r for r in rows if r["seed"] is not None]
     total = {k: sum(r[k] for r in done) for k in ("mutants", "killed", "survived", "equivalent", "no_tests")}
-    total["score"] = 100.0 * total["killed"] / max(1, total["mutants"] - total["equivalent"])
-    lo, hi = wilson(total["killed"], total["mutants"] - total["equivalent"])
-    rows.append({"module": "**all**", "seed": "", "interval": f"{100 * lo:.0f}–{100 * hi:.0f}", "file": "", **total})
+    rows.append({"module": "**all**", "seed": "", "file": "", **_score(total)})
     cols = [("module", "module", ""), ("seed", "seed", ""), ("mutants", "run", "d"), ("killed", "killed", "d"),
             ("survived", "survived", "d"), ("equivalent", "equivalent", "d"), ("score", "score (%)", ".1f"),
             ("interval", "95 % interval", ""), ("file", "sample", "")]
     below = [r["module"] for r in done if r["score"] < 90]
+    sizes = ", ".join(str(n) for n in sorted({r["mutants"] for r in done}))
     text = [f"Mutation score per module, each from its latest seeded sample (`benchmarks/mutation_bench.py "
-            f"--summary`; 30 mutants drawn per module after its tests were written, mutmut {_version()}). "
+            f"--summary`; {sizes} mutants drawn per module after its tests were written, mutmut {_version()}). "
             "score = killed / (run − equivalent); the interval is the 95 % Wilson interval. Goal: >= 90 % in "
             "every module; " + (f"below it: {', '.join(below)}." if below else "every module meets it."), "",
             table(rows, cols), ""]
