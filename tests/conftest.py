@@ -1,8 +1,21 @@
+import re
+
 import numpy as np
 import pytest
 
 from mi_btf import raw as rawm
 from mi_btf import sampling
+
+
+def exactly(text: str) -> str:
+    """The regex of `text` and nothing else (for ``pytest.raises(match=...)``)."""
+    return "^" + re.escape(text) + "$"
+
+
+def file_then(path, pattern: str, field: str = "") -> str:
+    """The regex of a refusal that names `path` first, then (after an optional `field` prefix)
+    matches `pattern`."""
+    return rf"^{re.escape(str(path))}: {field}{pattern}"
 
 
 def low_rank_values(rank: int, views: int, lights: int, h: int, w: int, seed: int = 0) -> np.ndarray:
@@ -61,15 +74,22 @@ def random_queries(n: int, seed: int = 0, grazing: float = 0.05):
     return rng.random((n, 2)) * 3 - 1, dirs(), dirs()
 
 
-def mi_eval_dr(bsdf, uv, wi, wo):
-    """bsdf.eval at local directions (float32 queries), as a Dr.Jit Color3f."""
+def local_si(wi, uv):
+    """A surface interaction with local incident directions `wi` (n, 3) at `uv` (n, 2),
+    float32, in the identity shading frame."""
     import drjit as dr
     import mitsuba as mi
     si = dr.zeros(mi.SurfaceInteraction3f, len(uv))
     si.wi = mi.Vector3f(*np.asarray(wi, np.float32).T)
     si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
     si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
-    return bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(*np.asarray(wo, np.float32).T))
+    return si
+
+
+def mi_eval_dr(bsdf, uv, wi, wo):
+    """bsdf.eval at local directions (float32 queries), as a Dr.Jit Color3f."""
+    import mitsuba as mi
+    return bsdf.eval(mi.BSDFContext(), local_si(wi, uv), mi.Vector3f(*np.asarray(wo, np.float32).T))
 
 
 def mi_eval(bsdf, uv, wi, wo):

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from conftest import mi_eval, mi_eval_dr, random_queries
+from conftest import local_si, mi_eval, mi_eval_dr, random_queries
 from mi_btf.decode import decode, decode_raw, interpolate
 from mi_btf.interp import triangulate
 from mi_btf.packed import read_packed
@@ -82,14 +82,6 @@ def test_below_horizon_and_back_faces_are_black(mi, cloth_btfz):
     assert np.all(mi_eval(bsdf, uv, wi * [1, 1, -1], wo) == 0)
 
 
-def _si(mi, wi, uv):
-    """A surface interaction with local incident directions `wi` (n, 3) at `uv` (n, 2)."""
-    import drjit as dr
-    si = dr.zeros(mi.SurfaceInteraction3f, len(wi))
-    si.wi, si.uv = mi.Vector3f(*wi.T.astype(np.float32)), mi.Point2f(*uv.T.astype(np.float32))
-    return si
-
-
 def test_a_view_or_light_on_the_horizon_is_black(mi, cloth_btfz):
     """cos θ = 0 exactly counts as below the surface, as in Mitsuba's own BSDFs: eval, pdf
     and sample give 0 for a view on the horizon, eval and pdf for a light there (every
@@ -104,8 +96,8 @@ def test_a_view_or_light_on_the_horizon_is_black(mi, cloth_btfz):
     assert (mi_eval(bsdf, uv, lifted, up).sum(1) > 0).all() and (mi_eval(bsdf, uv, up, lifted).sum(1) > 0).all()
     ctx = mi.BSDFContext()
     for wi, wo in ((flat, up), (up, flat)):
-        assert not np.asarray(bsdf.pdf(ctx, _si(mi, wi, uv), mi.Vector3f(*wo.T.astype(np.float32))).numpy()).any()
-    bs, w = bsdf.sample(ctx, _si(mi, flat, uv), mi.Float(0.5), mi.Point2f(0.3, 0.6))
+        assert not np.asarray(bsdf.pdf(ctx, local_si(wi, uv), mi.Vector3f(*wo.T.astype(np.float32))).numpy()).any()
+    bs, w = bsdf.sample(ctx, local_si(flat, uv), mi.Float(0.5), mi.Point2f(0.3, 0.6))
     assert not np.asarray(bs.pdf.numpy()).any() and not np.asarray(w.numpy()).any()
 
 

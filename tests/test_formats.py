@@ -7,7 +7,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from conftest import low_rank_values
+from conftest import exactly, file_then, low_rank_values
 from mi_btf import raw as rawm
 from mi_btf import sampling
 from mi_btf.formats import detect, import_btf, read_bonn_btf, read_ubo2003, write_bonn_btf, write_ubo2003
@@ -130,7 +130,7 @@ def test_detect_names_what_it_found(tmp_path):
                                     "a DFMF .btf"),
                           ("dir", "is a folder; expected a UBO2003 zip or a DFMF .btf file"),
                           ("nothing.zip", "no such file")):
-        with pytest.raises(FormatError, match="^" + re.escape(f"{tmp_path / name}: {message}") + "$"):
+        with pytest.raises(FormatError, match=exactly(f"{tmp_path / name}: {message}")):
             detect(tmp_path / name)
     with pytest.raises(ValueError, match="^unknown format 'tiff'$"):
         import_btf(tmp_path / "x.btf", tmp_path / "o.raw", fmt="tiff", progress=False)
@@ -299,7 +299,7 @@ def test_dfmf_bad_files(tmp_path, small_raw):
                          e("the view count is 2147483648, outside [3, 65536]"))
     for name, (blob, msg) in cases.items():
         (tmp_path / name).write_bytes(blob)
-        with pytest.raises(FormatError, match="^" + e(f"{tmp_path / name}: ") + msg + "$"):
+        with pytest.raises(FormatError, match=file_then(tmp_path / name, msg) + "$"):
             read_bonn_btf(tmp_path / name, tmp_path / "o.raw", progress=False)
         assert not (tmp_path / "o.raw").exists()
     (tmp_path / "fmf.btf").write_bytes(b"!FMF12FCER" + b"\0" * 100)
@@ -360,7 +360,7 @@ def test_bad_reader_and_writer_options_are_refused_word_for_word(small_raw, tmp_
          "refine_iters must be >= 0"),
     ]
     for call, message in cases:
-        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+        with pytest.raises(ValueError, match=exactly(message)):
             call()
     assert not (tmp_path / "o.raw").exists() and not (tmp_path / "o.btf").exists()
     # the boundary values are taken

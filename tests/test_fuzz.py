@@ -16,6 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import fuzzing
+from conftest import file_then
 from mi_btf import packed, sampling
 from mi_btf.formats import read_bonn_btf, read_ubo2003
 from mi_btf.raw import FormatError
@@ -148,18 +149,12 @@ PACKED_CASES["error_report.bytes without R"] = (_packed_variant(
     meta_edit=lambda m: m["error_report"]["bytes"].pop("R")), r"'error_report.bytes.R' is missing")
 
 
-def _file_then(path, pattern: str, field: str = "") -> str:
-    """The regex of a refusal that names `path` first, then (after an optional `field` prefix)
-    matches `pattern`."""
-    return rf"^{re.escape(str(path))}: {field}{pattern}"
-
-
 @pytest.mark.parametrize("case", sorted(PACKED_CASES))
 def test_packed_regressions(case, tmp_path):
     data, pattern = PACKED_CASES[case]
     path = tmp_path / "bad.btfz"
     path.write_bytes(data)
-    with pytest.raises(FormatError, match=_file_then(path, pattern, r"(tensor '\w+':? |metadata field )?")):
+    with pytest.raises(FormatError, match=file_then(path, pattern, r"(tensor '\w+':? |metadata field )?")):
         packed.read_packed(path)
 
 
@@ -266,7 +261,7 @@ def test_dfmf_regressions(case, tmp_path):
     data, pattern = _dfmf_cases()[case]
     (tmp_path / "bad.btf").write_bytes(data)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(FormatError, match=_file_then(tmp_path / "bad.btf", pattern)):
+    with pytest.raises(FormatError, match=file_then(tmp_path / "bad.btf", pattern)):
         read_bonn_btf(tmp_path / "bad.btf", tmp_path / "out.raw", progress=False)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50_000        # KiB
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
@@ -279,7 +274,7 @@ def test_dfmf_regressions_through_direct_compression(case, tmp_path):
     from compress.encoder import compress_files
     data, pattern = _dfmf_cases()[case]
     (tmp_path / "bad.btf").write_bytes(data)
-    with pytest.raises(FormatError, match=_file_then(tmp_path / "bad.btf", pattern)):
+    with pytest.raises(FormatError, match=file_then(tmp_path / "bad.btf", pattern)):
         compress_files([tmp_path / "bad.btf"], [tmp_path / "out.btfz"], progress=False)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.btf"]
 
@@ -322,7 +317,7 @@ def test_dfmf_cut_inside_any_field_names_that_field(tmp_path):
                 continue                                                # an empty file has its own message
             (tmp_path / "cut.btf").write_bytes(data[:cut])
             want = f"truncated while reading {label} (needs {n} bytes at offset {off}, file has {cut})"
-            with pytest.raises(FormatError, match=_file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
+            with pytest.raises(FormatError, match=file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
                 read_header(tmp_path / "cut.btf")
         off += n
     for c in range(3):                                                  # per channel: a header, then S, U, SV
@@ -332,12 +327,12 @@ def test_dfmf_cut_inside_any_field_names_that_field(tmp_path):
                              (f"channel {c} rows", 4, off + 5), (f"channel {c} columns", 4, off + 9)):
             (tmp_path / "cut.btf").write_bytes(data[:at + n - 1])
             want = f"truncated while reading {label} (needs {n} bytes at offset {at}, file has {at + n - 1})"
-            with pytest.raises(FormatError, match=_file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
+            with pytest.raises(FormatError, match=file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
                 read_header(tmp_path / "cut.btf")
         need = ss * k * (1 + rows + cols)
         (tmp_path / "cut.btf").write_bytes(data[:off + 13 + need - 1])
         want = f"truncated: channel {c} needs {need} bytes at offset {off + 13}, file has {off + 13 + need - 1}"
-        with pytest.raises(FormatError, match=_file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
+        with pytest.raises(FormatError, match=file_then(tmp_path / "cut.btf", re.escape(want) + "$")):
             read_header(tmp_path / "cut.btf")
         off += 13 + need
     assert off == len(data)
@@ -460,7 +455,7 @@ def test_zip_regressions(case, tmp_path):
     make, pattern = _zip_cases()[case]
     (tmp_path / "bad.zip").write_bytes(make())
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    with pytest.raises(FormatError, match=_file_then(tmp_path / "bad.zip", pattern) + "$"):
+    with pytest.raises(FormatError, match=file_then(tmp_path / "bad.zip", pattern) + "$"):
         read_ubo2003(tmp_path / "bad.zip", tmp_path / "out.raw", progress=False)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 100_000       # KiB
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.zip"]

@@ -1,7 +1,5 @@
 """Rate control (compress/rate.py, docs/format.md §3.8): byte and PSNR targets, the predicted
 error against the measured one, the layout of subsets with fewer components."""
-import re
-
 import numpy as np
 import pytest
 
@@ -10,7 +8,7 @@ from compress.encoder import compress
 from compress.quantize import quantize_step
 from mi_btf import decode, packed, raw as rawm
 
-from conftest import low_rank_values
+from conftest import exactly, low_rank_values
 
 
 @pytest.fixture(scope="module")
@@ -205,10 +203,10 @@ def test_options_a_packed_file_cannot_hold_are_refused(low_rank_raw, tmp_path):
     for kw, message in (({"bits": 12}, "bits must be 8 or 16, not 12"),
                         ({"quant": "log"}, "quant must be one of ('layer', 'seed'), not 'log'"),
                         ({"components": -1}, "components must be >= 0")):
-        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+        with pytest.raises(ValueError, match=exactly(message)):
             compress_file(low_rank_raw, tmp_path / "x.btfz", progress=False, **kw)
         args = {"components": 2, "bits": 8, "quant": "layer", **kw}
-        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+        with pytest.raises(ValueError, match=exactly(message)):
             Subsets(args["components"], 3, 4, 4, 9, 9, args["bits"], args["quant"])
     with pytest.raises(ValueError, match="not None"):
         Subsets(2, 3, 4, 4, 9, 9, 8, None)
@@ -243,7 +241,7 @@ def test_targets_that_cannot_be_met_are_refused_word_for_word(low_rank_raw, tmp_
                                                                "'layer'")):
         cases.append((lambda kw=kw: compress_file(low_rank_raw, tmp_path / "x.btfz", progress=False, **kw), message))
     for call, message in cases:
-        with pytest.raises(ValueError, match="^" + re.escape(message) + "$"):
+        with pytest.raises(ValueError, match=exactly(message)):
             call()
         assert not (tmp_path / "x.btfz").exists()
     meta = compress_files([btf], [tmp_path / "all.btfz"], subset_size="all", components=2, progress=False)[0]

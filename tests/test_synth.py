@@ -182,7 +182,8 @@ def test_periodic_trace_equals_a_trace_through_a_large_patch(variant, name):
     xy = rng.random((n, 2))
     o = mi.Point3f(mi.Float(xy[:, 0]), mi.Float(xy[:, 1]), mi.Float(np.full(n, R.TOP)))
     dv = mi.Vector3f(*(mi.Float(d[:, k]) for k in range(3)))
-    p, hit = _wrapped_hits(*R._trace_periodic(R.build_scene(name, 32).scene, o, dv, mi.Bool(True)))
+    scene = R.build_scene(name, 32).scene
+    p, hit = _wrapped_hits(*R._trace_periodic(scene, o, dv, mi.Bool(True)))
     big = mi.load_dict({"type": "scene", "tile": R.microgeometry_mesh(name, 32, copies=5)})
     ref = big.ray_intersect(mi.Ray3f(o, dv))
     rp, rhit = _wrapped_hits(ref, ref.is_valid())
@@ -201,7 +202,7 @@ def test_periodic_trace_equals_a_trace_through_a_large_patch(variant, name):
     d = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
     o = mi.Point3f(*(mi.Float(start[:, k]) for k in range(3)))
     dv = mi.Vector3f(*(mi.Float(d[:, k]) for k in range(3)))
-    p, hit = _wrapped_hits(*R._trace_periodic(R.build_scene(name, 32).scene, o, dv, mi.Bool(True)))
+    p, hit = _wrapped_hits(*R._trace_periodic(scene, o, dv, mi.Bool(True)))
     up = big.ray_intersect(mi.Ray3f(o, dv))
     rp, rhit = _wrapped_hits(up, up.is_valid())
     near = rhit & (np.abs(rp[:, :2] - start[:, :2]).max(1) < 4.9)
