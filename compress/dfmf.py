@@ -33,7 +33,7 @@ from mi_btf import packed
 from mi_btf.formats.bonn_btf import BLOCK_BYTES, header_dirs, read_header
 from mi_btf.raw import FormatError
 
-from .encoder import Subsets, assemble, check_options, view_subsets
+from .encoder import Subsets, assemble, check_options, check_parallax, view_subsets
 from .report import prefix_sq_errors
 
 
@@ -54,7 +54,7 @@ def _factors(path, hd):
 
 def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: int = 8, quant: str = "layer",
                   version: int = packed.VERSION,
-                  progress: bool = True):
+                  progress: bool = True, parallax: bool = False):
     """Compress a DFMF file (colour model 0) without a raw BTF. Returns (tensors, metadata)
     for :func:`mi_btf.packed.write_packed`; arguments as :func:`compress.compress`. BLAS runs
     on one thread (:func:`compress.passes.one_blas_thread`), so the bytes are the same
@@ -62,18 +62,20 @@ def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: 
     from .passes import one_blas_thread
     with one_blas_thread():
         return _compress_dfmf(path, subset_size, 8 if components is None else components, bits, quant,
-                              version, progress)
+                              version, progress, parallax)
 
 
-def _compress_dfmf(path, subset_size, components, bits, quant, version, progress):
+def _compress_dfmf(path, subset_size, components, bits, quant, version, progress, parallax=False):
     path = Path(path)
     check_options(bits, quant, components)
+
     hd = read_header(path)
     if hd["colour_model"] != 0:
         raise FormatError(path, f"colour model {hd['colour_model']} is not linear in its factors; convert it "
                                 "with 'mi-btf import' and compress the raw BTF")
     vd, ld = header_dirs(path, hd)
     v_count, lt, h, w = len(vd), len(ld), hd["height"], hd["width"]
+    parallax = check_parallax(parallax, version, h, w)
     fac = _factors(path, hd)
     cos_l = np.ones(lt) if hd["cosine_in_data"] else ld[:, 2].astype(np.float64)
     ks = [u.shape[1] for u, _ in fac]
@@ -130,6 +132,7 @@ def _compress_dfmf(path, subset_size, components, bits, quant, version, progress
         bar.update(1)
     bar.close()
     info = dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant, version=out.version,
+                parallax=parallax,
                 sampling={}, encoder={"method": "exact", "power_iters": 0, "oversample": 0, "seed": 0},
                 source={"kind": "bonn-dfmf", "file": path.name, "conversion": "from the factors",
                         "colour_model": 0, "cosine_in_data": hd["cosine_in_data"],

@@ -59,6 +59,7 @@ class Subsets:
         self.view_subset = np.zeros(v_count, dtype=np.int32)
         self.lhat = []
         self.coded = None          #: version 2: (coded tensors, stream sizes), made once by assemble
+        self.height = None         #: version 2 with parallax: (H, W) float32, estimated once by assemble
 
     def r_step(self, us, step):
         """(C+1,) R steps under rate control (:func:`compress.rate.r_steps`)."""
@@ -72,7 +73,7 @@ class Subsets:
         into the tensors: L = [m | UΣ], R = [1; Vᵀ] (the thesis' split first for quant 'seed');
         layers beyond k are zero, in L and R."""
         c1, lt = self.c1, self.lt
-        self.coded = None
+        self.coded = self.height = None
         self.view_subset[views] = s
         k = us.shape[1]
         if self.quant == "seed":
@@ -119,7 +120,7 @@ def report_add(x, y):
 def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
                  method: str = "randomized", quant: str = "layer", power_iters: int = 2,
                  oversample: int = 8, seed: int = 0, version: int = packed.VERSION,
-                 target_bytes: int | None = None, target_psnr: float | None = None):
+                 target_bytes: int | None = None, target_psnr: float | None = None, parallax: bool = False):
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
     then the error report's pass; returns (tensors, metadata)."""
     rate = target_bytes is not None or target_psnr is not None
@@ -135,6 +136,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     if target_bytes is not None and target_psnr is not None:
         raise ValueError("give --bytes or --psnr, not both")
     v_count, lt, h, w = raw.shape
+    parallax = check_parallax(parallax, version, h, w)
     groups = view_subsets(v_count, subset_size)
     reader = ViewReader(raw)
     if method == "exact":
@@ -148,7 +150,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
     source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
     info = dict(subset_size=int(len(groups[0])), bits=bits, quant=quant, sampling=raw.meta.get("sampling", {}),
-                encoder=encoder, source=source, version=version)
+                encoder=encoder, source=source, version=version, parallax=parallax)
     if rate:
         out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr)
     else:
@@ -237,7 +239,7 @@ def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> i
 def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
              oversample: int = 8, seed: int = 0, progress: bool = True, version: int = packed.VERSION,
-             target_bytes: int | None = None, target_psnr: float | None = None):
+             target_bytes: int | None = None, target_psnr: float | None = None, parallax: bool = False):
     """Compress an opened raw BTF. Returns (tensors, metadata) for :func:`packed.write_packed`.
 
     subset_size: views per PCA (1 .. V; V = all views at once).
@@ -250,10 +252,14 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     target_bytes / target_psnr: rate control (:mod:`compress.rate`): the step and the
     component count of every subset chosen for at most this many file bytes, or at
     least this PSNR (dB).
+    parallax: True to estimate the tile's height from the compressed factors
+    (:func:`compress.parallax.estimate_height`), or an (H, W) height map (tile widths, e.g. a
+    measured one) to store as it is, so that decoders correct the parallax between the views
+    they blend (version 2, docs/format.md §3.9).
     The passes run as Dask graphs on the active scheduler (:mod:`compress.passes`).
     """
     job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
-                       version, target_bytes, target_psnr)
+                       version, target_bytes, target_psnr, parallax)
     with Progress(reads_of(raw, method, power_iters), "compress", progress) as bar:
         return run(job, bar)
 
@@ -277,6 +283,8 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
     if version >= 2:
         factor = preview_factor(h, w)
         tensors.update(R=out.R_q, R_range=out.R_range, preview=preview_layer(L[0], factor))
+        if info.get("parallax") is not False and info.get("parallax") is not None:
+            tensors["height"] = tile_height(out, view_dirs, h, w, info["parallax"])
         if out.coded is None:               # rate control sized the file already: the same bytes
             out.coded = packed.code_tensors(tensors)
         coded, chunks = out.coded
@@ -311,6 +319,33 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
         **extra,
     }
     return tensors, meta
+
+
+def check_parallax(parallax, version: int, h: int, w: int):
+    """The `parallax` option checked: False, True, or an (H, W) float32 height map."""
+    if parallax is None or parallax is False:
+        return False
+    if version < 2:
+        raise ValueError("--parallax writes version-2 files (version 1 has no height)")
+    if parallax is True:
+        return True
+    a = np.asarray(parallax, np.float32)
+    if a.shape != (h, w) or not np.all(np.isfinite(a)) or np.abs(a).max() > packed.MAX_HEIGHT:
+        raise ValueError(f"a height map must be ({h}, {w}) finite values within ±{packed.MAX_HEIGHT} tile widths")
+    return a
+
+
+def tile_height(out: Subsets, view_dirs, h: int, w: int, given=True) -> np.ndarray:
+    """(H, W) float32 parallax height: `given` (an (H, W) map) as it is, or for True the
+    tile's single height estimated once from what the filled subsets `out` hold
+    (:mod:`compress.parallax`), at every texel."""
+    from .parallax import estimate_height, view_images
+    if given is not True:
+        return np.asarray(given, np.float32)
+    if out.height is None:
+        hstar = estimate_height(view_images(out.lhat, out.R, out.view_subset), view_dirs, h, w)
+        out.height = np.full((h, w), hstar, np.float32)
+    return out.height
 
 
 def preview_factor(h: int, w: int) -> int:
@@ -357,7 +392,7 @@ def _import_kernel(path, out):
     return str(import_btf(path, out, progress=False))
 
 
-DFMF_OPTIONS = ("subset_size", "components", "bits", "quant", "version")     #: the options a DFMF conversion takes
+DFMF_OPTIONS = ("subset_size", "components", "bits", "quant", "version", "parallax")     #: the options a DFMF conversion takes
 
 
 def input_kind(path) -> str:

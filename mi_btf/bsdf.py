@@ -152,6 +152,7 @@ def _make_class():
                 # must not attach those of every other BSDF that uses the same file
                 self.L, self.R = type(data.L)(data.L), type(data.R)(data.R)
                 self._subset, self._view_tab, self._light = data.subset, data.view, data.light
+                self._parallax = data.parallax
                 c = data.shape[0]
                 k = c if int(requested) < 0 else requested
                 if not 0 <= int(k) <= c:
@@ -209,7 +210,7 @@ def _make_class():
             if self.raw is not None:
                 val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active, look)
             else:
-                data = drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light)
+                data = drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light, self._parallax)
                 if self._packets is None:         # L or R carry gradients: decode the tensors
                     val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active, look)
                 else:

@@ -45,7 +45,7 @@ def cmd_compress(a):
     metas = compress_files(a.inputs, outputs, scheduler=a.scheduler, progress=not a.quiet,
                            subset_size=a.subset, components=a.components, bits=a.bits, method=a.method,
                            quant=a.quant, power_iters=a.power_iters, seed=a.seed, version=a.format_version,
-                           target_bytes=a.bytes, target_psnr=a.psnr)
+                           target_bytes=a.bytes, target_psnr=a.psnr, parallax=a.parallax)
     wall = time.perf_counter() - t0
     for out, meta in zip(outputs, metas):
         print(f"wrote {out} ({os.path.getsize(out) / 1e6:.3f} MB): {meta['subsets']} subsets of "
@@ -117,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format-version", type=int, choices=(1, 2), default=2,
                    help="packed format version to write: 2 (deflate-coded, 8-bit R, a preview layer) or 1 "
                         "(read by mi-btf 0.1)")
+    p.add_argument("--parallax", action="store_true",
+                   help="estimate the material's height above the rectification plane and store it, so that "
+                        "decoders shift each blended view by its parallax (version 2, docs/format.md §3.9)")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per stored layer value")
     p.add_argument("--method", choices=("randomized", "exact"), default="randomized",
                    help="streamed randomized SVD, or the full SVD of each subset (as in the thesis)")

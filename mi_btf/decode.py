@@ -12,6 +12,9 @@ At arbitrary directions the 3 × 3 (view, light) pairs of the Hatka–Haindl
 triangles are blended with weights ``w_view[a] · w_light[b] · cos θ_light / cos θ_b``
 (the apparent BRDF is blended on the light side), and texels are
 filtered bilinearly with wrap-around (texel centres at ``(i + ½) / W``).
+With a parallax height h (docs/format.md §3.9), view vertex a is fetched at
+``uv + h(uv) · (t(q) − t(v_a))``, ``t(d) = (d_x, d_y · W / H) / max(d_z, z_min)``
+(:func:`parallax_uv`).
 """
 from __future__ import annotations
 
@@ -44,24 +47,58 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     return rows, cols, wts
 
 
-def interpolate(fetch, view_tri, light_tri, light_dirs, uv, view, light, height, width, filter="bilinear"):
+def parallax_t(d, z_min: float, height: int, width: int) -> np.ndarray:
+    """(N, 2) float64 parallax direction t(d) = (d_x, d_y · W/H) / max(d_z, z_min) of
+    directions d (N, 3), clamped onto the upper hemisphere first (tile units per tile width
+    of height)."""
+    from .interp import to_hemisphere
+    d = to_hemisphere(np.asarray(d, np.float64).reshape(-1, 3))
+    return np.stack([d[:, 0], d[:, 1] * width / height], axis=1) / np.maximum(d[:, 2:3], z_min)
+
+
+def parallax_uv(hmap, view_dirs, uv, view, vertex) -> np.ndarray:
+    """(N, 2) uv at which view vertex `vertex` (N,) (measured view indices) is fetched for
+    queries at uv (N, 2) seen from `view` (N, 3): uv + h(uv) (t(view) − t(view_dirs[vertex])),
+    h bilinear in the (H, W) height map `hmap` (tile widths), z_min the lowest measured
+    view's cos θ (docs/format.md §3.9)."""
+    hmap = np.asarray(hmap, np.float64)
+    h, w = hmap.shape
+    vd = np.asarray(view_dirs, np.float64)
+    z_min = float(vd[:, 2].min())
+    rows, cols, wts = texel_taps(uv, h, w)
+    hq = (hmap[rows, cols] * wts).sum(axis=1)
+    return (np.asarray(uv, np.float64).reshape(-1, 2)
+            + hq[:, None] * (parallax_t(view, z_min, h, w) - parallax_t(vd[vertex], z_min, h, w)))
+
+
+def interpolate(fetch, view_tri, light_tri, light_dirs, uv, view, light, height, width, filter="bilinear",
+                parallax=None):
     """(N, 3) float64 Hatka–Haindl blend of ``fetch`` over 3 × 3 (view, light) pairs,
     of the apparent BRDF on the light side (:func:`~mi_btf.interp.cosine_weights`).
 
     fetch(v, l, rows, cols, wts) -> (N, 3) returns the spatially filtered value
     at measured view indices v (N,) and light indices l (N,).
     view, light: (N, 3) directions in the local frame (towards camera / light).
+    parallax: None, or (height map (H, W), measured view directions (V, 3)): each view
+    vertex is fetched at its parallax-shifted uv (:func:`parallax_uv`).
     """
     vi, wv = lookup(view_tri, view)
     li, wl = lookup(light_tri, light)
     wl = cosine_weights(li, wl, light, light_dirs)
-    rows, cols, wts = texel_taps(uv, height, width, filter)
+    taps = texel_taps(uv, height, width, filter)
     out = np.zeros((len(vi), 3))
     for a in range(3):
+        if parallax is not None:
+            taps = texel_taps(parallax_uv(*parallax, uv, view, vi[:, a]), height, width, filter)
         for b in range(3):
             w = wv[:, a] * wl[:, b]
-            out += w[:, None] * fetch(vi[:, a], li[:, b], rows, cols, wts)
+            out += w[:, None] * fetch(vi[:, a], li[:, b], *taps)
     return out
+
+
+def parallax_of(p):
+    """The ``parallax`` argument of :func:`interpolate` for packed file p: None without a height."""
+    return None if p.height is None else (p.height, p.view_dirs)
 
 
 def packed_fetch(p, components: int | None = None):
@@ -95,13 +132,16 @@ def raw_fetch(raw):
 def decode(p, uv, view, light, components=None, filter="bilinear") -> np.ndarray:
     """(N, 3) decoded values of packed BTF p at uv (N, 2) and directions (N, 3)."""
     h, w = p.L.shape[2:]
-    return interpolate(packed_fetch(p, components), p.view_tri, p.light_tri, p.light_dirs, uv, view, light, h, w, filter)
+    return interpolate(packed_fetch(p, components), p.view_tri, p.light_tri, p.light_dirs, uv, view, light, h, w, filter,
+                       parallax_of(p))
 
 
-def decode_raw(raw, view_tri, light_tri, uv, view, light, filter="bilinear") -> np.ndarray:
-    """(N, 3) raw BTF values with the same interpolation as :func:`decode`."""
+def decode_raw(raw, view_tri, light_tri, uv, view, light, filter="bilinear", height=None) -> np.ndarray:
+    """(N, 3) raw BTF values with the same interpolation as :func:`decode` (with the
+    parallax of the (H, W) height map `height`, if given)."""
     _, _, h, w = raw.shape
-    return interpolate(raw_fetch(raw), view_tri, light_tri, raw.light_dirs, uv, view, light, h, w, filter)
+    return interpolate(raw_fetch(raw), view_tri, light_tri, raw.light_dirs, uv, view, light, h, w, filter,
+                       None if height is None else (height, raw.view_dirs))
 
 
 def decode_image(p, view: int, light: int, components=None) -> np.ndarray:

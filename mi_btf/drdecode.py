@@ -13,8 +13,10 @@ the reference agree:
    (O, d, P_j, P_k)), normalized to sum 1;
 3. on the light side the weights become :math:`w^l_b \cos θ_l / \cos θ_b` (the apparent
    BRDF is blended, :func:`mi_btf.interp.cosine_weights`);
-4. the value is :math:`\sum_{a,b} w^v_a w^l_b \sum_k \tilde L_k(s(v_a), x)\, R_{k, v_a, l_b}`
-   with :math:`\tilde L_k` the bilinearly filtered (wrapping) layer k.
+4. the value is :math:`\sum_{a,b} w^v_a w^l_b \sum_k \tilde L_k(s(v_a), x_a)\, R_{k, v_a, l_b}`
+   with :math:`\tilde L_k` the bilinearly filtered (wrapping) layer k, and
+   :math:`x_a = x + h(x)\,(t(q) - t(v_a))` with a parallax height h (``docs/format.md`` §3.9),
+   else :math:`x_a = x`.
 
 Every function here is traced into a kernel; none uses numpy on lanes.
 """
@@ -167,6 +169,51 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
 
 
 @dataclass
+class Parallax:
+    """A file's parallax height on the device (docs/format.md §3.9): the (H, W) height map
+    (Float (H·W,), tile widths), t(v) of every measured view (Float (V·2,)) and z_min, the
+    lowest measured view's cos θ (opaque, so files share kernels)."""
+
+    height: object
+    t: object
+    z_min: object
+    shape: tuple
+
+    @staticmethod
+    def from_numpy(hmap, view_dirs) -> "Parallax | None":
+        import drjit as dr
+        import mitsuba as mi
+        from .decode import parallax_t
+        if hmap is None:
+            return None
+        h, w = np.shape(hmap)
+        z_min = float(np.asarray(view_dirs, np.float64)[:, 2].min())
+        t = parallax_t(view_dirs, z_min, h, w)
+        return Parallax(mi.Float(aligned(hmap, np.float32).ravel()), mi.Float(aligned(t, np.float32).ravel()),
+                        dr.opaque(mi.Float, z_min), (h, w))
+
+
+def vertex_taps(par: "Parallax | None", uv, wv, filter: str, active=True):
+    """taps(v) -> (texel indices, weights) of :func:`texel_taps` for view vertex v (UInt32
+    measured index): at uv, or with `par` at uv + h(uv) (t(wv) − t(v))."""
+    import drjit as dr
+    import mitsuba as mi
+    if par is None:
+        return lambda v, h, w: texel_taps(uv, h, w, filter)
+    ph, pw = par.shape
+    idx, wts = texel_taps(uv, ph, pw)
+    hq = sum(tw * dr.gather(mi.Float, par.height, i, active) for i, tw in zip(idx, wts))
+    d = to_hemisphere(wv)
+    z = dr.maximum(d.z, par.z_min)
+    tq = (d.x / z, d.y * (pw / ph) / z)
+
+    def taps(v, h, w):
+        ta = _gather_packet(par.t, v, 2, active)
+        return texel_taps(mi.Point2f(uv.x + hq * (tq[0] - ta[0]), uv.y + hq * (tq[1] - ta[1])), h, w, filter)
+    return taps
+
+
+@dataclass
 class Packed:
     """Decoded packed BTF data on the device, in the layout that keeps each lookup's
     data together (the file is component-major for streaming; here the C+1 values of
@@ -182,6 +229,7 @@ class Packed:
     subset: object
     view: Tables
     light: Tables
+    parallax: "Parallax | None" = None
 
     @property
     def shape(self):
@@ -205,7 +253,8 @@ def packed_to_device(p, precision: str = "auto") -> Packed:
     L = mod.TensorXf16(aligned(lay, np.float16)) if precision == "half" else mi.TensorXf(aligned(lay, np.float32))
     R = mod.TensorXf16(aligned(np.asarray(p.R, np.float16).transpose(1, 2, 0, 3)))
     return Packed(L, R, mi.UInt32(aligned(p.view_subset, np.uint32)),
-                  Tables.from_numpy(p.view_tri, p.view_dirs), Tables.from_numpy(p.light_tri, p.light_dirs))
+                  Tables.from_numpy(p.view_tri, p.view_dirs), Tables.from_numpy(p.light_tri, p.light_dirs),
+                  Parallax.from_numpy(p.height, p.view_dirs))
 
 
 def _gather_f(arr, idx, active=True):
@@ -227,11 +276,12 @@ def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str 
     k1 = (c if components is None else min(int(components), c)) + 1
     vi, wvt = view if view is not None else lookup(data.view, wv, active)
     li, wlt = light_lookup(data.light, wl, active)
-    taps, twts = texel_taps(uv, h, w, filter)
+    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
     Lf, Rf = data.L.array, data.R.array
     out = mi.Color3f(0.0)
     kf = c + 1                                       # stride: components stored per texel / pair
     for a in range(3):
+        taps, twts = taps_of(vi[a], h, w)
         sub = dr.gather(mi.UInt32, data.subset, vi[a], active)
         rows = [(sub * (h * w) + t) * kf for t in taps]
         lay = [sum(tw * _gather_f(Lf, r + k, active) for r, tw in zip(rows, twts)) for k in range(k1)]
@@ -321,13 +371,16 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
     k1 = (c if components is None else min(int(components), c)) + 1
     vi, wvt = view if view is not None else lookup(data.view, wv, active)
     li, wlt = light_lookup(data.light, wl, active)
-    taps, twts = texel_taps(uv, h, w, filter)
+    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
+    if data.parallax is None:
+        fixed = taps_of(None, h, w)
     subs = [dr.gather(mi.UInt32, data.subset, vi[a], active) for a in range(3)]
     pick = lambda xs, a: dr.select(a == 0, xs[0], dr.select(a == 1, xs[1], xs[2]))
     pr = -(-k1 * 3 // PACKET)                  # R packets that hold the first k1 components
 
     def body(a, out):
         sub, v, wa = pick(subs, a), pick(vi, a), pick(wvt, a)
+        taps, twts = fixed if data.parallax is None else taps_of(v, h, w)
         lay = [mi.Float(0.0)] * k1
         for start, n, arr in packets.L:
             if start >= k1:
@@ -360,13 +413,15 @@ class Raw:
     shape: tuple
     view: Tables
     light: Tables
+    parallax: "Parallax | None" = None
 
 
-def raw_to_device(raw, view_tri, light_tri) -> Raw:
+def raw_to_device(raw, view_tri, light_tri, height=None) -> Raw:
+    """Upload a raw BTF (with the parallax of the (H, W) height map `height`, if given)."""
     import mitsuba as mi
     vals = mi.Float(aligned(raw.array(), np.float32).ravel())
     return Raw(vals, raw.shape, Tables.from_numpy(view_tri, raw.view_dirs),
-               Tables.from_numpy(light_tri, raw.light_dirs))
+               Tables.from_numpy(light_tri, raw.light_dirs), Parallax.from_numpy(height, raw.view_dirs))
 
 
 def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True, view=None):
@@ -376,9 +431,10 @@ def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True, vie
     v_count, lt, h, w = data.shape
     vi, wvt = view if view is not None else lookup(data.view, wv, active)
     li, wlt = light_lookup(data.light, wl, active)
-    taps, twts = texel_taps(uv, h, w, filter)
+    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
     out = mi.Color3f(0.0)
     for a in range(3):
+        taps, twts = taps_of(vi[a], h, w)
         for b in range(3):
             base = (vi[a] * lt + li[b]) * (h * w)
             acc = mi.Color3f(0.0)

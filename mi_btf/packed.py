@@ -77,6 +77,7 @@ class PackedBTF:
     chunks: dict = field(default_factory=dict)       #: version 2: name -> [(begin, end)] of each stream
     preview: np.ndarray | None = None                #: version 2: (S, h, w) coarse mean layer, as L
     R_range: np.ndarray | None = None                #: version 2: (C+1, V, 2) (offset, scale) of the stored R
+    height: np.ndarray | None = None                 #: version 2, optional: (H, W) float32 parallax height (tile widths)
 
     @property
     def components(self) -> int:
@@ -118,7 +119,14 @@ def tables_of(prefix: str, tri: Triangulation) -> dict[str, np.ndarray]:
 #: Version 2: the order of the tensors in the file, which is the order a stream sends them in:
 #: everything a first preview needs, then the layers component by component.
 V2_ORDER = ("L_range", "R_range", "view_subset", "view_dirs", "light_dirs",
-            *(f"{pre}_{t}" for pre in ("view", "light") for t in TABLES), "preview", "layers")
+            *(f"{pre}_{t}" for pre in ("view", "light") for t in TABLES), "height", "preview", "layers")
+V2_OPTIONAL = ("height",)        #: version 2 tensors a file may leave out (docs/format.md §3.9)
+MAX_HEIGHT = 1.0                 #: tile widths: the largest |height| a reader accepts
+
+
+def v2_names(present) -> list[str]:
+    """The version-2 tensors of a file whose optional tensors in `present` are there, in file order."""
+    return [k for k in V2_ORDER if k not in V2_OPTIONAL or k in present]
 
 
 def code_tensors(tensors: dict[str, np.ndarray]) -> tuple[dict[str, bytes], dict[str, list[int]]]:
@@ -129,7 +137,7 @@ def code_tensors(tensors: dict[str, np.ndarray]) -> tuple[dict[str, bytes], dict
     in file order, name -> stream sizes)."""
     import zlib
     parts = {}
-    for name in V2_ORDER:
+    for name in v2_names(tensors):
         if name == "layers":
             L, R = tensors["L"], tensors["R"]
             parts[name] = [x for k in range(len(L)) for x in (L[k], R[k])]
@@ -325,7 +333,7 @@ def _check_v2(name, meta: dict, c: int):
                            {"codec": (lambda v: v == CODEC, repr(CODEC)),
                             "chunks": (lambda v: isinstance(v, dict), "an object")}, {})
     chunks = coding["chunks"]
-    for key in V2_ORDER:
+    for key in v2_names(chunks):
         if key not in chunks:
             _fail(name, f"metadata field 'coding.chunks.{key}' is missing")
     for key, sizes in chunks.items():
@@ -451,11 +459,13 @@ def _inflate_v2(path, name, header, meta, start, expect):
     most 1032-fold). Returns (logical arrays, name -> [(begin, end)] absolute stream ranges)."""
     import zlib
     sizes = meta["coding"]["chunks"]
-    extra = sorted(set(header) - set(V2_ORDER))
+    names = v2_names(sizes)
+    extra = sorted(set(header) - set(names))
     if extra:
-        _fail(name, f"unknown tensors {_short(extra)}")
+        _fail(name, f"unknown tensors {_short(extra)}" if set(extra) - set(V2_ORDER) else
+                    f"tensor {_short(extra[0])} is not in 'coding.chunks'")
     streams = {}
-    for key in V2_ORDER:
+    for key in names:
         ent = header.get(key)
         if ent is None:
             _fail(name, f"tensor '{key}' is missing")
@@ -472,7 +482,7 @@ def _inflate_v2(path, name, header, meta, start, expect):
 
     def nbytes(dt, shape):
         return math.prod(shape) * np.dtype(_ST_DTYPES[dt]).itemsize
-    want = {k: [nbytes(*expect[k])] for k in V2_ORDER if k != "layers"}
+    want = {k: [nbytes(*expect[k])] for k in names if k != "layers"}
     c1 = expect["L"][1][0]
     want["layers"] = [nbytes(expect[t][0], expect[t][1][1:]) for _ in range(c1) for t in ("L", "R")]
     for key, ranges in streams.items():
@@ -493,7 +503,7 @@ def _inflate_v2(path, name, header, meta, start, expect):
                             "shape (or holds bytes after its end)")
             return data
         data = {key: [inflate(key, i, b, e, n) for i, ((b, e), n) in enumerate(zip(streams[key], want[key]))]
-                for key in V2_ORDER}
+                for key in names}
     split = {k: (v, expect[k]) for k, v in data.items() if k != "layers"}
     split.update(L=(data["layers"][0::2], expect["L"]), R=(data["layers"][1::2], expect["R"]))
     out = {k: np.concatenate([unshuffle(x, _ST_DTYPES[dt]) for x in parts]).reshape(shape)
@@ -542,6 +552,7 @@ def read_packed(path, _name=None) -> PackedBTF:
         expect["R_range"] = ("F32", [c + 1, v, 2])
         f = meta["preview_factor"]
         expect["preview"] = (ldt, [s, -(-h // f), -(-w // f)])
+        expect["height"] = ("F32", [h, w])
         g = meta["interpolation"]["grid_size"]
         if not 1 <= g <= 4096:
             _fail(name, f"metadata field 'interpolation.grid_size' is {g}, expected 1 .. 4096")
@@ -567,6 +578,8 @@ def read_packed(path, _name=None) -> PackedBTF:
         arr["R"] = dequantize_r(arr["R"], arr["R_range"])
         if not np.all(np.isfinite(arr["R"])):
             _fail(name, "tensor 'R_range' gives weights beyond float16")
+    if "height" in arr and not (np.all(np.isfinite(arr["height"])) and np.abs(arr["height"]).max() <= MAX_HEIGHT):
+        _fail(name, f"tensor 'height' must hold finite heights within ±{MAX_HEIGHT} tile widths")
     sub = arr["view_subset"]
     if sub.min() < 0 or sub.max() >= s or len(np.unique(sub)) != s:
         _fail(name, f"tensor 'view_subset' must map views onto all of 0..{s - 1}")
@@ -591,4 +604,4 @@ def read_packed(path, _name=None) -> PackedBTF:
                      view_dirs=arr["view_dirs"], light_dirs=arr["light_dirs"],
                      view_tri=tri("view"), light_tri=tri("light"), meta=meta,
                      offsets=offsets, path=name, chunks=chunks, preview=arr.get("preview"),
-                     R_range=arr.get("R_range"))
+                     R_range=arr.get("R_range"), height=arr.get("height"))

@@ -64,7 +64,7 @@ def load_material(path) -> Material:
     """Validate a packed file and index its byte ranges (nothing is decoded). Version 2: the
     ranges are the coded streams, sent as they are; ``tensors`` gives each table's logical
     dtype and shape besides its coded bytes."""
-    from .packed import _NP_TO_ST, V2_ORDER, read_packed, tables_of
+    from .packed import _NP_TO_ST, read_packed, tables_of, v2_names
     p = read_packed(path)
     st = lambda a: _NP_TO_ST[a.dtype.newbyteorder("<")]
     path = Path(path)
@@ -75,7 +75,9 @@ def load_material(path) -> Material:
     coded = {"codec": "deflate"} if v2 else {}
     if v2:
         arrays.update(R_range=p.R_range, preview=p.preview)
-        order = [k for k in V2_ORDER if k != "layers"]
+        if p.height is not None:
+            arrays["height"] = p.height
+        order = [k for k in v2_names(arrays) if k != "layers"]
     else:
         order = sorted((k for k in p.offsets if k not in ("L", "R")), key=lambda k: p.offsets[k][0])
     tensors, small, off = {}, [], 0

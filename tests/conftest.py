@@ -62,6 +62,22 @@ def cloth_btfz(tmp_path_factory, cloth_raw):
     return path
 
 
+def height_map(h: int, w: int) -> np.ndarray:
+    """(H, W) float32 test height (tile widths): 0.03 ± 0.02, varying along both axes, so that
+    a decoder's bilinear lookup of the map and its wrap-around matter."""
+    y, x = np.mgrid[0:h, 0:w]
+    return (0.03 + 0.02 * np.sin(2 * np.pi * x / w) * np.cos(2 * np.pi * (y + 0.5) / h)).astype(np.float32)
+
+
+@pytest.fixture(scope="session")
+def cloth_parallax(tmp_path_factory, cloth_raw):
+    """cloth_raw compressed as cloth_btfz with the varying :func:`height_map` stored (§3.9)."""
+    from compress import compress_file
+    path = tmp_path_factory.mktemp("packed_parallax") / "cloth16_parallax.btfz"
+    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False, parallax=height_map(16, 16))
+    return path
+
+
 def random_queries(n: int, seed: int = 0, grazing: float = 0.05):
     """uv (n, 2) in [-1, 2)², and view / light (n, 3) upper-hemisphere unit vectors."""
     rng = np.random.default_rng(seed)

@@ -26,7 +26,7 @@ def as_on_device(p, half: bool):
     r = np.asarray(p.R, np.float16).astype(np.float32)
     return SimpleNamespace(L=lay, R=r, layers=lambda c=None: lay if c is None else lay[: c + 1],
                            view_subset=p.view_subset, view_tri=p.view_tri, light_tri=p.light_tri,
-                           light_dirs=p.light_dirs)
+                           light_dirs=p.light_dirs, view_dirs=p.view_dirs, height=p.height)
 
 
 def queries(mi, n, seed):
@@ -43,10 +43,13 @@ def close(got, want, rtol=1e-5):
 
 
 @pytest.mark.parametrize("which", ["decode", "decode_packets"])
-def test_device_decoders_at_their_defaults_match_numpy(dd, cloth_btfz, which):
-    """Every default (all components, bilinear, every lane active, the view looked up)."""
+@pytest.mark.parametrize("file", ["cloth_btfz", "cloth_parallax"])
+def test_device_decoders_at_their_defaults_match_numpy(dd, request, file, which):
+    """Every default (all components, bilinear, every lane active, the view looked up), for a
+    file without and with a parallax height (docs/format.md §3.9)."""
     import mitsuba as mi
-    p = read_packed(cloth_btfz)
+    p = read_packed(request.getfixturevalue(file))
+    assert (p.height is not None) == (file == "cloth_parallax")
     data = dd.packed_to_device(p)
     (uv, wv, wl), *args = queries(mi, 500, seed=11)
     got = dd.decode(data, *args) if which == "decode" else dd.decode_packets(data, dd.packets_of(data), *args)
@@ -55,11 +58,12 @@ def test_device_decoders_at_their_defaults_match_numpy(dd, cloth_btfz, which):
 
 @pytest.mark.parametrize("which", ["decode", "decode_packets"])
 @pytest.mark.parametrize("components, filter", [(3, "bilinear"), (0, "nearest"), (None, "nearest")])
-def test_device_decoders_options_match_numpy(dd, cloth_btfz, which, components, filter):
+@pytest.mark.parametrize("file", ["cloth_btfz", "cloth_parallax"])
+def test_device_decoders_options_match_numpy(dd, request, file, which, components, filter):
     """Fewer components, nearest texels; a lookup passed in as `view` is the one it would make;
     lanes masked off give 0 and leave the others as they were."""
     import mitsuba as mi
-    p = read_packed(cloth_btfz)
+    p = read_packed(request.getfixturevalue(file))
     data = dd.packed_to_device(p, precision="single")
     (uv, wv, wl), uvd, wvd, wld = queries(mi, 400, seed=12)
     run = ((lambda *a, **k: dd.decode(data, *a, **k)) if which == "decode" else
@@ -73,18 +77,22 @@ def test_device_decoders_options_match_numpy(dd, cloth_btfz, which, components, 
     close(got[mask], want[mask])
 
 
-def test_raw_decoder_matches_numpy(dd, cloth_raw):
-    """decode_raw at its defaults, with nearest texels, and with a lookup passed in."""
+@pytest.mark.parametrize("parallax", [False, True])
+def test_raw_decoder_matches_numpy(dd, cloth_raw, parallax):
+    """decode_raw at its defaults, with nearest texels, and with a lookup passed in; without and
+    with a parallax height map."""
     import mitsuba as mi
+    from conftest import height_map
     from mi_btf.interp import triangulate
     from mi_btf.raw import open_raw
     raw = open_raw(cloth_raw)
+    hm = height_map(16, 16) if parallax else None
     vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
-    data = dd.raw_to_device(raw, vt, lt)
+    data = dd.raw_to_device(raw, vt, lt, hm)
     (uv, wv, wl), uvd, wvd, wld = queries(mi, 400, seed=13)
-    close(host(dd.decode_raw(data, uvd, wvd, wld)), ref.decode_raw(raw, vt, lt, uv, wv, wl))
+    close(host(dd.decode_raw(data, uvd, wvd, wld)), ref.decode_raw(raw, vt, lt, uv, wv, wl, height=hm))
     close(host(dd.decode_raw(data, uvd, wvd, wld, filter="nearest", view=dd.lookup(data.view, wvd))),
-          ref.decode_raw(raw, vt, lt, uv, wv, wl, filter="nearest"))
+          ref.decode_raw(raw, vt, lt, uv, wv, wl, filter="nearest", height=hm))
 
 
 def test_an_unknown_filter_is_refused_as_by_the_reference(dd):

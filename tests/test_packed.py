@@ -392,7 +392,7 @@ def _v2_parts(path):
     hdr, body = _container(path)
     meta = json.loads(hdr.pop("__metadata__")["mi_btf"])
     parts = {}
-    for name in packed.V2_ORDER:
+    for name in packed.v2_names(meta["coding"]["chunks"]):
         b, e = hdr[name]["data_offsets"]
         blob, at = body[b:e], 0
         parts[name] = []
@@ -492,6 +492,22 @@ def _z(data):
     return zlib.compress(data)
 
 
+def _with_height(fn, extra_column=False, listed=True):
+    """An edit adding a `height` tensor (§3.9) in its place in the stream order: a (H, W)
+    map of 0.03 edited by fn (or one column wider); `listed`: in ``coding.chunks`` too."""
+    def edit(meta, parts):
+        h = np.full((meta["height"], meta["width"] + extra_column), 0.03, np.float32)
+        fn(h)
+        stream = _z(_planes(h))
+        items = list(parts.items())
+        at = [k for k, _ in items].index("preview")
+        parts.clear()
+        parts.update(items[:at] + [("height", [stream])] + items[at:])
+        if listed:
+            meta["coding"]["chunks"]["height"] = [len(stream)]
+    return edit
+
+
 #: docs/format.md §3.8, what a version-2 reader must reject: one malformed file each
 V2_MUSTS = {
     "another codec": (_meta_edit(lambda m: m["coding"].__setitem__("codec", "zstd")), "coding.codec"),
@@ -534,6 +550,16 @@ V2_MUSTS = {
     "a view_subset out of range, inflated": (_logical_edit("view_subset", "<i4", lambda a: a.__setitem__(0, 99)),
                                              "'view_subset' must map"),
     "an unknown tensor in the file": (lambda m, parts: parts.__setitem__("extra", [b"x"]), "unknown tensor"),
+    "a height with a non-finite value": (_with_height(lambda h: h.__setitem__((1, 2), np.nan)),
+                                         "tensor 'height' must hold finite heights within ±1.0 tile widths"),
+    "a height beyond one tile width": (_with_height(lambda h: h.__setitem__((0, 0), -1.01)),
+                                       "tensor 'height' must hold finite heights within ±1.0 tile widths"),
+    "a height of another shape": (_with_height(lambda h: None, extra_column=True),
+                                  "'height' stream 0 inflates to other than the"),
+    "a height not in the chunks": (_with_height(lambda h: None, listed=False),
+                                   "tensor 'height' is not in 'coding.chunks'"),
+    "a height in the chunks but not in the file": (
+        _meta_edit(lambda m: m["coding"]["chunks"].__setitem__("height", [40])), "tensor 'height' is missing"),
 }
 
 
@@ -551,7 +577,7 @@ def test_reader_rejects_each_v2_must(case, tmp_path, packed_v2):
     if case == "an unknown tensor in the file":
         packed._write_v2(bad, {k: b"".join(v) for k, v in parts.items()}, meta)
     elif case.startswith(("a tensor missing", "an unknown tensor in the chunks", "a stream count", "a stream size",
-                          "a tensor that is not")):
+                          "a tensor that is not", "a height not in", "a height in the chunks")):
         packed._write_v2(bad, {k: b"".join(v) for k, v in parts.items()}, meta)   # chunks as edited
     else:
         _v2_write(bad, meta, parts)

@@ -65,11 +65,11 @@ def lambert_btfz(tmp_path_factory, variant):
 
 
 @pytest.fixture(scope="module")
-def site(tmp_path_factory, cloth_btfz, lambert_btfz):
+def site(tmp_path_factory, cloth_btfz, lambert_btfz, cloth_parallax):
     from mi_btf.cli import main
     from mi_btf.meshes import plane, to_glb
     out = tmp_path_factory.mktemp("site") / "site"
-    assert main(["site", str(out), str(cloth_btfz), str(lambert_btfz)]) == 0
+    assert main(["site", str(out), str(cloth_btfz), str(lambert_btfz), str(cloth_parallax)]) == 0
     (out / "model.glb").write_bytes(to_glb(*plane(2.0, 4)))             # a user's glTF model
     return out
 
@@ -120,14 +120,17 @@ def test_site_streams_over_either_host(served, cloth_btfz):
     pg.close()
 
 
-def test_material_matches_numpy_on_random_pairs(served, cloth_btfz):
+@pytest.mark.parametrize("file", ["cloth_btfz", "cloth_parallax"])
+def test_material_matches_numpy_on_random_pairs(served, request, file):
     """BTFMaterial's probe (one random (view, light) pair per pixel, its own uv, level-0
-    bilinear) against the numpy reference: within 2e-3, as the viewer's shader."""
+    bilinear) against the numpy reference: within 2e-3, as the viewer's shader; also for a
+    file with a parallax height (docs/format.md §3.9)."""
     kind, url, browser = served
     if kind != "range":
         pytest.skip("one host is enough for the decode")
-    pg = _open(browser, url, "?material=cloth16")
-    p = read_packed(cloth_btfz)
+    path = request.getfixturevalue(file)
+    pg = _open(browser, url, f"?material={path.stem}")
+    p = read_packed(path)
     got, uv, view, light = probe_random_pairs(pg, 32, 32, seed=5)
     ref = decode(p, uv, view, light)
     err = np.abs(got - ref)

@@ -19,8 +19,14 @@ def cloth_16bit(tmp_path_factory, cloth_raw):
 
 
 @pytest.fixture(scope="module")
-def page(cloth_btfz, cloth_16bit):
-    srv = ServerThread([cloth_btfz, cloth_16bit])
+def files(cloth_btfz, cloth_16bit, cloth_parallax):
+    """8-bit, 16-bit, and 8-bit with a parallax height (docs/format.md §3.9)."""
+    return {"8-bit": cloth_btfz, "16-bit": cloth_16bit, "parallax": cloth_parallax}
+
+
+@pytest.fixture(scope="module")
+def page(files):
+    srv = ServerThread(list(files.values()))
     with playwright.sync_playwright() as p:
         browser = launch_chromium(p)
         pg = browser.new_page(viewport={"width": 900, "height": 660})
@@ -34,14 +40,14 @@ def page(cloth_btfz, cloth_16bit):
     srv.stop()
 
 
-@pytest.mark.parametrize("which", ["8-bit", "16-bit"])
-def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, cloth_16bit, variant, which):
+@pytest.mark.parametrize("which", ["8-bit", "16-bit", "parallax"])
+def test_shader_matches_numpy_and_mitsuba(page, files, variant, which):
     """Probe pass (flat quad, constant texture-frame directions, level-0 bilinear):
     the shader equals the numpy reference within 2e-3 absolute, and Mitsuba's eval."""
     import mi_btf
     mi_btf.register()
     import mitsuba as mi
-    cloth_btfz = cloth_btfz if which == "8-bit" else cloth_16bit
+    cloth_btfz = files[which]
     page.evaluate(f"window.miBtf.loadWhole({cloth_btfz.stem!r})")
     p = read_packed(cloth_btfz)
     bsdf = mi.load_dict({"type": "btf", "filename": str(cloth_btfz)})
@@ -66,15 +72,15 @@ def test_shader_matches_numpy_and_mitsuba(page, cloth_btfz, cloth_16bit, variant
     assert not page.errors
 
 
-@pytest.mark.parametrize("which", ["8-bit", "16-bit"])
-def test_shader_random_pairs(page, cloth_btfz, cloth_16bit, which):
+@pytest.mark.parametrize("which", ["8-bit", "16-bit", "parallax"])
+def test_shader_random_pairs(page, files, which):
     """1 024 random (view, light) pairs, one per pixel, each at its own uv, grazing ones and
     multi-step walks included: the shader equals the numpy reference to float32 precision
     (1e-5 of the peak). Both bit depths store exact values (q / 255 in R8, q / 65535 in
     R32F) and SwiftShader filters in float32; a GPU whose texture unit filters with 8-bit
     weights would need Σ_k d_k |R_k| 2^-8 for 8-bit files (about 5e-3 here)."""
     from mi_btf.interp import _walk, grid_cell, to_hemisphere
-    path = cloth_btfz if which == "8-bit" else cloth_16bit
+    path = files[which]
     page.evaluate(f"window.miBtf.loadWhole({path.stem!r})")
     p = read_packed(path)
     got, uv, view, light = probe_random_pairs(page, 32, 32, seed=21)

@@ -23,7 +23,7 @@
 
 import * as THREE from "three";
 import { loadGLSL } from "./glsl.js";
-import { v2Component, v2Layout, v2Tables } from "./packed.js";
+import { parallaxTables, v2Component, v2Layout, v2Tables } from "./packed.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
 const SHADERS = ["btf_material.vert.glsl", "btf_material.frag.glsl", "btf_sky.frag.glsl"];
@@ -83,6 +83,10 @@ export class BTF extends THREE.EventDispatcher {
         const rcpZ = new Float32Array(Lt);
         for (let i = 0; i < Lt; ++i) rcpZ[i] = 1 / t.light_dirs[3 * i + 2];
         tx.LrcpZ = dataTexture(rcpZ, Lt, 1, THREE.RedFormat, THREE.FloatType);
+        this.parallax = parallaxTables(m, t);
+        tx.height = dataTexture(this.parallax.height, this.parallax.width, this.parallax.heightRows, THREE.RedFormat,
+                                THREE.FloatType);
+        tx.viewT = dataTexture(this.parallax.viewT, V, 1, THREE.RGFormat, THREE.FloatType);
         for (const [pre, P] of [["view", "V"], ["light", "L"]]) {
             const T = t[`${pre}_planes`].shape[0], G = t[`${pre}_grid`].shape[0];
             tx[`${P}planes`] = dataTexture(rgba(t[`${pre}_planes`], 3 * T, 3, Float32Array), 3, T, THREE.RGBAFormat,

@@ -27,6 +27,8 @@ function decodeUniforms(btf) {
         uVPlanes: { value: t.Vplanes }, uVIndex: { value: t.Vindex }, uVAdj: { value: t.Vadj }, uVGrid: { value: t.Vgrid },
         uLPlanes: { value: t.Lplanes }, uLIndex: { value: t.Lindex }, uLAdj: { value: t.Ladj }, uLGrid: { value: t.Lgrid },
         uLRcpZ: { value: t.LrcpZ }, uSky: { value: null },
+        uHeight: { value: t.height }, uViewT: { value: t.viewT },
+        uZMin: { value: btf.parallax.zMin }, uParallax: { value: btf.parallax.on ? 1 : 0 },
         uComponents: { value: -1 }, uSubsets: { value: m.subsets }, uViews: { value: m.views },
     };
 }

@@ -3,7 +3,8 @@
 //   1. parabolic-map grid cell -> start triangle, visibility walk of at most WALK_STEPS steps
 //   2. Hatka-Haindl weights w_i ~ |d . n_i| (n_i: edge normal opposite vertex i), sum 1
 //   3. light weights w_b cos(theta_l) / cos(theta_b): the apparent BRDF is blended (cosineWeights)
-//   4. sum over the 3 x 3 (view, light) pairs of sum_k L_k(s(v), uv) R[k, v, l]
+//   4. sum over the 3 x 3 (view, light) pairs of sum_k L_k(s(v), uv_v) R[k, v, l], with
+//      uv_v = uv + h(uv) (t(q) - t(v)) for a file with a parallax height (docs/format.md 3.9), else uv
 // L layers are filtered by the hardware (bilinear + mipmaps; PCA is linear, so filtering
 // the layers filters the BTF), then dequantized: offset + scale * q.
 // A uniform sky of unit radiance, skyBTF: per view and component the light integral of R
@@ -25,6 +26,11 @@ uniform isampler2D uLIndex;
 uniform isampler2D uLAdj;
 uniform isampler2D uLGrid;
 uniform sampler2D uLRcpZ;         // width Lt: 1 / cos(theta) of each measured light direction
+
+uniform sampler2D uHeight;        // W x H: parallax height (tile widths), R32F; 1 x 1 without one
+uniform sampler2D uViewT;         // width V: t(v) of each measured view (RG)
+uniform float uZMin;              // the lowest measured view's cos(theta)
+uniform int uParallax;            // 1: the file has a height
 
 uniform int uComponents;          // components in use (layers 0..uComponents)
 uniform int uSubsets;
@@ -68,6 +74,28 @@ vec3 cosineWeights(ivec3 idx, vec3 w, vec3 d) {
                                         texelFetch(uLRcpZ, ivec2(idx.z, 0), 0).r);
 }
 
+// h(uv): the height map bilinear (texel centres at (i + 1/2) / W, wrapping), by hand (R32F
+// need not be filterable)
+float heightAt(vec2 uv) {
+    ivec2 n = textureSize(uHeight, 0);
+    vec2 x = uv * vec2(n) - 0.5, x0 = floor(x), f = x - x0;
+    ivec2 i0 = ivec2(x0 - floor(x0 / vec2(n)) * vec2(n)), i1 = (i0 + 1) % n;
+    return mix(mix(texelFetch(uHeight, i0, 0).r, texelFetch(uHeight, ivec2(i1.x, i0.y), 0).r, f.x),
+               mix(texelFetch(uHeight, ivec2(i0.x, i1.y), 0).r, texelFetch(uHeight, i1, 0).r, f.x), f.y);
+}
+
+// t(d) = (d.x, d.y W / H) / max(d.z, zMin), d on the upper hemisphere
+vec2 parallaxT(vec3 d) {
+    d = toHemisphere(d);
+    vec2 n = vec2(textureSize(uHeight, 0));
+    return vec2(d.x, d.y * n.x / n.y) / max(d.z, uZMin);
+}
+
+// The uv view vertex v is fetched at, for a query at uv seen with parallax direction tq, height hq
+vec2 vertexUV(vec2 uv, float hq, vec2 tq, int v) {
+    return uParallax == 1 ? uv + hq * (tq - texelFetch(uViewT, ivec2(v, 0), 0).rg) : uv;
+}
+
 // L_k of subset s at uv, dequantized: offset + scale * q (the hardware filters q)
 float layerValue(vec2 uv, vec2 gx, vec2 gy, int s, int k) {
     vec2 rg = texelFetch(uRange, ivec2(s, k), 0).xy;
@@ -87,12 +115,15 @@ vec3 decodeBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv, vec3 wl) {
     lookupDir(uVPlanes, uVIndex, uVAdj, uVGrid, wv, vi, wvw);
     lookupDir(uLPlanes, uLIndex, uLAdj, uLGrid, wl, li, wlw);
     wlw = cosineWeights(li, wlw, wl);
+    float hq = uParallax == 1 ? heightAt(uv) : 0.0;
+    vec2 tq = parallaxT(wv);
     vec3 acc = vec3(0.0);
     for (int a = 0; a < 3; ++a) {
         int v = vi[a];
         int s = texelFetch(uSubset, ivec2(v, 0), 0).r;
+        vec2 uva = vertexUV(uv, hq, tq, v);
         for (int k = 0; k <= uComponents; ++k) {
-            acc += wvw[a] * layerValue(uv, gx, gy, s, k) * lightWeights(li, wlw, k, v);
+            acc += wvw[a] * layerValue(uva, gx, gy, s, k) * lightWeights(li, wlw, k, v);
         }
     }
     return acc;
@@ -103,12 +134,15 @@ vec3 skyBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv) {
     ivec3 vi;
     vec3 wvw;
     lookupDir(uVPlanes, uVIndex, uVAdj, uVGrid, wv, vi, wvw);
+    float hq = uParallax == 1 ? heightAt(uv) : 0.0;
+    vec2 tq = parallaxT(wv);
     vec3 acc = vec3(0.0);
     for (int a = 0; a < 3; ++a) {
         int v = vi[a];
         int s = texelFetch(uSubset, ivec2(v, 0), 0).r;
+        vec2 uva = vertexUV(uv, hq, tq, v);
         for (int k = 0; k <= uComponents; ++k) {
-            acc += wvw[a] * layerValue(uv, gx, gy, s, k) * texelFetch(uSky, ivec2(v, k), 0).rgb;
+            acc += wvw[a] * layerValue(uva, gx, gy, s, k) * texelFetch(uSky, ivec2(v, k), 0).rgb;
         }
     }
     return acc;

@@ -52,6 +52,7 @@ export function v2Tensors(meta) {
         view_dirs: ["F32", [V, 3]], light_dirs: ["F32", [Lt, 3]],
         preview: [ld, [S, Math.ceil(meta.height / f), Math.ceil(meta.width / f)]],
     };
+    if (meta.coding.chunks.height) t.height = ["F32", [meta.height, meta.width]];   // optional (format.md 3.9)
     for (const pre of ["view", "light"]) {
         const T = meta.triangles[pre];
         Object.assign(t, { [`${pre}_planes`]: ["F32", [T, 3, 3]], [`${pre}_index`]: ["I32", [T, 3]],
@@ -210,4 +211,21 @@ export class BTFStream {
             }
         }
     }
+}
+
+// The decoder's parallax inputs (docs/format.md 3.9) from the tables: the height map (W x H,
+// or 1 x 1 zero without one), t(v) = (x, y W / H) / max(z, zMin) of each measured view (V x 2)
+// and zMin, the lowest measured view's cos(theta).
+export function parallaxTables(meta, t) {
+    const V = meta.views, d = t.view_dirs, W = meta.width, H = meta.height;
+    let zMin = Infinity;
+    for (let v = 0; v < V; ++v) zMin = Math.min(zMin, d[3 * v + 2]);
+    const viewT = new Float32Array(2 * V);
+    for (let v = 0; v < V; ++v) {
+        const z = Math.max(d[3 * v + 2], zMin);
+        viewT[2 * v] = d[3 * v] / z;
+        viewT[2 * v + 1] = d[3 * v + 1] * W / H / z;
+    }
+    const on = !!t.height;
+    return { on, height: on ? t.height : new Float32Array(1), width: on ? W : 1, heightRows: on ? H : 1, viewT, zMin };
 }

@@ -1,6 +1,7 @@
 // WebGL2 renderer of packed BTFs: textures in the file's layout, btf.{vert,frag}.glsl.
 
 import { loadGLSL } from "./glsl.js";
+import { parallaxTables } from "./packed.js";
 
 function compile(gl, type, src) {
     const s = gl.createShader(type);
@@ -73,6 +74,10 @@ export class Renderer {
         const dirs = t.light_dirs, rcpZ = new Float32Array(Lt);
         for (let i = 0; i < Lt; ++i) rcpZ[i] = 1 / dirs[3 * i + 2];
         this._tex2d("LrcpZ", gl.R32F, gl.RED, gl.FLOAT, Lt, 1, rcpZ);
+        const par = parallaxTables(meta, t);
+        this._tex2d("height", gl.R32F, gl.RED, gl.FLOAT, par.width, par.heightRows, par.height);
+        this._tex2d("viewT", gl.RG32F, gl.RG, gl.FLOAT, V, 1, par.viewT);
+        this.btf.parallax = par;
         for (const pre of ["view", "light"]) {
             const T = t[`${pre}_planes`].shape[0], G = t[`${pre}_grid`].shape[0];
             const P = pre === "view" ? "V" : "L";
@@ -125,7 +130,7 @@ export class Renderer {
         const units = [["uL", "L", gl.TEXTURE_2D_ARRAY], ["uRange", "range"], ["uR", "R"], ["uSubset", "subset"],
                        ["uVPlanes", "Vplanes"], ["uVIndex", "Vindex"], ["uVAdj", "Vadj"], ["uVGrid", "Vgrid"],
                        ["uLPlanes", "Lplanes"], ["uLIndex", "Lindex"], ["uLAdj", "Ladj"], ["uLGrid", "Lgrid"],
-                       ["uLRcpZ", "LrcpZ"], ["uProbeDirs", "probeDirs"]];
+                       ["uLRcpZ", "LrcpZ"], ["uProbeDirs", "probeDirs"], ["uHeight", "height"], ["uViewT", "viewT"]];
         if (u.probeDirs) {          // one (view, light) pair per pixel: view at (x, y), light at (x, y + h)
             const [w, h, dirs] = u.probeDirs;
             this._tex2d("probeDirs", gl.RGBA32F, gl.RGBA, gl.FLOAT, w, 2 * h, dirs);
@@ -142,6 +147,8 @@ export class Renderer {
         gl.uniform1i(gl.getUniformLocation(p, "uComponents"), k);
         gl.uniform1i(gl.getUniformLocation(p, "uSubsets"), b.S);
         gl.uniform1i(gl.getUniformLocation(p, "uViews"), b.V);
+        gl.uniform1f(gl.getUniformLocation(p, "uZMin"), b.parallax.zMin);
+        gl.uniform1i(gl.getUniformLocation(p, "uParallax"), b.parallax.on ? 1 : 0);
         gl.uniform1f(gl.getUniformLocation(p, "uScale"), u.scale ?? 1.0);
         gl.uniform2fv(gl.getUniformLocation(p, "uTiling"), u.tiling ?? [1, 1]);
         gl.uniform3fv(gl.getUniformLocation(p, "uEye"), u.eye ?? [0, 0, 3]);

@@ -1,0 +1,162 @@
+"""Parallax height (docs/format.md §3.9): estimated at compression time, stored, and used
+by the decoders. The oracle is an analytic BTF whose every view is one smooth periodic
+pattern shifted by h·t(v), as a flat material at height h above the rectification plane
+shows it, under a Lambertian light term."""
+import numpy as np
+import pytest
+
+from mi_btf import sampling
+from mi_btf.raw import RawBTF
+
+RES = 32
+
+
+def pattern(x, y):
+    """A smooth periodic test image over the unit tile (positive)."""
+    return (1.0 + 0.5 * np.sin(2 * np.pi * x) * np.cos(2 * np.pi * 2 * y)
+            + 0.3 * np.cos(2 * np.pi * (x + 3 * y)))
+
+
+def lambert(light):
+    """(Lt,) ρ/π cos θ_l with ρ = 0.5, the stored value's light term."""
+    return 0.5 / np.pi * np.maximum(np.asarray(light, np.float64)[:, 2], 0.0)
+
+
+def shifted_btf(h0: float) -> RawBTF:
+    """The UBO2003-sampled analytic BTF of a flat pattern at height h0: view v shows
+    pattern(p + h0 t(v)) at texel p, t(d) = (d_x, d_y) / d_z."""
+    dirs = sampling.directions("ubo2003").astype(np.float64)
+    c = (np.arange(RES) + 0.5) / RES
+    y, x = np.meshgrid(c, c, indexing="ij")
+    t = dirs[:, :2] / dirs[:, 2:]
+    img = pattern(x[None] + h0 * t[:, 0, None, None], y[None] + h0 * t[:, 1, None, None])      # (V, H, W)
+    vals = img[:, None, :, :, None] * lambert(dirs)[None, :, None, None, None] * np.array([1.0, 0.8, 0.6])
+    return RawBTF(vals.astype(np.float32), dirs.astype(np.float32), dirs.astype(np.float32))
+
+
+@pytest.mark.parametrize("h0", [0.04, -0.03, 0.0])
+def test_compress_finds_the_height_the_views_were_shifted_by(h0):
+    """--parallax estimates h from the compressed factors within 1e-3 tile widths, and stores
+    it at every texel."""
+    from compress import compress
+    from mi_btf.packed import read_packed
+    tensors, meta = compress(shifted_btf(h0), components=4, progress=False, parallax=True)
+    assert meta["coding"]["chunks"]["height"]
+    import tempfile
+    from pathlib import Path
+
+    from mi_btf.packed import write_packed
+    with tempfile.TemporaryDirectory() as d:
+        p = read_packed(write_packed(Path(d) / "s.btfz", tensors, meta))
+        assert p.height.shape == (RES, RES) and p.height.dtype == np.float32
+        assert np.all(p.height == p.height[0, 0])
+        assert abs(float(p.height[0, 0]) - h0) < 1e-3, p.height[0, 0]
+
+
+def test_the_estimate_does_not_depend_on_the_light_term_or_scale():
+    """estimate_height on the views' images directly: the same h for any positive scale of
+    each view (the images are mean-normalised)."""
+    from compress.parallax import estimate_height
+    raw = shifted_btf(0.05)
+    imgs = np.asarray(raw.values[:, 0, :, :, 0], np.float64).reshape(len(raw.view_dirs), -1)
+    scale = np.random.default_rng(0).uniform(0.2, 5.0, len(imgs))[:, None]
+    a = estimate_height(imgs, raw.view_dirs, RES, RES)
+    b = estimate_height(imgs * scale, raw.view_dirs, RES, RES)
+    assert abs(a - 0.05) < 1e-3 and abs(a - b) < 1e-6
+
+
+def _queries(n, seed, theta_max):
+    rng = np.random.default_rng(seed)
+    tv = np.radians(rng.uniform(0, theta_max, n))
+    pv = rng.uniform(0, 2 * np.pi, n)
+    view = np.stack([np.sin(tv) * np.cos(pv), np.sin(tv) * np.sin(pv), np.cos(tv)], 1)
+    tl = np.radians(rng.uniform(0, 70, n))
+    pl = rng.uniform(0, 2 * np.pi, n)
+    light = np.stack([np.sin(tl) * np.cos(pl), np.sin(tl) * np.sin(pl), np.cos(tl)], 1)
+    return rng.random((n, 2)) * 2 - 0.5, view, light
+
+
+def test_decoding_with_the_height_sees_the_point_the_query_sees():
+    """At views between the measured ones (θ_view up to 70°), the raw BTF decoded with its
+    height equals the analytic value pattern(uv + h t(q)) · ρ/π cos θ_l within 2 % of the
+    peak (bilinear filtering of a smooth image); without the height the blend of shifted
+    views is at least 4 times further off."""
+    from mi_btf.decode import decode_raw
+    from mi_btf.interp import triangulate
+    h0 = 0.08
+    raw = shifted_btf(h0)
+    vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+    uv, view, light = _queries(3000, 3, 70)
+    t = view[:, :2] / view[:, 2:]
+    want = (pattern(uv[:, 0] + h0 * t[:, 0], uv[:, 1] + h0 * t[:, 1]) * lambert(light))[:, None] * [1.0, 0.8, 0.6]
+    hmap = np.full((RES, RES), h0, np.float32)
+    with_h = np.abs(decode_raw(raw, vt, lt, uv, view, light, height=hmap) - want)
+    without = np.abs(decode_raw(raw, vt, lt, uv, view, light) - want)
+    peak = np.abs(want).max()
+    assert with_h.max() < 0.02 * peak, with_h.max() / peak
+    assert np.sqrt(np.mean(without ** 2)) > 4 * np.sqrt(np.mean(with_h ** 2))
+
+
+def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_btfz):
+    """The file's height is the map it was given; decoding it equals fetching each view vertex
+    at uv + h(uv)(t(q) − t(v)) from the same layers (docs/format.md §3.9), computed here from
+    the formula with the map sampled bilinearly by hand."""
+    from conftest import height_map
+    from mi_btf.decode import decode, interpolate, packed_fetch, texel_taps
+    from mi_btf.interp import lookup
+    from mi_btf.packed import read_packed
+    p = read_packed(cloth_parallax)
+    assert np.array_equal(p.height, height_map(16, 16))
+    assert read_packed(cloth_btfz).height is None
+    uv, view, light = _queries(400, 5, 85)
+    got = decode(p, uv, view, light)
+    # by hand: h at uv, bilinear with wrap-around; t with z clamped to the lowest view ring
+    x, y = uv[:, 0] * 16 - 0.5, uv[:, 1] * 16 - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    H = p.height.astype(np.float64)
+    g = lambda r, c: H[r % 16, c % 16]
+    hq = ((1 - fx) * (1 - fy) * g(y0, x0) + fx * (1 - fy) * g(y0, x0 + 1) + (1 - fx) * fy * g(y0 + 1, x0)
+          + fx * fy * g(y0 + 1, x0 + 1))
+    zmin = float(p.view_dirs[:, 2].min())
+    tq = view[:, :2] / np.maximum(view[:, 2:], zmin)
+    vi, _ = lookup(p.view_tri, view)
+    fetch = packed_fetch(p)
+    # the reference's blend with one vertex's taps swapped in at a time: only vertex a's uv moves
+    total = np.zeros_like(got)
+    for a in range(3):
+        va = np.asarray(p.view_dirs, np.float64)[vi[:, a]]
+        uva = uv + hq[:, None] * (tq - va[:, :2] / va[:, 2:])
+
+        def fetch_a(v, l, rows, cols, wts, _a=a, _uva=uva):
+            return fetch(v, l, *texel_taps(_uva, 16, 16)) if np.array_equal(v, vi[:, _a]) else 0.0 * fetch(
+                v, l, rows, cols, wts)
+        total += interpolate(fetch_a, p.view_tri, p.light_tri, p.light_dirs, uv, view, light, 16, 16)
+    assert np.abs(got - total).max() <= 1e-7 * np.abs(got).max()
+    assert np.abs(got - decode(read_packed(cloth_btfz), uv, view, light)).max() > 0.01 * np.abs(got).max()
+
+
+def test_parallax_options_are_checked(cloth_raw, tmp_path):
+    from compress import compress_file
+    with pytest.raises(ValueError, match=r"--parallax writes version-2 files \(version 1 has no height\)"):
+        compress_file(cloth_raw, tmp_path / "a.btfz", version=1, parallax=True, progress=False)
+    for bad in (np.zeros((16, 15)), np.full((16, 16), np.nan), np.full((16, 16), 1.5)):
+        with pytest.raises(ValueError, match=r"a height map must be \(16, 16\) finite values within ±1.0 tile"):
+            compress_file(cloth_raw, tmp_path / "b.btfz", parallax=bad, progress=False)
+    assert not list(tmp_path.iterdir())
+
+
+def test_cli_parallax_flag_and_the_server_sends_the_height(cloth_raw, tmp_path, capsys):
+    """`mi-btf compress --parallax` stores the estimate; the stream's header lists the height
+    among the tables, with its logical dtype and shape, and `mi-btf info` names it."""
+    from mi_btf.cli import main
+    from mi_btf.packed import read_packed
+    from mi_btf.server import load_material
+    out = tmp_path / "c.btfz"
+    assert main(["compress", str(cloth_raw), "-o", str(out), "--parallax", "-q"]) == 0
+    p = read_packed(out)
+    assert p.height is not None and 0.0 < float(p.height[0, 0]) < 0.1    # the cloth lies above its plane
+    m = load_material(out)
+    assert m.tensors["height"]["dtype"] == "F32" and m.tensors["height"]["shape"] == [16, 16]
+    names = list(m.tensors)
+    assert names.index("light_grid") < names.index("height") < names.index("preview")
