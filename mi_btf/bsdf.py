@@ -11,6 +11,8 @@ r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
         <string name="sampling" value="data"/>            <!-- or cosine -->
         <string name="raw" value="cloth.raw"/>            <!-- instead of filename; a raw
                                                               folder given as filename works too -->
+        <string name="height_from" value="cloth.btfz"/>   <!-- raw only: decode with the parallax
+                                                              height of this packed file (format.md §3.9) -->
     </bsdf>
 
 Convention: files store :math:`A(x, \omega_v, \omega_l) = f_{app} \cos\theta_l`
@@ -79,18 +81,30 @@ def load_packed(path, precision="auto"):
     return _CACHE[key]
 
 
-def load_raw(path):
+def load_raw(path, height_from=None):
     """Device data of a raw BTF folder (float32) with its triangulations, and its
-    sampling tables: (:class:`~mi_btf.drdecode.Raw`, (Device, glossiness))."""
+    sampling tables: (:class:`~mi_btf.drdecode.Raw`, (Device, glossiness)). height_from: a
+    packed file whose parallax height (docs/format.md §3.9) the raw is decoded with."""
     from .drdecode import raw_to_device
     from .importance import tile_means_raw
     from .interp import triangulate
+    from .packed import read_packed
     from .raw import open_raw
     key = _stat_key("raw", Path(path) / "btf.json")       # a raw folder is written whole, then renamed
+    if height_from:
+        key += _stat_key("height", height_from)
     if key not in _CACHE:
         raw = open_raw(path)
+        height = None
+        if height_from:
+            height = read_packed(height_from).height
+            if height is None:
+                raise ValueError(f"btf: height_from {str(height_from)!r} holds no parallax height")
+            if height.shape != raw.shape[2:]:
+                raise ValueError(f"btf: the height of {str(height_from)!r} is {height.shape[0]} x {height.shape[1]} "
+                                 f"texels, the raw BTF {raw.shape[2]} x {raw.shape[3]}")
         lt = triangulate(raw.light_dirs)
-        _CACHE[key] = (raw_to_device(raw, triangulate(raw.view_dirs), lt),
+        _CACHE[key] = (raw_to_device(raw, triangulate(raw.view_dirs), lt, height),
                        _sampling(tile_means_raw(raw), lt, raw.light_dirs))
     return _CACHE[key]
 
@@ -142,6 +156,9 @@ def _make_class():
                 raise ValueError(f"btf: sampling must be 'data' or 'cosine', not {self.sampling!r}")
             self.precision = props.get("precision", "auto")
             requested = props.get("components", -1)       # raw mode: always all the data
+            height_from = props.get("height_from", "")
+            if fname is not None and height_from:
+                raise ValueError("btf: height_from applies to a raw BTF; a packed file holds its own height")
             if fname is not None:
                 self.path = str(resolve(str(fname)))
                 if not os.path.isfile(self.path):
@@ -160,7 +177,8 @@ def _make_class():
                 self.components = int(k)
             else:
                 self.path = str(resolve(str(rawname)))
-                self.raw, (self._imp, gloss) = load_raw(self.path)
+                self.raw, (self._imp, gloss) = load_raw(
+                    self.path, str(resolve(str(height_from))) if height_from else None)
                 self.components = None
             self.scale = mi.Float(float(props.get("scale", 1.0)))
             self.to_uv = _uv_matrix(props.get("to_uv", mi.ScalarTransform4f()))

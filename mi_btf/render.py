@@ -113,9 +113,13 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
     ``metrics.json`` into `out_dir`; return the metrics."""
     from .packed import read_packed
     from .raw import open_raw
-    read_packed(btf)                                   # fail early, with the file's own error
+    has_height = read_packed(btf).height is not None     # fail early, with the file's own error
     if raw:
         open_raw(raw)
+        if has_height and "$height_from" not in Path(scene_path).read_text():
+            raise ValueError(f"{scene_path}: {btf} has a parallax height; for the raw BTF to render with it "
+                             "(the same interpolation), give the scene's btf BSDF "
+                             '<string name="height_from" value="$height_from"/> (see scenes/sample_card.xml)')
     if material:
         from .synth import get
         get(material)
@@ -124,7 +128,8 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
     renders, seconds = {}, {}
     runs = [("compressed", btf)] + ([("raw", raw)] if raw else [])
     for name, src in runs:
-        scene = load_scene(scene_path, variant, btf=Path(src).resolve(), tiles=tiles, max_depth=max_depth)
+        extra = {"height_from": Path(btf).resolve()} if name == "raw" and has_height else {}   # same interpolation
+        scene = load_scene(scene_path, variant, btf=Path(src).resolve(), tiles=tiles, max_depth=max_depth, **extra)
         t0 = time.perf_counter()
         renders[name] = render(scene, spp, progress=progress, desc=name)
         seconds[name] = time.perf_counter() - t0

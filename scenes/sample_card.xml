@@ -8,6 +8,7 @@
     <default name="tiles" value="5"/>
     <default name="max_depth" value="2"/>
     <default name="components" value="-1"/>
+    <default name="height_from" value=""/>
 
     <integrator type="path"><integer name="max_depth" value="$max_depth"/></integrator>
 
@@ -36,6 +37,7 @@
             <string name="filename" value="$btf"/>
             <string name="sampling" value="$sampling"/>
             <integer name="components" value="$components"/>
+            <string name="height_from" value="$height_from"/>
             <transform name="to_uv"><scale value="$tiles"/></transform>
         </bsdf>
     </shape>

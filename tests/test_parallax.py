@@ -2,6 +2,8 @@
 by the decoders. The oracle is an analytic BTF whose every view is one smooth periodic
 pattern shifted by h·t(v), as a flat material at height h above the rectification plane
 shows it, under a Lambertian light term."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -43,7 +45,6 @@ def test_compress_finds_the_height_the_views_were_shifted_by(h0):
     tensors, meta = compress(shifted_btf(h0), components=4, progress=False, parallax=True)
     assert meta["coding"]["chunks"]["height"]
     import tempfile
-    from pathlib import Path
 
     from mi_btf.packed import write_packed
     with tempfile.TemporaryDirectory() as d:
@@ -160,3 +161,41 @@ def test_cli_parallax_flag_and_the_server_sends_the_height(cloth_raw, tmp_path, 
     assert m.tensors["height"]["dtype"] == "F32" and m.tensors["height"]["shape"] == [16, 16]
     names = list(m.tensors)
     assert names.index("light_grid") < names.index("height") < names.index("preview")
+
+
+def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth_parallax, cloth_btfz, variant):
+    """`height_from` (raw mode, for `mi-btf compare`): eval equals the numpy reference's
+    decode_raw with that file's height, × cos θ handled as for every eval (value · scale);
+    the packed mode refuses it, as a file without a height does."""
+    import mitsuba as mi
+
+    import mi_btf
+    from conftest import mi_eval, random_queries
+    from mi_btf.decode import decode_raw
+    from mi_btf.interp import triangulate
+    from mi_btf.packed import read_packed
+    from mi_btf.raw import open_raw
+    mi_btf.register()
+    raw = open_raw(cloth_raw)
+    bsdf = mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(cloth_parallax)})
+    uv, wv, wl = (np.asarray(x, np.float32) for x in random_queries(300, seed=8))
+    want = np.maximum(decode_raw(raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs), uv, wv, wl,
+                                 height=read_packed(cloth_parallax).height), 0)
+    got = mi_eval(bsdf, uv, wv, wl)
+    assert np.abs(got - want).max() <= 1e-5 * want.max()
+    plain = mi_eval(mi.load_dict({"type": "btf", "raw": str(cloth_raw)}), uv, wv, wl)
+    assert np.abs(plain - want).max() > 0.01 * want.max()
+    with pytest.raises(Exception, match="btf: height_from applies to a raw BTF; a packed file holds its own height"):
+        mi.load_dict({"type": "btf", "filename": str(cloth_parallax), "height_from": str(cloth_parallax)})
+    with pytest.raises(Exception, match="holds no parallax height"):
+        mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(cloth_btfz)})
+
+
+def test_compare_asks_for_the_height_parameter_a_user_scene_lacks(cloth_raw, cloth_parallax, tmp_path):
+    from mi_btf.render import compare
+    scene = tmp_path / "card.xml"
+    scene.write_text((Path(__file__).resolve().parent.parent / "scenes" / "sample_card.xml").read_text()
+                     .replace('<string name="height_from" value="$height_from"/>', ""))
+    with pytest.raises(ValueError, match=r'give the scene\'s btf BSDF <string name="height_from"'):
+        compare(scene, cloth_parallax, raw=cloth_raw, out_dir=tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()

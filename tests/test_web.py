@@ -97,10 +97,13 @@ def test_shader_random_pairs(page, files, which):
     assert not page.errors
 
 
-def test_stream_progress_and_final_image(page, cloth_btfz):
+@pytest.mark.parametrize("which", ["8-bit", "parallax"])
+def test_stream_progress_and_final_image(page, files, which):
     """Stream component by component (resuming ranges): the first preview needs only
     tables + mean + first component, the error against the full image falls, and the
-    final image equals the one-piece load."""
+    final image equals the one-piece load; also for a file with a parallax height, whose
+    height arrives with the tables."""
+    cloth_btfz = files[which]
     p = read_packed(cloth_btfz)
     c = p.components
     page.evaluate("window.miBtf.setMesh('plane')")

@@ -1,0 +1,144 @@
+"""Interpolation against the microgeometry ground truth per θ_view band, without and with the
+parallax height of docs/format.md §3.9 (issue #11's grazing-view table).
+
+For every material: the raw BTF at --res² and --spp (cached under out/bench/, shared with
+rate_bench.py), its height from ``compress --parallax`` (the estimate the packed file stores),
+and per θ_view band --pairs random (view, light) pairs (view uniform in θ within the band,
+light uniform in solid angle up to 75°), rendered as ground truth at the same spp with another
+sampling seed. Each pair is decoded at every texel centre by the numpy reference
+(``mi_btf.decode.decode_raw``: the raw data, so only the interpolation is measured) today and
+with the height, with the bilinear filter (the BSDF's default) and with nearest texels (at
+texel centres bilinear reads one texel; with a shifted uv it blends two, which blurs).
+Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS ground truth);
+"all" pools the bands up to 75° with equal pairs each. The ground truth's own noise is in
+every figure (the raw and the ground truth are both rendered at --spp).
+
+Results: benchmarks/results/parallax.{json,md}; crops at θ_view 70° (ground truth | today |
+with height) in renders/parallax_MATERIAL.png.
+
+Usage: python benchmarks/parallax_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
+       [--spp 64] [--pairs 60]
+"""
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, save, table  # noqa: E402
+from rate_bench import raw_of  # noqa: E402
+
+BANDS = ((0, 45), (45, 60), (60, 75), (75, 85))
+VARIANTS = ("today", "height", "today_nearest", "height_nearest")
+
+
+def pairs_in(rng, lo, hi, n):
+    tv, pv = np.radians(rng.uniform(lo, hi, n)), rng.uniform(0, 2 * np.pi, n)
+    tl, pl = np.arccos(rng.uniform(np.cos(np.radians(75)), 1, n)), rng.uniform(0, 2 * np.pi, n)
+    view = np.stack([np.sin(tv) * np.cos(pv), np.sin(tv) * np.sin(pv), np.cos(tv)], 1)
+    light = np.stack([np.sin(tl) * np.cos(pl), np.sin(tl) * np.sin(pl), np.cos(tl)], 1)
+    return view, light
+
+
+def rel(err, ref):
+    """(per texel, tile mean) relative RMSE in % of errors and ground truth (P, texels, 3)."""
+    return (100 * np.sqrt(np.mean(err ** 2)) / np.sqrt(np.mean(ref ** 2)),
+            100 * np.sqrt(np.mean(err.mean(axis=1) ** 2)) / np.sqrt(np.mean(ref.mean(axis=1) ** 2)))
+
+
+def crops(material, raw, vt, lt, hmap, res, spp):
+    """(H, 3W + 2, 3) linear image: ground truth | today | with height at θ_view 70°."""
+    from mi_btf.decode import decode_raw
+    from mi_btf.synth.render import render_pairs
+    tv, pv, tl, pl = np.radians([70.0, 30.0, 35.0, 200.0])
+    view = np.array([[np.sin(tv) * np.cos(pv), np.sin(tv) * np.sin(pv), np.cos(tv)]])
+    light = np.array([[np.sin(tl) * np.cos(pl), np.sin(tl) * np.sin(pl), np.cos(tl)]])
+    gt = render_pairs(material, view, light, res=res, spp=spp, seed=3)[0]
+    ys, xs = np.mgrid[0:res, 0:res]
+    uv = np.stack([(xs.ravel() + 0.5) / res, (ys.ravel() + 0.5) / res], 1)
+    vq, lq = np.tile(view, (len(uv), 1)), np.tile(light, (len(uv), 1))
+    a = decode_raw(raw, vt, lt, uv, vq, lq).reshape(res, res, 3)
+    b = decode_raw(raw, vt, lt, uv, vq, lq, height=hmap).reshape(res, res, 3)
+    gap = np.ones((res, 1, 3)) * gt.max()
+    return np.concatenate([gt, gap, a, gap, b], axis=1)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--materials", default="cloth,stone,embossed,leather")
+    ap.add_argument("--res", type=int, default=64)
+    ap.add_argument("--spp", type=int, default=64)
+    ap.add_argument("--pairs", type=int, default=60, help="random (view, light) pairs per θ_view band")
+    a, _ = ap.parse_known_args()
+    from compress import compress_file
+    from mi_btf.decode import decode_raw
+    from mi_btf.env import set_variant
+    from mi_btf.imageio import srgb, write_png
+    from mi_btf.interp import triangulate
+    from mi_btf.packed import read_packed
+    from mi_btf.raw import open_raw
+    from mi_btf.synth.render import render_pairs
+    set_variant()
+    rows = []
+    for m in a.materials.split(","):
+        path = raw_of(m, a.res, a.spp)
+        with tempfile.TemporaryDirectory() as d:
+            meta = compress_file(path, Path(d) / "p.btfz", parallax=True, progress=False)
+            hmap = np.array(read_packed(Path(d) / "p.btfz").height)
+        raw = open_raw(path)
+        raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
+        vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+        texels = a.res * a.res
+        ys, xs = np.mgrid[0:a.res, 0:a.res]
+        uv = np.stack([(xs.ravel() + 0.5) / a.res, (ys.ravel() + 0.5) / a.res], 1)
+        rng = np.random.default_rng(5)
+        pooled = {k: [] for k in VARIANTS}
+        pooled_ref = []
+        for lo, hi in BANDS:
+            view, light = pairs_in(rng, lo, hi, a.pairs)
+            gt = render_pairs(m, view, light, res=a.res, spp=a.spp, seed=3).astype(np.float64).reshape(a.pairs, -1, 3)
+            errs = {k: [] for k in VARIANTS}
+            for i in range(a.pairs):
+                vq, lq = np.tile(view[i], (texels, 1)), np.tile(light[i], (texels, 1))
+                for k in VARIANTS:
+                    f = "nearest" if k.endswith("nearest") else "bilinear"
+                    hm = hmap if k.startswith("height") else None
+                    errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, height=hm) - gt[i])
+            row = {"material": m, "band": f"{lo}–{hi}°", "pairs": a.pairs, "height": float(hmap.mean())}
+            for k in VARIANTS:
+                e = np.stack(errs[k])
+                row[f"{k}_texel"], row[f"{k}_mean"] = rel(e, gt)
+                if hi <= 75:
+                    pooled[k].append(e)
+            if hi <= 75:
+                pooled_ref.append(gt)
+            rows.append(row)
+            print(f"  {m} θ_view {lo}–{hi}°: " + ", ".join(f"{k} {row[k + '_texel']:.1f}/{row[k + '_mean']:.2f}"
+                                                        for k in VARIANTS), file=sys.stderr, flush=True)
+        row = {"material": m, "band": "all ≤ 75°", "pairs": a.pairs * 3, "height": float(hmap.mean())}
+        ref = np.concatenate(pooled_ref)
+        for k in VARIANTS:
+            row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(pooled[k]), ref)
+        rows.append(row)
+        img = crops(m, raw, vt, lt, hmap, a.res, a.spp)
+        img = np.repeat(np.repeat(img / max(float(np.percentile(img, 99)), 1e-6) * 0.8, 4, axis=0), 4, axis=1)
+        write_png(ROOT / "renders" / f"parallax_{m}.png", srgb(img))           # 4 × 4 pixels per texel
+        del meta
+    cols = [("material", "material", "s"), ("band", "θ_view", "s"), ("pairs", "pairs", "d"),
+            ("height", "height (tile widths)", ".4f"),
+            ("today_texel", "today, per texel", ".1f"), ("height_texel", "with height, per texel", ".1f"),
+            ("today_nearest_texel", "today, nearest", ".1f"), ("height_nearest_texel", "with height, nearest", ".1f"),
+            ("today_mean", "today, tile mean", ".2f"), ("height_mean", "with height, tile mean", ".2f")]
+    links = ", ".join(f"[{m}](../../renders/parallax_{m}.png)" for m in a.materials.split(","))
+    text = (f"Interpolation of the raw BTF against the microgeometry ground truth, {a.res}² texels at {a.spp} spp, "
+            f"{a.pairs} random (view, light) pairs per θ_view band (lights up to 75°), evaluated at texel centres; "
+            "relative RMSE in %, today and with the parallax height `compress --parallax` stores "
+            "(docs/format.md §3.9), bilinear (the BSDF's default) and nearest texels:\n\n" + table(rows, cols)
+            + f"\n\nCrops at θ_view 70° (ground truth | today | with height): {links}\n")
+    save("parallax", rows, text)
+
+
+if __name__ == "__main__":
+    main()
