@@ -135,7 +135,12 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
                     lo = mid
             lam = hi if target_bytes is not None else lo
             cand = (lam, *at(lam))
-        key = -cand[3] if target_bytes is not None else (not fits(cand[1:]), cand[2], -cand[3])
+        if target_bytes is not None:
+            key = -cand[3]                                         # the best PSNR within the bytes
+        elif fits(cand[1:]):
+            key = (0, cand[2], -cand[3])                           # the fewest bytes that reach the PSNR
+        else:
+            key = (1, -cand[3], cand[2])                           # out of reach: the best PSNR there is
         if best is None or (key < best[0]):
             best = (key, step, cand)
     if best is None:

@@ -95,6 +95,16 @@ def test_psnr_target_is_reached_with_few_bytes(noisy_raw, tmp_path):
     assert small["error_report"]["psnr_db"] < 40.0
 
 
+def test_a_psnr_target_out_of_reach_gives_the_best_file_there_is(noisy_raw, tmp_path):
+    """--psnr beyond what C_max components can reach: the highest PSNR any configuration
+    gives (as a byte budget without limit finds it), not the smallest of the failing files."""
+    meta = compress_file(noisy_raw, tmp_path / "p.btfz", target_psnr=150.0, components=16, progress=False)
+    best = compress_file(noisy_raw, tmp_path / "b.btfz", target_bytes=2 ** 40, components=16, progress=False)
+    assert meta["error_report"]["psnr_db"] == pytest.approx(best["error_report"]["psnr_db"], abs=0.05)
+    assert meta["error_report"]["psnr_db"] < 150.0
+    assert meta["encoder"]["rate"]["subset_components"] == [16] * meta["subsets"]
+
+
 def test_subsets_with_fewer_components_are_zero_beyond(noisy_raw, tmp_path):
     """A subset with k_s < C components holds zero layers beyond k_s (scale 0, R = 0), so a
     decode of the whole file equals a decode of its first k_s components for that subset."""
