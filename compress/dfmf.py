@@ -54,7 +54,7 @@ def _factors(path, hd):
 
 def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: int = 8, quant: str = "layer",
                   version: int = packed.VERSION,
-                  progress: bool = True, parallax: bool = False):
+                  progress: bool = True, parallax=None):
     """Compress a DFMF file (colour model 0) without a raw BTF. Returns (tensors, metadata)
     for :func:`mi_btf.packed.write_packed`; arguments as :func:`compress.compress`. BLAS runs
     on one thread (:func:`compress.passes.one_blas_thread`), so the bytes are the same
@@ -65,7 +65,7 @@ def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: 
                               version, progress, parallax)
 
 
-def _compress_dfmf(path, subset_size, components, bits, quant, version, progress, parallax=False):
+def _compress_dfmf(path, subset_size, components, bits, quant, version, progress, parallax=None):
     path = Path(path)
     check_options(bits, quant, components)
 

@@ -120,7 +120,7 @@ def report_add(x, y):
 def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
                  method: str = "randomized", quant: str = "layer", power_iters: int = 2,
                  oversample: int = 8, seed: int = 0, version: int = packed.VERSION,
-                 target_bytes: int | None = None, target_psnr: float | None = None, parallax: bool = False):
+                 target_bytes: int | None = None, target_psnr: float | None = None, parallax=None):
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
     then the error report's pass; returns (tensors, metadata)."""
     rate = target_bytes is not None or target_psnr is not None
@@ -239,7 +239,7 @@ def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> i
 def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
              oversample: int = 8, seed: int = 0, progress: bool = True, version: int = packed.VERSION,
-             target_bytes: int | None = None, target_psnr: float | None = None, parallax: bool = False):
+             target_bytes: int | None = None, target_psnr: float | None = None, parallax=None):
     """Compress an opened raw BTF. Returns (tensors, metadata) for :func:`packed.write_packed`.
 
     subset_size: views per PCA (1 .. V; V = all views at once).
@@ -255,7 +255,8 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     parallax: True to estimate the tile's height from the compressed factors
     (:func:`compress.parallax.estimate_height`), or an (H, W) height map (tile widths, e.g. a
     measured one) to store as it is, so that decoders correct the parallax between the views
-    they blend (version 2, docs/format.md §3.9).
+    they blend (version 2, docs/format.md §3.9); False for none; None (default): True for
+    version 2, False for version 1.
     The passes run as Dask graphs on the active scheduler (:mod:`compress.passes`).
     """
     job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
@@ -322,8 +323,11 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
 
 
 def check_parallax(parallax, version: int, h: int, w: int):
-    """The `parallax` option checked: False, True, or an (H, W) float32 height map."""
-    if parallax is None or parallax is False:
+    """The `parallax` option checked: False, True, or an (H, W) float32 height map (None: True
+    for version 2, which can store a height, False for version 1)."""
+    if parallax is None:
+        parallax = version >= 2
+    if parallax is False:
         return False
     if version < 2:
         raise ValueError("--parallax writes version-2 files (version 1 has no height)")

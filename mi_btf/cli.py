@@ -117,9 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format-version", type=int, choices=(1, 2), default=2,
                    help="packed format version to write: 2 (deflate-coded, 8-bit R, a preview layer) or 1 "
                         "(read by mi-btf 0.1)")
-    p.add_argument("--parallax", action="store_true",
+    p.add_argument("--parallax", action=argparse.BooleanOptionalAction, default=None,
                    help="estimate the material's height above the rectification plane and store it, so that "
-                        "decoders shift each blended view by its parallax (version 2, docs/format.md §3.9)")
+                        "decoders shift each blended view by its parallax (docs/format.md §3.9; default: on "
+                        "for format version 2)")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per stored layer value")
     p.add_argument("--method", choices=("randomized", "exact"), default="randomized",
                    help="streamed randomized SVD, or the full SVD of each subset (as in the thesis)")

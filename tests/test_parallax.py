@@ -98,7 +98,7 @@ def test_decoding_with_the_height_sees_the_point_the_query_sees():
     assert np.sqrt(np.mean(without ** 2)) > 4 * np.sqrt(np.mean(with_h ** 2))
 
 
-def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_btfz):
+def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_raw, tmp_path):
     """The file's height is the map it was given; decoding it equals fetching each view vertex
     at uv + h(uv)(t(q) − t(v)) from the same layers (docs/format.md §3.9), computed here from
     the formula with the map sampled bilinearly by hand."""
@@ -106,9 +106,12 @@ def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_btfz):
     from mi_btf.decode import decode, interpolate, packed_fetch, texel_taps
     from mi_btf.interp import lookup
     from mi_btf.packed import read_packed
+    from compress import compress_file
     p = read_packed(cloth_parallax)
     assert np.array_equal(p.height, height_map(16, 16))
-    assert read_packed(cloth_btfz).height is None
+    compress_file(cloth_raw, tmp_path / "flat.btfz", components=8, parallax=False, progress=False)
+    flat = read_packed(tmp_path / "flat.btfz")
+    assert flat.height is None
     uv, view, light = _queries(400, 5, 85)
     got = decode(p, uv, view, light)
     # by hand: h at uv, bilinear with wrap-around; t with z clamped to the lowest view ring
@@ -134,7 +137,7 @@ def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_btfz):
                 v, l, rows, cols, wts)
         total += interpolate(fetch_a, p.view_tri, p.light_tri, p.light_dirs, uv, view, light, 16, 16)
     assert np.abs(got - total).max() <= 1e-7 * np.abs(got).max()
-    assert np.abs(got - decode(read_packed(cloth_btfz), uv, view, light)).max() > 0.01 * np.abs(got).max()
+    assert np.abs(got - decode(flat, uv, view, light)).max() > 0.01 * np.abs(got).max()
 
 
 def test_parallax_options_are_checked(cloth_raw, tmp_path):
@@ -148,22 +151,31 @@ def test_parallax_options_are_checked(cloth_raw, tmp_path):
 
 
 def test_cli_parallax_flag_and_the_server_sends_the_height(cloth_raw, tmp_path, capsys):
-    """`mi-btf compress --parallax` stores the estimate; the stream's header lists the height
-    among the tables, with its logical dtype and shape, and `mi-btf info` names it."""
+    """`mi-btf compress` stores the estimate by default (format version 2); --no-parallax and
+    --format-version 1 store none, --parallax with version 1 is refused; the stream's header
+    lists the height among the tables, with its logical dtype and shape."""
     from mi_btf.cli import main
     from mi_btf.packed import read_packed
     from mi_btf.server import load_material
     out = tmp_path / "c.btfz"
-    assert main(["compress", str(cloth_raw), "-o", str(out), "--parallax", "-q"]) == 0
+    assert main(["compress", str(cloth_raw), "-o", str(out), "-q"]) == 0
     p = read_packed(out)
     assert p.height is not None and 0.0 < float(p.height[0, 0]) < 0.1    # the cloth lies above its plane
+    for flags in (["--no-parallax"], ["--format-version", "1"]):
+        assert main(["compress", str(cloth_raw), "-o", str(tmp_path / "n.btfz"), "-q", *flags]) == 0
+        assert read_packed(tmp_path / "n.btfz").height is None
+    capsys.readouterr()
+    assert main(["compress", str(cloth_raw), "-o", str(tmp_path / "v1.btfz"), "-q", "--parallax",
+                 "--format-version", "1"]) != 0
+    assert "--parallax writes version-2 files (version 1 has no height)" in capsys.readouterr().err
+    assert not (tmp_path / "v1.btfz").exists()
     m = load_material(out)
     assert m.tensors["height"]["dtype"] == "F32" and m.tensors["height"]["shape"] == [16, 16]
     names = list(m.tensors)
     assert names.index("light_grid") < names.index("height") < names.index("preview")
 
 
-def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth_parallax, cloth_btfz, variant):
+def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth_parallax, tmp_path, variant):
     """`height_from` (raw mode, for `mi-btf compare`): eval equals the numpy reference's
     decode_raw with that file's height, × cos θ handled as for every eval (value · scale);
     the packed mode refuses it, as a file without a height does."""
@@ -187,8 +199,10 @@ def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth
     assert np.abs(plain - want).max() > 0.01 * want.max()
     with pytest.raises(Exception, match="btf: height_from applies to a raw BTF; a packed file holds its own height"):
         mi.load_dict({"type": "btf", "filename": str(cloth_parallax), "height_from": str(cloth_parallax)})
+    from compress import compress_file
+    compress_file(cloth_raw, tmp_path / "flat.btfz", components=2, parallax=False, progress=False)
     with pytest.raises(Exception, match="holds no parallax height"):
-        mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(cloth_btfz)})
+        mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(tmp_path / "flat.btfz")})
 
 
 def test_compare_asks_for_the_height_parameter_a_user_scene_lacks(cloth_raw, cloth_parallax, tmp_path):
