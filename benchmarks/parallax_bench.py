@@ -13,11 +13,11 @@ Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS gro
 "all" pools the bands up to 75° with equal pairs each. The ground truth's own noise is in
 every figure (the raw and the ground truth are both rendered at --spp).
 
-Results: benchmarks/results/parallax.{json,md}; crops at θ_view 70° (ground truth | today |
+Results: benchmarks/results/parallax.{json,md} (and README.md with --update-readme); crops at θ_view 70° (ground truth | today |
 with height) in renders/parallax_MATERIAL.png.
 
 Usage: python benchmarks/parallax_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
-       [--spp 64] [--pairs 60]
+       [--spp 64] [--pairs 60] [--update-readme]
 """
 import argparse
 import sys
@@ -131,11 +131,12 @@ def main():
             ("today_texel", "today, per texel", ".1f"), ("height_texel", "with height, per texel", ".1f"),
             ("today_nearest_texel", "today, nearest", ".1f"), ("height_nearest_texel", "with height, nearest", ".1f"),
             ("today_mean", "today, tile mean", ".2f"), ("height_mean", "with height, tile mean", ".2f")]
-    links = ", ".join(f"[{m}](../../renders/parallax_{m}.png)" for m in a.materials.split(","))
+    links = ", ".join(f"[{m}](renders/parallax_{m}.png)" for m in a.materials.split(","))
     text = (f"Interpolation of the raw BTF against the microgeometry ground truth, {a.res}² texels at {a.spp} spp, "
             f"{a.pairs} random (view, light) pairs per θ_view band (lights up to 75°), evaluated at texel centres; "
-            "relative RMSE in %, today and with the parallax height `compress --parallax` stores "
-            "(docs/format.md §3.9), bilinear (the BSDF's default) and nearest texels:\n\n" + table(rows, cols)
+            "relative RMSE in %, today (no height) and with the parallax height `mi-btf compress` stores "
+            "(docs/format.md §3.9), bilinear (the BSDF's default) and nearest texels; \"all\" pools the bands "
+            "up to 75°:\n\n" + table(rows, cols)
             + f"\n\nCrops at θ_view 70° (ground truth | today | with height): {links}\n")
     save("parallax", rows, text)
 

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mi_btf.decode import parallax_t
+
 MAX_THETA = 60.0          #: degrees; views beyond it change appearance more than position
 MAX_HEIGHT = 0.25         #: tile widths searched either side of the reference plane
 FREQUENCIES = 16          #: Fourier terms used per axis and sign (the alignment is coarse-scale)
@@ -38,12 +40,6 @@ def view_images(lhat: list, r: np.ndarray, view_subset: np.ndarray) -> np.ndarra
     (N, C+1) of each subset and weights r (C+1, V, Lt, 3): M_v = Σ_k L_k(s_v) · mean_{l,c} R_k,v."""
     rbar = np.asarray(r, np.float64).mean(axis=(2, 3))                      # (C+1, V)
     return np.stack([np.asarray(lhat[int(s)], np.float64) @ rbar[:, v] for v, s in enumerate(view_subset)])
-
-
-def shifts(view_dirs: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(V, 2) t(d) of each direction in tile units (u, v) per tile width of height."""
-    d = np.asarray(view_dirs, np.float64)
-    return np.stack([d[:, 0], d[:, 1] * width / height], axis=1) / d[:, 2:3]
 
 
 def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, width: int) -> float:
@@ -64,7 +60,7 @@ def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, widt
     ky, kx = np.meshgrid(ky[keep_y], kx[keep_x], indexing="ij")
     f[:, (ky == 0) & (kx == 0)] = 0.0
     cross = f[use] * np.conj(f[nadir])[None]                                 # (U, ky, kx)
-    t = shifts(d[use], height, width)                                         # (U, 2)
+    t = parallax_t(d[use], 0.0, height, width)                                # (U, 2)
     phase = (kx[None] * t[:, 0, None, None] + ky[None] * t[:, 1, None, None]).reshape(len(use), -1)
     cross = cross.reshape(len(use), -1)
     cand = np.linspace(-MAX_HEIGHT, MAX_HEIGHT, 501)

@@ -55,7 +55,8 @@ def cloth_raw(tmp_path_factory, variant):
 
 @pytest.fixture(scope="session")
 def cloth_btfz(tmp_path_factory, cloth_raw):
-    """cloth_raw compressed with the defaults (subsets of 3 views, C = 8, 8-bit)."""
+    """cloth_raw compressed with the defaults (subsets of 3 views, C = 8, 8-bit, the estimated
+    parallax height)."""
     from compress import compress_file
     path = tmp_path_factory.mktemp("packed") / "cloth16.btfz"
     compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False)
@@ -67,6 +68,15 @@ def height_map(h: int, w: int) -> np.ndarray:
     a decoder's bilinear lookup of the map and its wrap-around matter."""
     y, x = np.mgrid[0:h, 0:w]
     return (0.03 + 0.02 * np.sin(2 * np.pi * x / w) * np.cos(2 * np.pi * (y + 0.5) / h)).astype(np.float32)
+
+
+@pytest.fixture(scope="session")
+def cloth_flat(tmp_path_factory, cloth_raw):
+    """cloth_raw compressed as cloth_btfz but without a parallax height (§3.9)."""
+    from compress import compress_file
+    path = tmp_path_factory.mktemp("packed_flat") / "cloth16_flat.btfz"
+    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False, parallax=False)
+    return path
 
 
 @pytest.fixture(scope="session")

@@ -43,13 +43,14 @@ def close(got, want, rtol=1e-5):
 
 
 @pytest.mark.parametrize("which", ["decode", "decode_packets"])
-@pytest.mark.parametrize("file", ["cloth_btfz", "cloth_parallax"])
+@pytest.mark.parametrize("file", ["cloth_flat", "cloth_btfz", "cloth_parallax"])
 def test_device_decoders_at_their_defaults_match_numpy(dd, request, file, which):
     """Every default (all components, bilinear, every lane active, the view looked up), for a
-    file without and with a parallax height (docs/format.md §3.9)."""
+    file without a parallax height, with the estimated one (the default) and with a varying
+    map (docs/format.md §3.9)."""
     import mitsuba as mi
     p = read_packed(request.getfixturevalue(file))
-    assert (p.height is not None) == (file == "cloth_parallax")
+    assert (p.height is None) == (file == "cloth_flat")
     data = dd.packed_to_device(p)
     (uv, wv, wl), *args = queries(mi, 500, seed=11)
     got = dd.decode(data, *args) if which == "decode" else dd.decode_packets(data, dd.packets_of(data), *args)
@@ -58,7 +59,7 @@ def test_device_decoders_at_their_defaults_match_numpy(dd, request, file, which)
 
 @pytest.mark.parametrize("which", ["decode", "decode_packets"])
 @pytest.mark.parametrize("components, filter", [(3, "bilinear"), (0, "nearest"), (None, "nearest")])
-@pytest.mark.parametrize("file", ["cloth_btfz", "cloth_parallax"])
+@pytest.mark.parametrize("file", ["cloth_flat", "cloth_parallax"])
 def test_device_decoders_options_match_numpy(dd, request, file, which, components, filter):
     """Fewer components, nearest texels; a lookup passed in as `view` is the one it would make;
     lanes masked off give 0 and leave the others as they were."""

@@ -14,13 +14,14 @@ playwright = pytest.importorskip("playwright.sync_api")
 def cloth_16bit(tmp_path_factory, cloth_raw):
     from compress import compress_file
     path = tmp_path_factory.mktemp("packed16") / "cloth16_u16.btfz"
-    compress_file(cloth_raw, path, subset_size=3, components=6, bits=16, progress=False)
+    compress_file(cloth_raw, path, subset_size=3, components=6, bits=16, progress=False, parallax=False)
     return path
 
 
 @pytest.fixture(scope="module")
 def files(cloth_btfz, cloth_16bit, cloth_parallax):
-    """8-bit, 16-bit, and 8-bit with a parallax height (docs/format.md §3.9)."""
+    """8-bit (the default: the estimated parallax height), 16-bit without a height, and 8-bit
+    with a varying height map (docs/format.md §3.9)."""
     return {"8-bit": cloth_btfz, "16-bit": cloth_16bit, "parallax": cloth_parallax}
 
 
