@@ -126,13 +126,15 @@ def test_device_walk_stops_after_as_many_steps_as_the_reference(dd, cloth_btfz):
 
 
 @pytest.mark.parametrize("side", ["view", "light"])
-def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, cloth_btfz, side):
+@pytest.mark.parametrize("file", ["cloth_flat", "cloth_parallax"])
+def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, request, file, side):
     """d(decode)/d(direction) of the attached path (the edge distances taken again with the
-    direction attached) against central differences of the float64 reference, at queries whose
-    triangles do not change within the difference step."""
+    direction attached, and with a height the parallax-shifted uv) against central differences
+    of the float64 reference, at queries whose triangles (and shifted texels) do not change
+    within the difference step."""
     import drjit as dr
     import mitsuba as mi
-    p = read_packed(cloth_btfz)
+    p = read_packed(request.getfixturevalue(file))
     data = dd.packed_to_device(p, precision="single")
     stand_in = as_on_device(p, half=False)
     (uv, wv, wl), uvd, wvd, wld = queries(mi, 300, seed=14)
@@ -153,6 +155,12 @@ def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, clo
             a, b = (moved, wl) if side == "view" else (wv, moved)
             f.append(ref.decode(stand_in, uv, a, b).sum(axis=1))
             same &= locate(tri, moved) == locate(tri, base)
+            if p.height is not None and side == "view":        # the bilinear taps' kinks, and the z_min clamp
+                vi = ref.lookup(p.view_tri, base)[0]
+                for i in range(3):
+                    cell = lambda q: np.floor(ref.parallax_uv(p.height, p.view_dirs, uv, q, vi[:, i]) * 16 - 0.5)
+                    same &= (cell(moved) == cell(base)).all(axis=1)
+                same &= np.abs(base[:, 2] - p.view_dirs[:, 2].min()) > 2 * h
         fd[:, k] = (f[0] - f[1]) / (2 * h)
     assert same.mean() > 0.8
     scale = np.abs(fd[same]).max()

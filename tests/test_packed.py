@@ -499,6 +499,8 @@ def _with_height(fn, extra_column=False, listed=True):
         h = np.full((meta["height"], meta["width"] + extra_column), 0.03, np.float32)
         fn(h)
         stream = _z(_planes(h))
+        parts.pop("height", None)
+        meta["coding"]["chunks"].pop("height", None)
         items = list(parts.items())
         at = [k for k, _ in items].index("preview")
         parts.clear()
@@ -559,7 +561,8 @@ V2_MUSTS = {
     "a height not in the chunks": (_with_height(lambda h: None, listed=False),
                                    "tensor 'height' is not in 'coding.chunks'"),
     "a height in the chunks but not in the file": (
-        _meta_edit(lambda m: m["coding"]["chunks"].__setitem__("height", [40])), "tensor 'height' is missing"),
+        lambda m, parts: (parts.pop("height", None), m["coding"]["chunks"].__setitem__("height", [40])),
+        "tensor 'height' is missing"),
 }
 
 
