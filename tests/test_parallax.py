@@ -213,3 +213,18 @@ def test_compare_asks_for_the_height_parameter_a_user_scene_lacks(cloth_raw, clo
     with pytest.raises(ValueError, match=r'give the scene\'s btf BSDF <string name="height_from"'):
         compare(scene, cloth_parallax, raw=cloth_raw, out_dir=tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_dfmf_file_converts_with_the_height_of_its_views(tmp_path):
+    """The direct DFMF conversion estimates the height from its own factors as the raw path
+    does: the shifted analytic BTF, exported as DFMF, converts with h within 1e-3."""
+    from compress.encoder import compress_files
+    from mi_btf.formats import write_bonn_btf
+    from mi_btf.packed import read_packed
+    from mi_btf.raw import write_raw
+    raw = shifted_btf(0.04)
+    write_raw(tmp_path / "s.raw", raw.values, raw.view_dirs, raw.light_dirs)
+    btf = write_bonn_btf(tmp_path / "s.raw", tmp_path / "s.btf", components=12, progress=False)
+    compress_files([btf], [tmp_path / "s.btfz"], components=6, progress=False)
+    h = read_packed(tmp_path / "s.btfz").height
+    assert h is not None and abs(float(h[0, 0]) - 0.04) < 1e-3, h[0, 0]
