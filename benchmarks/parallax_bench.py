@@ -60,7 +60,7 @@ def crops(material, raw, vt, lt, hmap, res, spp):
     uv = np.stack([(xs.ravel() + 0.5) / res, (ys.ravel() + 0.5) / res], 1)
     vq, lq = np.tile(view, (len(uv), 1)), np.tile(light, (len(uv), 1))
     a = decode_raw(raw, vt, lt, uv, vq, lq).reshape(res, res, 3)
-    b = decode_raw(raw, vt, lt, uv, vq, lq, height=hmap).reshape(res, res, 3)
+    b = decode_raw(raw, vt, lt, uv, vq, lq, parallax_height=hmap).reshape(res, res, 3)
     gap = np.ones((res, 1, 3)) * gt.max()
     return np.concatenate([gt, gap, a, gap, b], axis=1)
 
@@ -86,7 +86,7 @@ def main():
         path = raw_of(m, a.res, a.spp)
         with tempfile.TemporaryDirectory() as d:
             meta = compress_file(path, Path(d) / "p.btfz", parallax=True, progress=False)
-            hmap = np.array(read_packed(Path(d) / "p.btfz").height)
+            hmap = np.array(read_packed(Path(d) / "p.btfz").parallax_height)
         raw = open_raw(path)
         raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
         vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
@@ -105,7 +105,7 @@ def main():
                 for k in VARIANTS:
                     f = "nearest" if k.endswith("nearest") else "bilinear"
                     hm = hmap if k.startswith("height") else None
-                    errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, height=hm) - gt[i])
+                    errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, parallax_height=hm) - gt[i])
             row = {"material": m, "band": f"{lo}–{hi}°", "pairs": a.pairs, "height": float(hmap.mean())}
             for k in VARIANTS:
                 e = np.stack(errs[k])

@@ -285,7 +285,7 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
         factor = preview_factor(h, w)
         tensors.update(R=out.R_q, R_range=out.R_range, preview=preview_layer(L[0], factor))
         if info.get("parallax") is not False and info.get("parallax") is not None:
-            tensors["height"] = tile_height(out, view_dirs, h, w, info["parallax"])
+            tensors["parallax_height"] = tile_height(out, view_dirs, h, w, info["parallax"])
         if out.coded is None:               # rate control sized the file already: the same bytes
             out.coded = packed.code_tensors(tensors)
         coded, chunks = out.coded

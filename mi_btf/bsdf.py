@@ -97,14 +97,14 @@ def load_raw(path, height_from=None):
         raw = open_raw(path)
         height = None
         if height_from:
-            height = read_packed(height_from).height
+            height = read_packed(height_from).parallax_height
             if height is None:
                 raise ValueError(f"btf: height_from {str(height_from)!r} holds no parallax height")
             if height.shape != raw.shape[2:]:
                 raise ValueError(f"btf: the height of {str(height_from)!r} is {height.shape[0]} x {height.shape[1]} "
                                  f"texels, the raw BTF {raw.shape[2]} x {raw.shape[3]}")
         lt = triangulate(raw.light_dirs)
-        _CACHE[key] = (raw_to_device(raw, triangulate(raw.view_dirs), lt, height),
+        _CACHE[key] = (raw_to_device(raw, triangulate(raw.view_dirs), lt, parallax_height=height),
                        _sampling(tile_means_raw(raw), lt, raw.light_dirs))
     return _CACHE[key]
 

@@ -98,7 +98,7 @@ def interpolate(fetch, view_tri, light_tri, light_dirs, uv, view, light, height,
 
 def parallax_of(p):
     """The ``parallax`` argument of :func:`interpolate` for packed file p: None without a height."""
-    return None if p.height is None else (p.height, p.view_dirs)
+    return None if p.parallax_height is None else (p.parallax_height, p.view_dirs)
 
 
 def packed_fetch(p, components: int | None = None):
@@ -136,12 +136,12 @@ def decode(p, uv, view, light, components=None, filter="bilinear") -> np.ndarray
                        parallax_of(p))
 
 
-def decode_raw(raw, view_tri, light_tri, uv, view, light, filter="bilinear", height=None) -> np.ndarray:
+def decode_raw(raw, view_tri, light_tri, uv, view, light, filter="bilinear", parallax_height=None) -> np.ndarray:
     """(N, 3) raw BTF values with the same interpolation as :func:`decode` (with the
-    parallax of the (H, W) height map `height`, if given)."""
+    parallax of the (H, W) height map `parallax_height`, if given)."""
     _, _, h, w = raw.shape
     return interpolate(raw_fetch(raw), view_tri, light_tri, raw.light_dirs, uv, view, light, h, w, filter,
-                       None if height is None else (height, raw.view_dirs))
+                       None if parallax_height is None else (parallax_height, raw.view_dirs))
 
 
 def decode_image(p, view: int, light: int, components=None) -> np.ndarray:

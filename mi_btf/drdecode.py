@@ -254,7 +254,7 @@ def packed_to_device(p, precision: str = "auto") -> Packed:
     R = mod.TensorXf16(aligned(np.asarray(p.R, np.float16).transpose(1, 2, 0, 3)))
     return Packed(L, R, mi.UInt32(aligned(p.view_subset, np.uint32)),
                   Tables.from_numpy(p.view_tri, p.view_dirs), Tables.from_numpy(p.light_tri, p.light_dirs),
-                  Parallax.from_numpy(p.height, p.view_dirs))
+                  Parallax.from_numpy(p.parallax_height, p.view_dirs))
 
 
 def _gather_f(arr, idx, active=True):
@@ -416,12 +416,12 @@ class Raw:
     parallax: "Parallax | None" = None
 
 
-def raw_to_device(raw, view_tri, light_tri, height=None) -> Raw:
-    """Upload a raw BTF (with the parallax of the (H, W) height map `height`, if given)."""
+def raw_to_device(raw, view_tri, light_tri, parallax_height=None) -> Raw:
+    """Upload a raw BTF (with the parallax of the (H, W) height map `parallax_height`, if given)."""
     import mitsuba as mi
     vals = mi.Float(aligned(raw.array(), np.float32).ravel())
     return Raw(vals, raw.shape, Tables.from_numpy(view_tri, raw.view_dirs),
-               Tables.from_numpy(light_tri, raw.light_dirs), Parallax.from_numpy(height, raw.view_dirs))
+               Tables.from_numpy(light_tri, raw.light_dirs), Parallax.from_numpy(parallax_height, raw.view_dirs))
 
 
 def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True, view=None):

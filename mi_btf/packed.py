@@ -77,7 +77,7 @@ class PackedBTF:
     chunks: dict = field(default_factory=dict)       #: version 2: name -> [(begin, end)] of each stream
     preview: np.ndarray | None = None                #: version 2: (S, h, w) coarse mean layer, as L
     R_range: np.ndarray | None = None                #: version 2: (C+1, V, 2) (offset, scale) of the stored R
-    height: np.ndarray | None = None                 #: version 2, optional: (H, W) float32 parallax height (tile widths)
+    parallax_height: np.ndarray | None = None        #: version 2, optional: (H, W) float32 (tile widths), §3.9
 
     @property
     def components(self) -> int:
@@ -119,8 +119,8 @@ def tables_of(prefix: str, tri: Triangulation) -> dict[str, np.ndarray]:
 #: Version 2: the order of the tensors in the file, which is the order a stream sends them in:
 #: everything a first preview needs, then the layers component by component.
 V2_ORDER = ("L_range", "R_range", "view_subset", "view_dirs", "light_dirs",
-            *(f"{pre}_{t}" for pre in ("view", "light") for t in TABLES), "height", "preview", "layers")
-V2_OPTIONAL = ("height",)        #: version 2 tensors a file may leave out (docs/format.md §3.9)
+            *(f"{pre}_{t}" for pre in ("view", "light") for t in TABLES), "parallax_height", "preview", "layers")
+V2_OPTIONAL = ("parallax_height",)        #: version 2 tensors a file may leave out (docs/format.md §3.9)
 MAX_HEIGHT = 1.0                 #: tile widths: the largest |height| a reader accepts
 
 
@@ -552,7 +552,7 @@ def read_packed(path, _name=None) -> PackedBTF:
         expect["R_range"] = ("F32", [c + 1, v, 2])
         f = meta["preview_factor"]
         expect["preview"] = (ldt, [s, -(-h // f), -(-w // f)])
-        expect["height"] = ("F32", [h, w])
+        expect["parallax_height"] = ("F32", [h, w])
         g = meta["interpolation"]["grid_size"]
         if not 1 <= g <= 4096:
             _fail(name, f"metadata field 'interpolation.grid_size' is {g}, expected 1 .. 4096")
@@ -578,8 +578,9 @@ def read_packed(path, _name=None) -> PackedBTF:
         arr["R"] = dequantize_r(arr["R"], arr["R_range"])
         if not np.all(np.isfinite(arr["R"])):
             _fail(name, "tensor 'R_range' gives weights beyond float16")
-    if "height" in arr and not (np.all(np.isfinite(arr["height"])) and np.abs(arr["height"]).max() <= MAX_HEIGHT):
-        _fail(name, f"tensor 'height' must hold finite heights within ±{MAX_HEIGHT} tile widths")
+    ph = arr.get("parallax_height")
+    if ph is not None and not (np.all(np.isfinite(ph)) and np.abs(ph).max() <= MAX_HEIGHT):
+        _fail(name, f"tensor 'parallax_height' must hold finite heights within ±{MAX_HEIGHT} tile widths")
     sub = arr["view_subset"]
     if sub.min() < 0 or sub.max() >= s or len(np.unique(sub)) != s:
         _fail(name, f"tensor 'view_subset' must map views onto all of 0..{s - 1}")
@@ -604,4 +605,4 @@ def read_packed(path, _name=None) -> PackedBTF:
                      view_dirs=arr["view_dirs"], light_dirs=arr["light_dirs"],
                      view_tri=tri("view"), light_tri=tri("light"), meta=meta,
                      offsets=offsets, path=name, chunks=chunks, preview=arr.get("preview"),
-                     R_range=arr.get("R_range"), height=arr.get("height"))
+                     R_range=arr.get("R_range"), parallax_height=arr.get("parallax_height"))

@@ -113,7 +113,7 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
     ``metrics.json`` into `out_dir`; return the metrics."""
     from .packed import read_packed
     from .raw import open_raw
-    has_height = read_packed(btf).height is not None     # fail early, with the file's own error
+    has_height = read_packed(btf).parallax_height is not None     # fail early, with the file's own error
     if raw:
         open_raw(raw)
         if has_height and "$height_from" not in Path(scene_path).read_text():

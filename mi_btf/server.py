@@ -75,8 +75,8 @@ def load_material(path) -> Material:
     coded = {"codec": "deflate"} if v2 else {}
     if v2:
         arrays.update(R_range=p.R_range, preview=p.preview)
-        if p.height is not None:
-            arrays["height"] = p.height
+        if p.parallax_height is not None:
+            arrays["parallax_height"] = p.parallax_height
         order = [k for k in v2_names(arrays) if k != "layers"]
     else:
         order = sorted((k for k in p.offsets if k not in ("L", "R")), key=lambda k: p.offsets[k][0])

@@ -26,7 +26,7 @@ def as_on_device(p, half: bool):
     r = np.asarray(p.R, np.float16).astype(np.float32)
     return SimpleNamespace(L=lay, R=r, layers=lambda c=None: lay if c is None else lay[: c + 1],
                            view_subset=p.view_subset, view_tri=p.view_tri, light_tri=p.light_tri,
-                           light_dirs=p.light_dirs, view_dirs=p.view_dirs, height=p.height)
+                           light_dirs=p.light_dirs, view_dirs=p.view_dirs, parallax_height=p.parallax_height)
 
 
 def queries(mi, n, seed):
@@ -50,7 +50,7 @@ def test_device_decoders_at_their_defaults_match_numpy(dd, request, file, which)
     map (docs/format.md §3.9)."""
     import mitsuba as mi
     p = read_packed(request.getfixturevalue(file))
-    assert (p.height is None) == (file == "cloth_flat")
+    assert (p.parallax_height is None) == (file == "cloth_flat")
     data = dd.packed_to_device(p)
     (uv, wv, wl), *args = queries(mi, 500, seed=11)
     got = dd.decode(data, *args) if which == "decode" else dd.decode_packets(data, dd.packets_of(data), *args)
@@ -89,11 +89,11 @@ def test_raw_decoder_matches_numpy(dd, cloth_raw, parallax):
     raw = open_raw(cloth_raw)
     hm = height_map(16, 16) if parallax else None
     vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
-    data = dd.raw_to_device(raw, vt, lt, hm)
+    data = dd.raw_to_device(raw, vt, lt, parallax_height=hm)
     (uv, wv, wl), uvd, wvd, wld = queries(mi, 400, seed=13)
-    close(host(dd.decode_raw(data, uvd, wvd, wld)), ref.decode_raw(raw, vt, lt, uv, wv, wl, height=hm))
+    close(host(dd.decode_raw(data, uvd, wvd, wld)), ref.decode_raw(raw, vt, lt, uv, wv, wl, parallax_height=hm))
     close(host(dd.decode_raw(data, uvd, wvd, wld, filter="nearest", view=dd.lookup(data.view, wvd))),
-          ref.decode_raw(raw, vt, lt, uv, wv, wl, filter="nearest", height=hm))
+          ref.decode_raw(raw, vt, lt, uv, wv, wl, filter="nearest", parallax_height=hm))
 
 
 def test_an_unknown_filter_is_refused_as_by_the_reference(dd):
@@ -155,10 +155,10 @@ def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, req
             a, b = (moved, wl) if side == "view" else (wv, moved)
             f.append(ref.decode(stand_in, uv, a, b).sum(axis=1))
             same &= locate(tri, moved) == locate(tri, base)
-            if p.height is not None and side == "view":        # the bilinear taps' kinks, and the z_min clamp
+            if p.parallax_height is not None and side == "view":        # the bilinear taps' kinks, and the z_min clamp
                 vi = ref.lookup(p.view_tri, base)[0]
                 for i in range(3):
-                    cell = lambda q: np.floor(ref.parallax_uv(p.height, p.view_dirs, uv, q, vi[:, i]) * 16 - 0.5)
+                    cell = lambda q: np.floor(ref.parallax_uv(p.parallax_height, p.view_dirs, uv, q, vi[:, i]) * 16 - 0.5)
                     same &= (cell(moved) == cell(base)).all(axis=1)
                 same &= np.abs(base[:, 2] - p.view_dirs[:, 2].min()) > 2 * h
         fd[:, k] = (f[0] - f[1]) / (2 * h)

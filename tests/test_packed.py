@@ -493,20 +493,20 @@ def _z(data):
 
 
 def _with_height(fn, extra_column=False, listed=True):
-    """An edit adding a `height` tensor (§3.9) in its place in the stream order: a (H, W)
+    """An edit adding a `parallax_height` tensor (§3.9) in its place in the stream order: a (H, W)
     map of 0.03 edited by fn (or one column wider); `listed`: in ``coding.chunks`` too."""
     def edit(meta, parts):
         h = np.full((meta["height"], meta["width"] + extra_column), 0.03, np.float32)
         fn(h)
         stream = _z(_planes(h))
-        parts.pop("height", None)
-        meta["coding"]["chunks"].pop("height", None)
+        parts.pop("parallax_height", None)
+        meta["coding"]["chunks"].pop("parallax_height", None)
         items = list(parts.items())
         at = [k for k, _ in items].index("preview")
         parts.clear()
-        parts.update(items[:at] + [("height", [stream])] + items[at:])
+        parts.update(items[:at] + [("parallax_height", [stream])] + items[at:])
         if listed:
-            meta["coding"]["chunks"]["height"] = [len(stream)]
+            meta["coding"]["chunks"]["parallax_height"] = [len(stream)]
     return edit
 
 
@@ -553,16 +553,16 @@ V2_MUSTS = {
                                              "'view_subset' must map"),
     "an unknown tensor in the file": (lambda m, parts: parts.__setitem__("extra", [b"x"]), "unknown tensor"),
     "a height with a non-finite value": (_with_height(lambda h: h.__setitem__((1, 2), np.nan)),
-                                         "tensor 'height' must hold finite heights within ±1.0 tile widths"),
+                                         "tensor 'parallax_height' must hold finite heights within ±1.0 tile widths"),
     "a height beyond one tile width": (_with_height(lambda h: h.__setitem__((0, 0), -1.01)),
-                                       "tensor 'height' must hold finite heights within ±1.0 tile widths"),
+                                       "tensor 'parallax_height' must hold finite heights within ±1.0 tile widths"),
     "a height of another shape": (_with_height(lambda h: None, extra_column=True),
-                                  "'height' stream 0 inflates to other than the"),
+                                  "'parallax_height' stream 0 inflates to other than the"),
     "a height not in the chunks": (_with_height(lambda h: None, listed=False),
-                                   "tensor 'height' is not in 'coding.chunks'"),
+                                   "tensor 'parallax_height' is not in 'coding.chunks'"),
     "a height in the chunks but not in the file": (
-        lambda m, parts: (parts.pop("height", None), m["coding"]["chunks"].__setitem__("height", [40])),
-        "tensor 'height' is missing"),
+        lambda m, parts: (parts.pop("parallax_height", None), m["coding"]["chunks"].__setitem__("parallax_height", [40])),
+        "tensor 'parallax_height' is missing"),
 }
 
 

@@ -43,15 +43,15 @@ def test_compress_finds_the_height_the_views_were_shifted_by(h0):
     from compress import compress
     from mi_btf.packed import read_packed
     tensors, meta = compress(shifted_btf(h0), components=4, progress=False, parallax=True)
-    assert meta["coding"]["chunks"]["height"]
+    assert meta["coding"]["chunks"]["parallax_height"]
     import tempfile
 
     from mi_btf.packed import write_packed
     with tempfile.TemporaryDirectory() as d:
         p = read_packed(write_packed(Path(d) / "s.btfz", tensors, meta))
-        assert p.height.shape == (RES, RES) and p.height.dtype == np.float32
-        assert np.all(p.height == p.height[0, 0])
-        assert abs(float(p.height[0, 0]) - h0) < 1e-3, p.height[0, 0]
+        assert p.parallax_height.shape == (RES, RES) and p.parallax_height.dtype == np.float32
+        assert np.all(p.parallax_height == p.parallax_height[0, 0])
+        assert abs(float(p.parallax_height[0, 0]) - h0) < 1e-3, p.parallax_height[0, 0]
 
 
 def test_the_estimate_does_not_depend_on_the_light_term_or_scale():
@@ -91,7 +91,7 @@ def test_decoding_with_the_height_sees_the_point_the_query_sees():
     t = view[:, :2] / view[:, 2:]
     want = (pattern(uv[:, 0] + h0 * t[:, 0], uv[:, 1] + h0 * t[:, 1]) * lambert(light))[:, None] * [1.0, 0.8, 0.6]
     hmap = np.full((RES, RES), h0, np.float32)
-    with_h = np.abs(decode_raw(raw, vt, lt, uv, view, light, height=hmap) - want)
+    with_h = np.abs(decode_raw(raw, vt, lt, uv, view, light, parallax_height=hmap) - want)
     without = np.abs(decode_raw(raw, vt, lt, uv, view, light) - want)
     peak = np.abs(want).max()
     assert with_h.max() < 0.02 * peak, with_h.max() / peak
@@ -108,17 +108,17 @@ def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_raw, tmp_pa
     from mi_btf.packed import read_packed
     from compress import compress_file
     p = read_packed(cloth_parallax)
-    assert np.array_equal(p.height, height_map(16, 16))
+    assert np.array_equal(p.parallax_height, height_map(16, 16))
     compress_file(cloth_raw, tmp_path / "flat.btfz", components=8, parallax=False, progress=False)
     flat = read_packed(tmp_path / "flat.btfz")
-    assert flat.height is None
+    assert flat.parallax_height is None
     uv, view, light = _queries(400, 5, 85)
     got = decode(p, uv, view, light)
     # by hand: h at uv, bilinear with wrap-around; t with z clamped to the lowest view ring
     x, y = uv[:, 0] * 16 - 0.5, uv[:, 1] * 16 - 0.5
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
-    H = p.height.astype(np.float64)
+    H = p.parallax_height.astype(np.float64)
     g = lambda r, c: H[r % 16, c % 16]
     hq = ((1 - fx) * (1 - fy) * g(y0, x0) + fx * (1 - fy) * g(y0, x0 + 1) + (1 - fx) * fy * g(y0 + 1, x0)
           + fx * fy * g(y0 + 1, x0 + 1))
@@ -160,19 +160,19 @@ def test_cli_parallax_flag_and_the_server_sends_the_height(cloth_raw, tmp_path, 
     out = tmp_path / "c.btfz"
     assert main(["compress", str(cloth_raw), "-o", str(out), "-q"]) == 0
     p = read_packed(out)
-    assert p.height is not None and 0.0 < float(p.height[0, 0]) < 0.1    # the cloth lies above its plane
+    assert p.parallax_height is not None and 0.0 < float(p.parallax_height[0, 0]) < 0.1    # the cloth lies above its plane
     for flags in (["--no-parallax"], ["--format-version", "1"]):
         assert main(["compress", str(cloth_raw), "-o", str(tmp_path / "n.btfz"), "-q", *flags]) == 0
-        assert read_packed(tmp_path / "n.btfz").height is None
+        assert read_packed(tmp_path / "n.btfz").parallax_height is None
     capsys.readouterr()
     assert main(["compress", str(cloth_raw), "-o", str(tmp_path / "v1.btfz"), "-q", "--parallax",
                  "--format-version", "1"]) != 0
     assert "--parallax writes version-2 files (version 1 has no height)" in capsys.readouterr().err
     assert not (tmp_path / "v1.btfz").exists()
     m = load_material(out)
-    assert m.tensors["height"]["dtype"] == "F32" and m.tensors["height"]["shape"] == [16, 16]
+    assert m.tensors["parallax_height"]["dtype"] == "F32" and m.tensors["parallax_height"]["shape"] == [16, 16]
     names = list(m.tensors)
-    assert names.index("light_grid") < names.index("height") < names.index("preview")
+    assert names.index("light_grid") < names.index("parallax_height") < names.index("preview")
 
 
 def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth_parallax, tmp_path, variant):
@@ -192,7 +192,7 @@ def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth
     bsdf = mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(cloth_parallax)})
     uv, wv, wl = (np.asarray(x, np.float32) for x in random_queries(300, seed=8))
     want = np.maximum(decode_raw(raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs), uv, wv, wl,
-                                 height=read_packed(cloth_parallax).height), 0)
+                                 parallax_height=read_packed(cloth_parallax).parallax_height), 0)
     got = mi_eval(bsdf, uv, wv, wl)
     assert np.abs(got - want).max() <= 1e-5 * want.max()
     plain = mi_eval(mi.load_dict({"type": "btf", "raw": str(cloth_raw)}), uv, wv, wl)
@@ -226,5 +226,5 @@ def test_a_dfmf_file_converts_with_the_height_of_its_views(tmp_path):
     write_raw(tmp_path / "s.raw", raw.values, raw.view_dirs, raw.light_dirs)
     btf = write_bonn_btf(tmp_path / "s.raw", tmp_path / "s.btf", components=12, progress=False)
     compress_files([btf], [tmp_path / "s.btfz"], components=6, progress=False)
-    h = read_packed(tmp_path / "s.btfz").height
+    h = read_packed(tmp_path / "s.btfz").parallax_height
     assert h is not None and abs(float(h[0, 0]) - 0.04) < 1e-3, h[0, 0]

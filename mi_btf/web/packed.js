@@ -52,7 +52,7 @@ export function v2Tensors(meta) {
         view_dirs: ["F32", [V, 3]], light_dirs: ["F32", [Lt, 3]],
         preview: [ld, [S, Math.ceil(meta.height / f), Math.ceil(meta.width / f)]],
     };
-    if (meta.coding.chunks.height) t.height = ["F32", [meta.height, meta.width]];   // optional (format.md 3.9)
+    if (meta.coding.chunks.parallax_height) t.parallax_height = ["F32", [meta.height, meta.width]];   // optional (format.md 3.9)
     for (const pre of ["view", "light"]) {
         const T = meta.triangles[pre];
         Object.assign(t, { [`${pre}_planes`]: ["F32", [T, 3, 3]], [`${pre}_index`]: ["I32", [T, 3]],
@@ -226,6 +226,6 @@ export function parallaxTables(meta, t) {
         viewT[2 * v] = d[3 * v] / z;
         viewT[2 * v + 1] = d[3 * v + 1] * W / H / z;
     }
-    const on = !!t.height;
-    return { on, height: on ? t.height : new Float32Array(1), width: on ? W : 1, heightRows: on ? H : 1, viewT, zMin };
+    const on = !!t.parallax_height;
+    return { on, height: on ? t.parallax_height : new Float32Array(1), width: on ? W : 1, heightRows: on ? H : 1, viewT, zMin };
 }
