@@ -343,11 +343,12 @@ def tile_height(out: Subsets, view_dirs, h: int, w: int, given=True) -> np.ndarr
     """(H, W) float32 parallax height: `given` (an (H, W) map) as it is, or for True the
     tile's single height estimated once from what the filled subsets `out` hold
     (:mod:`compress.parallax`), at every texel."""
-    from .parallax import estimate_height, view_images
+    from .parallax import alignment_views, estimate_height, view_images
     if given is not True:
         return np.asarray(given, np.float32)
     if out.height is None:
-        hstar = estimate_height(view_images(out.lhat, out.R, out.view_subset), view_dirs, h, w)
+        views = alignment_views(view_dirs)
+        hstar = estimate_height(view_images(out.lhat, out.R, out.view_subset, views), np.asarray(view_dirs)[views], h, w)
         out.height = np.full((h, w), hstar, np.float32)
     return out.height
 

@@ -35,22 +35,41 @@ MAX_HEIGHT = 0.25         #: tile widths searched either side of the reference p
 FREQUENCIES = 16          #: Fourier terms used per axis and sign (the alignment is coarse-scale)
 
 
-def view_images(lhat: list, r: np.ndarray, view_subset: np.ndarray) -> np.ndarray:
-    """(V, N) light- and colour-mean image of every view from decoded layers lhat[s]
-    (N, C+1) of each subset and weights r (C+1, V, Lt, 3): M_v = Σ_k L_k(s_v) · mean_{l,c} R_k,v."""
-    rbar = np.asarray(r, np.float64).mean(axis=(2, 3))                      # (C+1, V)
-    return np.stack([np.asarray(lhat[int(s)], np.float64) @ rbar[:, v] for v, s in enumerate(view_subset)])
+ALIGN_SIDE = 64           #: texels per side the images are block-averaged down to (at least), bounding memory
+
+
+def alignment_views(view_dirs: np.ndarray) -> np.ndarray:
+    """Indices of the views the estimate uses: the nadir (largest z) and every view within
+    MAX_THETA of the normal."""
+    d = np.asarray(view_dirs, np.float64)
+    near = np.flatnonzero(d[:, 2] >= np.cos(np.radians(MAX_THETA)))
+    return np.union1d(near, [int(np.argmax(d[:, 2]))])
+
+
+def view_images(lhat: list, r: np.ndarray, view_subset: np.ndarray, views) -> np.ndarray:
+    """(len(views), N) light- and colour-mean image of the given views from decoded layers
+    lhat[s] (N, C+1) of each subset and weights r (C+1, V, Lt, 3):
+    M_v = Σ_k L_k(s_v) · mean_{l,c} R_k,v."""
+    rbar = np.asarray(r, np.float64)[:, views].mean(axis=(2, 3))           # (C+1, len(views))
+    return np.stack([np.asarray(lhat[int(view_subset[v])], np.float64) @ rbar[:, i] for i, v in enumerate(views)])
 
 
 def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, width: int) -> float:
-    """Tile height h* (tile widths) that best aligns the views' images (V, H·W) with the nadir
-    view's (module docstring); 0 where no view besides the nadir is within MAX_THETA."""
+    """Tile height h* (tile widths) that best aligns the views' images (V, H·W; any views, of
+    which those of :func:`alignment_views` are used) with the nadir view's (module docstring);
+    0 where no view besides the nadir is within MAX_THETA. Images are block-averaged to at
+    least ALIGN_SIDE texels a side first (a power of two that divides both sides)."""
     d = np.asarray(view_dirs, np.float64)
     nadir = int(np.argmax(d[:, 2]))
-    use = [v for v in range(len(d)) if d[v, 2] >= np.cos(np.radians(MAX_THETA)) and v != nadir]
+    use = [int(v) for v in alignment_views(d) if v != nadir]
     if not use:
         return 0.0
     img = np.asarray(images, np.float64).reshape(len(d), height, width)
+    block = 1                                          # block averages: the same phases, bounded memory
+    while height % (2 * block) == 0 and width % (2 * block) == 0 and min(height, width) // (2 * block) >= ALIGN_SIDE:
+        block *= 2
+    img = img.reshape(len(d), height // block, block, width // block, block).mean(axis=(2, 4))
+    height, width = height // block, width // block
     img = img / np.where(np.abs(img.mean(axis=(1, 2))) > 0, img.mean(axis=(1, 2)), 1.0)[:, None, None]
     f = np.fft.fft2(img)
     ky = np.fft.fftfreq(height, 1.0 / height)

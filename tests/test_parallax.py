@@ -228,3 +228,19 @@ def test_a_dfmf_file_converts_with_the_height_of_its_views(tmp_path):
     compress_files([btf], [tmp_path / "s.btfz"], components=6, progress=False)
     h = read_packed(tmp_path / "s.btfz").parallax_height
     assert h is not None and abs(float(h[0, 0]) - 0.04) < 1e-3, h[0, 0]
+
+
+def test_the_estimate_block_averages_large_tiles_to_the_same_height():
+    """A 256² tile (block-averaged to 64² before the Fourier alignment, so that memory is
+    bounded by ALIGN_SIDE, not by the texture): the height within 1e-3, from the images of
+    the views alignment_views picks (the nadir and those within 60°) alone."""
+    from compress.parallax import alignment_views, estimate_height
+    dirs = sampling.directions("ubo2003").astype(np.float64)
+    views = alignment_views(dirs)
+    assert 1 < len(views) < len(dirs) and int(np.argmax(dirs[:, 2])) in views
+    res, h0 = 256, 0.05
+    c = (np.arange(res) + 0.5) / res
+    y, x = np.meshgrid(c, c, indexing="ij")
+    t = dirs[views, :2] / dirs[views, 2:]
+    img = pattern(x[None] + h0 * t[:, 0, None, None], y[None] + h0 * t[:, 1, None, None]).reshape(len(views), -1)
+    assert abs(estimate_height(img, dirs[views], res, res) - h0) < 1e-3
