@@ -1,9 +1,10 @@
 """Rendering cost of the btf BSDF against Mitsuba's principled BSDF with a bitmap base colour.
 
 The same scene, resolution and spp; the BTF material swapped for ``principled`` with the
-BTF's head-on colour as a bitmap (same UV tiling). Cases: two scenes
-(scenes/preview_sphere.xml, scenes/cloth_drape.xml) × two files (the 64² cloth and a
-256² file, the 64² layers tiled 4 × 4, so that its memory traffic is that of a 256² file).
+BTF's head-on colour as a bitmap (same UV tiling), and the btf BSDF on the same file without
+its parallax height (docs/format.md §3.9). Cases: two scenes (scenes/preview_sphere.xml,
+scenes/cloth_drape.xml) × two files (the 64² cloth and a 256² file, the 64² layers tiled
+4 × 4, so that its memory traffic is that of a 256² file).
 Each (case, BSDF) runs in ``--repeat`` fresh interpreters with empty kernel caches,
 interleaved, so that drifting machine load hits both alike. Per interpreter: the median of
 three warm renders, the first render (tracing + compilation), the kernel compile time, the
@@ -69,24 +70,33 @@ print(json.dumps({{"first_s": first, "warm_s": statistics.median(warm), "compile
 """
 
 
-def tiled_btfz(btf: Path, times: int) -> Path:
-    """A packed file whose layers are those of `btf` tiled times × times (same R, tables):
-    the render-time memory traffic of a (times·H)² file, written in seconds."""
-    from mi_btf.packed import read_packed, tables_of, write_packed
-    out = btf.with_name(f"{btf.stem}_tiled{times}.btfz")
+def tiled_btfz(btf: Path, times: int, parallax: bool = True) -> Path:
+    """A version-2 file whose layers (and parallax height) are those of `btf` tiled
+    times × times (same R, tables): the render-time memory traffic of a (times·H)² file,
+    written in seconds; with ``parallax=False`` without the height."""
+    from compress.encoder import preview_factor, preview_layer
+    from mi_btf.packed import code_tensors, read_packed, tables_of, write_packed
+    out = btf.with_name(f"{btf.stem}_tiled{times}{'' if parallax else '_flat'}.btfz")
     if out.is_file():
         return out
     p = read_packed(btf)
-    meta = dict(p.meta, height=p.meta["height"] * times, width=p.meta["width"] * times)
-    meta.pop("error_report", None)
-    for key in ("coding", "triangles", "r_bits", "preview_factor"):     # written as version 1: plain tensors
-        meta.pop(key, None)
-    meta.update(version=1, encoder={k: v for k, v in meta["encoder"].items() if k != "rate"})
-    meta["source"] = dict(meta.get("source", {}), note=f"{btf.name} layers tiled {times} x {times} (benchmark)")
-    tensors = {"L": np.tile(np.asarray(p.L), (1, 1, times, times)), "L_range": p.L_range, "R": p.R,
-               "view_subset": p.view_subset, "view_dirs": p.view_dirs, "light_dirs": p.light_dirs,
+    h, w = p.meta["height"] * times, p.meta["width"] * times
+    L = np.tile(np.asarray(p.L), (1, 1, times, times))
+    rng = np.asarray(p.R_range, np.float64)
+    sc = rng[:, :, None, None, 1]
+    rq = np.where(sc > 0, np.rint((np.asarray(p.R, np.float64) - rng[:, :, None, None, 0]) / np.where(sc > 0, sc, 1)
+                                  * 255), 0).clip(0, 255).astype(np.uint8)                  # the stored R, again
+    f = preview_factor(h, w)
+    tensors = {"L": L, "L_range": p.L_range, "R": rq, "R_range": p.R_range, "view_subset": p.view_subset,
+               "view_dirs": p.view_dirs, "light_dirs": p.light_dirs, "preview": preview_layer(L[0], f),
                **tables_of("view", p.view_tri), **tables_of("light", p.light_tri)}
-    return write_packed(out, tensors, meta)
+    if parallax and p.parallax_height is not None:
+        tensors["parallax_height"] = np.tile(np.asarray(p.parallax_height), (times, times))
+    coded, chunks = code_tensors(tensors)
+    meta = dict(p.meta, height=h, width=w, preview_factor=f, coding={"codec": "deflate", "chunks": chunks})
+    meta.pop("error_report", None)
+    meta["source"] = dict(meta.get("source", {}), note=f"{btf.name} layers tiled {times} x {times} (benchmark)")
+    return write_packed(out, coded, meta)
 
 
 def main():
@@ -97,15 +107,17 @@ def main():
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
     a = ap.parse_args()
     b64 = sample_btfz("cloth", 64)
-    files = {"64²": b64, "256² (tiled)": tiled_btfz(b64, 4)}
+    files = {"64²": (tiled_btfz(b64, 1), tiled_btfz(b64, 1, parallax=False)),
+             "256² (tiled)": (tiled_btfz(b64, 4), tiled_btfz(b64, 4, parallax=False))}
     scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
-    kinds = ("principled", "btf")
+    kinds = ("principled", "btf", "btf, no height")
     cases = [(s, f) for s in scenes for f in files]
     runs = {(c, k): [] for c in cases for k in kinds}
     for rep in range(a.repeat):
         for case in cases:
             for kind in kinds:
-                r = run_measured(CODE.format(kind=kind, btf=str(files[case[1]]), spp=a.spp, res=a.res,
+                btf = files[case[1]][kind == "btf, no height"]
+                r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
                                              scene=str(scenes[case[0]])), cold_kernels=True)
                 runs[case, kind].append(r)
                 print(f"  {case[0]}, {case[1]}, {kind} #{rep + 1}: warm {r['warm_s']:.3f} s, "
