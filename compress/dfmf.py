@@ -68,7 +68,6 @@ def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: 
 def _compress_dfmf(path, subset_size, components, bits, quant, version, progress, parallax=None):
     path = Path(path)
     check_options(bits, quant, components)
-
     hd = read_header(path)
     if hd["colour_model"] != 0:
         raise FormatError(path, f"colour model {hd['colour_model']} is not linear in its factors; convert it "

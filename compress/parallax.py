@@ -33,8 +33,6 @@ from mi_btf.decode import parallax_t
 MAX_THETA = 60.0          #: degrees; views beyond it change appearance more than position
 MAX_HEIGHT = 0.25         #: tile widths searched either side of the reference plane
 FREQUENCIES = 16          #: Fourier terms used per axis and sign (the alignment is coarse-scale)
-
-
 ALIGN_SIDE = 64           #: texels per side the images are block-averaged down to (at least), bounding memory
 
 
