@@ -77,7 +77,7 @@ def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, widt
     ky, kx = np.meshgrid(ky[keep_y], kx[keep_x], indexing="ij")
     f[:, (ky == 0) & (kx == 0)] = 0.0
     cross = f[use] * np.conj(f[nadir])[None]                                 # (U, ky, kx)
-    t = parallax_t(d[use], 0.0, height, width)                                # (U, 2)
+    t = parallax_t(d[use], height, width)                                # (U, 2)
     phase = (kx[None] * t[:, 0, None, None] + ky[None] * t[:, 1, None, None]).reshape(len(use), -1)
     cross = cross.reshape(len(use), -1)
     cand = np.linspace(-MAX_HEIGHT, MAX_HEIGHT, 501)

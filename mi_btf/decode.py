@@ -13,7 +13,7 @@ triangles are blended with weights ``w_view[a] · w_light[b] · cos θ_light / c
 (the apparent BRDF is blended on the light side), and texels are
 filtered bilinearly with wrap-around (texel centres at ``(i + ½) / W``).
 With a parallax height h (docs/format.md §3.9), view vertex a is fetched at
-``uv + h(uv) · (t(q) − t(v_a))``, ``t(d) = (d_x, d_y · W / H) / max(d_z, z_min)``
+``uv + h(uv) · (t(q) − t(v_a))``, ``t(d) = (d_x, d_y · W / H) / max(d_z, Z_FLOOR)``
 (:func:`parallax_uv`).
 """
 from __future__ import annotations
@@ -47,28 +47,31 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     return rows, cols, wts
 
 
-def parallax_t(d, z_min: float, height: int, width: int) -> np.ndarray:
-    """(N, 2) float64 parallax direction t(d) = (d_x, d_y · W/H) / max(d_z, z_min) of
+#: docs/format.md §3.9: t(d) grows as tan θ up to z = Z_FLOOR (θ = 89.4°), so a direction on
+#: the horizon shifts by at most 100 heights
+Z_FLOOR = 0.01
+
+
+def parallax_t(d, height: int, width: int) -> np.ndarray:
+    """(N, 2) float64 parallax direction t(d) = (d_x, d_y · W/H) / max(d_z, Z_FLOOR) of
     directions d (N, 3), clamped onto the upper hemisphere first (tile units per tile width
     of height)."""
     from .interp import to_hemisphere
     d = to_hemisphere(np.asarray(d, np.float64).reshape(-1, 3))
-    return np.stack([d[:, 0], d[:, 1] * width / height], axis=1) / np.maximum(d[:, 2:3], z_min)
+    return np.stack([d[:, 0], d[:, 1] * width / height], axis=1) / np.maximum(d[:, 2:3], Z_FLOOR)
 
 
 def parallax_uv(hmap, view_dirs, uv, view, vertex) -> np.ndarray:
     """(N, 2) uv at which view vertex `vertex` (N,) (measured view indices) is fetched for
     queries at uv (N, 2) seen from `view` (N, 3): uv + h(uv) (t(view) − t(view_dirs[vertex])),
-    h bilinear in the (H, W) height map `hmap` (tile widths), z_min the lowest measured
-    view's cos θ (docs/format.md §3.9)."""
+    h bilinear in the (H, W) height map `hmap` (tile widths) (docs/format.md §3.9)."""
     hmap = np.asarray(hmap, np.float64)
     h, w = hmap.shape
     vd = np.asarray(view_dirs, np.float64)
-    z_min = float(vd[:, 2].min())
     rows, cols, wts = texel_taps(uv, h, w)
     hq = (hmap[rows, cols] * wts).sum(axis=1)
     return (np.asarray(uv, np.float64).reshape(-1, 2)
-            + hq[:, None] * (parallax_t(view, z_min, h, w) - parallax_t(vd[vertex], z_min, h, w)))
+            + hq[:, None] * (parallax_t(view, h, w) - parallax_t(vd[vertex], h, w)))
 
 
 def interpolate(fetch, view_tri, light_tri, light_dirs, uv, view, light, height, width, filter="bilinear",

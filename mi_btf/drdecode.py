@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .arrays import aligned
+from .decode import Z_FLOOR
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
@@ -171,26 +172,21 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
 @dataclass
 class Parallax:
     """A file's parallax height on the device (docs/format.md §3.9): the (H, W) height map
-    (Float (H·W,), tile widths), t(v) of every measured view (Float (V·2,)) and z_min, the
-    lowest measured view's cos θ (opaque, so files share kernels)."""
+    (Float (H·W,), tile widths) and t(v) of every measured view (Float (V·2,))."""
 
     height: object
     t: object
-    z_min: object
     shape: tuple
 
     @staticmethod
     def from_numpy(hmap, view_dirs) -> "Parallax | None":
-        import drjit as dr
         import mitsuba as mi
         from .decode import parallax_t
         if hmap is None:
             return None
         h, w = np.shape(hmap)
-        z_min = float(np.asarray(view_dirs, np.float64)[:, 2].min())
-        t = parallax_t(view_dirs, z_min, h, w)
-        return Parallax(mi.Float(aligned(hmap, np.float32).ravel()), mi.Float(aligned(t, np.float32).ravel()),
-                        dr.opaque(mi.Float, z_min), (h, w))
+        t = parallax_t(view_dirs, h, w)
+        return Parallax(mi.Float(aligned(hmap, np.float32).ravel()), mi.Float(aligned(t, np.float32).ravel()), (h, w))
 
 
 def vertex_taps(par: "Parallax | None", uv, wv, filter: str, active=True):
@@ -204,7 +200,7 @@ def vertex_taps(par: "Parallax | None", uv, wv, filter: str, active=True):
     idx, wts = texel_taps(uv, ph, pw)
     hq = sum(tw * dr.gather(mi.Float, par.height, i, active) for i, tw in zip(idx, wts))
     d = to_hemisphere(wv)
-    z = dr.maximum(d.z, par.z_min)
+    z = dr.maximum(d.z, Z_FLOOR)
     tq = (d.x / z, d.y * (pw / ph) / z)
 
     def taps(v, h, w):

@@ -131,7 +131,7 @@ def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, req
     """d(decode)/d(direction) of the attached path (the edge distances taken again with the
     direction attached, and with a height the parallax-shifted uv) against central differences
     of the float64 reference, at queries whose triangles (and shifted texels) do not change
-    within the difference step."""
+    within the difference step (1e-5: near the horizon t ∝ 1/z bends fast)."""
     import drjit as dr
     import mitsuba as mi
     p = read_packed(request.getfixturevalue(file))
@@ -144,7 +144,7 @@ def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, req
     dr.backward(out.x + out.y + out.z)
     got = np.stack([np.asarray(dr.grad(c)) for c in (d.x, d.y, d.z)], axis=1).astype(np.float64)
 
-    h, tri = 1e-4, p.view_tri if side == "view" else p.light_tri
+    h, tri = 1e-5, p.view_tri if side == "view" else p.light_tri
     base = (wv if side == "view" else wl).astype(np.float64)
     fd, same = np.zeros_like(got), np.ones(len(base), bool)
     for k in range(3):
@@ -155,12 +155,11 @@ def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, req
             a, b = (moved, wl) if side == "view" else (wv, moved)
             f.append(ref.decode(stand_in, uv, a, b).sum(axis=1))
             same &= locate(tri, moved) == locate(tri, base)
-            if p.parallax_height is not None and side == "view":        # the bilinear taps' kinks, and the z_min clamp
+            if p.parallax_height is not None and side == "view":        # the bilinear taps' kinks
                 vi = ref.lookup(p.view_tri, base)[0]
                 for i in range(3):
                     cell = lambda q: np.floor(ref.parallax_uv(p.parallax_height, p.view_dirs, uv, q, vi[:, i]) * 16 - 0.5)
                     same &= (cell(moved) == cell(base)).all(axis=1)
-                same &= np.abs(base[:, 2] - p.view_dirs[:, 2].min()) > 2 * h
         fd[:, k] = (f[0] - f[1]) / (2 * h)
     assert same.mean() > 0.8
     scale = np.abs(fd[same]).max()

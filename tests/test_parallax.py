@@ -114,7 +114,7 @@ def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_raw, tmp_pa
     assert flat.parallax_height is None
     uv, view, light = _queries(400, 5, 85)
     got = decode(p, uv, view, light)
-    # by hand: h at uv, bilinear with wrap-around; t with z clamped to the lowest view ring
+    # by hand: h at uv, bilinear with wrap-around; t with z floored at 0.01
     x, y = uv[:, 0] * 16 - 0.5, uv[:, 1] * 16 - 0.5
     x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = x - x0, y - y0
@@ -122,8 +122,7 @@ def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_raw, tmp_pa
     g = lambda r, c: H[r % 16, c % 16]
     hq = ((1 - fx) * (1 - fy) * g(y0, x0) + fx * (1 - fy) * g(y0, x0 + 1) + (1 - fx) * fy * g(y0 + 1, x0)
           + fx * fy * g(y0 + 1, x0 + 1))
-    zmin = float(p.view_dirs[:, 2].min())
-    tq = view[:, :2] / np.maximum(view[:, 2:], zmin)
+    tq = view[:, :2] / np.maximum(view[:, 2:], 0.01)
     vi, _ = lookup(p.view_tri, view)
     fetch = packed_fetch(p)
     # the reference's blend with one vertex's taps swapped in at a time: only vertex a's uv moves

@@ -28,7 +28,7 @@ function decodeUniforms(btf) {
         uLPlanes: { value: t.Lplanes }, uLIndex: { value: t.Lindex }, uLAdj: { value: t.Ladj }, uLGrid: { value: t.Lgrid },
         uLRcpZ: { value: t.LrcpZ }, uSky: { value: null },
         uHeight: { value: t.height }, uViewT: { value: t.viewT },
-        uZMin: { value: btf.parallax.zMin }, uParallax: { value: btf.parallax.on ? 1 : 0 },
+        uParallax: { value: btf.parallax.on ? 1 : 0 },
         uComponents: { value: -1 }, uSubsets: { value: m.subsets }, uViews: { value: m.views },
     };
 }

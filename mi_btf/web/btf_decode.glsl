@@ -29,7 +29,6 @@ uniform sampler2D uLRcpZ;         // width Lt: 1 / cos(theta) of each measured l
 
 uniform sampler2D uHeight;        // W x H: parallax height (tile widths), R32F; 1 x 1 without one
 uniform sampler2D uViewT;         // width V: t(v) of each measured view (RG)
-uniform float uZMin;              // the lowest measured view's cos(theta)
 uniform int uParallax;            // 1: the file has a height
 
 uniform int uComponents;          // components in use (layers 0..uComponents)
@@ -84,11 +83,12 @@ float heightAt(vec2 uv) {
                mix(texelFetch(uHeight, ivec2(i0.x, i1.y), 0).r, texelFetch(uHeight, i1, 0).r, f.x), f.y);
 }
 
-// t(d) = (d.x, d.y W / H) / max(d.z, zMin), d on the upper hemisphere
+// t(d) = (d.x, d.y W / H) / max(d.z, Z_FLOOR), d on the upper hemisphere (docs/format.md 3.9)
+#define Z_FLOOR 0.01
 vec2 parallaxT(vec3 d) {
     d = toHemisphere(d);
     vec2 n = vec2(textureSize(uHeight, 0));
-    return vec2(d.x, d.y * n.x / n.y) / max(d.z, uZMin);
+    return vec2(d.x, d.y * n.x / n.y) / max(d.z, Z_FLOOR);
 }
 
 // The uv view vertex v is fetched at, for a query at uv seen with parallax direction tq, height hq

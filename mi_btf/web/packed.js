@@ -214,18 +214,17 @@ export class BTFStream {
 }
 
 // The decoder's parallax inputs (docs/format.md 3.9) from the tables: the height map (W x H,
-// or 1 x 1 zero without one), t(v) = (x, y W / H) / max(z, zMin) of each measured view (V x 2)
-// and zMin, the lowest measured view's cos(theta).
+// or 1 x 1 zero without one) and t(v) = (x, y W / H) / max(z, Z_FLOOR) of each measured view (V x 2).
+const Z_FLOOR = 0.01;             // docs/format.md 3.9: t grows as tan(theta) up to z = 0.01
+
 export function parallaxTables(meta, t) {
     const V = meta.views, d = t.view_dirs, W = meta.width, H = meta.height;
-    let zMin = Infinity;
-    for (let v = 0; v < V; ++v) zMin = Math.min(zMin, d[3 * v + 2]);
     const viewT = new Float32Array(2 * V);
     for (let v = 0; v < V; ++v) {
-        const z = Math.max(d[3 * v + 2], zMin);
+        const z = Math.max(d[3 * v + 2], Z_FLOOR);
         viewT[2 * v] = d[3 * v] / z;
         viewT[2 * v + 1] = d[3 * v + 1] * W / H / z;
     }
     const on = !!t.parallax_height;
-    return { on, height: on ? t.parallax_height : new Float32Array(1), width: on ? W : 1, heightRows: on ? H : 1, viewT, zMin };
+    return { on, height: on ? t.parallax_height : new Float32Array(1), width: on ? W : 1, heightRows: on ? H : 1, viewT };
 }

@@ -147,7 +147,6 @@ export class Renderer {
         gl.uniform1i(gl.getUniformLocation(p, "uComponents"), k);
         gl.uniform1i(gl.getUniformLocation(p, "uSubsets"), b.S);
         gl.uniform1i(gl.getUniformLocation(p, "uViews"), b.V);
-        gl.uniform1f(gl.getUniformLocation(p, "uZMin"), b.parallax.zMin);
         gl.uniform1i(gl.getUniformLocation(p, "uParallax"), b.parallax.on ? 1 : 0);
         gl.uniform1f(gl.getUniformLocation(p, "uScale"), u.scale ?? 1.0);
         gl.uniform2fv(gl.getUniformLocation(p, "uTiling"), u.tiling ?? [1, 1]);
