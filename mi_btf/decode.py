@@ -61,17 +61,19 @@ def parallax_t(d, height: int, width: int) -> np.ndarray:
     return np.stack([d[:, 0], d[:, 1] * width / height], axis=1) / np.maximum(d[:, 2:3], Z_FLOOR)
 
 
-def parallax_uv(hmap, view_dirs, uv, view, vertex) -> np.ndarray:
-    """(N, 2) uv at which view vertex `vertex` (N,) (measured view indices) is fetched for
-    queries at uv (N, 2) seen from `view` (N, 3): uv + h(uv) (t(view) − t(view_dirs[vertex])),
-    h bilinear in the (H, W) height map `hmap` (tile widths) (docs/format.md §3.9)."""
+def parallax_uv(hmap, view_dirs, uv, view):
+    """uv_of(vertex) -> (N, 2): the uv at which view vertex `vertex` (N,) (measured view
+    indices) is fetched for queries at uv (N, 2) seen from `view` (N, 3),
+    uv + h(uv) (t(view) − t(view_dirs[vertex])), h bilinear in the (H, W) height map `hmap`
+    (tile widths) (docs/format.md §3.9). h(uv) and t(view) are computed once, for all three
+    vertices."""
     hmap = np.asarray(hmap, np.float64)
     h, w = hmap.shape
     vd = np.asarray(view_dirs, np.float64)
     rows, cols, wts = texel_taps(uv, h, w)
-    hq = (hmap[rows, cols] * wts).sum(axis=1)
-    return (np.asarray(uv, np.float64).reshape(-1, 2)
-            + hq[:, None] * (parallax_t(view, h, w) - parallax_t(vd[vertex], h, w)))
+    hq = (hmap[rows, cols] * wts).sum(axis=1)[:, None]
+    uv, tq = np.asarray(uv, np.float64).reshape(-1, 2), parallax_t(view, h, w)
+    return lambda vertex: uv + hq * (tq - parallax_t(vd[vertex], h, w))
 
 
 def interpolate(fetch, view_tri, light_tri, light_dirs, uv, view, light, height, width, filter="bilinear",
@@ -89,10 +91,11 @@ def interpolate(fetch, view_tri, light_tri, light_dirs, uv, view, light, height,
     li, wl = lookup(light_tri, light)
     wl = cosine_weights(li, wl, light, light_dirs)
     taps = texel_taps(uv, height, width, filter)
+    uv_of = None if parallax is None else parallax_uv(*parallax, uv, view)
     out = np.zeros((len(vi), 3))
     for a in range(3):
-        if parallax is not None:
-            taps = texel_taps(parallax_uv(*parallax, uv, view, vi[:, a]), height, width, filter)
+        if uv_of is not None:
+            taps = texel_taps(uv_of(vi[:, a]), height, width, filter)
         for b in range(3):
             w = wv[:, a] * wl[:, b]
             out += w[:, None] * fetch(vi[:, a], li[:, b], *taps)

@@ -158,7 +158,7 @@ def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, req
             if p.parallax_height is not None and side == "view":        # the bilinear taps' kinks
                 vi = ref.lookup(p.view_tri, base)[0]
                 for i in range(3):
-                    cell = lambda q: np.floor(ref.parallax_uv(p.parallax_height, p.view_dirs, uv, q, vi[:, i]) * 16 - 0.5)
+                    cell = lambda q: np.floor(ref.parallax_uv(p.parallax_height, p.view_dirs, uv, q)(vi[:, i]) * 16 - 0.5)
                     same &= (cell(moved) == cell(base)).all(axis=1)
         fd[:, k] = (f[0] - f[1]) / (2 * h)
     assert same.mean() > 0.8
