@@ -284,7 +284,7 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
     if version >= 2:
         factor = preview_factor(h, w)
         tensors.update(R=out.R_q, R_range=out.R_range, preview=preview_layer(L[0], factor))
-        if info.get("parallax") is not False and info.get("parallax") is not None:
+        if info.get("parallax", False) is not False:           # True or a map (check_parallax)
             tensors["parallax_height"] = tile_height(out, view_dirs, h, w, info["parallax"])
         if out.coded is None:               # rate control sized the file already: the same bytes
             out.coded = packed.code_tensors(tensors)
