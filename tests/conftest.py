@@ -53,14 +53,20 @@ def cloth_raw(tmp_path_factory, variant):
     return path
 
 
+def packed_cloth(tmp_path_factory, cloth_raw, name: str, **options):
+    """cloth_raw compressed into a fresh folder as NAME.btfz (the stem names the material on
+    the test servers): subsets of 3 views, C = 8, 8-bit, the rest as `options` say."""
+    from compress import compress_file
+    path = tmp_path_factory.mktemp(name) / f"{name}.btfz"
+    compress_file(cloth_raw, path, **{"subset_size": 3, "components": 8, "bits": 8, "progress": False, **options})
+    return path
+
+
 @pytest.fixture(scope="session")
 def cloth_btfz(tmp_path_factory, cloth_raw):
     """cloth_raw compressed with the defaults (subsets of 3 views, C = 8, 8-bit, the estimated
     parallax height)."""
-    from compress import compress_file
-    path = tmp_path_factory.mktemp("packed") / "cloth16.btfz"
-    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False)
-    return path
+    return packed_cloth(tmp_path_factory, cloth_raw, "cloth16")
 
 
 def height_map(h: int, w: int) -> np.ndarray:
@@ -73,19 +79,13 @@ def height_map(h: int, w: int) -> np.ndarray:
 @pytest.fixture(scope="session")
 def cloth_flat(tmp_path_factory, cloth_raw):
     """cloth_raw compressed as cloth_btfz but without a parallax height (§3.9)."""
-    from compress import compress_file
-    path = tmp_path_factory.mktemp("packed_flat") / "cloth16_flat.btfz"
-    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False, parallax=False)
-    return path
+    return packed_cloth(tmp_path_factory, cloth_raw, "cloth16_flat", parallax=False)
 
 
 @pytest.fixture(scope="session")
 def cloth_parallax(tmp_path_factory, cloth_raw):
     """cloth_raw compressed as cloth_btfz with the varying :func:`height_map` stored (§3.9)."""
-    from compress import compress_file
-    path = tmp_path_factory.mktemp("packed_parallax") / "cloth16_parallax.btfz"
-    compress_file(cloth_raw, path, subset_size=3, components=8, bits=8, progress=False, parallax=height_map(16, 16))
-    return path
+    return packed_cloth(tmp_path_factory, cloth_raw, "cloth16_parallax", parallax=height_map(16, 16))
 
 
 def random_queries(n: int, seed: int = 0, grazing: float = 0.05):

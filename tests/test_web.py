@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from conftest import ServerThread, f32_image, launch_chromium, mi_eval, probe_random_pairs
+from conftest import ServerThread, f32_image, launch_chromium, mi_eval, packed_cloth, probe_random_pairs
 from mi_btf import sampling
 from mi_btf.decode import decode
 from mi_btf.packed import read_packed
@@ -12,10 +12,7 @@ playwright = pytest.importorskip("playwright.sync_api")
 
 @pytest.fixture(scope="module")
 def cloth_16bit(tmp_path_factory, cloth_raw):
-    from compress import compress_file
-    path = tmp_path_factory.mktemp("packed16") / "cloth16_u16.btfz"
-    compress_file(cloth_raw, path, subset_size=3, components=6, bits=16, progress=False, parallax=False)
-    return path
+    return packed_cloth(tmp_path_factory, cloth_raw, "cloth16_u16", components=6, bits=16, parallax=False)
 
 
 @pytest.fixture(scope="module")
