@@ -1,10 +1,14 @@
 """Cosine against data-driven sampling of the btf BSDF: RMSE at equal spp and at equal time.
 
-scenes/preview_sphere.xml (sphere, environment map and a directional sun) and
-scenes/studio.xml (sphere under a softbox area light and a dim environment map), with the
-glossy sample materials (embossed, leather), path tracer depth 3, llvm or cuda; and the
-studio with the direct integrator on BSDF samples alone (no light sampling), which shows
-the sampler by itself, as for glossy indirect reflections. The reference is a
+scenes/preview_sphere.xml (sphere, environment map and a directional sun), the same with
+Mitsuba's uniform emitter choice, with the sky alone and with the sun alone, and scenes/studio.xml (sphere under a softbox area
+light and a dim environment map), with the glossy sample materials (embossed, leather),
+path tracer depth 3, llvm or cuda; and the studio with the direct integrator on BSDF
+samples alone (no light sampling), which shows the sampler by itself, as for glossy
+indirect reflections. The path tracer samples one emitter per vertex; with sun and sky
+that choice is noise of its own, which no BSDF sampler reaches: the text gives its share of
+the cosine sampler's squared error under a uniform choice, that scene's minus the sun's and
+the sky's alone. The reference is a
 4 096-spp render (data-driven sampling; both samplers are unbiased). Relative RMSE
 ||img − ref|| / ||ref|| is the mean over ``--seeds`` renders. Equal time: the cosine
 sampler at ``--spp`` and the data-driven one at the spp that takes as long, from the
@@ -24,10 +28,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, sample_btfz, save, table  # noqa: E402
 
-#: (label, scene file, BSDF samples only)
-SCENES = [("sun + sky", ROOT / "scenes" / "preview_sphere.xml", False),
-          ("softbox + sky", ROOT / "scenes" / "studio.xml", False),
-          ("softbox + sky, BSDF samples only", ROOT / "scenes" / "studio.xml", True)]
+SPHERE, STUDIO = ROOT / "scenes" / "preview_sphere.xml", ROOT / "scenes" / "studio.xml"
+#: (label, scene file, BSDF samples only, emitter class left out, name of the renders, scene parameters)
+SCENES = [("sun + sky", SPHERE, False, None, "preview_sphere", {}),
+          ("sun + sky, uniform emitter choice", SPHERE, False, None, "preview_sphere_uniform", {"sun_weight": 1}),
+          ("sky only", SPHERE, False, "DirectionalEmitter", "preview_sphere_sky", {}),
+          ("sun only", SPHERE, False, "EnvironmentMapEmitter", "preview_sphere_sun", {}),
+          ("softbox + sky", STUDIO, False, None, "studio", {}),
+          ("softbox + sky, BSDF samples only", STUDIO, True, None, "studio_bsdf_only", {})]
 
 
 def _render(scene, spp, seed):
@@ -39,15 +47,18 @@ def _render(scene, spp, seed):
     return np.asarray(img.numpy(), np.float64)[..., :3]
 
 
-def _bsdf_only(scene):
-    """`scene` rendered by the direct integrator with BSDF samples only (no light sampling):
-    what the sampler alone achieves, as for glossy indirect reflections."""
+def _rebuilt(scene, bsdf_only: bool = False, drop: str | None = None):
+    """`scene` again, without its emitters of class `drop` (e.g. ``DirectionalEmitter``), and with `bsdf_only` rendered
+    by the direct integrator with BSDF samples only (no light sampling): what the sampler
+    alone achieves, as for glossy indirect reflections."""
     import mitsuba as mi
     attached = [sh.emitter() for sh in scene.shapes() if sh.is_emitter()]
     d = {"type": "scene", "sensor": scene.sensors()[0],
-         "integrator": {"type": "direct", "emitter_samples": 0, "bsdf_samples": 1}}
+         "integrator": ({"type": "direct", "emitter_samples": 0, "bsdf_samples": 1} if bsdf_only
+                        else scene.integrator())}
     d.update({f"shape_{i}": sh for i, sh in enumerate(scene.shapes())})
-    d.update({f"emitter_{i}": e for i, e in enumerate(scene.emitters()) if not any(e is x for x in attached)})
+    d.update({f"emitter_{i}": e for i, e in enumerate(scene.emitters())
+              if not any(e is x for x in attached) and not (drop and str(e).startswith(drop + "["))})
     return mi.load_dict(d)
 
 
@@ -76,22 +87,25 @@ def main():
     from mi_btf.render import load_scene
 
     rows = []
-    for (label, path, only), material in ((sc, m) for sc in SCENES for m in ("embossed", "leather")):
+    for (label, path, only, drop, tag, params), material in ((sc, m) for sc in SCENES for m in ("embossed", "leather")):
         btf = sample_btfz(material, a.material_res)
-        scenes = {s: load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles) for s in ("cosine", "data")}
-        if only:
-            scenes = {s: _bsdf_only(sc) for s, sc in scenes.items()}
+        scenes = {s: load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles, **params) for s in ("cosine", "data")}
+        if only or drop:
+            scenes = {s: _rebuilt(sc, only, drop) for s, sc in scenes.items()}
+        assert drop is None or len(scenes["data"].emitters()) == 1, "an emitter type to leave out that is not there"
         ref = sum(_render(scenes["data"], 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
         rel = lambda img: float(np.sqrt(np.mean((img - ref) ** 2)) / np.sqrt(np.mean(ref ** 2)))
         per_spp = {s: _timed(scenes[s], a.spp) / a.spp for s in scenes}
         spp_eq = {"cosine": a.spp, "data": max(1, int(round(a.spp * per_spp["cosine"] / per_spp["data"])))}
         shown = {}
         for s in ("cosine", "data"):
-            eq_spp = [rel(_render(scenes[s], a.spp, i)) for i in range(a.seeds)]
+            eq_imgs = [_render(scenes[s], a.spp, i) for i in range(a.seeds)]
+            eq_spp = [rel(i) for i in eq_imgs]
             imgs = [_render(scenes[s], spp_eq[s], 100 + i) for i in range(a.seeds)]
             shown[s] = imgs[0]
             rows.append({"scene": label, "material": material, "sampling": s, "spp_equal": a.spp,
                          "rmse_equal_spp": statistics.mean(eq_spp), "spp_time": spp_eq[s],
+                         "mse_equal_spp": statistics.mean(float(np.mean((i - ref) ** 2)) for i in eq_imgs),
                          "ms_per_spp": per_spp[s] * 1e3,
                          "rmse_equal_time": statistics.mean(rel(i) for i in imgs)})
         cos_row, data_row = rows[-2], rows[-1]
@@ -99,20 +113,33 @@ def main():
             r["ratio_spp"] = r["rmse_equal_spp"] / cos_row["rmse_equal_spp"]
             r["ratio_time"] = r["rmse_equal_time"] / cos_row["rmse_equal_time"]
         strip = np.concatenate([shown["cosine"], np.ones((a.res, 4, 3)), shown["data"], np.ones((a.res, 4, 3)), ref], 1)
-        write_png(ROOT / "renders" / f"sampling_{path.stem}{'_bsdf_only' if only else ''}_{material}.png",
-                  srgb(strip))
-    text = (f"scenes/preview_sphere.xml (environment map + directional sun) and scenes/studio.xml (softbox area "
+        write_png(ROOT / "renders" / f"sampling_{tag}_{material}.png", srgb(strip))
+    split = []
+    for m in ("embossed", "leather"):
+        mse = {r["scene"]: r["mse_equal_spp"] for r in rows if r["material"] == m and r["sampling"] == "cosine"}
+        uniform = "sun + sky, uniform emitter choice"
+        share = (mse[uniform] - mse["sun only"] - mse["sky only"]) / mse[uniform]
+        split.append(f"{m} {100 * share:.0f} %")
+        for r in rows:
+            if r["material"] == m and r["scene"] == uniform:
+                r["selection_share"] = share
+    text = (f"scenes/preview_sphere.xml (environment map + directional sun; also with a uniform emitter "
+            f"choice, with the sky alone and with the sun alone) and scenes/studio.xml (softbox area "
             f"light + dim environment map) at {a.res}², texture tiles {a.tiles}, path tracer depth 3, sample files "
             f"{a.material_res}²; relative RMSE against a {a.ref_spp}-spp reference, mean of {a.seeds} renders; "
             "equal time: the data-driven sampler at the spp that costs what the cosine sampler's "
-            f"{a.spp} spp cost (median of 3 warm timings).\n\n"
+            f"{a.spp} spp cost (median of 3 warm timings). The path tracer samples one emitter per "
+            "vertex; the scene gives the sun 16 of 17 emitter samples (`sun_weight`), as the sky is also "
+            "reached by BSDF samples. With Mitsuba's uniform choice (`-D sun_weight=1`), the choice itself "
+            f"carries {' and '.join(split)} of the cosine sampler's squared error at {a.spp} spp (that "
+            "scene's minus the sun's and the sky's alone), which no BSDF sampler reaches.\n\n"
             + table(rows, [("scene", "scene", "s"), ("material", "material", "s"), ("sampling", "sampling", "s"),
                            ("rmse_equal_spp", f"RMSE at {a.spp} spp", ".4f"), ("ratio_spp", "/ cosine", ".2f"),
                            ("ms_per_spp", "ms per spp", ".1f"), ("spp_time", "spp at equal time", "d"),
                            ("rmse_equal_time", "RMSE at equal time", ".4f"), ("ratio_time", "/ cosine", ".2f")])
             + "\n\nRenders at equal time (cosine | data-driven | reference): "
             + ", ".join(f"[{n}](../../renders/{n})" for n in
-                        (f"sampling_{p.stem}{'_bsdf_only' if o else ''}_{m}.png" for _, p, o in SCENES
+                        (f"sampling_{sc[4]}_{m}.png" for sc in SCENES
                          for m in ("embossed", "leather"))))
     save("sampling", rows, text)
 

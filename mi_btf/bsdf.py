@@ -24,9 +24,10 @@ towards the camera and ``wo`` towards the light, so
 
 evaluated in the texture frame (the local frame rotated so that x follows
 the texture u axis after ``to_uv``). Sampling draws light directions from tables of
-the measured data (:mod:`mi_btf.importance`: per measured view, the tile-mean value on
-48 × 48 equal-solid-angle cells, mixed with a cosine lobe), with the exact mixture density
-and ``weight = eval / pdf``; the flags say glossy when the tables peak well above a cosine.
+the measured data (:mod:`mi_btf.importance`: per cluster of similar texels and measured
+view, the cluster-mean value on 32 × 32 equal-solid-angle cells, mixed with a cosine lobe),
+with the exact mixture density and ``weight = eval / pdf``; the flags say glossy when the
+tile-mean tables peak well above a cosine.
 The tables come from the file: after ``L`` or ``R`` are changed through ``mi.traverse``
 sampling stays exact (pdf and samples agree), only less well matched.
 """
@@ -59,11 +60,13 @@ def _stat_key(kind, path, *extra):
 GLOSSY_PEAK = 3.0
 
 
-def _sampling(tile_mean, light_tri, light_dirs):
-    """(importance.Device, glossiness) of the sampling tables of a file."""
+def _sampling(clusters, light_tri, light_dirs):
+    """(importance.Device, glossiness) of the sampling tables of a file from its texel
+    clusters (labels, cluster means)."""
     from . import importance
-    t = importance.build_tables(tile_mean, light_tri, light_dirs)
-    return importance.Device.from_tables(t), importance.glossiness(t)
+    t = importance.build_tables(*clusters, light_tri, light_dirs)
+    return importance.Device.from_tables(t), importance.glossiness(importance.tile_mean(*clusters), light_tri,
+                                                                   light_dirs)
 
 
 def load_packed(path, precision="auto"):
@@ -71,13 +74,13 @@ def load_packed(path, precision="auto"):
     read once per file and variant: (:class:`~mi_btf.drdecode.Packed`,
     :class:`~mi_btf.drdecode.Packets`, (:class:`~mi_btf.importance.Device`, glossiness))."""
     from .drdecode import packed_to_device, packets_of
-    from .importance import tile_means_packed
+    from .importance import cluster_means_packed
     from .packed import read_packed
     key = _stat_key("packed", path, precision)
     if key not in _CACHE:
         p = read_packed(path)
         data = packed_to_device(p, precision)
-        _CACHE[key] = (data, packets_of(data), _sampling(tile_means_packed(p), p.light_tri, p.light_dirs))
+        _CACHE[key] = (data, packets_of(data), _sampling(cluster_means_packed(p), p.light_tri, p.light_dirs))
     return _CACHE[key]
 
 
@@ -86,7 +89,7 @@ def load_raw(path, height_from=None):
     sampling tables: (:class:`~mi_btf.drdecode.Raw`, (Device, glossiness)). height_from: a
     packed file whose parallax height (docs/format.md §3.9) the raw is decoded with."""
     from .drdecode import raw_to_device
-    from .importance import tile_means_raw
+    from .importance import cluster_means_raw
     from .interp import triangulate
     from .packed import read_packed
     from .raw import open_raw
@@ -105,7 +108,7 @@ def load_raw(path, height_from=None):
                                  f"texels, the raw BTF {raw.shape[2]} x {raw.shape[3]}")
         lt = triangulate(raw.light_dirs)
         _CACHE[key] = (raw_to_device(raw, triangulate(raw.view_dirs), lt, parallax_height=height),
-                       _sampling(tile_means_raw(raw), lt, raw.light_dirs))
+                       _sampling(cluster_means_raw(raw), lt, raw.light_dirs))
     return _CACHE[key]
 
 
@@ -241,7 +244,8 @@ def _make_class():
             ok = active & (si.wi.z > 0) & (wo.z > 0)
             if self.sampling == "cosine":
                 return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
-            return importance.pdf(self._imp, vi, wvt, self._texture_frame(wo), ok)
+            kappa = importance.label(self._imp, self._uv(si), ok)
+            return importance.pdf(self._imp, kappa, vi, wvt, self._texture_frame(wo), ok)
 
         def eval(self, ctx, si, wo, active=True):
             return self._value(si, wo, active, self._view(si, active))
@@ -260,7 +264,8 @@ def _make_class():
             if self.sampling == "cosine":
                 wo = mi.warp.square_to_cosine_hemisphere(sample2)
             else:
-                wo = self._from_texture_frame(importance.sample(self._imp, vi, wvt, sample1, sample2, active))
+                kappa = importance.label(self._imp, self._uv(si), active)
+                wo = self._from_texture_frame(importance.sample(self._imp, kappa, vi, wvt, sample1, sample2, active))
             pdf = self._pdf(si, wo, active, view)
             active = active & (pdf > 0)
             bs = dr.zeros(mi.BSDFSample3f)

@@ -1,29 +1,34 @@
 r"""Importance sampling of light directions from the measured data itself.
 
-For every measured view v a piecewise-constant distribution over the hemisphere of
-light directions follows the *tile-mean* decoded value (which already holds
+The texels are grouped into K clusters of similar light response (:func:`cluster_texels`:
+k-means over each texel's normalised light distribution at a few measured views), and for
+every cluster κ and measured view v a piecewise-constant distribution over the hemisphere
+of light directions follows the *cluster-mean* decoded value (which already holds
 cos θ_light, so it is the shape of f · cos θ_o that a path tracer wants):
 
-.. math::  T_v(c) = \max\big(0, \bar A(v, \omega_c)\big), \qquad
-           \bar A(v, \omega) = \sum_b w'_b(\omega)\, \bar A_{v, l_b},
+.. math::  T_{κv}(c) = \max\big(0, \bar A_κ(v, \omega_c)\big), \qquad
+           \bar A_κ(v, \omega) = \sum_b w'_b(\omega)\, \bar A_{κ, v, l_b},
 
 on an ``n × n`` grid of cells of the unit square mapped onto the hemisphere by Mitsuba's
 area-preserving concentric map (``mi.warp.square_to_uniform_hemisphere``), so that every
 cell has the solid angle :math:`Δω = 2π / n^2` and stays compact (no pole singularity);
-ω_c is a cell centre, :math:`\bar A_{v,l}` the mean over texels of the value at measured
-pair (v, l) and :math:`w'_b` the light weights of :func:`mi_btf.interp.cosine_weights`.
+ω_c is a cell centre, :math:`\bar A_{κ,v,l}` the mean over the cluster's texels of the
+value at measured pair (v, l) and :math:`w'_b` the light weights of
+:func:`mi_btf.interp.cosine_weights`. One cluster (K = 1) is the tile mean.
 
-A query view ω_v has Hatka–Haindl vertices :math:`v_a` with weights :math:`w_a`.
-Sampling picks the cosine lobe with probability α, else vertex a with probability
-:math:`w_a`, then a cell of :math:`T_{v_a}` by the alias method (:func:`alias_tables`),
-then a uniform point in the cell. The density is exact for every ω:
+A query at texture coordinate uv takes the cluster κ(uv) of its nearest texel; its view
+ω_v has Hatka–Haindl vertices :math:`v_a` with weights :math:`w_a`. Sampling picks the
+cosine lobe with probability α, else vertex a with probability :math:`w_a`, then a cell of
+:math:`T_{κ v_a}` by the alias method (:func:`alias_tables`), then a uniform point in the
+cell. The density is exact for every ω:
 
-.. math::  p(\omega) = α \frac{\cos θ}{π} + (1 - α) \sum_a w_a \frac{P_{v_a}(c(\omega))}{Δω},
-           \qquad P_v(c) = T_v(c) / \textstyle\sum_{c'} T_v(c').
+.. math::  p(\omega) = α \frac{\cos θ}{π} + (1 - α) \sum_a w_a \frac{P_{κ v_a}(c(\omega))}{Δω},
+           \qquad P_{κv}(c) = T_{κv}(c) / \textstyle\sum_{c'} T_{κv}(c').
 
-A view whose tile means are all zero gets a cosine-shaped table. Tables are built at
-load from the packed file (layer means times R) or a raw folder (texel means), in
-0.4 s for a 256² file (2 cores). :func:`glossiness` decides the BSDF flags.
+A cluster and view whose means are all zero get a cosine-shaped table. Tables are built at
+load from the packed file (cluster means of the layers times R) or a raw folder (cluster
+means of the values), in under a second for a 256² file (2 cores). :func:`glossiness`
+(of the tile mean) decides the BSDF flags.
 The mapping is Mitsuba's own in both the numpy and the Dr.Jit code (a variant must be set).
 """
 from __future__ import annotations
@@ -34,27 +39,101 @@ import numpy as np
 
 from .interp import cosine_weights, lookup
 
-N_SIDE = 48        #: cells per side of the square grid (2304 cells of 2.7e-3 sr)
-COSINE_MIX = 0.2   #: α, the share of cosine-weighted samples (robustness where the tile mean misleads)
+N_SIDE = 32        #: cells per side of the square grid (1024 cells of 6.1e-3 sr; 48 sampled no better)
+CLUSTERS = 16      #: K, texel clusters with their own tables (embossed: 16 lower the variance 2.5-4x below the tile mean's)
+COSINE_MIX = 0.2   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   #: Rec. 709 weights of the sampling density
+FIT_TEXELS = 4096  #: texels the k-means is fitted on (a seeded random subset); every texel is then assigned
 
 
-def tile_means_packed(p) -> np.ndarray:
-    """(V, Lt) float64 luminance of the texel-mean decoded value at every measured pair:
-    Σ_k mean_x(L_k(s(v), x)) · R[k, v, l] (linear, so the mean decodes exactly)."""
-    lay = p.layers().astype(np.float64).mean(axis=(2, 3))                 # (k+1, S)
-    m = lay[:, np.asarray(p.view_subset)]                                # (k+1, V)
-    rgb = np.einsum("kv,kvlc->vlc", m, np.asarray(p.R, np.float64))
-    return np.maximum(rgb @ LUMINANCE, 0.0)
+def feature_views(view_dirs) -> list[int]:
+    """The measured views whose light distributions describe a texel for clustering: the
+    ones nearest θ = 0°, 30° and 60° at φ = 0 (distinct)."""
+    d = np.asarray(view_dirs, np.float64)
+    out = []
+    for t in np.radians([0.0, 30.0, 60.0]):
+        v = int(np.argmax(d @ np.array([np.sin(t), 0.0, np.cos(t)])))
+        if v not in out:
+            out.append(v)
+    return out
 
 
-def tile_means_raw(raw) -> np.ndarray:
-    """(V, Lt) float64 luminance of the texel-mean value of a raw BTF, view by view."""
-    v_count, lt, _, _ = raw.shape
-    out = np.empty((v_count, lt))
-    for v in range(v_count):
-        out[v] = raw.view(v).astype(np.float64).mean(axis=(1, 2)) @ LUMINANCE
-    return np.maximum(out, 0.0)
+def _shapes(values) -> np.ndarray:
+    """(N, Lt) luminance of N texels' light responses normalised to sum 1 (zero rows stay zero)."""
+    v = np.maximum(np.asarray(values, np.float64), 0.0)
+    s = v.sum(axis=1, keepdims=True)
+    return np.where(s > 0, v / np.where(s > 0, s, 1.0), 0.0)
+
+
+def cluster_texels(features, k: int = CLUSTERS, seed: int = 0) -> np.ndarray:
+    """(N,) int64 cluster of each texel's feature row (N, F): k-means (scipy ``kmeans2``,
+    k-means++ start, seeded) fitted on at most :data:`FIT_TEXELS` texels, then every texel
+    assigned to its nearest centroid. Fewer distinct texels than k leave clusters empty."""
+    import warnings
+
+    from scipy.cluster.vq import kmeans2
+    f = np.asarray(features, np.float64)
+    n = len(f)
+    k = max(1, min(int(k), n))
+    if k == 1:
+        return np.zeros(n, np.int64)
+    rng = np.random.default_rng(seed)
+    fit = f if n <= FIT_TEXELS else f[np.sort(rng.choice(n, FIT_TEXELS, replace=False))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                 # "one of the clusters is empty": allowed
+        cent, _ = kmeans2(fit, k, iter=20, minit="++", seed=rng)
+    d2 = (cent ** 2).sum(axis=1)[None, :] - 2.0 * f @ cent.T
+    return np.argmin(d2, axis=1).astype(np.int64)
+
+
+def _cluster_means(x, labels, k: int) -> np.ndarray:
+    """(R, k) float64 mean over each cluster's columns of x (R, N); empty clusters give 0."""
+    counts = np.bincount(labels, minlength=k)
+    order = np.argsort(labels, kind="stable")
+    live = np.flatnonzero(counts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[live]
+    out = np.zeros((len(x), k))
+    out[:, live] = np.add.reduceat(np.asarray(x)[:, order], starts, axis=1, dtype=np.float64) / counts[live]
+    return out
+
+
+def cluster_means_packed(p, k: int = CLUSTERS) -> tuple[np.ndarray, np.ndarray]:
+    """Texel clusters of a packed file and their mean luminance at every measured pair:
+    (labels (H, W) int64, means (k, V, Lt) float64). The decode is linear in L, so a
+    cluster's mean is Σ_j mean_κ(L_j(s(v), ·)) · R[j, v, l] exactly."""
+    lay_q = np.asarray(p.L)                                              # (C+1, S, H, W)
+    c1, s_count, h, w = lay_q.shape
+    rng = np.asarray(p.L_range, np.float64)                             # (C+1, S, 2)
+    sub = np.asarray(p.view_subset)
+    r_lum = np.asarray(p.R, np.float64) @ LUMINANCE                      # (C+1, V, Lt)
+    scale = rng[..., 1] / p.qmax
+
+    def coeffs(s):                                                       # (C+1, N) dequantized
+        return rng[:, s, 0, None] + scale[:, s, None] * lay_q[:, s].reshape(c1, -1)
+    feats = np.concatenate([_shapes(coeffs(sub[v]).T @ r_lum[:, v]) for v in feature_views(p.view_dirs)], 1)
+    labels = cluster_texels(feats, k)
+    mean_q = np.stack([_cluster_means(lay_q[j].reshape(s_count, -1), labels, k) for j in range(c1)])  # (C+1, S, k)
+    mean_l = rng[..., 0, None] + scale[..., None] * mean_q
+    means = np.einsum("jvk,jvl->kvl", mean_l[:, sub], r_lum)
+    return labels.reshape(h, w), np.maximum(means, 0.0)
+
+
+def cluster_means_raw(raw, k: int = CLUSTERS) -> tuple[np.ndarray, np.ndarray]:
+    """As :func:`cluster_means_packed` for a raw BTF: (labels (H, W), means (k, V, Lt)),
+    one pass over the views."""
+    v_count, lt, h, w = raw.shape
+
+    def lum(v):
+        return (raw.view(v).astype(np.float64) @ LUMINANCE).reshape(lt, -1)    # (Lt, N)
+    labels = cluster_texels(np.concatenate([_shapes(lum(v).T) for v in feature_views(raw.view_dirs)], 1), k)
+    means = np.stack([_cluster_means(lum(v), labels, k).T for v in range(v_count)], 1)
+    return labels.reshape(h, w), np.maximum(means, 0.0)
+
+
+def tile_mean(labels, means) -> np.ndarray:
+    """(V, Lt) texel mean of the cluster means (k, V, Lt), weighted by cluster size."""
+    counts = np.bincount(np.asarray(labels).ravel(), minlength=len(means)).astype(np.float64)
+    return np.einsum("k,kvl->vl", counts / counts.sum(), means)
 
 
 def _square_to_hemisphere(sq) -> np.ndarray:
@@ -86,10 +165,12 @@ def cell_of(d, n: int = N_SIDE) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Tables:
-    """Per-view sampling tables (numpy): pmf (V, n, n) float64 cell probabilities,
-    row = square y, column = square x, each view summing to 1."""
+    """Sampling tables (numpy): pmf (K, V, n, n) float64 cell probabilities per cluster
+    and view, row = square y, column = square x, each (cluster, view) summing to 1;
+    labels (H, W) int64, the cluster of each texel."""
 
     pmf: np.ndarray
+    labels: np.ndarray
 
     @property
     def shape(self):
@@ -97,59 +178,86 @@ class Tables:
 
 
 def alias_tables(pmf) -> tuple[np.ndarray, np.ndarray]:
-    """Walker–Vose alias tables of each row of pmf (V, M): (prob (V, M) float64, alias
-    (V, M) int64). Cell i is kept with probability prob[i], else alias[i] is taken; all
-    zero rows give prob 1."""
+    """Walker–Vose alias tables of each row of pmf (R, M): (prob (R, M) float64, alias
+    (R, M) int64). Cell i is kept with probability prob[i], else alias[i] is taken; all
+    zero rows give prob 1. Vectorised over the rows: step t pairs each row's t-th small
+    cell (q = M · pmf < 1, in index order, or the large cell the last step left below 1)
+    with its current large cell."""
     pmf = np.asarray(pmf, np.float64)
-    v_count, m = pmf.shape
-    prob = np.ones((v_count, m))
-    alias = np.tile(np.arange(m), (v_count, 1))
-    for v in range(v_count):
-        if pmf[v].sum() <= 0:
-            continue
-        q = pmf[v] * (m / pmf[v].sum())
-        small = [i for i in range(m) if q[i] < 1.0]
-        large = [i for i in range(m) if q[i] >= 1.0]
-        while small and large:
-            s, g = small.pop(), large.pop()
-            prob[v, s], alias[v, s] = q[s], g
-            q[g] -= 1.0 - q[s]
-            (small if q[g] < 1.0 else large).append(g)
+    rows, m = pmf.shape
+    prob = np.ones((rows, m))
+    alias = np.tile(np.arange(m), (rows, 1))
+    tot = pmf.sum(axis=1)
+    q = np.where((tot > 0)[:, None], pmf * (m / np.where(tot > 0, tot, 1.0))[:, None], 1.0)
+    small = q < 1.0
+    order_s = np.argsort(~small, axis=1, kind="stable")          # the small cells first, in index order
+    order_l = np.argsort(small, axis=1, kind="stable")           # the large cells first
+    n_small, n_large = small.sum(axis=1), m - small.sum(axis=1)
+    r = np.arange(rows)
+    si, li = np.zeros(rows, np.int64), np.zeros(rows, np.int64)
+    pending = np.full(rows, -1, np.int64)                        # a large cell fallen below 1
+    for _ in range(m):
+        act = ((pending >= 0) | (si < n_small)) & (li < n_large)
+        if not act.any():
+            break
+        s = np.where(pending >= 0, pending, order_s[r, np.minimum(si, m - 1)])[act]
+        g = order_l[r, np.minimum(li, m - 1)][act]
+        ra = r[act]
+        prob[ra, s], alias[ra, s] = q[ra, s], g
+        q[ra, g] -= 1.0 - q[ra, s]
+        si[ra] += pending[ra] < 0
+        fell = q[ra, g] < 1.0
+        pending[ra] = np.where(fell, g, -1)
+        li[ra] += fell
     return prob, alias
 
 
-def build_tables(tile_mean, light_tri, light_dirs, n: int = N_SIDE) -> Tables:
-    """Sampling tables of :math:`T_v` from the (V, Lt) tile means of the measured pairs."""
+def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Tables:
+    """Sampling tables of :math:`T_{κv}` from the texel clusters (H, W) and the (K, V, Lt)
+    cluster means of the measured pairs."""
     d = cell_centres(n)
     idx, w = lookup(light_tri, d)
     w = cosine_weights(idx, w, d, light_dirs)                              # (N, 3)
-    t = np.einsum("nb,vnb->vn", w, np.asarray(tile_mean, np.float64)[:, idx])
-    t = np.maximum(t, 0.0).reshape(-1, n, n)
-    empty = t.sum(axis=(1, 2)) <= 0
-    t[empty] = d[:, 2].reshape(n, n)                  # no data in a view: a cosine-shaped table
-    return Tables(t / t.sum(axis=(1, 2), keepdims=True))
+    t = np.einsum("nb,kvnb->kvn", w, np.asarray(means, np.float64)[:, :, idx])
+    t = np.maximum(t, 0.0).reshape(*t.shape[:2], n, n)
+    empty = t.sum(axis=(2, 3)) <= 0
+    t[empty] = d[:, 2].reshape(n, n)                  # no data: a cosine-shaped table
+    return Tables(t / t.sum(axis=(2, 3), keepdims=True), np.asarray(labels, np.int64))
 
 
-def glossiness(tables: Tables) -> float:
-    """Largest cell probability of any view over that of a cosine lobe's largest cell
-    (1 for a Lambertian, ≫ 1 for a peaked lobe)."""
-    n = tables.shape[1]
+def glossiness(tile_means, light_tri, light_dirs) -> float:
+    """Largest cell probability of any view's tile-mean table (tile_means (V, Lt)) over that
+    of a cosine lobe's largest cell (1 for a Lambertian, ≫ 1 for a peaked lobe)."""
+    t = build_tables(np.zeros((1, 1)), np.asarray(tile_means)[None], light_tri, light_dirs)
+    n = t.shape[2]
     cos_peak = cell_centres(n)[:, 2].max() / np.pi * (2 * np.pi / n ** 2)
-    return float(tables.pmf.max() / cos_peak)
+    return float(t.pmf.max() / cos_peak)
 
 
-def reference_pdf(tables: Tables, view_idx, view_w, wo, mix: float = COSINE_MIX) -> np.ndarray:
-    """(N,) numpy reference of :func:`pdf`: the density of light directions wo (N, 3, texture frame) for views with
-    Hatka–Haindl indices view_idx (N, 3) and weights view_w (N, 3)."""
+def texel_label(tables: Tables, uv) -> np.ndarray:
+    """(N,) cluster of the texel nearest each uv (N, 2) (wrapping with period 1, texel
+    centres at (i + ½) / W): the texel the ``nearest`` filter reads."""
+    h, w = tables.labels.shape
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    col = np.floor(uv[:, 0] * w).astype(np.int64) % w
+    row = np.floor(uv[:, 1] * h).astype(np.int64) % h
+    return tables.labels[row, col]
+
+
+def reference_pdf(tables: Tables, uv, view_idx, view_w, wo, mix: float = COSINE_MIX) -> np.ndarray:
+    """(N,) numpy reference of :func:`pdf`: the density of light directions wo (N, 3, texture
+    frame) at texture coordinates uv (N, 2) for views with Hatka–Haindl indices view_idx
+    (N, 3) and weights view_w (N, 3)."""
     wo = np.asarray(wo, np.float64).reshape(-1, 3)
-    v_count, n, _ = tables.shape
+    k_count, v_count, n, _ = tables.shape
     cell = cell_of(wo, n)
-    flat = tables.pmf.reshape(v_count, -1)
+    kappa = texel_label(tables, uv)
+    flat = tables.pmf.reshape(k_count, v_count, -1)
     dw = 2 * np.pi / (n * n)
     data = np.zeros(len(wo))
     cos = np.maximum(wo[:, 2], 0) / np.pi
     for a in range(3):
-        data += np.asarray(view_w)[:, a] * flat[np.asarray(view_idx)[:, a], cell] / dw
+        data += np.asarray(view_w)[:, a] * flat[kappa, np.asarray(view_idx)[:, a], cell] / dw
     return np.where(wo[:, 2] > 0, mix * cos + (1 - mix) * data, 0.0)
 
 
@@ -157,33 +265,50 @@ def reference_pdf(tables: Tables, view_idx, view_w, wo, mix: float = COSINE_MIX)
 
 @dataclass
 class Device:
-    """:class:`Tables` on the device: pmf Float (V·n·n,); alias Float (V·n·n·2,), per cell
-    its keep probability and (as UInt32 bits) its alias, one 2-wide packet."""
+    """:class:`Tables` on the device: pmf Float (K·V·n·n,); alias Float (K·V·n·n·2,), per
+    cell its keep probability and (as UInt32 bits) its alias, one 2-wide packet; labels
+    UInt32 (H·W,), the cluster of each texel."""
 
     pmf: object
     alias: object
+    labels: object
     n: int
+    views: int
+    height: int
+    width: int
     mix: float = COSINE_MIX
 
     @staticmethod
     def from_tables(t: Tables, mix: float = COSINE_MIX) -> "Device":
         import mitsuba as mi
-        from .drdecode import aligned
-        flat = t.pmf.reshape(len(t.pmf), -1)
+        from .arrays import aligned
+        k_count, v_count, n, _ = t.shape
+        flat = t.pmf.reshape(k_count * v_count, -1)
         prob, alias = alias_tables(flat)
         pair = np.empty(flat.shape + (2,), np.float32)
         pair[..., 0] = prob
         pair[..., 1] = alias.astype(np.uint32).view(np.float32)
         f = lambda a: mi.Float(aligned(a, np.float32).ravel())
-        return Device(f(flat), f(pair), t.shape[1], float(mix))
+        h, w = t.labels.shape
+        return Device(f(flat), f(pair), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count, h, w,
+                      float(mix))
 
 
-def sample(dev: Device, vi, wv, u1, u2, active=True):
-    """Vector3f light direction (texture frame) for view vertices vi (3 UInt32) with
-    weights wv (3 Float), from uniform u1 (Float) and u2 (Point2f): the cosine lobe for
-    u1 < α, else the vertex that (u1 − α) / (1 − α) picks by weight, a cell of its table by
-    the alias method on u2.x (whose remainder places the point across the cell) and u2.y
-    (down the cell)."""
+def label(dev: Device, uv, active=True):
+    """UInt32 cluster of the texel nearest uv (Point2f, wrapping): :func:`texel_label`."""
+    import drjit as dr
+    import mitsuba as mi
+    from .drdecode import texel_taps
+    idx, _ = texel_taps(uv, dev.height, dev.width, "nearest")
+    return dr.gather(mi.UInt32, dev.labels, idx[0], active)
+
+
+def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
+    """Vector3f light direction (texture frame) in cluster kappa (UInt32) for view vertices
+    vi (3 UInt32) with weights wv (3 Float), from uniform u1 (Float) and u2 (Point2f): the
+    cosine lobe for u1 < α, else the vertex that (u1 − α) / (1 − α) picks by weight, a cell
+    of its table by the alias method on u2.x (whose remainder places the point across the
+    cell) and u2.y (down the cell)."""
     import drjit as dr
     import mitsuba as mi
     from .drdecode import _gather_packet
@@ -196,7 +321,7 @@ def sample(dev: Device, vi, wv, u1, u2, active=True):
     x = u2.x * m
     i = mi.UInt32(dr.minimum(dr.floor(x), m - 1))
     frac = dr.clip(x - mi.Float(i), 0.0, 1.0)
-    prob, alias = _gather_packet(dev.alias, v * m + i, 2, use_data)
+    prob, alias = _gather_packet(dev.alias, (kappa * dev.views + v) * m + i, 2, use_data)
     keep = frac < prob
     cell = dr.select(keep, i, dr.reinterpret_array(mi.UInt32, alias))
     ux = dr.select(keep, frac / dr.maximum(prob, 1e-20), (frac - prob) / dr.maximum(1.0 - prob, 1e-20))
@@ -207,9 +332,9 @@ def sample(dev: Device, vi, wv, u1, u2, active=True):
     return dr.select(use_data, data_dir, cos_dir)
 
 
-def pdf(dev: Device, vi, wv, wo, active=True):
-    """Float density of light directions wo (Vector3f, texture frame) for view vertices
-    vi with weights wv: α cos θ / π + (1 − α) Σ_a w_a P_{v_a}(cell) / Δω."""
+def pdf(dev: Device, kappa, vi, wv, wo, active=True):
+    """Float density of light directions wo (Vector3f, texture frame) in cluster kappa for
+    view vertices vi with weights wv: α cos θ / π + (1 − α) Σ_a w_a P_{κ v_a}(cell) / Δω."""
     import drjit as dr
     import mitsuba as mi
     n = dev.n
@@ -219,7 +344,8 @@ def pdf(dev: Device, vi, wv, wo, active=True):
     cell = mi.UInt32(row * n + col)
     cos = dr.maximum(wo.z, 0.0) * dr.inv_pi
     inv_dw = n * n / (2.0 * dr.pi)
+    base = kappa * dev.views
     data = mi.Float(0.0)
     for a in range(3):
-        data += wv[a] * dr.gather(mi.Float, dev.pmf, vi[a] * (n * n) + cell, active) * inv_dw
+        data += wv[a] * dr.gather(mi.Float, dev.pmf, (base + vi[a]) * (n * n) + cell, active) * inv_dw
     return dr.select(active & (wo.z > 0), dev.mix * cos + (1.0 - dev.mix) * data, 0.0)

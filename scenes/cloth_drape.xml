@@ -6,6 +6,10 @@
     <default name="sampling" value="data"/>
     <default name="res" value="320"/>
     <default name="tiles" value="8"/>
+    <!-- The sun, a delta light, is reached by emitter samples only; the sky also by BSDF
+         samples (MIS). Giving the sun 16 of 17 emitter samples (Mitsuba's default choice is
+         uniform) halves the noise with data-driven sampling (benchmarks/sampling_bench.py). -->
+    <default name="sun_weight" value="16"/>
 
     <integrator type="path"><integer name="max_depth" value="4"/></integrator>
 
@@ -27,6 +31,7 @@
     <emitter type="directional">
         <vector name="direction" value="-0.5, 0.7, -0.75"/>
         <rgb name="irradiance" value="3.0"/>
+        <float name="sampling_weight" value="$sun_weight"/>
     </emitter>
 
     <shape type="ply" id="cloth">

@@ -204,9 +204,9 @@ def test_weight_is_eval_over_pdf(mi, cloth_btfz):
     from mi_btf import importance
     from mi_btf.interp import lookup
     p = read_packed(cloth_btfz)
-    tables = importance.build_tables(importance.tile_means_packed(p), p.light_tri, p.light_dirs)
+    tables = importance.build_tables(*importance.cluster_means_packed(p), p.light_tri, p.light_dirs)
     vi, vw = lookup(p.view_tri, wi)
-    ref = importance.reference_pdf(tables, vi, vw, np.asarray(bs.wo.numpy()).T)
+    ref = importance.reference_pdf(tables, uv, vi, vw, np.asarray(bs.wo.numpy()).T)
     assert np.allclose(bsdf.pdf(ctx, si, bs.wo).numpy(), ref, rtol=1e-4)
 
 

@@ -70,19 +70,19 @@ def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
     for name, (raw_path, btfz) in samples.items():
         if mode == "raw":
             raw = open_raw(raw_path)
-            vt, lt, ldirs, tm = (triangulate(raw.view_dirs), triangulate(raw.light_dirs), raw.light_dirs,
-                                 importance.tile_means_raw(raw))
+            vt, lt, ldirs, cl = (triangulate(raw.view_dirs), triangulate(raw.light_dirs), raw.light_dirs,
+                                 importance.cluster_means_raw(raw))
             bsdf = _bsdf({"raw": str(raw_path)})
         else:
             p = read_packed(btfz)
-            vt, lt, ldirs, tm = p.view_tri, p.light_tri, p.light_dirs, importance.tile_means_packed(p)
+            vt, lt, ldirs, cl = p.view_tri, p.light_tri, p.light_dirs, importance.cluster_means_packed(p)
             bsdf = _bsdf({"filename": str(btfz)})
-        tables = importance.build_tables(tm, lt, ldirs)
+        tables = importance.build_tables(*cl, lt, ldirs)
         uv, wi, wo = random_queries(n, seed=5)
         si = _si(n, uv, wi)
         vi, vw = lookup(vt, wi)
         got = np.asarray(bsdf.pdf(ctx, si, mi.Vector3f(*wo.T.astype(np.float32))).numpy())
-        assert np.allclose(got, importance.reference_pdf(tables, vi, vw, wo), rtol=1e-4, atol=1e-7), name
+        assert np.allclose(got, importance.reference_pdf(tables, uv, vi, vw, wo), rtol=1e-4, atol=1e-7), name
         s1 = mi.Float(rng.random(n).astype(np.float32))
         s2 = mi.Point2f(*rng.random((2, n)).astype(np.float32))
         bs, w = bsdf.sample(ctx, si, s1, s2)
@@ -161,3 +161,40 @@ def test_alias_tables_reproduce_the_pmf():
         np.add.at(got, alias[v], 1 - prob[v])
         assert np.allclose(got / pmf.shape[1], pmf[v], atol=1e-12)
     assert np.all(prob[2] == 1)
+
+
+def test_clusters_follow_the_texels(tmp_path, variant):
+    """Two kinds of texel with opposite lobes (even columns towards φ = 0, odd ones
+    towards φ = 180°): the clustering separates them exactly, each cluster's tables equal
+    the tables of that kind's own mean computed from the values, and the BSDF samples
+    each texel towards its own lobe."""
+    import mitsuba as mi
+    from mi_btf.raw import write_raw
+    from mi_btf.sampling import directions
+    d = directions("ubo2003")
+    lobes = np.array([[np.sin(0.7), 0.0, np.cos(0.7)], [-np.sin(0.7), 0.0, np.cos(0.7)]])
+    kind = np.tile(np.arange(8) % 2, (8, 1))                                    # (H, W): 0 even, 1 odd columns
+    peak = np.exp(-((d[:, None, :] - lobes[None]) ** 2).sum(-1) / 0.05)        # (Lt, 2)
+    per_kind = (0.05 + peak) * np.maximum(d[:, 2:], 0) * 0.3                    # (Lt, 2)
+    vals = np.broadcast_to(per_kind[None, :, kind, None], (len(d), len(d), 8, 8, 3)).astype(np.float32)
+    raw = open_raw(write_raw(tmp_path / "two.raw", vals, d, d))
+    labels, means = importance.cluster_means_raw(raw)
+    assert len(np.unique(labels)) == 2
+    assert np.all(labels[kind == 0] == labels[0, 0]) and np.all(labels[kind == 1] == labels[0, 1])
+    lt = triangulate(d)
+    tables = importance.build_tables(labels, means, lt, d)
+    for c in (0, 1):
+        lum = np.broadcast_to(per_kind[None, :, c] * importance.LUMINANCE.sum(), (len(d), len(d)))
+        own = importance.build_tables(np.zeros((1, 1)), lum[None], lt, d)
+        assert np.allclose(tables.pmf[labels[0, c]], own.pmf[0], rtol=1e-5, atol=1e-12)
+    bsdf = _bsdf({"raw": str(tmp_path / "two.raw")})
+    n = 4000
+    rng = np.random.default_rng(11)
+    for c in (0, 1):
+        uv = np.tile([[(c + 0.5) / 8, 0.5 / 8]], (n, 1))
+        si = _si(n, uv, np.tile([[0.0, 0.0, 1.0]], (n, 1)))
+        bs, _ = bsdf.sample(mi.BSDFContext(), si, mi.Float(rng.random(n).astype(np.float32)),
+                            mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+        wo = np.asarray(bs.wo.numpy()).T
+        near = ((wo @ lobes.T) > np.cos(0.3)).mean(axis=0)                      # share within 17° of each lobe
+        assert near[c] > 4 * near[1 - c], (c, near)
