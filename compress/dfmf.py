@@ -54,7 +54,7 @@ def _factors(path, hd):
 
 def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: int = 8, quant: str = "layer",
                   version: int = packed.VERSION,
-                  progress: bool = True, parallax=None):
+                  progress: bool = True, parallax=None, deflate: str = "best"):
     """Compress a DFMF file (colour model 0) without a raw BTF. Returns (tensors, metadata)
     for :func:`mi_btf.packed.write_packed`; arguments as :func:`compress.compress`. BLAS runs
     on one thread (:func:`compress.passes.one_blas_thread`), so the bytes are the same
@@ -62,12 +62,13 @@ def compress_dfmf(path, subset_size: int = 3, components: int | None = 8, bits: 
     from .passes import one_blas_thread
     with one_blas_thread():
         return _compress_dfmf(path, subset_size, 8 if components is None else components, bits, quant,
-                              version, progress, parallax)
+                              version, progress, parallax, deflate)
 
 
-def _compress_dfmf(path, subset_size, components, bits, quant, version, progress, parallax=None):
+def _compress_dfmf(path, subset_size, components, bits, quant, version, progress, parallax=None, deflate="best"):
     path = Path(path)
     check_options(bits, quant, components)
+    packed.check_deflate(deflate)
     hd = read_header(path)
     if hd["colour_model"] != 0:
         raise FormatError(path, f"colour model {hd['colour_model']} is not linear in its factors; convert it "
@@ -131,7 +132,7 @@ def _compress_dfmf(path, subset_size, components, bits, quant, version, progress
         bar.update(1)
     bar.close()
     info = dict(components=components, subset_size=int(len(groups[0])), bits=bits, quant=quant, version=out.version,
-                parallax=parallax,
+                parallax=parallax, deflate=deflate,
                 sampling={}, encoder={"method": "exact", "power_iters": 0, "oversample": 0, "seed": 0},
                 source={"kind": "bonn-dfmf", "file": path.name, "conversion": "from the factors",
                         "colour_model": 0, "cosine_in_data": hd["cosine_in_data"],

@@ -120,7 +120,8 @@ def report_add(x, y):
 def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
                  method: str = "randomized", quant: str = "layer", power_iters: int = 2,
                  oversample: int = 8, seed: int = 0, version: int = packed.VERSION,
-                 target_bytes: int | None = None, target_psnr: float | None = None, parallax=None):
+                 target_bytes: int | None = None, target_psnr: float | None = None, parallax=None,
+                 deflate: str = "best"):
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
     then the error report's pass; returns (tensors, metadata)."""
     rate = target_bytes is not None or target_psnr is not None
@@ -135,6 +136,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
         raise ValueError("--bytes and --psnr write version-2 files with quant 'layer'")
     if target_bytes is not None and target_psnr is not None:
         raise ValueError("give --bytes or --psnr, not both")
+    packed.check_deflate(deflate)
     v_count, lt, h, w = raw.shape
     parallax = check_parallax(parallax, version, h, w)
     groups = view_subsets(v_count, subset_size)
@@ -150,7 +152,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
     source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
     info = dict(subset_size=int(len(groups[0])), bits=bits, quant=quant, sampling=raw.meta.get("sampling", {}),
-                encoder=encoder, source=source, version=version, parallax=parallax)
+                encoder=encoder, source=source, version=version, parallax=parallax, deflate=deflate)
     if rate:
         out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr)
     else:
@@ -239,7 +241,8 @@ def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> i
 def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
              oversample: int = 8, seed: int = 0, progress: bool = True, version: int = packed.VERSION,
-             target_bytes: int | None = None, target_psnr: float | None = None, parallax=None):
+             target_bytes: int | None = None, target_psnr: float | None = None, parallax=None,
+             deflate: str = "best"):
     """Compress an opened raw BTF. Returns (tensors, metadata) for :func:`packed.write_packed`.
 
     subset_size: views per PCA (1 .. V; V = all views at once).
@@ -257,10 +260,12 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     measured one) to store as it is, so that decoders correct the parallax between the views
     they blend (version 2, docs/format.md §3.9); False for none; None (default): True for
     version 2, False for version 1.
+    deflate: version 2 stream coder, ``best`` (zopfli, the smallest file) or ``fast`` (zlib
+    level 9) (:func:`mi_btf.packed.zlib_stream`); decoders read either.
     The passes run as Dask graphs on the active scheduler (:mod:`compress.passes`).
     """
     job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
-                       version, target_bytes, target_psnr, parallax)
+                       version, target_bytes, target_psnr, parallax, deflate)
     with Progress(reads_of(raw, method, power_iters), "compress", progress) as bar:
         return run(job, bar)
 
@@ -287,7 +292,7 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
         if info.get("parallax", False) is not False:           # True or a map (check_parallax)
             tensors["parallax_height"] = tile_height(out, view_dirs, h, w, info["parallax"])
         if out.coded is None:               # rate control sized the file already: the same bytes
-            out.coded = packed.code_tensors(tensors)
+            out.coded = packed.code_tensors(tensors, info.get("deflate", "best"))
         coded, chunks = out.coded
         nbytes = {"L": sum(chunks["layers"][0::2]), "R": sum(chunks["layers"][1::2])}
         nbytes["payload"] = sum(len(x) for x in coded.values())
@@ -397,7 +402,7 @@ def _import_kernel(path, out):
     return str(import_btf(path, out, progress=False))
 
 
-DFMF_OPTIONS = ("subset_size", "components", "bits", "quant", "version", "parallax")     #: the options a DFMF conversion takes
+DFMF_OPTIONS = ("subset_size", "components", "bits", "quant", "version", "parallax", "deflate")     #: the options a DFMF conversion takes
 
 
 def input_kind(path) -> str:

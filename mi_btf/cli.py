@@ -45,7 +45,7 @@ def cmd_compress(a):
     metas = compress_files(a.inputs, outputs, scheduler=a.scheduler, progress=not a.quiet,
                            subset_size=a.subset, components=a.components, bits=a.bits, method=a.method,
                            quant=a.quant, power_iters=a.power_iters, seed=a.seed, version=a.format_version,
-                           target_bytes=a.bytes, target_psnr=a.psnr, parallax=a.parallax)
+                           target_bytes=a.bytes, target_psnr=a.psnr, parallax=a.parallax, deflate=a.deflate)
     wall = time.perf_counter() - t0
     for out, meta in zip(outputs, metas):
         print(f"wrote {out} ({os.path.getsize(out) / 1e6:.3f} MB): {meta['subsets']} subsets of "
@@ -121,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimate the material's height above the rectification plane and store it, so that "
                         "decoders shift each blended view by its parallax (docs/format.md §3.9; default: on "
                         "for format version 2)")
+    p.add_argument("--deflate", choices=("best", "fast"), default="best",        # mi_btf.packed.DEFLATE
+                   help="version 2 stream coder: zopfli (the smallest file, about 200 KB/s) or zlib level 9 "
+                        "(fast); every reader inflates both")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per stored layer value")
     p.add_argument("--method", choices=("randomized", "exact"), default="randomized",
                    help="streamed randomized SVD, or the full SVD of each subset (as in the thesis)")

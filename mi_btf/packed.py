@@ -129,13 +129,34 @@ def v2_names(present) -> list[str]:
     return [k for k in V2_ORDER if k not in V2_OPTIONAL or k in present]
 
 
-def code_tensors(tensors: dict[str, np.ndarray]) -> tuple[dict[str, bytes], dict[str, list[int]]]:
+DEFLATE = ("best", "fast")        #: writer efforts: zopfli (smallest streams) or zlib level 9 (fastest)
+
+
+def check_deflate(effort: str) -> str:
+    """`effort` if it is one of :data:`DEFLATE`, else a ValueError that names the option."""
+    if effort not in DEFLATE:
+        raise ValueError(f"deflate effort must be one of {DEFLATE}, not {effort!r}")
+    return effort
+
+
+def zlib_stream(data: bytes, effort: str = "best") -> bytes:
+    """One zlib stream (RFC 1950) of `data`. ``best``: zopfli's optimal parsing and block
+    splitting, 3–13 % smaller layer streams than zlib at level 9 (64² files at rate control:
+    stone 4.3 %, leather 13 %), about 200 KB/s; ``fast``: zlib level 9. Any inflate reads
+    both, so the choice is the writer's alone."""
+    if check_deflate(effort) == "best":
+        import zopfli.zlib
+        return zopfli.zlib.compress(bytes(data), numiterations=5)
+    import zlib
+    return zlib.compress(data, 9)
+
+
+def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best") -> tuple[dict[str, bytes], dict[str, list[int]]]:
     """Version 2 coding (docs/format.md §3.8): each tensor of `tensors` (logical arrays:
     L (C+1, S, H, W), R (C+1, V, Lt, 3) uint8, L_range, R_range, preview, the direction
-    tables) as zlib streams. L and R become one tensor ``layers`` of 2(C+1) streams, L[k]
-    then R[k] for k = 0 … C; every other tensor is one stream. Returns (name -> coded bytes
-    in file order, name -> stream sizes)."""
-    import zlib
+    tables) as zlib streams (:func:`zlib_stream` at `effort`). L and R become one tensor
+    ``layers`` of 2(C+1) streams, L[k] then R[k] for k = 0 … C; every other tensor is one
+    stream. Returns (name -> coded bytes in file order, name -> stream sizes)."""
     parts = {}
     for name in v2_names(tensors):
         if name == "layers":
@@ -143,9 +164,13 @@ def code_tensors(tensors: dict[str, np.ndarray]) -> tuple[dict[str, bytes], dict
             parts[name] = [x for k in range(len(L)) for x in (L[k], R[k])]
         else:
             parts[name] = [tensors[name]]
+    from concurrent.futures import ThreadPoolExecutor
+    jobs = [(name, a) for name, arrays in parts.items() for a in arrays]
+    with ThreadPoolExecutor(max(1, min(len(jobs), os.cpu_count() or 1))) as pool:   # both coders release the GIL
+        done = iter(list(pool.map(lambda job: zlib_stream(shuffle(job[1]), effort), jobs)))
     coded, chunks = {}, {}
     for name, arrays in parts.items():
-        streams = [zlib.compress(shuffle(a), 9) for a in arrays]
+        streams = [next(done) for _ in arrays]
         coded[name], chunks[name] = b"".join(streams), [len(x) for x in streams]
     return coded, chunks
 

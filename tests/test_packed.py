@@ -460,6 +460,43 @@ def test_v2_same_quality_as_v1_in_fewer_bytes(low_rank_raw, tmp_path):
     assert reps[2][1] < reps[1][1]
 
 
+def test_deflate_efforts_store_the_same_values(cloth_raw, tmp_path):
+    """``deflate="best"`` (zopfli) and ``"fast"`` (zlib 9) write files whose every tensor
+    reads back identical; the zopfli file is the smaller one, and its layer streams inflate
+    with zlib itself."""
+    import zlib
+    metas, files = {}, {}
+    for effort in packed.DEFLATE:
+        files[effort] = tmp_path / f"{effort}.btfz"
+        metas[effort] = compress_file(cloth_raw, files[effort], subset_size=3, components=8, progress=False,
+                                      deflate=effort)
+    best, fast = (packed.read_packed(files[e]) for e in ("best", "fast"))
+    for name in ("L", "L_range", "R", "R_range", "view_subset", "preview", "parallax_height"):
+        assert np.array_equal(np.asarray(getattr(best, name)), np.asarray(getattr(fast, name))), name
+    assert files["best"].stat().st_size < files["fast"].stat().st_size
+    assert metas["best"]["error_report"]["bytes"]["L"] < metas["fast"]["error_report"]["bytes"]["L"]
+    data = files["best"].read_bytes()
+    for k in range(best.components + 1):
+        b, e = best.component_range(k)
+        assert zlib.decompress(data[b:e]) == np.asarray(best.L[k]).tobytes()
+    with pytest.raises(ValueError, match="deflate effort must be one of"):
+        compress_file(cloth_raw, tmp_path / "x.btfz", progress=False, deflate="gzip")
+    assert not (tmp_path / "x.btfz").exists()
+
+
+def test_zopfli_splits_blocks_where_the_statistics_change():
+    """A stream whose halves have different value distributions (as the subsets of one layer
+    do): zopfli's block splitting codes it at least 5 % smaller than zlib level 9, and both
+    inflate to the data."""
+    import zlib
+    rng = np.random.default_rng(12)
+    data = np.concatenate([rng.integers(0, 256, 4096), np.rint(rng.normal(128, 2, 4096)).clip(0, 255),
+                           rng.integers(120, 136, 4096)]).astype(np.uint8).tobytes()
+    best, fast = packed.zlib_stream(data, "best"), packed.zlib_stream(data, "fast")
+    assert zlib.decompress(best) == data and zlib.decompress(fast) == data
+    assert len(best) < 0.95 * len(fast), (len(best), len(fast))
+
+
 def _stream_edit(name, i, fn):
     def edit(meta, parts):
         parts[name][i] = fn(parts[name][i])

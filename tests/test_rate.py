@@ -11,6 +11,12 @@ from mi_btf import decode, packed, raw as rawm
 from conftest import exactly, low_rank_values
 
 
+#: Rate control's choices do not depend on the deflate coder (only its byte counts do): these
+#: tests use the fast one; test_bytes_target_fits_and_beats_the_seed_configuration keeps the
+#: default (zopfli), and tests/test_packed.py compares the two.
+FAST = {"deflate": "fast"}
+
+
 @pytest.fixture(scope="module")
 def noisy_raw(tmp_path_factory, ubo):
     """A BTF of rank 12 per subset-ish structure plus 2 % noise, 16² texels: compressible, not exactly."""
@@ -79,7 +85,7 @@ def test_prediction_matches_the_measured_error(noisy_raw, tmp_path, scale):
         return seen["plan"]
     rate.plan = spy
     try:
-        meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=int(n * scale), progress=False)
+        meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=int(n * scale), progress=False, **FAST)
     finally:
         rate.plan = real_plan
     assert seen["plan"]["psnr"] == pytest.approx(meta["error_report"]["psnr_db"], abs=0.5)
@@ -88,18 +94,18 @@ def test_prediction_matches_the_measured_error(noisy_raw, tmp_path, scale):
 def test_psnr_target_is_reached_with_few_bytes(noisy_raw, tmp_path):
     """--psnr X: the measured PSNR reaches X (within 0.05 dB); a file 20 % smaller, chosen for
     its byte count, does not."""
-    meta = compress_file(noisy_raw, tmp_path / "p.btfz", target_psnr=40.0, progress=False)
+    meta = compress_file(noisy_raw, tmp_path / "p.btfz", target_psnr=40.0, progress=False, **FAST)
     assert meta["error_report"]["psnr_db"] >= 40.0 - 0.05
     size = (tmp_path / "p.btfz").stat().st_size
-    small = compress_file(noisy_raw, tmp_path / "s.btfz", target_bytes=int(0.8 * size), progress=False)
+    small = compress_file(noisy_raw, tmp_path / "s.btfz", target_bytes=int(0.8 * size), progress=False, **FAST)
     assert small["error_report"]["psnr_db"] < 40.0
 
 
 def test_a_psnr_target_out_of_reach_gives_the_best_file_there_is(noisy_raw, tmp_path):
     """--psnr beyond what C_max components can reach: the highest PSNR any configuration
     gives (as a byte budget without limit finds it), not the smallest of the failing files."""
-    meta = compress_file(noisy_raw, tmp_path / "p.btfz", target_psnr=150.0, components=16, progress=False)
-    best = compress_file(noisy_raw, tmp_path / "b.btfz", target_bytes=2 ** 40, components=16, progress=False)
+    meta = compress_file(noisy_raw, tmp_path / "p.btfz", target_psnr=150.0, components=16, progress=False, **FAST)
+    best = compress_file(noisy_raw, tmp_path / "b.btfz", target_bytes=2 ** 40, components=16, progress=False, **FAST)
     assert meta["error_report"]["psnr_db"] == pytest.approx(best["error_report"]["psnr_db"], abs=0.05)
     assert meta["error_report"]["psnr_db"] < 150.0
     assert meta["encoder"]["rate"]["subset_components"] == [16] * meta["subsets"]
@@ -109,7 +115,7 @@ def test_subsets_with_fewer_components_are_zero_beyond(noisy_raw, tmp_path):
     """A subset with k_s < C components holds zero layers beyond k_s (scale 0, R = 0), so a
     decode of the whole file equals a decode of its first k_s components for that subset."""
     n, _ = _seed_file(noisy_raw, tmp_path / "seed.btfz")
-    meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=n // 2, progress=False)
+    meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=n // 2, progress=False, **FAST)
     p = packed.read_packed(tmp_path / "r.btfz")
     ks = meta["encoder"]["rate"]["subset_components"]
     assert min(ks) < max(ks)                    # the allocation differs between subsets
