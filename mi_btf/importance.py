@@ -44,6 +44,7 @@ CLUSTERS = 16      #: K, texel clusters with their own tables (embossed: 16 lowe
 COSINE_MIX = 0.2   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   #: Rec. 709 weights of the sampling density
 FIT_TEXELS = 4096  #: texels the k-means is fitted on (a seeded random subset); every texel is then assigned
+ALIAS_ROWS = 128   #: (cluster, view) tables whose alias tables are built at once (bounded memory)
 
 
 def feature_views(view_dirs) -> list[int]:
@@ -59,31 +60,38 @@ def feature_views(view_dirs) -> list[int]:
 
 
 def _shapes(values) -> np.ndarray:
-    """(N, Lt) luminance of N texels' light responses normalised to sum 1 (zero rows stay zero)."""
-    v = np.maximum(np.asarray(values, np.float64), 0.0)
+    """(N, Lt) float32 luminance of N texels' light responses normalised to sum 1 (zero rows stay zero)."""
+    v = np.maximum(np.asarray(values, np.float32), 0.0)
     s = v.sum(axis=1, keepdims=True)
-    return np.where(s > 0, v / np.where(s > 0, s, 1.0), 0.0)
+    return np.where(s > 0, v / np.where(s > 0, s, 1.0), 0.0).astype(np.float32)
 
 
-def cluster_texels(features, k: int = CLUSTERS, seed: int = 0) -> np.ndarray:
-    """(N,) int64 cluster of each texel's feature row (N, F): k-means (scipy ``kmeans2``,
-    k-means++ start, seeded) fitted on at most :data:`FIT_TEXELS` texels, then every texel
-    assigned to its nearest centroid. Fewer distinct texels than k leave clusters empty."""
+ASSIGN_CHUNK = 8192  #: texels whose features are formed at once when assigning clusters (bounded memory)
+
+
+def cluster_texels(features_of, n: int, k: int = CLUSTERS, seed: int = 0) -> np.ndarray:
+    """(n,) int64 cluster of each of n texels, whose feature rows (len(rows), F) float32
+    ``features_of(rows)`` gives: k-means (scipy ``kmeans2``, k-means++ start, seeded) fitted
+    on at most :data:`FIT_TEXELS` texels, then every texel assigned to its nearest centroid,
+    :data:`ASSIGN_CHUNK` texels at a time. Fewer distinct texels than k leave clusters empty."""
     import warnings
 
     from scipy.cluster.vq import kmeans2
-    f = np.asarray(features, np.float64)
-    n = len(f)
     k = max(1, min(int(k), n))
     if k == 1:
         return np.zeros(n, np.int64)
     rng = np.random.default_rng(seed)
-    fit = f if n <= FIT_TEXELS else f[np.sort(rng.choice(n, FIT_TEXELS, replace=False))]
+    fit = np.arange(n) if n <= FIT_TEXELS else np.sort(rng.choice(n, FIT_TEXELS, replace=False))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")                 # "one of the clusters is empty": allowed
-        cent, _ = kmeans2(fit, k, iter=20, minit="++", seed=rng)
-    d2 = (cent ** 2).sum(axis=1)[None, :] - 2.0 * f @ cent.T
-    return np.argmin(d2, axis=1).astype(np.int64)
+        cent, _ = kmeans2(np.asarray(features_of(fit), np.float64), k, iter=20, minit="++", seed=rng)
+    cent = cent.astype(np.float32)
+    c2 = (cent ** 2).sum(axis=1)[None, :]
+    out = np.empty(n, np.int64)
+    for b in range(0, n, ASSIGN_CHUNK):
+        rows = np.arange(b, min(n, b + ASSIGN_CHUNK))
+        out[rows] = np.argmin(c2 - 2.0 * features_of(rows) @ cent.T, axis=1)
+    return out
 
 
 def _cluster_means(x, labels, k: int) -> np.ndarray:
@@ -107,12 +115,14 @@ def cluster_means_packed(p, k: int = CLUSTERS) -> tuple[np.ndarray, np.ndarray]:
     sub = np.asarray(p.view_subset)
     r_lum = np.asarray(p.R, np.float64) @ LUMINANCE                      # (C+1, V, Lt)
     scale = rng[..., 1] / p.qmax
+    flat = lay_q.reshape(c1, s_count, -1)
+    views = feature_views(p.view_dirs)
 
-    def coeffs(s):                                                       # (C+1, N) dequantized
-        return rng[:, s, 0, None] + scale[:, s, None] * lay_q[:, s].reshape(c1, -1)
-    feats = np.concatenate([_shapes(coeffs(sub[v]).T @ r_lum[:, v]) for v in feature_views(p.view_dirs)], 1)
-    labels = cluster_texels(feats, k)
-    mean_q = np.stack([_cluster_means(lay_q[j].reshape(s_count, -1), labels, k) for j in range(c1)])  # (C+1, S, k)
+    def features_of(rows):                                               # layers dequantized at the rows
+        return np.concatenate([_shapes((rng[:, sub[v], 0, None] + scale[:, sub[v], None] * flat[:, sub[v]][:, rows])
+                                       .T @ r_lum[:, v]) for v in views], 1)
+    labels = cluster_texels(features_of, h * w, k)
+    mean_q = np.stack([_cluster_means(flat[j], labels, k) for j in range(c1)])       # (C+1, S, k)
     mean_l = rng[..., 0, None] + scale[..., None] * mean_q
     means = np.einsum("jvk,jvl->kvl", mean_l[:, sub], r_lum)
     return labels.reshape(h, w), np.maximum(means, 0.0)
@@ -120,12 +130,14 @@ def cluster_means_packed(p, k: int = CLUSTERS) -> tuple[np.ndarray, np.ndarray]:
 
 def cluster_means_raw(raw, k: int = CLUSTERS) -> tuple[np.ndarray, np.ndarray]:
     """As :func:`cluster_means_packed` for a raw BTF: (labels (H, W), means (k, V, Lt)),
-    one pass over the views."""
+    one pass over the views after the feature views."""
     v_count, lt, h, w = raw.shape
 
     def lum(v):
-        return (raw.view(v).astype(np.float64) @ LUMINANCE).reshape(lt, -1)    # (Lt, N)
-    labels = cluster_texels(np.concatenate([_shapes(lum(v).T) for v in feature_views(raw.view_dirs)], 1), k)
+        return (raw.view(v).astype(np.float32) @ LUMINANCE.astype(np.float32)).reshape(lt, -1)    # (Lt, N)
+    feats = [lum(v) for v in feature_views(raw.view_dirs)]
+    labels = cluster_texels(lambda rows: np.concatenate([_shapes(f[:, rows].T) for f in feats], 1), h * w, k)
+    del feats
     means = np.stack([_cluster_means(lum(v), labels, k).T for v in range(v_count)], 1)
     return labels.reshape(h, w), np.maximum(means, 0.0)
 
@@ -179,19 +191,19 @@ class Tables:
 
 def alias_tables(pmf) -> tuple[np.ndarray, np.ndarray]:
     """Walker–Vose alias tables of each row of pmf (R, M): (prob (R, M) float64, alias
-    (R, M) int64). Cell i is kept with probability prob[i], else alias[i] is taken; all
+    (R, M) int32). Cell i is kept with probability prob[i], else alias[i] is taken; all
     zero rows give prob 1. Vectorised over the rows: step t pairs each row's t-th small
     cell (q = M · pmf < 1, in index order, or the large cell the last step left below 1)
     with its current large cell."""
     pmf = np.asarray(pmf, np.float64)
     rows, m = pmf.shape
     prob = np.ones((rows, m))
-    alias = np.tile(np.arange(m), (rows, 1))
+    alias = np.tile(np.arange(m, dtype=np.int32), (rows, 1))
     tot = pmf.sum(axis=1)
     q = np.where((tot > 0)[:, None], pmf * (m / np.where(tot > 0, tot, 1.0))[:, None], 1.0)
     small = q < 1.0
-    order_s = np.argsort(~small, axis=1, kind="stable")          # the small cells first, in index order
-    order_l = np.argsort(small, axis=1, kind="stable")           # the large cells first
+    order_s = np.argsort(~small, axis=1, kind="stable").astype(np.int32)   # the small cells first, in index order
+    order_l = np.argsort(small, axis=1, kind="stable").astype(np.int32)    # the large cells first
     n_small, n_large = small.sum(axis=1), m - small.sum(axis=1)
     r = np.arange(rows)
     si, li = np.zeros(rows, np.int64), np.zeros(rows, np.int64)
@@ -218,7 +230,8 @@ def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Table
     d = cell_centres(n)
     idx, w = lookup(light_tri, d)
     w = cosine_weights(idx, w, d, light_dirs)                              # (N, 3)
-    t = np.einsum("nb,kvnb->kvn", w, np.asarray(means, np.float64)[:, :, idx])
+    means = np.asarray(means, np.float64)
+    t = np.stack([np.einsum("nb,vnb->vn", w, m[:, idx]) for m in means])   # cluster by cluster: bounded memory
     t = np.maximum(t, 0.0).reshape(*t.shape[:2], n, n)
     empty = t.sum(axis=(2, 3)) <= 0
     t[empty] = d[:, 2].reshape(n, n)                  # no data: a cosine-shaped table
@@ -284,10 +297,11 @@ class Device:
         from .arrays import aligned
         k_count, v_count, n, _ = t.shape
         flat = t.pmf.reshape(k_count * v_count, -1)
-        prob, alias = alias_tables(flat)
-        pair = np.empty(flat.shape + (2,), np.float32)
-        pair[..., 0] = prob
-        pair[..., 1] = alias.astype(np.uint32).view(np.float32)
+        pair = aligned(np.empty(flat.shape + (2,), np.float32))
+        for b in range(0, len(flat), ALIAS_ROWS):              # a block of rows at a time: bounded memory
+            prob, alias = alias_tables(flat[b:b + ALIAS_ROWS])
+            pair[b:b + ALIAS_ROWS, :, 0] = prob
+            pair[b:b + ALIAS_ROWS, :, 1] = alias.astype(np.uint32).view(np.float32)
         f = lambda a: mi.Float(aligned(a, np.float32).ravel())
         h, w = t.labels.shape
         return Device(f(flat), f(pair), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count, h, w,
