@@ -1,19 +1,19 @@
 """Cosine against data-driven sampling of the btf BSDF: RMSE at equal spp and at equal time.
 
 scenes/preview_sphere.xml (sphere, environment map and a directional sun), the same with
-Mitsuba's uniform emitter choice, with the sky alone and with the sun alone, and scenes/studio.xml (sphere under a softbox area
-light and a dim environment map), with the glossy sample materials (embossed, leather),
-path tracer depth 3, llvm or cuda; and the studio with the direct integrator on BSDF
-samples alone (no light sampling), which shows the sampler by itself, as for glossy
-indirect reflections. The path tracer samples one emitter per vertex; with sun and sky
-that choice is noise of its own, which no BSDF sampler reaches: the text gives its share of
-the cosine sampler's squared error under a uniform choice, that scene's minus the sun's and
-the sky's alone. The reference is a
+Mitsuba's uniform emitter choice, with the sky alone and with the sun alone, and
+scenes/studio.xml (sphere under a softbox area light and a dim environment map), with the
+glossy sample materials (embossed, leather), path tracer depth 3, llvm or cuda; and the
+studio with the direct integrator on BSDF samples alone (no light sampling), which shows
+the sampler by itself, as for glossy indirect reflections. The path tracer samples one
+emitter per vertex; with sun and sky that choice is noise of its own, which no BSDF
+sampler reaches: the text gives its share of the cosine sampler's squared error under a
+uniform choice, that scene's minus the sun's and the sky's alone. The reference is a
 4 096-spp render (data-driven sampling; both samplers are unbiased). Relative RMSE
 ||img − ref|| / ||ref|| is the mean over ``--seeds`` renders. Equal time: the cosine
 sampler at ``--spp`` and the data-driven one at the spp that takes as long, from the
 median of three warm timings each. Writes benchmarks/results/sampling.{json,md} and the
-equal-time renders side by side in renders/sampling_MATERIAL.png.
+equal-time renders side by side in renders/sampling_SCENE_MATERIAL.png.
 
 Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 3] [--update-readme]
 """
@@ -48,9 +48,9 @@ def _render(scene, spp, seed):
 
 
 def _rebuilt(scene, bsdf_only: bool = False, drop: str | None = None):
-    """`scene` again, without its emitters of class `drop` (e.g. ``DirectionalEmitter``), and with `bsdf_only` rendered
-    by the direct integrator with BSDF samples only (no light sampling): what the sampler
-    alone achieves, as for glossy indirect reflections."""
+    """`scene` again, without its emitters of class `drop` (e.g. ``DirectionalEmitter``),
+    and with `bsdf_only` rendered by the direct integrator with BSDF samples only (no light
+    sampling): what the sampler alone achieves, as for glossy indirect reflections."""
     import mitsuba as mi
     attached = [sh.emitter() for sh in scene.shapes() if sh.is_emitter()]
     d = {"type": "scene", "sensor": scene.sensors()[0],
