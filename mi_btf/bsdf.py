@@ -239,12 +239,15 @@ def _make_class():
                                                   self.filter, active, look)
             return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
 
-        def _pdf(self, si, wo, active, view):
+        def _pdf(self, si, wo, active, view, kappa=None):
+            """The sampling density; kappa: the query's texel cluster, if the caller has it
+            (sample()), else looked up here (lanes outside `ok` give 0 either way)."""
             _, (vi, wvt) = view
             ok = active & (si.wi.z > 0) & (wo.z > 0)
             if self.sampling == "cosine":
                 return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
-            kappa = importance.label(self._imp, self._uv(si), ok)
+            if kappa is None:
+                kappa = importance.label(self._imp, self._uv(si), ok)
             return importance.pdf(self._imp, kappa, vi, wvt, self._texture_frame(wo), ok)
 
         def eval(self, ctx, si, wo, active=True):
@@ -261,12 +264,13 @@ def _make_class():
             active = active & (si.wi.z > 0)
             view = self._view(si, active)
             _, (vi, wvt) = view
+            kappa = None
             if self.sampling == "cosine":
                 wo = mi.warp.square_to_cosine_hemisphere(sample2)
             else:
                 kappa = importance.label(self._imp, self._uv(si), active)
                 wo = self._from_texture_frame(importance.sample(self._imp, kappa, vi, wvt, sample1, sample2, active))
-            pdf = self._pdf(si, wo, active, view)
+            pdf = self._pdf(si, wo, active, view, kappa)
             active = active & (pdf > 0)
             bs = dr.zeros(mi.BSDFSample3f)
             bs.wo = wo
