@@ -165,14 +165,12 @@ def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best") -> tuple[
         else:
             parts[name] = [tensors[name]]
     from concurrent.futures import ThreadPoolExecutor
-    jobs = [(name, a) for name, arrays in parts.items() for a in arrays]
-    with ThreadPoolExecutor(max(1, min(len(jobs), os.cpu_count() or 1))) as pool:   # both coders release the GIL
-        done = iter(list(pool.map(lambda job: zlib_stream(shuffle(job[1]), effort), jobs)))
-    coded, chunks = {}, {}
-    for name, arrays in parts.items():
-        streams = [next(done) for _ in arrays]
-        coded[name], chunks[name] = b"".join(streams), [len(x) for x in streams]
-    return coded, chunks
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:          # both coders release the GIL
+        pending = {name: [pool.submit(zlib_stream, shuffle(a), effort) for a in arrays]
+                   for name, arrays in parts.items()}
+        streams = {name: [f.result() for f in fs] for name, fs in pending.items()}
+    return ({name: b"".join(x) for name, x in streams.items()},
+            {name: [len(b) for b in x] for name, x in streams.items()})
 
 
 def shuffle(a: np.ndarray) -> bytes:
