@@ -98,7 +98,7 @@ def test_decoding_with_the_height_sees_the_point_the_query_sees():
     assert np.sqrt(np.mean(without ** 2)) > 4 * np.sqrt(np.mean(with_h ** 2))
 
 
-def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_raw, tmp_path):
+def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_flat):
     """The file's height is the map it was given; decoding it equals fetching each view vertex
     at uv + h(uv)(t(q) − t(v)) from the same layers (docs/format.md §3.9), computed here from
     the formula with the map sampled bilinearly by hand."""
@@ -106,11 +106,9 @@ def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_raw, tmp_pa
     from mi_btf.decode import decode, interpolate, packed_fetch, texel_taps
     from mi_btf.interp import lookup
     from mi_btf.packed import read_packed
-    from compress import compress_file
     p = read_packed(cloth_parallax)
     assert np.array_equal(p.parallax_height, height_map(16, 16))
-    compress_file(cloth_raw, tmp_path / "flat.btfz", components=8, parallax=False, progress=False)
-    flat = read_packed(tmp_path / "flat.btfz")
+    flat = read_packed(cloth_flat)
     assert flat.parallax_height is None
     uv, view, light = _queries(400, 5, 85)
     got = decode(p, uv, view, light)
@@ -174,7 +172,7 @@ def test_cli_parallax_flag_and_the_server_sends_the_height(cloth_raw, tmp_path, 
     assert names.index("light_grid") < names.index("parallax_height") < names.index("preview")
 
 
-def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth_parallax, tmp_path, variant):
+def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth_parallax, cloth_flat, variant):
     """`height_from` (raw mode, for `mi-btf compare`): eval equals the numpy reference's
     decode_raw with that file's height, × cos θ handled as for every eval (value · scale);
     the packed mode refuses it, as a file without a height does."""
@@ -198,10 +196,8 @@ def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth
     assert np.abs(plain - want).max() > 0.01 * want.max()
     with pytest.raises(Exception, match="btf: height_from applies to a raw BTF; a packed file holds its own height"):
         mi.load_dict({"type": "btf", "filename": str(cloth_parallax), "height_from": str(cloth_parallax)})
-    from compress import compress_file
-    compress_file(cloth_raw, tmp_path / "flat.btfz", components=2, parallax=False, progress=False)
     with pytest.raises(Exception, match="holds no parallax height"):
-        mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(tmp_path / "flat.btfz")})
+        mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(cloth_flat)})
 
 
 def test_compare_asks_for_the_height_parameter_a_user_scene_lacks(cloth_raw, cloth_parallax, tmp_path):
