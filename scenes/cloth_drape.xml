@@ -5,6 +5,8 @@
     <default name="spp" value="64"/>
     <default name="sampling" value="data"/>
     <default name="res" value="320"/>
+    <!-- A raw BTF folder as $btf renders with the parallax height of this packed file. -->
+    <default name="height_from" value=""/>
     <default name="tiles" value="8"/>
     <!-- The sun, a delta light, is reached by emitter samples only; the sky also by BSDF
          samples (MIS). Giving the sun 16 of 17 emitter samples (Mitsuba's default choice is
@@ -41,6 +43,7 @@
             <bsdf type="btf">
                 <string name="filename" value="$btf"/>
                 <string name="sampling" value="$sampling"/>
+                <string name="height_from" value="$height_from"/>
                 <transform name="to_uv"><scale value="$tiles"/></transform>
             </bsdf>
         </bsdf>
