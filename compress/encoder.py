@@ -14,6 +14,7 @@ from mi_btf.raw import COLOUR_SPACE, CONVENTION, FormatError, RawBTF, open_raw
 from .passes import Pass, Progress, ViewReader, lockstep, run, wave_views, waves
 from .pca import exact_job, passes, randomized_job
 from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, quantize_r, quantize_step, seed_ranges, split_seed
+from .rate import check_weighting
 from .report import prefix_sq_errors, summarize
 
 METHODS = ("randomized", "exact")
@@ -42,9 +43,9 @@ class Subsets:
     quantized, L_range (C+1, S, 2), R (C+1, V, Lt, 3) float16 as the readers see it,
     view_subset (V,), and the decoded layers of each subset, lhat[s] (H·W, C+1) float32,
     for the error report. Version 2 also keeps R quantized (R_q uint8, R_range (C+1, V, 2));
-    `step` (value units) quantizes every layer with one step
-    (:func:`compress.quantize.quantize_step`) instead of a range per layer, and R with the
-    steps of :meth:`r_step`."""
+    `step` (value units; one for all subsets, or (S,) one per subset) quantizes every layer
+    with one step (:func:`compress.quantize.quantize_step`) instead of a range per layer, and
+    R with the steps of :meth:`r_step`."""
 
     def __init__(self, components: int, n_sub: int, h: int, w: int, v_count: int, lt: int, bits: int,
                  quant: str, version: int = packed.VERSION, step: float | None = None):
@@ -82,14 +83,15 @@ class Subsets:
         layers[0], layers[1:k + 1] = mean, us.T
         rmat = np.zeros((c1, len(views) * lt * 3))
         rmat[0], rmat[1:k + 1] = 1.0, vt
-        if self.step is not None:
-            q, rng = quantize_step(layers, self.step, self.bits)
+        step = None if self.step is None else float(np.broadcast_to(self.step, self.L.shape[1:2])[s])
+        if step is not None:
+            q, rng = quantize_step(layers, step, self.bits)
         else:
             q, rng = quantize_layers(layers, self.bits, seed_ranges(c1) if self.quant == "seed" else None)
         self.L[:, s] = q.reshape(self.L.shape[:1] + self.L.shape[2:])
         self.L_range[:, s] = rng
         if self.version >= 2:
-            rstep = None if self.step is None else self.r_step(us, self.step)
+            rstep = None if step is None else self.r_step(us, step)
             rq, rr = quantize_r(rmat.reshape(c1, len(views), lt * 3), step=rstep)
             self.R_q[:, views], self.R_range[:, views] = rq.reshape(c1, len(views), lt, 3), rr
             self.R[:, views] = packed.dequantize_r(self.R_q[:, views], rr)
@@ -121,7 +123,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
                  method: str = "randomized", quant: str = "layer", power_iters: int = 2,
                  oversample: int = 8, seed: int = 0, version: int = packed.VERSION,
                  target_bytes: int | None = None, target_psnr: float | None = None, parallax=None,
-                 deflate: str = "best"):
+                 deflate: str = "best", weighting: str = "values"):
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
     then the error report's pass; returns (tensors, metadata)."""
     rate = target_bytes is not None or target_psnr is not None
@@ -137,6 +139,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     if target_bytes is not None and target_psnr is not None:
         raise ValueError("give --bytes or --psnr, not both")
     packed.check_deflate(deflate)
+    check_weighting(weighting, target_bytes)
     v_count, lt, h, w = raw.shape
     parallax = check_parallax(parallax, version, h, w)
     groups = view_subsets(v_count, subset_size)
@@ -154,7 +157,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     info = dict(subset_size=int(len(groups[0])), bits=bits, quant=quant, sampling=raw.meta.get("sampling", {}),
                 encoder=encoder, source=source, version=version, parallax=parallax, deflate=deflate)
     if rate:
-        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr)
+        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting)
     else:
         out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant, version)
         for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
@@ -183,7 +186,7 @@ def report_job(raw: RawBTF, groups, out: Subsets):
     return sq, sum_sq, max(peak, 0.0)
 
 
-def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr):
+def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting="values"):
     """Subsets filled as :func:`compress.rate.plan` chooses for the target, with the byte
     estimate corrected (up to six plans) by the size the coded file actually has; the largest
     file within the target is kept. A job, so that it composes with the others, though it
@@ -191,21 +194,22 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr):
     from . import rate
     v_count, lt, h, w = raw.shape
     bits = info["bits"]
-    subs = [rate.Subset(views, m, us, vt, energy, lt, bits)
-            for views, (m, us, vt, (energy, _)) in zip(groups, pcas)]
+    weights = rate.subset_weights(weighting, raw.view_dirs, groups)
+    subs = [rate.Subset(views, m, us, vt, energy, lt, bits, wt)
+            for views, (m, us, vt, (energy, _)), wt in zip(groups, pcas, weights)]
     peak = max(p for *_, (_, p) in pcas)
     count = v_count * lt * h * w * 3
     fixed, best = 0, None
     for attempt in range(6):
         p = rate.plan(subs, count, peak, fixed, target_bytes=target_bytes, target_psnr=target_psnr)
         c = max(p["ks"])
-        out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=p["step"])
+        out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=p["step"] / np.sqrt(weights))
         for s, (views, (mean, us, vt, _)) in enumerate(zip(groups, pcas)):
             k = p["ks"][s]
             out.store(s, views, mean, us[:, :k], vt[:k])
         chosen = {"components": c, "encoder": {**info["encoder"], "rate": {
             "step": p["step"], "lambda": p["lambda"], "target_bytes": target_bytes, "target_psnr": target_psnr,
-            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]]}}}
+            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]], "weighting": weighting}}}
         if target_bytes is None:
             best = (out, chosen)
             break
@@ -242,7 +246,7 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
              oversample: int = 8, seed: int = 0, progress: bool = True, version: int = packed.VERSION,
              target_bytes: int | None = None, target_psnr: float | None = None, parallax=None,
-             deflate: str = "best"):
+             deflate: str = "best", weighting: str = "values"):
     """Compress an opened raw BTF. Returns (tensors, metadata) for :func:`packed.write_packed`.
 
     subset_size: views per PCA (1 .. V; V = all views at once).
@@ -255,6 +259,9 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     target_bytes / target_psnr: rate control (:mod:`compress.rate`): the step and the
     component count of every subset chosen for at most this many file bytes, or at
     least this PSNR (dB).
+    weighting: what a byte target minimises (:data:`compress.rate.WEIGHTINGS`): ``values``,
+    the squared error of every measured value alike (the PSNR against the raw), or
+    ``views``, each view's by cos θ_view, its share of a rendered surface.
     parallax: True to estimate the tile's height from the compressed factors
     (:func:`compress.parallax.estimate_height`), or an (H, W) height map (tile widths, e.g. a
     measured one) to store as it is, so that decoders correct the parallax between the views
@@ -265,7 +272,7 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     The passes run as Dask graphs on the active scheduler (:mod:`compress.passes`).
     """
     job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
-                       version, target_bytes, target_psnr, parallax, deflate)
+                       version, target_bytes, target_psnr, parallax, deflate, weighting)
     with Progress(reads_of(raw, method, power_iters), "compress", progress) as bar:
         return run(job, bar)
 
@@ -427,6 +434,7 @@ def file_job(src, tmp_dir, expect, subset_size=3, **kw):
     import shutil
     import tempfile
     kind = input_kind(src)
+    check_weighting(kw.get("weighting", "values"), kw.get("target_bytes"))
     if kind == "dfmf":
         from mi_btf.formats.bonn_btf import read_header
         n_views = len(read_header(src)["views"])

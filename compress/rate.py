@@ -23,6 +23,12 @@ where its gain per byte is at least λ; λ is bisected for the target, for every
 a half-octave grid, and the best Δ is kept (:func:`plan`). The encoder then codes the
 file and corrects the byte target by what the entropy estimate missed
 (:func:`compress.encoder.compress_job`).
+
+Weighting ``views`` (a byte target only) minimises instead the squared error a render sees,
+where a view direction v covers a share of a surface's pixels proportional to cos θ_v (the
+measured directions have about equal solid angles): subset s counts with weight
+w_s = mean over its views of cos θ_v / mean over all views of cos θ_v in SSE and gains, and
+its layers are quantized with the step Δ / √w_s (equal weighted noise in every layer).
 """
 from __future__ import annotations
 
@@ -31,6 +37,8 @@ import math
 import numpy as np
 
 from .quantize import quantize_r, quantize_step
+
+WEIGHTINGS = ("values", "views")      #: every measured value counts alike, or each view by cos θ_view (module doc)
 
 R_SCALE = 5.0                    #: R step = R_SCALE · Δ / σ_j (measured on cloth and stone: 5 beats 1, 2, 4, 8 and 63 fixed levels)
 STREAM_OVERHEAD = 24             #: bytes a zlib stream adds (header, checksum, block headers), about
@@ -44,6 +52,28 @@ def r_steps(sigma2: np.ndarray, step: float) -> np.ndarray:
     return R_SCALE * step / np.sqrt(np.maximum(sigma2, 1e-300))
 
 
+def check_weighting(weighting: str, target_bytes) -> str:
+    """`weighting` if it is one of :data:`WEIGHTINGS` and, unless ``values``, comes with a
+    byte target; else ValueError."""
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, not {weighting!r}")
+    if weighting != "values" and target_bytes is None:
+        raise ValueError(f"--weight {weighting} applies to a byte target (--bytes)")
+    return weighting
+
+
+def subset_weights(weighting: str, view_dirs, groups) -> np.ndarray:
+    """(S,) weight w_s of each subset (its views' indices in `groups`) for `weighting`
+    (:data:`WEIGHTINGS`): 1 for ``values``; for ``views`` the mean cos θ_view of the subset
+    over the mean over all (V, 3) `view_dirs`, so that Σ_s |s| w_s = V."""
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, not {weighting!r}")
+    if weighting == "values":
+        return np.ones(len(groups))
+    cz = np.clip(np.asarray(view_dirs, np.float64)[:, 2], 1e-3, 1.0)
+    return np.array([cz[g].mean() for g in groups]) / cz.mean()
+
+
 def entropy_bits(q: np.ndarray) -> float:
     """Order-0 entropy of the integers q, in bits per value."""
     counts = np.bincount(np.asarray(q, np.int64).ravel())
@@ -55,8 +85,8 @@ class Subset:
     """The rate-control view of one subset: its layers and weights as the encoder would
     store them, with their costs and gains."""
 
-    def __init__(self, views, mean, us, vt, energy, lt: int, bits: int):
-        self.energy, self.bits = float(energy), bits
+    def __init__(self, views, mean, us, vt, energy, lt: int, bits: int, weight: float = 1.0):
+        self.energy, self.bits, self.weight = float(energy), bits, float(weight)
         self.layers = np.vstack([mean[None], np.asarray(us).T]).astype(np.float64)      # (1 + K, N)
         self.sigma2 = np.concatenate([[0.0], (self.layers[1:] ** 2).sum(axis=1)])
         n, cols = self.layers.shape[1], vt.shape[1]
@@ -86,7 +116,8 @@ def _choose(costs, gains, lam):
 
 def _totals(costs, noises, subsets, ks):
     nbytes = sum(c[0] + c[1:k + 1].sum() for c, k in zip(costs, ks))
-    sse = sum(s.energy - s.sigma2[1:k + 1].sum() + nz[:k + 1].sum() for s, nz, k in zip(subsets, noises, ks))
+    sse = sum(s.weight * (s.energy - s.sigma2[1:k + 1].sum() + nz[:k + 1].sum())
+              for s, nz, k in zip(subsets, noises, ks))
     return nbytes + STREAM_OVERHEAD * 2 * (max(ks) + 1), max(sse, 0.0)
 
 
@@ -97,7 +128,8 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
          target_psnr: float | None = None) -> dict:
     """The step Δ and counts k_s for a target: at most `target_bytes` (best predicted PSNR)
     or at least `target_psnr` dB (fewest predicted bytes). count: values in the BTF; peak:
-    its largest value; fixed_bytes: the file's bytes besides layers and weights.
+    its largest value; fixed_bytes: the file's bytes besides layers and weights. Each
+    subset's SSE counts with its `weight`, and its layers take the step Δ / √weight.
 
     Returns {"step", "lambda", "ks", "bytes", "psnr"} (predicted bytes and PSNR)."""
     if (target_bytes is None) == (target_psnr is None):
@@ -108,8 +140,8 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
     best = None
     for step in steps:
-        costs, noises = zip(*(s.at_step(step) for s in subsets))
-        gains = [s.sigma2 - nz for s, nz in zip(subsets, noises)]
+        costs, noises = zip(*(s.at_step(step / math.sqrt(s.weight)) for s in subsets))
+        gains = [s.weight * (s.sigma2 - nz) for s, nz in zip(subsets, noises)]
         ratios = np.concatenate([g[1:] / np.maximum(c[1:], 1e-9) for g, c in zip(gains, costs)])
         lo, hi = -1.0, float(ratios.max(initial=0.0)) + 1.0       # λ = lo keeps every component, hi none
 

@@ -45,7 +45,8 @@ def cmd_compress(a):
     metas = compress_files(a.inputs, outputs, scheduler=a.scheduler, progress=not a.quiet,
                            subset_size=a.subset, components=a.components, bits=a.bits, method=a.method,
                            quant=a.quant, power_iters=a.power_iters, seed=a.seed, version=a.format_version,
-                           target_bytes=a.bytes, target_psnr=a.psnr, parallax=a.parallax, deflate=a.deflate)
+                           target_bytes=a.bytes, target_psnr=a.psnr, parallax=a.parallax, deflate=a.deflate,
+                           weighting=a.weight)
     wall = time.perf_counter() - t0
     for out, meta in zip(outputs, metas):
         print(f"wrote {out} ({os.path.getsize(out) / 1e6:.3f} MB): {meta['subsets']} subsets of "
@@ -114,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "that give the best PSNR in at most N file bytes (docs/format.md §3.8)")
     target.add_argument("--psnr", type=float_range(1.0, 200.0), metavar="DB",
                         help="rate control: the fewest bytes for at least this PSNR (dB, against the raw)")
+    p.add_argument("--weight", choices=("values", "views"), default="values",   # compress.rate.WEIGHTINGS
+                   help="what --bytes minimises: the squared error of every measured value alike (the PSNR "
+                        "against the raw), or each view's weighted by cos θ_view, its share of a rendered "
+                        "surface (better renders, a lower PSNR; docs/format.md §3.8)")
     p.add_argument("--format-version", type=int, choices=(1, 2), default=2,
                    help="packed format version to write: 2 (deflate-coded, 8-bit R, a preview layer) or 1 "
                         "(read by mi-btf 0.1)")

@@ -341,7 +341,8 @@ _TRI = (lambda v: is_int(v) and 1 <= v <= 1 << 20, "an integer in 1 .. 2^20")
 _RATE = {"step": _NUM, "lambda": _NUM_OR_NULL, "target_bytes": (lambda v: v is None or is_int(v), "an integer or null"),
          "target_psnr": _NUM_OR_NULL, "r_scale": _NUM,
          "subset_components": (lambda v: isinstance(v, list) and all(is_int(x) and x >= 0 for x in v),
-                               "a list of integers >= 0")}
+                               "a list of integers >= 0"),
+         "weighting": (lambda v: v in ("values", "views"), "'values' or 'views'")}      # compress.rate.WEIGHTINGS
 
 
 def _check_v2(name, meta: dict, c: int):

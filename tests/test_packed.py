@@ -584,6 +584,8 @@ V2_MUSTS = {
                                "beyond float16"),
     "an unknown member of encoder.rate": (_meta_edit(lambda m: m["encoder"].__setitem__("rate", {"speed": 1})),
                                           "encoder.rate' has an unknown member"),
+    "an unknown weighting in encoder.rate": (_meta_edit(lambda m: m["encoder"].__setitem__("rate", {"weighting": "lights"})),
+                                             "encoder.rate.weighting"),
     "non-finite planes, inflated": (_logical_edit("light_planes", "<f4", lambda a: a.__setitem__(0, np.inf)),
                                     "'light_planes' has non-finite"),
     "a view_subset out of range, inflated": (_logical_edit("view_subset", "<i4", lambda a: a.__setitem__(0, 99)),

@@ -361,3 +361,54 @@ def test_exact_pca_keeps_memory_to_the_block():
     u, s, w = np.linalg.svd(c, full_matrices=False)
     np.testing.assert_allclose(m, a.mean(axis=1))
     np.testing.assert_allclose(us @ vt, (u[:, :4] * s[:4]) @ w[:4], atol=1e-9)
+
+
+def _view_sq_errors(path, raw) -> np.ndarray:
+    """(V,) Σ (decode − raw)² per measured view, by the numpy reference decoder."""
+    p = packed.read_packed(path)
+    return np.array([float(((np.stack([decode.decode_image(p, v, l) for l in range(raw.shape[1])])
+                             - raw.view(v)) ** 2).sum()) for v in range(raw.shape[0])])
+
+
+def test_view_weighting_trades_grazing_views_for_the_rest(noisy_raw, tmp_path):
+    """--bytes N --weight views minimises Σ_v cos θ_v · SSE_v (docs/format.md §3.8), --weight
+    values Σ_v SSE_v: at equal bytes each file is the better one under its own measure
+    (measured by the numpy decoder against the raw): the views file's error is lower near the
+    pole and higher on the 75° ring, and its layers use the step Δ / √w_s."""
+    from compress.rate import subset_weights
+    raw = rawm.open_raw(noisy_raw)
+    n, _ = _seed_file(noisy_raw, tmp_path / "seed.btfz")
+    metas = {w: compress_file(noisy_raw, tmp_path / f"{w}.btfz", target_bytes=n // 2, weighting=w, progress=False,
+                              **FAST) for w in ("values", "views")}
+    for w in metas:
+        assert (tmp_path / f"{w}.btfz").stat().st_size <= n // 2 and metas[w]["encoder"]["rate"]["weighting"] == w
+    cos = raw.view_dirs[:, 2].astype(np.float64)
+    err = {w: _view_sq_errors(tmp_path / f"{w}.btfz", raw) for w in metas}
+    assert err["values"].sum() < err["views"].sum() and (cos * err["views"]).sum() < (cos * err["values"]).sum()
+    grazing, nadir = cos < 0.3, cos > 0.85                      # the 75° ring; the pole and the 15° ring
+    assert err["views"][nadir].sum() < 0.9 * err["values"][nadir].sum()
+    assert err["views"][grazing].sum() > 1.1 * err["values"][grazing].sum()
+    ks = {w: np.array(m["encoder"]["rate"]["subset_components"]) for w, m in metas.items()}
+    p = packed.read_packed(tmp_path / "views.btfz")
+    groups = [np.flatnonzero(p.view_subset == s) for s in range(p.L.shape[1])]
+    ring75 = [s for s, g in enumerate(groups) if cos[g].max() < 0.3]
+    pole = [s for s, g in enumerate(groups) if cos[g].min() > 0.85]
+    wts = subset_weights("views", raw.view_dirs, groups)
+    np.testing.assert_allclose(wts, [cos[g].mean() / cos.mean() for g in groups])
+    step = metas["views"]["encoder"]["rate"]["step"]
+    for s in (ring75[0], pole[0]):                              # the layers' scales: 255 steps of Δ / √w_s
+        sc = p.L_range[: ks["views"][s] + 1, s, 1]
+        assert np.any(sc == np.float32(step / np.sqrt(wts[s]) * 255)), (s, sc, step / np.sqrt(wts[s]) * 255)
+
+
+def test_view_weighting_needs_a_byte_target(noisy_raw, tmp_path, capsys):
+    """--weight views without --bytes, and an unknown weighting: one error each, nothing written."""
+    from mi_btf.cli import main
+    assert main(["compress", str(noisy_raw), "-o", str(tmp_path / "a.btfz"), "--weight", "views", "-q"]) == 2
+    assert capsys.readouterr().err == "mi-btf: error: --weight views applies to a byte target (--bytes)\n"
+    for kw, message in (({"weighting": "views", "target_psnr": 30}, "--weight views applies to a byte target (--bytes)"),
+                        ({"weighting": "lights", "target_bytes": 10 ** 5},
+                         "weighting must be one of ('values', 'views'), not 'lights'")):
+        with pytest.raises(ValueError, match=exactly(message)):
+            compress_file(noisy_raw, tmp_path / "a.btfz", progress=False, **kw)
+    assert not (tmp_path / "a.btfz").exists()
