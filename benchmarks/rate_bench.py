@@ -8,10 +8,11 @@ follows from E‖c − B‖² = E‖c − GT‖² + σ² (c made from A, B indep
 Then: the seed configuration (subsets of 3, exact SVD, the thesis' ×10 quantization, C = 8,
 version 1) gives the byte count N; ``compress --bytes N`` (version 2) the new file. The
 quality-per-byte curve of each: the seed configuration's prefixes, and rate control at
-N / 4 … 2 N. Results: benchmarks/results/rate64.{json,md}, renders/compress_psnr_vs_bytes.png.
+N / 4 … 2 N (--scales). Results: benchmarks/results/rate{res}.{json,md} and
+renders/compress_psnr_vs_bytes.png (64²; other sizes compress_psnr_vs_bytes_{res}.png).
 
 Usage: python benchmarks/rate_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
-       [--spp 64] [--twin]
+       [--spp 64] [--twin] [--scales 0.25,0.5,1,2] [--deflate best|fast]
 """
 import argparse
 import math
@@ -65,6 +66,9 @@ def main():
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--twin", action="store_true", help="also render a second raw: noise floor and ground truth")
+    ap.add_argument("--scales", default=",".join(map(str, SCALES)),
+                    help="byte targets of the curve, in seed file sizes (1 is always run)")
+    ap.add_argument("--deflate", default="best", help="the version-2 files' stream coder (best: zopfli, fast: zlib)")
     a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
     from compress import compress_file
     from mi_btf.packed import read_packed
@@ -81,8 +85,9 @@ def main():
         peak, count = rep["peak"], rep["values"]
         row = {"material": m, "res": a.res, "spp": a.spp, "seed_bytes": n_seed, "seed_psnr": rep["psnr_db"]}
         pts_new = []
-        for scale in SCALES:
-            meta = compress_file(raw_path, tmp / "new.btfz", progress=False, target_bytes=int(n_seed * scale))
+        for scale in sorted({1.0, *map(float, a.scales.split(","))}):
+            meta = compress_file(raw_path, tmp / "new.btfz", progress=False, target_bytes=int(n_seed * scale),
+                                 deflate=a.deflate)
             pts_new.append(((tmp / "new.btfz").stat().st_size, meta["error_report"]["psnr_db"]))
             if scale == 1.0:
                 row.update(new_bytes=pts_new[-1][0], new_psnr=pts_new[-1][1],
@@ -114,7 +119,8 @@ def main():
                  ("gt_db_gain", "dB vs GT", "+.2f")]
     plot = plot_curves(curves, a.res)
     text = (f"Seed configuration (version 1: subsets of 3, exact SVD, ×10 quantization, C = 8) against "
-            f"`compress --bytes N` (version 2) at the seed file's size, {a.res}² raws at {a.spp} spp. PSNR over "
+            f"`compress --bytes N` (version 2{'' if a.deflate == 'best' else f', --deflate {a.deflate}'}) at the "
+            f"seed file's size, {a.res}² raws at {a.spp} spp. PSNR over "
             "every measured value against the raw" + (", and against the ground truth (from a second raw "
                                                        "with another sampling seed)" if a.twin else "")
             + f":\n\n{table(rows, cols)}\n\nCurves: [{plot.name}](renders/{plot.name})")
@@ -143,7 +149,7 @@ def plot_curves(curves, res):
         ax.grid(True, which="both", alpha=0.3)
     axs[0][0].set_ylabel("PSNR vs raw (dB)")
     axs[0][0].legend(fontsize=7)
-    out = ROOT / "renders" / "compress_psnr_vs_bytes.png"
+    out = ROOT / "renders" / ("compress_psnr_vs_bytes.png" if res == 64 else f"compress_psnr_vs_bytes_{res}.png")
     fig.tight_layout()
     fig.savefig(out)
     return out
