@@ -131,7 +131,8 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     its largest value; fixed_bytes: the file's bytes besides layers and weights. Each
     subset's SSE counts with its `weight`, and its layers take the step Δ / √weight.
 
-    Returns {"step", "lambda", "ks", "bytes", "psnr"} (predicted bytes and PSNR)."""
+    Returns {"step", "lambda", "ks", "bytes", "psnr"} (predicted bytes and PSNR, the latter of
+    the weighted SSE)."""
     if (target_bytes is None) == (target_psnr is None):
         raise ValueError("give exactly one of target_bytes and target_psnr")
     if target_psnr is not None:
