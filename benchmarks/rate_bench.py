@@ -68,7 +68,7 @@ def main():
     ap.add_argument("--twin", action="store_true", help="also render a second raw: noise floor and ground truth")
     ap.add_argument("--scales", default=",".join(map(str, SCALES)),
                     help="byte targets of the curve, in seed file sizes (1 is always run)")
-    ap.add_argument("--deflate", default="best", help="the version-2 files' stream coder (best: zopfli, fast: zlib)")
+    ap.add_argument("--deflate", choices=("best", "fast"), default="best", help="the version-2 files' stream coder (best: zopfli, fast: zlib)")
     a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
     from compress import compress_file
     from mi_btf.packed import read_packed

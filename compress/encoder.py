@@ -203,7 +203,7 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighti
     for attempt in range(6):
         p = rate.plan(subs, count, peak, fixed, target_bytes=target_bytes, target_psnr=target_psnr)
         c = max(p["ks"])
-        out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=p["step"] / np.sqrt(weights))
+        out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=np.array(p["steps"]))
         for s, (views, (mean, us, vt, _)) in enumerate(zip(groups, pcas)):
             k = p["ks"][s]
             out.store(s, views, mean, us[:, :k], vt[:k])

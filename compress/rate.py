@@ -52,12 +52,16 @@ def r_steps(sigma2: np.ndarray, step: float) -> np.ndarray:
     return R_SCALE * step / np.sqrt(np.maximum(sigma2, 1e-300))
 
 
+def _known_weighting(weighting: str) -> str:
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"weighting must be one of {WEIGHTINGS}, not {weighting!r}")
+    return weighting
+
+
 def check_weighting(weighting: str, target_bytes) -> str:
     """`weighting` if it is one of :data:`WEIGHTINGS` and, unless ``values``, comes with a
     byte target; else ValueError."""
-    if weighting not in WEIGHTINGS:
-        raise ValueError(f"weighting must be one of {WEIGHTINGS}, not {weighting!r}")
-    if weighting != "values" and target_bytes is None:
+    if _known_weighting(weighting) != "values" and target_bytes is None:
         raise ValueError(f"--weight {weighting} applies to a byte target (--bytes)")
     return weighting
 
@@ -66,9 +70,7 @@ def subset_weights(weighting: str, view_dirs, groups) -> np.ndarray:
     """(S,) weight w_s of each subset (its views' indices in `groups`) for `weighting`
     (:data:`WEIGHTINGS`): 1 for ``values``; for ``views`` the mean cos θ_view of the subset
     over the mean over all (V, 3) `view_dirs`, so that Σ_s |s| w_s = V."""
-    if weighting not in WEIGHTINGS:
-        raise ValueError(f"weighting must be one of {WEIGHTINGS}, not {weighting!r}")
-    if weighting == "values":
+    if _known_weighting(weighting) == "values":
         return np.ones(len(groups))
     cz = np.clip(np.asarray(view_dirs, np.float64)[:, 2], 1e-3, 1.0)
     return np.array([cz[g].mean() for g in groups]) / cz.mean()
@@ -87,6 +89,7 @@ class Subset:
 
     def __init__(self, views, mean, us, vt, energy, lt: int, bits: int, weight: float = 1.0):
         self.energy, self.bits, self.weight = float(energy), bits, float(weight)
+        self.step_scale = 1.0 / math.sqrt(self.weight)        #: its layer step over the file's Δ
         self.layers = np.vstack([mean[None], np.asarray(us).T]).astype(np.float64)      # (1 + K, N)
         self.sigma2 = np.concatenate([[0.0], (self.layers[1:] ** 2).sum(axis=1)])
         n, cols = self.layers.shape[1], vt.shape[1]
@@ -131,8 +134,8 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     its largest value; fixed_bytes: the file's bytes besides layers and weights. Each
     subset's SSE counts with its `weight`, and its layers take the step Δ / √weight.
 
-    Returns {"step", "lambda", "ks", "bytes", "psnr"} (predicted bytes and PSNR, the latter of
-    the weighted SSE)."""
+    Returns {"step", "steps", "lambda", "ks", "bytes", "psnr"} (Δ, each subset's layer step,
+    predicted bytes and PSNR, the latter of the weighted SSE)."""
     if (target_bytes is None) == (target_psnr is None):
         raise ValueError("give exactly one of target_bytes and target_psnr")
     if target_psnr is not None:
@@ -141,7 +144,7 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
     best = None
     for step in steps:
-        costs, noises = zip(*(s.at_step(step / math.sqrt(s.weight)) for s in subsets))
+        costs, noises = zip(*(s.at_step(step * s.step_scale) for s in subsets))
         gains = [s.weight * (s.sigma2 - nz) for s, nz in zip(subsets, noises)]
         ratios = np.concatenate([g[1:] / np.maximum(c[1:], 1e-9) for g, c in zip(gains, costs)])
         lo, hi = -1.0, float(ratios.max(initial=0.0)) + 1.0       # λ = lo keeps every component, hi none
@@ -179,4 +182,5 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     if best is None:
         raise ValueError(f"no configuration fits in {target_bytes} bytes: the mean layers alone need more")
     _, step, (lam, ks, nbytes, psnr) = best
-    return {"step": step, "lambda": lam, "ks": ks, "bytes": int(nbytes), "psnr": psnr}
+    return {"step": step, "steps": [step * s.step_scale for s in subsets], "lambda": lam, "ks": ks,
+            "bytes": int(nbytes), "psnr": psnr}
