@@ -12,7 +12,7 @@ N / 4 … 2 N (--scales). Results: benchmarks/results/rate{res}.{json,md} and
 renders/compress_psnr_vs_bytes.png (64²; other sizes compress_psnr_vs_bytes_{res}.png).
 
 Usage: python benchmarks/rate_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
-       [--spp 64] [--twin] [--scales 0.25,0.5,1,2] [--deflate best|fast]
+       [--spp 64] [--twin] [--scales 0.25,0.5,1,2] [--deflate best|fast] [--merge]
 """
 import argparse
 import math
@@ -69,6 +69,8 @@ def main():
     ap.add_argument("--scales", default=",".join(map(str, SCALES)),
                     help="byte targets of the curve, in seed file sizes (1 is always run)")
     ap.add_argument("--deflate", choices=("best", "fast"), default="best", help="the version-2 files' stream coder (best: zopfli, fast: zlib)")
+    ap.add_argument("--merge", action="store_true",
+                    help="keep the rows and curves of the other materials from the last run at this size")
     a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
     from compress import compress_file
     from mi_btf.packed import read_packed
@@ -109,6 +111,8 @@ def main():
         pts_seed = [(fixed + (b["L"] + b["R"]) * (k + 1) // len(prefix), r["psnr_db"]) for k, r in enumerate(prefix)]
         curves[m] = (pts_seed, pts_new)
         rows.append(row)
+    if a.merge:
+        rows, curves = merged(a.res, rows, curves)
     cols = [("material", "material", "s"), ("res", "texels", "d"), ("spp", "spp", "d"),
             ("seed_bytes", "seed file (bytes)", "d"), ("seed_psnr", "seed PSNR (dB)", ".2f"),
             ("new_bytes", "v2 file (bytes)", "d"), ("new_psnr", "v2 PSNR (dB)", ".2f"),
@@ -125,6 +129,20 @@ def main():
                                                        "with another sampling seed)" if a.twin else "")
             + f":\n\n{table(rows, cols)}\n\nCurves: [{plot.name}](renders/{plot.name})")
     save(f"rate{a.res}", rows + [{"curves": {m: {"seed": c[0], "v2": c[1]} for m, c in curves.items()}}], text)
+
+
+def merged(res, rows, curves):
+    """`rows` and `curves` of this run with those of the other materials of the last saved run at
+    `res` (benchmarks/results/rate{res}.json) before them, in that run's order."""
+    import json
+    path = ROOT / "benchmarks" / "results" / f"rate{res}.json"
+    if not path.is_file():
+        return rows, curves
+    old = json.loads(path.read_text())
+    done = {r["material"] for r in rows}
+    kept = [r for r in old if "material" in r and r["material"] not in done]
+    old_curves = next((r["curves"] for r in old if "curves" in r), {})
+    return (kept + rows, {**{m: (c["seed"], c["v2"]) for m, c in old_curves.items() if m not in done}, **curves})
 
 
 def _sum_sq(raw) -> float:
