@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import CACHE, ROOT, save, table  # noqa: E402
+from _common import CACHE, RESULTS, ROOT, save, table  # noqa: E402
 
 SEED = dict(subset_size=3, components=8, method="exact", quant="seed", version=1)
 SCALES = (0.25, 0.5, 1.0, 2.0)
@@ -135,7 +135,7 @@ def merged(res, rows, curves):
     """`rows` and `curves` of this run with those of the other materials of the last saved run at
     `res` (benchmarks/results/rate{res}.json) before them, in that run's order."""
     import json
-    path = ROOT / "benchmarks" / "results" / f"rate{res}.json"
+    path = RESULTS / f"rate{res}.json"
     if not path.is_file():
         return rows, curves
     old = json.loads(path.read_text())
