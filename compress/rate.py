@@ -89,13 +89,17 @@ class Subset:
 
     def __init__(self, views, mean, us, vt, energy, lt: int, bits: int, weight: float = 1.0):
         self.energy, self.bits, self.weight = float(energy), bits, float(weight)
-        self.step_scale = 1.0 / math.sqrt(self.weight)        #: its layer step over the file's Δ
         self.layers = np.vstack([mean[None], np.asarray(us).T]).astype(np.float64)      # (1 + K, N)
         self.sigma2 = np.concatenate([[0.0], (self.layers[1:] ** 2).sum(axis=1)])
         n, cols = self.layers.shape[1], vt.shape[1]
         self.rmat = np.vstack([np.ones((1, cols)), vt]).reshape(len(vt) + 1, len(views), lt * 3)
         self.r_norm2 = np.concatenate([[cols], np.ones(len(vt))])
         self.n = n
+
+    @property
+    def step_scale(self) -> float:
+        """Its layer step over the file's Δ: 1 / √weight."""
+        return 1.0 / math.sqrt(self.weight)
 
     def at_step(self, step: float):
         """(bytes (1 + K,), noise (1 + K,)) of each layer and its weights at layer step `step`."""
