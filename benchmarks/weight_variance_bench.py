@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from _common import sample_btfz, save, table  # noqa: E402
+from conftest import local_si  # noqa: E402
 
 THETAS = (0, 30, 60, 75)
 
@@ -29,15 +31,10 @@ THETAS = (0, 30, 60, 75)
 def rel_variance(bsdf, uv, theta_deg: float, n: int, seed: int) -> float:
     """Var[w] / E[w]² of the luminance of n sample weights of `bsdf` at texture coordinate
     uv (2,) for the view at θ = theta_deg, φ = 0 (local frame = texture frame)."""
-    import drjit as dr
     import mitsuba as mi
     rng = np.random.default_rng(seed)
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
-    si.uv = mi.Point2f(float(uv[0]), float(uv[1]))
     t = np.radians(theta_deg)
-    si.wi = mi.Vector3f(float(np.sin(t)), 0.0, float(np.cos(t)))
-    si.sh_frame = mi.Frame3f(mi.Vector3f(0.0, 0.0, 1.0))
-    si.n = mi.Vector3f(0.0, 0.0, 1.0)
+    si = local_si(np.tile([np.sin(t), 0.0, np.cos(t)], (n, 1)), np.tile(uv, (n, 1)))
     u = rng.random((3, n)).astype(np.float32)
     _, w = bsdf.sample(mi.BSDFContext(), si, mi.Float(u[0]), mi.Point2f(u[1], u[2]))
     y = np.asarray(mi.luminance(w).numpy(), np.float64)

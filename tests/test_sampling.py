@@ -4,7 +4,7 @@ and lower variance than cosine sampling on a glossy one."""
 import numpy as np
 import pytest
 
-from conftest import random_queries
+from conftest import local_si, random_queries
 from mi_btf import importance
 from mi_btf.interp import lookup, triangulate
 from mi_btf.raw import open_raw
@@ -30,16 +30,6 @@ def _bsdf(params):
     import mi_btf
     mi_btf.register()
     return mi.load_dict({"type": "btf", **params})
-
-
-def _si(n, uv, wi):
-    import drjit as dr
-    import mitsuba as mi
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
-    si.wi = mi.Vector3f(*np.asarray(wi, np.float32).T)
-    si.uv = mi.Point2f(*np.asarray(uv, np.float32).T)
-    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
-    return si
 
 
 @pytest.mark.parametrize("theta", [0.0, 30.0, 60.0, 75.0])
@@ -79,7 +69,7 @@ def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
             bsdf = _bsdf({"filename": str(btfz)})
         tables = importance.build_tables(*cl, lt, ldirs)
         uv, wi, wo = random_queries(n, seed=5)
-        si = _si(n, uv, wi)
+        si = local_si(wi, uv)
         vi, vw = lookup(vt, wi)
         got = np.asarray(bsdf.pdf(ctx, si, mi.Vector3f(*wo.T.astype(np.float32))).numpy())
         assert np.allclose(got, importance.reference_pdf(tables, uv, vi, vw, wo), rtol=1e-4, atol=1e-7), name
@@ -116,7 +106,7 @@ def test_data_sampling_lowers_variance_on_a_glossy_material(samples):
     rng = np.random.default_rng(4)
     wi = np.tile([[np.sin(0.6), 0.0, np.cos(0.6)]], (n, 1))
     uv = rng.random((n, 2))
-    si = _si(n, uv, wi)
+    si = local_si(wi, uv)
     bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
                         mi.Point2f(*rng.random((2, n)).astype(np.float32)))
     cos_wo = mi.warp.square_to_cosine_hemisphere(mi.Point2f(*rng.random((2, n)).astype(np.float32)))
@@ -135,7 +125,7 @@ def test_cosine_sampling_option(samples):
     n = 1000
     rng = np.random.default_rng(6)
     uv, wi, _ = random_queries(n, seed=7)
-    si = _si(n, uv, wi)
+    si = local_si(wi, uv)
     ctx = mi.BSDFContext()
     bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
                         mi.Point2f(*rng.random((2, n)).astype(np.float32)))
@@ -192,7 +182,7 @@ def test_clusters_follow_the_texels(tmp_path, variant):
     rng = np.random.default_rng(11)
     for c in (0, 1):
         uv = np.tile([[(c + 0.5) / 8, 0.5 / 8]], (n, 1))
-        si = _si(n, uv, np.tile([[0.0, 0.0, 1.0]], (n, 1)))
+        si = local_si(np.tile([[0.0, 0.0, 1.0]], (n, 1)), uv)
         bs, _ = bsdf.sample(mi.BSDFContext(), si, mi.Float(rng.random(n).astype(np.float32)),
                             mi.Point2f(*rng.random((2, n)).astype(np.float32)))
         wo = np.asarray(bs.wo.numpy()).T
