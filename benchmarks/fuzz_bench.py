@@ -83,7 +83,7 @@ def main():
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
     a = ap.parse_args()
     rows = []
-    for reader in ("packed", "packed2", "dfmf", "zip"):
+    for reader in ("packed", "packed2", "packed2w", "dfmf", "zip"):
         r = run_measured(CHILD.format(reader=reader, cases=a.cases))
         row = {"reader": reader, "cases": r["cases"], **{o: r["counts"].get(o, 0) for o in OUTCOMES},
                "peak_rss_mb": r["peak_rss_mb"], "slowest_s": r["slowest_s"], "slowest_seed": r["slowest_seed"],
@@ -93,7 +93,8 @@ def main():
         for o, ex in r["examples"].items():
             for seed, detail in ex:
                 print(f"  {o} seed {seed}: {detail}", file=sys.stderr)
-    names = {"packed": "packed `.btfz` v1", "packed2": "packed `.btfz` v2", "dfmf": "DFMF `.btf`", "zip": "UBO2003 zip"}
+    names = {"packed": "packed `.btfz` v1", "packed2": "packed `.btfz` v2", "packed2w": "packed `.btfz` v2, wavelet layers",
+             "dfmf": "DFMF `.btf`", "zip": "UBO2003 zip"}
     for r in rows:
         r["name"] = names[r["reader"]]
     cols = [("name", "reader", "s"), ("cases", "cases", "d")] + [(o, o, "d") for o in OUTCOMES] + [

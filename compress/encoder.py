@@ -59,7 +59,7 @@ class Subsets:
         self.R_range = np.zeros((self.c1, v_count, 2), dtype=np.float32)
         self.view_subset = np.zeros(v_count, dtype=np.int32)
         self.lhat = []
-        self.coded = None          #: version 2: (coded tensors, stream sizes), made once by assemble
+        self.coded = None          #: version 2: (coded tensors, the coding object), made once by assemble
         self.height = None         #: version 2 with parallax: (H, W) float32, estimated once by assemble
 
     def r_step(self, us, step):
@@ -85,7 +85,8 @@ class Subsets:
         rmat[0], rmat[1:k + 1] = 1.0, vt
         step = None if self.step is None else float(np.broadcast_to(self.step, self.L.shape[1:2])[s])
         if step is not None:
-            q, rng = quantize_step(layers, step, self.bits)
+            from .rate import layer_steps
+            q, rng = quantize_step(layers, layer_steps(step, len(views) * lt * 3, c1), self.bits)
         else:
             q, rng = quantize_layers(layers, self.bits, seed_ranges(c1) if self.quant == "seed" else None)
         self.L[:, s] = q.reshape(self.L.shape[:1] + self.L.shape[2:])
@@ -195,7 +196,7 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighti
     v_count, lt, h, w = raw.shape
     bits = info["bits"]
     weights = rate.subset_weights(weighting, raw.view_dirs, groups)
-    subs = [rate.Subset(views, m, us, vt, energy, lt, bits, wt)
+    subs = [rate.Subset(views, m, us, vt, energy, lt, bits, wt, (h, w))
             for views, (m, us, vt, (energy, _)), wt in zip(groups, pcas, weights)]
     peak = max(p for *_, (_, p) in pcas)
     count = v_count * lt * h * w * 3
@@ -228,13 +229,24 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighti
 
 
 def file_size(out: Subsets, view_dirs, light_dirs, info) -> int:
-    """Bytes of the version-2 file these subsets make, with its error report stood in for by
-    one of the same shape (its numbers' digits may differ: REPORT_SLACK bytes are added)."""
+    """Bytes of the version-2 file these subsets make, at most: its error report is stood in
+    for by one of the same shape whose every float has the longest JSON form a float can have."""
     tensors, meta = assemble(out, view_dirs, light_dirs, np.full(out.c1, 1 / 3), 1 / 3, 1 / 3, info)
-    return 8 + len(packed.v2_header(tensors, meta)) + REPORT_SLACK + sum(len(x) for x in tensors.values())
+    meta["error_report"] = _longest(meta["error_report"])
+    return 8 + len(packed.v2_header(tensors, meta)) + sum(len(x) for x in tensors.values())
 
 
-REPORT_SLACK = 64              #: bytes the real error report's JSON may be longer than file_size's stand-in
+LONGEST_FLOAT = -1.2345678901234567e-100      #: 24 characters in JSON: no float is longer
+
+
+def _longest(v):
+    """`v` (JSON data) with every float replaced by LONGEST_FLOAT (and None, an exact PSNR,
+    which is shorter, kept)."""
+    if isinstance(v, dict):
+        return {k: _longest(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_longest(x) for x in v]
+    return LONGEST_FLOAT if isinstance(v, float) else v
 
 
 def reads_of(raw: RawBTF, method: str = "randomized", power_iters: int = 2) -> int:
@@ -299,13 +311,15 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
         if info.get("parallax", False) is not False:           # True or a map (check_parallax)
             tensors["parallax_height"] = tile_height(out, view_dirs, h, w, info["parallax"])
         if out.coded is None:               # rate control sized the file already: the same bytes
-            out.coded = packed.code_tensors(tensors, info.get("deflate", "best"))
-        coded, chunks = out.coded
+            from .rate import layer_levels
+            out.coded = packed.code_tensors(tensors, info.get("deflate", "best"), layer_levels(L))
+        coded, coding = out.coded
+        chunks = coding["chunks"]
         nbytes = {"L": sum(chunks["layers"][0::2]), "R": sum(chunks["layers"][1::2])}
         nbytes["payload"] = sum(len(x) for x in coded.values())
         extra = {"r_bits": packed.R_BITS, "preview_factor": factor,
                  "triangles": {"view": len(view_tri.planes), "light": len(light_tri.planes)},
-                 "coding": {"codec": packed.CODEC, "chunks": chunks}}
+                 "coding": coding}
         tensors = coded
     else:
         nbytes = {"L": L.nbytes, "R": out.R.nbytes}

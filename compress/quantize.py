@@ -76,8 +76,8 @@ def quantize_r(r: np.ndarray, levels: int = 255, step: np.ndarray | None = None)
     return np.clip(q, 0, 255).astype(np.uint8), ranges
 
 
-def quantize_step(layers: np.ndarray, step: float, bits: int):
-    """Quantize (K, N) layers with one uniform `step` (value units): q (K, N) and ranges (K, 2)
+def quantize_step(layers: np.ndarray, step, bits: int):
+    """Quantize (K, N) layers with a uniform `step` (value units; one, or (K,) one per layer): q (K, N) and ranges (K, 2)
     with x̂ = offset + scale · q / qmax as for :func:`quantize_layers` (scale = step · qmax).
     The offset is a multiple of the step, so that 0 decodes to 0 up to float32 rounding (the zero layers of a
     subset with fewer components, and the centre of every component's values). A layer
@@ -86,6 +86,7 @@ def quantize_step(layers: np.ndarray, step: float, bits: int):
     gained nothing: ±0.02 dB at equal bytes on cloth and stone.)"""
     qmax = (1 << bits) - 1
     x = np.asarray(layers, dtype=np.float64)
+    step = np.broadcast_to(np.asarray(step, np.float64), x.shape[:1])
     lo, hi = x.min(axis=1), x.max(axis=1)
     off = step * np.floor(lo / step)
     fits = (hi - off) / step <= qmax

@@ -17,10 +17,12 @@ and size are predicted without reading the data again:
 
 with N texels, Δ_sj the layer's actual step (coarser where 2^bits levels of Δ do
 not span it), ‖R_s0‖² = columns, ‖R_sj‖² = 1, δ_sjv the R step of view v
-(R_SCALE · Δ / σ_sj, coarser where 255 levels do not span the slice), H the order-0 entropies (bits per value) of the quantized
-layer and weights, which deflate reaches closely. Component j of subset s is kept
-where its gain per byte is at least λ; λ is bisected for the target, for every Δ of
-a half-octave grid, and the best Δ is kept (:func:`plan`). The encoder then codes the
+(R_SCALE · Δ / σ_sj, coarser where 255 levels do not span the slice), H the order-0
+entropies (bits per value) of the quantized layer (the smaller of its values' and its 5/3
+wavelet coefficients', :mod:`mi_btf.wavelet`, as the file stores the layer) and weights,
+which deflate reaches closely. Component j of subset s is kept where its gain per byte is
+at least λ; λ is bisected for the target, for every Δ of a quarter-octave grid, and the
+best Δ is kept (:func:`plan`). The encoder then codes the
 file and corrects the byte target by what the entropy estimate missed
 (:func:`compress.encoder.compress_job`).
 
@@ -43,6 +45,7 @@ WEIGHTINGS = ("values", "views")      #: every measured value counts alike, or e
 R_SCALE = 5.0                    #: R step = R_SCALE · Δ / σ_j (measured on cloth and stone: 5 beats 1, 2, 4, 8 and 63 fixed levels)
 STREAM_OVERHEAD = 24             #: bytes a zlib stream adds (header, checksum, block headers), about
 STEPS_PER_OCTAVE = 4
+WAVELET_LEVELS = 3               #: 5/3 levels a layer is stored with where they help (measured: 3 within 0.1 % of 4)
 
 
 def r_steps(sigma2: np.ndarray, step: float) -> np.ndarray:
@@ -50,6 +53,16 @@ def r_steps(sigma2: np.ndarray, step: float) -> np.ndarray:
     entry multiplies a column of norm σ_j, an L value a unit row, so at R_SCALE = 1 both add
     the same error; the measured optimum of R_SCALE is 5). The mean's R = 1 is exact."""
     return R_SCALE * step / np.sqrt(np.maximum(sigma2, 1e-300))
+
+
+def layer_steps(step: float, cols: int, n_layers: int) -> np.ndarray:
+    """(n_layers,) quantization step of each layer of a subset at layer step Δ = `step`: Δ for
+    the components, whose weights have unit norm, and Δ / √cols for the mean, whose weight 1
+    multiplies all `cols` values of the subset's rows (views · Lt · 3), so that every layer adds
+    the same squared error per texel to the decoded values."""
+    out = np.full(n_layers, float(step))
+    out[0] = step / math.sqrt(cols)
+    return out
 
 
 def _known_weighting(weighting: str) -> str:
@@ -83,11 +96,42 @@ def entropy_bits(q: np.ndarray) -> float:
     return float(-(p * np.log2(p)).sum())
 
 
+def band_bits(q: np.ndarray) -> float:
+    """Bits of the integers q (≥ 0) under one order-0 code: n·H plus Miller and Madow's
+    (m − 1) / (2 ln 2) for the m distinct values, which the plug-in entropy of a small band
+    leaves out."""
+    counts = np.bincount(np.asarray(q, np.int64).ravel())
+    m = int((counts > 0).sum())
+    return entropy_bits(q) * q.size + (m - 1) / (2 * math.log(2)) if q.size else 0.0
+
+
+def layer_bits(q: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(n, 2) bits per value of each of the n quantized layers q (n, H·W) of one subset
+    stored plain (column 0) and as WAVELET_LEVELS levels of 5/3 coefficients (column 1,
+    :mod:`mi_btf.wavelet`, each band one code), by :func:`band_bits`."""
+    from mi_btf import wavelet
+    q = np.asarray(q).reshape(len(q), *shape)
+    z = wavelet.zigzag(wavelet.forward(q, WAVELET_LEVELS), np.int64)
+    bands = wavelet.bands(*shape, WAVELET_LEVELS)
+    n = shape[0] * shape[1]
+    return np.array([[band_bits(a) / n, sum(band_bits(b[r, c]) for r, c in bands) / n] for a, b in zip(q, z)])
+
+
+def layer_levels(L: np.ndarray) -> list[int]:
+    """(C+1,) wavelet levels for the coder to try on each layer L[k] (C+1, S, H, W)
+    (:func:`mi_btf.packed.code_tensors` keeps the smaller stream): WAVELET_LEVELS, or 0
+    where a coefficient reaches 2^(bits + GUARD_BITS)."""
+    from mi_btf import wavelet
+    limit = 1 << (8 * L.dtype.itemsize + wavelet.GUARD_BITS)
+    return [WAVELET_LEVELS if int(np.abs(wavelet.forward(x, WAVELET_LEVELS)).max()) < limit else 0 for x in L]
+
+
 class Subset:
     """The rate-control view of one subset: its layers and weights as the encoder would
     store them, with their costs and gains."""
 
-    def __init__(self, views, mean, us, vt, energy, lt: int, bits: int, weight: float = 1.0):
+    def __init__(self, views, mean, us, vt, energy, lt: int, bits: int, weight: float = 1.0,
+                 shape: tuple[int, int] | None = None):
         self.energy, self.bits, self.weight = float(energy), bits, float(weight)
         self.layers = np.vstack([mean[None], np.asarray(us).T]).astype(np.float64)      # (1 + K, N)
         self.sigma2 = np.concatenate([[0.0], (self.layers[1:] ** 2).sum(axis=1)])
@@ -95,24 +139,35 @@ class Subset:
         self.rmat = np.vstack([np.ones((1, cols)), vt]).reshape(len(vt) + 1, len(views), lt * 3)
         self.r_norm2 = np.concatenate([[cols], np.ones(len(vt))])
         self.n = n
+        self.shape = (1, n) if shape is None else tuple(shape)      #: (H, W) of a layer
+        self._memo = {}
 
     @property
     def step_scale(self) -> float:
         """Its layer step over the file's Δ: 1 / √weight."""
         return 1.0 / math.sqrt(self.weight)
 
-    def at_step(self, step: float):
-        """(bytes (1 + K,), noise (1 + K,)) of each layer and its weights at layer step `step`."""
-        q, rng = quantize_step(self.layers, step, self.bits)
+    def at_step(self, step: float, wavelet: bool = True):
+        """(bytes (1 + K,), noise (1 + K,)) of each layer and its weights at layer step `step`;
+        a layer's bytes are the fewer of plain and 5/3 coefficients (`wavelet`), else plain.
+        Remembered per (step, wavelet): rate control asks for the same steps again."""
+        key = (step, wavelet)
+        if key in self._memo:
+            return self._memo[key]
+        q, rng = quantize_step(self.layers, layer_steps(step, self.r_norm2[0], len(self.layers)), self.bits)
         qmax = (1 << self.bits) - 1
         actual = rng[:, 1].astype(np.float64) / qmax
-        lbytes = np.array([entropy_bits(x) * self.n / 8 for x in q])
+        if wavelet:
+            lbytes = layer_bits(q, self.shape).min(axis=1) * self.n / 8
+        else:
+            lbytes = np.array([entropy_bits(x) * self.n / 8 for x in q])
         rq, rr = quantize_r(self.rmat, step=r_steps(self.sigma2, step))
         rbytes = np.array([entropy_bits(x) * x.size / 8 for x in rq])
         delta = rr[..., 1].astype(np.float64) / 255.0                          # (1 + K, views)
         r_noise = self.sigma2 * self.rmat.shape[2] * (delta ** 2).sum(axis=1) / 12
         noise = actual ** 2 / 12 * self.n * self.r_norm2 + r_noise
-        return lbytes + rbytes, noise
+        self._memo[key] = (lbytes + rbytes, noise)
+        return self._memo[key]
 
 
 def _choose(costs, gains, lam):
@@ -131,24 +186,13 @@ def _totals(costs, noises, subsets, ks):
 PSNR_MARGIN = 0.1              #: dB a PSNR target is planned above, for what the prediction misses
 
 
-def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, target_bytes: int | None = None,
-         target_psnr: float | None = None) -> dict:
-    """The step Δ and counts k_s for a target: at most `target_bytes` (best predicted PSNR)
-    or at least `target_psnr` dB (fewest predicted bytes). count: values in the BTF; peak:
-    its largest value; fixed_bytes: the file's bytes besides layers and weights. Each
-    subset's SSE counts with its `weight`, and its layers take the step Δ / √weight.
-
-    Returns {"step", "steps", "lambda", "ks", "bytes", "psnr"} (Δ, each subset's layer step,
-    predicted bytes and PSNR, the latter of the weighted SSE)."""
-    if (target_bytes is None) == (target_psnr is None):
-        raise ValueError("give exactly one of target_bytes and target_psnr")
-    if target_psnr is not None:
-        target_psnr += PSNR_MARGIN
-    spread = max(float(np.abs(s.layers).max()) for s in subsets) or 1.0
-    steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
+def _scan(steps, wavelet, subsets, count, peak, fixed_bytes, target_bytes, target_psnr):
+    """The best (key, Δ, (λ, ks, bytes, psnr)) over the layer steps `steps` (Δ) for the
+    target, λ bisected at each; None where nothing fits. wavelet: layer costs with 5/3
+    coefficients where they are smaller (:meth:`Subset.at_step`)."""
     best = None
     for step in steps:
-        costs, noises = zip(*(s.at_step(step * s.step_scale) for s in subsets))
+        costs, noises = zip(*(s.at_step(step * s.step_scale, wavelet) for s in subsets))
         gains = [s.weight * (s.sigma2 - nz) for s, nz in zip(subsets, noises)]
         ratios = np.concatenate([g[1:] / np.maximum(c[1:], 1e-9) for g, c in zip(gains, costs)])
         lo, hi = -1.0, float(ratios.max(initial=0.0)) + 1.0       # λ = lo keeps every component, hi none
@@ -183,6 +227,33 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
             key = (1, -cand[3], cand[2])                           # out of reach: the best PSNR there is
         if best is None or (key < best[0]):
             best = (key, step, cand)
+    return best
+
+
+def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, target_bytes: int | None = None,
+         target_psnr: float | None = None) -> dict:
+    """The step Δ and counts k_s for a target: at most `target_bytes` (best predicted PSNR)
+    or at least `target_psnr` dB (fewest predicted bytes). count: values in the BTF; peak:
+    its largest value; fixed_bytes: the file's bytes besides layers and weights. Each
+    subset's SSE counts with its `weight`, and its layers take the step Δ / √weight.
+
+    The quarter-octave grid of Δ is scanned with plain layer costs first, then, with the 5/3
+    wavelet's where it is cheaper, the octave either side of the best Δ found.
+
+    Returns {"step", "steps", "lambda", "ks", "bytes", "psnr"} (Δ, each subset's layer step,
+    predicted bytes and PSNR, the latter of the weighted SSE)."""
+    if (target_bytes is None) == (target_psnr is None):
+        raise ValueError("give exactly one of target_bytes and target_psnr")
+    if target_psnr is not None:
+        target_psnr += PSNR_MARGIN
+    spread = max(float(np.abs(s.layers).max()) for s in subsets) or 1.0
+    steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
+    args = (subsets, count, peak, fixed_bytes, target_bytes, target_psnr)
+    best = _scan(steps, False, *args)                    # plain costs: cheap, to find the octave
+    if best is not None:
+        i = steps.index(best[1])
+        steps = steps[max(i - STEPS_PER_OCTAVE, 0):i + STEPS_PER_OCTAVE + 1]
+    best = _scan(steps, True, *args) or best
     if best is None:
         raise ValueError(f"no configuration fits in {target_bytes} bytes: the mean layers alone need more")
     _, step, (lam, ks, nbytes, psnr) = best

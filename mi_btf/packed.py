@@ -151,13 +151,16 @@ def zlib_stream(data: bytes, effort: str = "best") -> bytes:
     return zlib.compress(data, 9)
 
 
-def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best") -> tuple[dict[str, bytes], dict[str, list[int]]]:
+def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best", levels=None) -> tuple[dict[str, bytes], dict]:
     """Version 2 coding (docs/format.md §3.8): each tensor of `tensors` (logical arrays:
     L (C+1, S, H, W), R (C+1, V, Lt, 3) uint8, L_range, R_range, preview, the direction
     tables) as zlib streams (:func:`zlib_stream` at `effort`). L and R become one tensor
     ``layers`` of 2(C+1) streams, L[k] then R[k] for k = 0 … C; every other tensor is one
-    stream. Returns (name -> coded bytes in file order, name -> stream sizes)."""
+    stream. levels: (C+1,) 5/3 wavelet levels to try for each L[k] (:mod:`mi_btf.wavelet`;
+    0: plain), or None for all plain; a layer keeps the form whose stream is smaller.
+    Returns (name -> coded bytes in file order, the metadata's ``coding`` object)."""
     parts = {}
+    levels = [0] * len(tensors["L"]) if levels is None else [int(x) for x in levels]
     for name in v2_names(tensors):
         if name == "layers":
             L, R = tensors["L"], tensors["R"]
@@ -168,9 +171,27 @@ def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best") -> tuple[
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:          # both coders release the GIL
         pending = {name: [pool.submit(zlib_stream, shuffle(a), effort) for a in arrays]
                    for name, arrays in parts.items()}
+        tries = {k: pool.submit(zlib_stream, shuffle(layer_stream(tensors["L"][k], lev)), effort)
+                 for k, lev in enumerate(levels) if lev}
         streams = {name: [f.result() for f in fs] for name, fs in pending.items()}
-    return ({name: b"".join(x) for name, x in streams.items()},
-            {name: [len(b) for b in x] for name, x in streams.items()})
+        for k, f in tries.items():
+            if len(f.result()) < len(streams["layers"][2 * k]):
+                streams["layers"][2 * k] = f.result()
+            else:
+                levels[k] = 0
+    coding = {"codec": CODEC, "chunks": {name: [len(b) for b in x] for name, x in streams.items()}}
+    if any(levels):
+        coding["wavelet"] = levels
+    return {name: b"".join(x) for name, x in streams.items()}, coding
+
+
+def layer_stream(q: np.ndarray, levels: int) -> np.ndarray:
+    """What stream 2k holds for the layer q = L[k] (S, H, W): q itself, or at `levels` > 0
+    its zigzagged 5/3 coefficients (:mod:`mi_btf.wavelet`), one size wider."""
+    if not levels:
+        return q
+    from . import wavelet
+    return wavelet.zigzag(wavelet.pack(wavelet.forward(q, levels), levels), wavelet.coded_dtype(8 * q.dtype.itemsize))
 
 
 def shuffle(a: np.ndarray) -> bytes:
@@ -353,9 +374,13 @@ def _check_v2(name, meta: dict, c: int):
     if not is_int(f) or f not in (1, 2, 4, 8, 16, 32, 64):
         _fail(name, f"metadata field 'preview_factor' is {_short(f)}, expected a power of two 1 .. 64")
     _check_object(name, "triangles", meta.get("triangles"), {"view": _TRI, "light": _TRI}, {})
+    from .wavelet import MAX_LEVELS
     coding = _check_object(name, "coding", meta.get("coding"),
                            {"codec": (lambda v: v == CODEC, repr(CODEC)),
-                            "chunks": (lambda v: isinstance(v, dict), "an object")}, {})
+                            "chunks": (lambda v: isinstance(v, dict), "an object")},
+                           {"wavelet": (lambda v: isinstance(v, list) and len(v) == c + 1 and
+                                        all(is_int(x) and 0 <= x <= MAX_LEVELS for x in v),
+                                        f"a list of {c + 1} integers 0 .. {MAX_LEVELS}")})
     chunks = coding["chunks"]
     for key in v2_names(chunks):
         if key not in chunks:
@@ -505,10 +530,15 @@ def _inflate_v2(path, name, header, meta, start, expect):
         streams[key] = ranges
 
     def nbytes(dt, shape):
-        return math.prod(shape) * np.dtype(_ST_DTYPES[dt]).itemsize
+        return math.prod(shape) * np.dtype(_ST_DTYPES.get(dt, dt)).itemsize
     want = {k: [nbytes(*expect[k])] for k in names if k != "layers"}
     c1 = expect["L"][1][0]
-    want["layers"] = [nbytes(expect[t][0], expect[t][1][1:]) for _ in range(c1) for t in ("L", "R")]
+    levels = meta["coding"].get("wavelet", [0] * c1)
+    from .wavelet import coded_dtype
+    plain = _ST_DTYPES[expect["L"][0]]
+    ldt = [coded_dtype(8 * np.dtype(plain).itemsize) if lev else plain for lev in levels]
+    want["layers"] = [nbytes(dt, expect[t][1][1:]) for k in range(c1)
+                      for t, dt in (("L", ldt[k]), ("R", expect["R"][0]))]
     for key, ranges in streams.items():
         for i, ((b, e), n) in enumerate(zip(ranges, want[key])):
             if n > MAX_INFLATE * (e - b) + 64:
@@ -529,10 +559,29 @@ def _inflate_v2(path, name, header, meta, start, expect):
         data = {key: [inflate(key, i, b, e, n) for i, ((b, e), n) in enumerate(zip(streams[key], want[key]))]
                 for key in names}
     split = {k: (v, expect[k]) for k, v in data.items() if k != "layers"}
-    split.update(L=(data["layers"][0::2], expect["L"]), R=(data["layers"][1::2], expect["R"]))
+    split.update(R=(data["layers"][1::2], expect["R"]))
     out = {k: np.concatenate([unshuffle(x, _ST_DTYPES[dt]) for x in parts]).reshape(shape)
            for k, (parts, (dt, shape)) in split.items()}
+    dt, shape = expect["L"]
+    out["L"] = np.stack([layer_of(name, k, unshuffle(x, ldt[k]).reshape(shape[1:]), levels[k], plain)
+                         for k, x in enumerate(data["layers"][0::2])])
     return out, streams
+
+
+def layer_of(name, k: int, stored: np.ndarray, levels: int, dtype) -> np.ndarray:
+    """Inverse of :func:`layer_stream`: L[k] (S, H, W) of `dtype` from what stream 2k holds,
+    checking that coefficients lie within ±2^(bits + GUARD_BITS) and values within 0 … qmax."""
+    if not levels:
+        return stored
+    from . import wavelet
+    bits = 8 * np.dtype(dtype).itemsize
+    if int(stored.max(initial=0)) >> 1 >= 1 << (bits + wavelet.GUARD_BITS):
+        _fail(name, f"layer {k}: a wavelet coefficient beyond ±2^{bits + wavelet.GUARD_BITS}")
+    x = wavelet.inverse(wavelet.unpack(wavelet.unzigzag(stored, np.int32).ravel(), stored.shape, levels),
+                        levels, np.int32)
+    if x.size and (x.min() < 0 or x.max() >= 1 << bits):
+        _fail(name, f"layer {k}: the wavelet coefficients give values outside 0 .. {(1 << bits) - 1}")
+    return x.astype(dtype)
 
 
 def dequantize_r(q: np.ndarray, r_range: np.ndarray) -> np.ndarray:

@@ -23,7 +23,8 @@ import zipfile
 from pathlib import Path
 
 CORPUS = Path(__file__).resolve().parent / "corpus"
-READERS = {"packed": "tiny.btfz", "packed2": "tiny2.btfz", "dfmf": "tiny.btf", "zip": "tiny.zip"}
+READERS = {"packed": "tiny.btfz", "packed2": "tiny2.btfz", "packed2w": "tiny2w.btfz", "dfmf": "tiny.btf",
+           "zip": "tiny.zip"}
 OUTCOMES = ("clean error", "accepted", "other exception", "left behind")
 
 INTERESTING_INTS = [0, 1, 2, 3, -1, 7, 8, 255, 256, 65535, 65536, 1 << 31, (1 << 32) - 1, 1 << 40, 1 << 62,
@@ -207,7 +208,8 @@ def _zip(rng: random.Random, data: bytes) -> bytes:
     return bytes(blob)
 
 
-MUTATORS = {"packed": _packed, "packed2": _packed, "dfmf": _dfmf, "zip": _zip}   # packed2: format version 2
+MUTATORS = {"packed": _packed, "packed2": _packed, "packed2w": _packed, "dfmf": _dfmf,
+            "zip": _zip}             # packed2: format version 2; packed2w: with wavelet layers
 
 
 def mutate(reader: str, seed: int, base: bytes | None = None) -> bytes:

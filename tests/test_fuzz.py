@@ -22,7 +22,7 @@ from mi_btf.formats import read_bonn_btf, read_ubo2003
 from mi_btf.raw import FormatError
 
 #: cases per reader in the suite (benchmarks/fuzz_bench.py runs >= 10 000)
-EXAMPLES = {"packed": 2000, "packed2": 1500, "dfmf": 1500, "zip": 600}
+EXAMPLES = {"packed": 2000, "packed2": 1500, "packed2w": 800, "dfmf": 1500, "zip": 600}
 
 
 @pytest.fixture(scope="module")

@@ -402,6 +402,20 @@ def _v2_parts(path):
     return meta, parts
 
 
+@pytest.fixture(scope="module")
+def packed_v2_plain(tmp_path_factory, packed_v2):
+    """packed_v2 with every layer stored plain (no ``coding.wavelet``): the base the edits of
+    the layer streams start from."""
+    meta, parts = _v2_parts(packed_v2)
+    p = packed.read_packed(packed_v2)
+    for k in range(p.components + 1):
+        parts["layers"][2 * k] = _z(_planes(np.asarray(p.L[k])))
+    meta["coding"].pop("wavelet", None)
+    out = tmp_path_factory.mktemp("plain") / "lr2plain.btfz"
+    _v2_write(out, meta, parts)
+    return out
+
+
 def _v2_write(path, meta, parts):
     meta = json.loads(json.dumps(meta))
     meta.setdefault("coding", {}).setdefault("chunks", {})
@@ -429,10 +443,16 @@ def test_v2_streams_hold_the_tensors_by_byte_plane(packed_v2):
                       ("view_planes", p.view_tri.planes), ("light_grid", p.light_tri.grid),
                       ("R_range", p.R_range), ("preview", p.preview)):
         assert zlib.decompress(parts[name][0]) == _planes(np.asarray(arr)), name
+    from test_wavelet import forward_ref, pack_ref, zigzag_ref
     c1 = p.components + 1
     assert len(parts["layers"]) == 2 * c1
+    levels = meta["coding"].get("wavelet", [0] * c1)
     for k in range(c1):
-        assert zlib.decompress(parts["layers"][2 * k]) == _planes(np.asarray(p.L[k]))
+        want = np.asarray(p.L[k])
+        if levels[k]:                   # §3.8's wavelet layers, by the test's transcription
+            c = np.stack([forward_ref(img, levels[k]) for img in want])
+            want = zigzag_ref(pack_ref(c, levels[k])).astype("<u2")
+        assert zlib.decompress(parts["layers"][2 * k]) == _planes(want), k
         q = np.frombuffer(zlib.decompress(parts["layers"][2 * k + 1]), np.uint8).reshape(p.R.shape[1:])
         rng = np.asarray(p.R_range[k], np.float32)
         ref = (rng[:, None, None, 0] + rng[:, None, None, 1] * (q.astype(np.float32) / np.float32(255))).astype(np.float16)
@@ -478,7 +498,8 @@ def test_deflate_efforts_store_the_same_values(cloth_raw, tmp_path):
     data = files["best"].read_bytes()
     for k in range(best.components + 1):
         b, e = best.component_range(k)
-        assert zlib.decompress(data[b:e]) == np.asarray(best.L[k]).tobytes()
+        assert zlib.decompress(data[b:e]) == packed.shuffle(packed.layer_stream(np.asarray(best.L[k]),
+                                                                                 best.meta["coding"].get("wavelet", [0] * 99)[k]))
     with pytest.raises(ValueError, match="deflate effort must be one of"):
         compress_file(cloth_raw, tmp_path / "x.btfz", progress=False, deflate="gzip")
     assert not (tmp_path / "x.btfz").exists()
@@ -547,8 +568,46 @@ def _with_height(fn, extra_column=False, listed=True):
     return edit
 
 
+def _with_wavelet(levels, fn=None, wavelet=True):
+    """An edit storing each L[k] with levels[k] 5/3 levels (coefficients made by the test's
+    scalar transcription of §3.8, in band order, zigzagged, U16 by byte plane); fn(coefficients (S, H, W), k)
+    may spoil them first; `wavelet`: the list in ``coding.wavelet`` (True: `levels`)."""
+    import zlib
+    from test_wavelet import forward_ref, pack_ref, zigzag_ref
+
+    def edit(meta, parts):
+        shape = (meta["subsets"], meta["height"], meta["width"])
+        for k, lev in enumerate(levels):
+            if lev:
+                q = np.frombuffer(zlib.decompress(parts["layers"][2 * k]), np.uint8).reshape(shape)
+                c = np.stack([forward_ref(img, lev) for img in q])
+                if fn is not None:
+                    fn(c, k)
+                parts["layers"][2 * k] = _z(_planes(zigzag_ref(pack_ref(c, lev)).astype("<u2")))
+        meta["coding"]["wavelet"] = list(levels) if wavelet is True else wavelet
+    return edit
+
+
+def _spoil_value(c, k):
+    c[0, 0, 0] -= 600           # the inverse's first texel is 600 lower: below 0
+
+
+def _spoil_guard(c, k):
+    c[0, -1, -1] = 1 << 12      # a coefficient of 2^(8 + 4)
+
+
 #: docs/format.md §3.8, what a version-2 reader must reject: one malformed file each
 V2_MUSTS = {
+    "a wavelet list of another length": (_with_wavelet([0, 1], wavelet=[0, 1]), "coding.wavelet"),
+    "a wavelet level beyond 8": (_with_wavelet([0, 1, 0, 0], wavelet=[0, 9, 0, 0]), "coding.wavelet"),
+    "a wavelet level that is not an integer": (_with_wavelet([0, 1, 0, 0], wavelet=[0, 1.0, 0, 0]),
+                                               "coding.wavelet"),
+    "a wavelet stream of the plain size": (_with_wavelet([0, 0, 0, 0], wavelet=[0, 2, 0, 0]),
+                                           "'layers' stream 2 inflates to other"),
+    "a wavelet coefficient beyond the guard": (_with_wavelet([2, 0, 0, 0], _spoil_guard),
+                                               "layer 0: a wavelet coefficient beyond ±2\\^12"),
+    "wavelet coefficients that give a value below 0": (_with_wavelet([0, 3, 0, 0], _spoil_value),
+                                                       "layer 1: the wavelet coefficients give values outside 0 .. 255"),
     "another codec": (_meta_edit(lambda m: m["coding"].__setitem__("codec", "zstd")), "coding.codec"),
     "a tensor missing from the chunks": (_meta_edit(lambda m: m["coding"]["chunks"].pop("preview")),
                                          "coding.chunks.preview' is missing"),
@@ -606,11 +665,11 @@ V2_MUSTS = {
 
 
 @pytest.mark.parametrize("case", sorted(V2_MUSTS))
-def test_reader_rejects_each_v2_must(case, tmp_path, packed_v2):
+def test_reader_rejects_each_v2_must(case, tmp_path, packed_v2_plain):
     """Each line of §3.8's must-reject list, as one malformed version-2 file: one FormatError
     naming the file and the field; the file rewritten without the edit reads."""
     edit, pattern = V2_MUSTS[case]
-    meta, parts = _v2_parts(packed_v2)
+    meta, parts = _v2_parts(packed_v2_plain)
     good = tmp_path / "good.btfz"
     _v2_write(good, meta, parts)
     packed.read_packed(good)
@@ -626,6 +685,21 @@ def test_reader_rejects_each_v2_must(case, tmp_path, packed_v2):
     with pytest.raises(FormatError, match="bad.btfz") as e:
         packed.read_packed(bad)
     assert re.search(pattern, str(e.value)), (case, str(e.value))
+
+
+@pytest.mark.parametrize("levels", [[1, 2, 3, 8], [0, 3, 0, 1]])
+def test_v2_wavelet_layers_read_back_exactly(tmp_path, packed_v2_plain, levels):
+    """Layers stored as 5/3 coefficients (made here by the scalar transcription of §3.8, the
+    low-rank file's 12 × 10 layers reduced to their 1 × 1 corner at 8 levels) read back as exactly
+    the plain file's L."""
+    meta, parts = _v2_parts(packed_v2_plain)
+    assert meta["components"] + 1 == len(levels) and "wavelet" not in meta["coding"]
+    _with_wavelet(levels)(meta, parts)
+    _v2_write(tmp_path / "w.btfz", meta, parts)
+    got, want = packed.read_packed(tmp_path / "w.btfz"), packed.read_packed(packed_v2_plain)
+    assert got.meta["coding"]["wavelet"] == levels
+    assert got.L.dtype == want.L.dtype and np.array_equal(got.L, want.L)
+    assert np.array_equal(got.R, want.R)
 
 
 def test_rate_in_a_v1_file_is_refused(tmp_path, packed_path):

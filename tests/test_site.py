@@ -651,3 +651,55 @@ def test_browser_inflate_refuses_streams_beyond_their_tensor(served):
     assert "more than the 1000 bytes" in res[0], res
     assert res[1] == [1000, 7], res
     assert "inflates to 1000 bytes, its tensor has 2000" in res[2], res
+
+
+def test_browser_wavelet_layers_equal_numpy(served):
+    """packed.js reads a layer stored as 5/3 coefficients (coded by mi_btf.packed, odd sizes,
+    8- and 16-bit) back to exactly the integers numpy started from, and refuses a coefficient
+    beyond the guard and coefficients whose inverse leaves 0 … 2^bits − 1 (docs/format.md §3.8)."""
+    import base64
+    import zlib
+
+    from mi_btf import packed, wavelet
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough")
+    rng = np.random.default_rng(8)
+    y, x = np.mgrid[0:7, 0:9]
+    cases = []
+    for bits, levels in ((8, 3), (16, 2), (8, 8)):
+        top = (1 << bits) - 1
+        q = np.stack([np.rint(top * (0.3 + 0.05 * x + 0.04 * y)).clip(0, top), rng.integers(0, top + 1, (7, 9))])
+        q = q.astype(np.uint8 if bits == 8 else np.uint16)
+        c = wavelet.forward(q, levels)
+        guard, low = c.copy(), c.copy()
+        guard[1, 6, 8] = 1 << (bits + wavelet.GUARD_BITS)
+        low[0, 0, 0] -= 3 * top
+        streams = [packed.layer_stream(q, levels)] + [wavelet.zigzag(a, wavelet.coded_dtype(bits)) for a in (guard, low)]
+        coded = [base64.b64encode(zlib.compress(packed.shuffle(s))).decode() for s in streams]
+        cases.append({"bits": bits, "levels": levels, "streams": coded, "want": q.ravel().tolist()})
+    pg = _open(browser, url)
+    res = pg.evaluate("""async (cases) => {
+        const { v2Component } = await import("./packed.js");
+        const b64 = (s) => Uint8Array.from(atob(s), (ch) => ch.charCodeAt(0));
+        const r = await new Response(new Blob([new Uint8Array(3 * 3 * 3)]).stream()
+            .pipeThrough(new CompressionStream("deflate"))).arrayBuffer();
+        const out = [];
+        for (const c of cases) {
+            const meta = { views: 3, lights: 3, subsets: 2, height: 7, width: 9, bits: c.bits,
+                           coding: { wavelet: [0, c.levels] } };
+            const got = [];
+            for (const s of c.streams) {
+                try { const [l] = await v2Component(meta, 1, b64(s), new Uint8Array(r), new Float32Array(6));
+                      got.push([l.constructor.name, Array.from(l)]); }
+                catch (err) { got.push(String(err.message)); }
+            }
+            out.push(got);
+        }
+        return out;
+    }""", cases)
+    pg.close()
+    for case, (ok, guard, low) in zip(cases, res):
+        assert ok[0] == ("Uint8Array" if case["bits"] == 8 else "Uint16Array") and ok[1] == case["want"], case["bits"]
+        assert f"beyond ±2^{case['bits'] + 4}" in guard, guard
+        assert f"values outside 0 .. {(1 << case['bits']) - 1}" in low, low

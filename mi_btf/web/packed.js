@@ -6,8 +6,10 @@
 // float32 (uploaded into a half-float texture, as the other decoders round it).
 
 // safetensors dtype names (F16 stays as raw bits, uploaded as HALF_FLOAT)
-const TYPES = { U8: Uint8Array, U16: Uint16Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
-const SIZE = { U8: 1, U16: 2, I32: 4, F16: 2, F32: 4 };
+import { inverseLayer } from "./wavelet.js";
+
+const TYPES = { U8: Uint8Array, U16: Uint16Array, U32: Uint32Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
+const SIZE = { U8: 1, U16: 2, U32: 4, I32: 4, F16: 2, F32: 4 };
 
 function typed(dtype, buffer, offset, bytes) {
     const T = TYPES[dtype];
@@ -85,17 +87,21 @@ export async function v2Tables(meta, get) {
     return out;
 }
 
-// Version 2 component k from its two streams: [L[k] (S·H·W, the file's dtype), R[k] (V·Lt·3
+// Version 2 component k from its two streams: [L[k] (S·H·W, the file's dtype; stored plain or,
+// where coding.wavelet[k] > 0, as zigzagged 5/3 coefficients one size wider), R[k] (V·Lt·3
 // float32: R = offset + scale · q / 255 with R_range[k, v], docs/format.md §3.8)].
 export async function v2Component(meta, k, lBytes, rBytes, rRange) {
     const V = meta.views, per = meta.lights * 3, r = new Float32Array(V * per);
-    const texels = meta.subsets * meta.height * meta.width * (meta.bits === 8 ? 1 : 2);
-    const [lq, rq] = await Promise.all([inflate(lBytes, texels), inflate(rBytes, V * per)]);
+    const levels = (meta.coding.wavelet || [])[k] || 0, plain = meta.bits === 8 ? "U8" : "U16";
+    const stored = levels ? (meta.bits === 8 ? "U16" : "U32") : plain;
+    const texels = meta.subsets * meta.height * meta.width;
+    const [lq, rq] = await Promise.all([inflate(lBytes, texels * SIZE[stored]), inflate(rBytes, V * per)]);
     for (let v = 0; v < V; ++v) {
         const off = rRange[2 * (k * V + v)], scale = rRange[2 * (k * V + v) + 1];
         for (let i = 0; i < per; ++i) r[v * per + i] = Math.fround(off + Math.fround(scale * Math.fround(rq[v * per + i] / 255)));
     }
-    return [unshuffle(lq, meta.bits === 8 ? "U8" : "U16"), r];
+    const l = unshuffle(lq, stored);
+    return [levels ? inverseLayer(l, meta.subsets, meta.height, meta.width, levels, meta.bits, TYPES[plain]) : l, r];
 }
 
 // Parse a whole .btfz (safetensors) file: the same layout the stream sends in pieces.
