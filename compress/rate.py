@@ -3,8 +3,8 @@ r"""Rate–distortion control: the configuration of a packed file for a byte or 
 Given the PCA of every subset s to C_max components (texel means m_s, L-parts
 U Σ with column energies σ²_sj, weights V_sᵀ) and the energy E_s = ‖A_s − m_s 1ᵀ‖²
 of its centred data, a configuration is a layer step Δ (value units, one for the
-whole file: equal quantization noise in every layer is what minimises the squared
-error for a given entropy) and a component count k_s per subset. Its squared error
+whole file: equal quantization noise in every layer's share of the decoded values is what
+minimises the squared error for a given entropy) and a component count k_s per subset. Its squared error
 and size are predicted without reading the data again:
 
 .. math::
@@ -15,8 +15,9 @@ and size are predicted without reading the data again:
     \qquad
     \mathrm{bytes} \approx \sum_{s, j \le k_s} \big(N\,H_{sj}(Δ) + n\,H^R_{sj}\big)/8 + \text{tables},
 
-with N texels, Δ_sj the layer's actual step (coarser where 2^bits levels of Δ do
-not span it), ‖R_s0‖² = columns, ‖R_sj‖² = 1, δ_sjv the R step of view v
+with N texels, Δ_sj the layer's actual step (Δ / √columns for the mean, Δ for the
+components, :func:`layer_steps`; coarser where 2^bits levels of it do not span the layer),
+‖R_s0‖² = columns, ‖R_sj‖² = 1, δ_sjv the R step of view v
 (R_SCALE · Δ / σ_sj, coarser where 255 levels do not span the slice), H the order-0
 entropies (bits per value) of the quantized layer (the smaller of its values' and its 5/3
 wavelet coefficients', :mod:`mi_btf.wavelet`, as the file stores the layer) and weights,

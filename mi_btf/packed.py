@@ -21,8 +21,9 @@ tensor                    dtype      shape             meaning
 That is version 1. Version 2 (written by default, docs/format.md §3.8) stores every tensor
 as zlib streams of its bytes by byte plane, in stream order; L and R become one tensor
 ``layers`` (L[0], R[0], L[1], …), R is 8-bit with ``R_range`` (C+1, V, 2), and a ``preview``
-(S, ⌈H/4⌉, ⌈W/4⌉) of the mean layer comes before the layers. :func:`read_packed` reads both
-and returns the same arrays (R as float16) for either.
+(S, ⌈H/4⌉, ⌈W/4⌉) of the mean layer comes before the layers; a layer L[k] may be stored as
+its reversible 5/3 wavelet coefficients (``coding.wavelet``, :mod:`mi_btf.wavelet`).
+:func:`read_packed` reads both versions and returns the same arrays (R as float16) for either.
 """
 from __future__ import annotations
 
