@@ -496,10 +496,10 @@ def test_deflate_efforts_store_the_same_values(cloth_raw, tmp_path):
     assert files["best"].stat().st_size < files["fast"].stat().st_size
     assert metas["best"]["error_report"]["bytes"]["L"] < metas["fast"]["error_report"]["bytes"]["L"]
     data = files["best"].read_bytes()
+    levels = best.meta["coding"].get("wavelet", [0] * (best.components + 1))
     for k in range(best.components + 1):
         b, e = best.component_range(k)
-        assert zlib.decompress(data[b:e]) == packed.shuffle(packed.layer_stream(np.asarray(best.L[k]),
-                                                                                 best.meta["coding"].get("wavelet", [0] * 99)[k]))
+        assert zlib.decompress(data[b:e]) == packed.shuffle(packed.layer_stream(np.asarray(best.L[k]), levels[k]))
     with pytest.raises(ValueError, match="deflate effort must be one of"):
         compress_file(cloth_raw, tmp_path / "x.btfz", progress=False, deflate="gzip")
     assert not (tmp_path / "x.btfz").exists()
