@@ -119,12 +119,10 @@ def layer_bits(q: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 
 def layer_levels(L: np.ndarray) -> list[int]:
-    """(C+1,) wavelet levels for the coder to try on each layer L[k] (C+1, S, H, W)
-    (:func:`mi_btf.packed.code_tensors` keeps the smaller stream): WAVELET_LEVELS, or 0
-    where a coefficient reaches 2^(bits + GUARD_BITS)."""
-    from mi_btf import wavelet
-    limit = 1 << (8 * L.dtype.itemsize + wavelet.GUARD_BITS)
-    return [WAVELET_LEVELS if int(np.abs(wavelet.forward(x, WAVELET_LEVELS)).max()) < limit else 0 for x in L]
+    """(C+1,) wavelet levels for the coder to try on each layer L[k] (C+1, S, H, W):
+    WAVELET_LEVELS each (:func:`mi_btf.packed.code_tensors` keeps the smaller stream, and
+    the plain one where a coefficient would reach the guard)."""
+    return [WAVELET_LEVELS] * len(L)
 
 
 class Subset:

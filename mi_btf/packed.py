@@ -158,7 +158,8 @@ def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best", levels=No
     tables) as zlib streams (:func:`zlib_stream` at `effort`). L and R become one tensor
     ``layers`` of 2(C+1) streams, L[k] then R[k] for k = 0 … C; every other tensor is one
     stream. levels: (C+1,) 5/3 wavelet levels to try for each L[k] (:mod:`mi_btf.wavelet`;
-    0: plain), or None for all plain; a layer keeps the form whose stream is smaller.
+    0: plain), or None for all plain; a layer keeps the form whose stream is smaller, and
+    stays plain where a coefficient would reach the guard a reader rejects.
     Returns (name -> coded bytes in file order, the metadata's ``coding`` object)."""
     parts = {}
     levels = [0] * len(tensors["L"]) if levels is None else [int(x) for x in levels]
@@ -172,8 +173,12 @@ def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best", levels=No
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:          # both coders release the GIL
         pending = {name: [pool.submit(zlib_stream, shuffle(a), effort) for a in arrays]
                    for name, arrays in parts.items()}
-        tries = {k: pool.submit(zlib_stream, shuffle(layer_stream(tensors["L"][k], lev)), effort)
-                 for k, lev in enumerate(levels) if lev}
+        from .wavelet import within_guard
+        bits = 8 * tensors["L"].dtype.itemsize
+        coeffs = {k: layer_stream(tensors["L"][k], lev) for k, lev in enumerate(levels) if lev}
+        tries = {k: pool.submit(zlib_stream, shuffle(z), effort) for k, z in coeffs.items() if within_guard(z, bits)}
+        for k in set(coeffs) - set(tries):
+            levels[k] = 0
         streams = {name: [f.result() for f in fs] for name, fs in pending.items()}
         for k, f in tries.items():
             if len(f.result()) < len(streams["layers"][2 * k]):
@@ -531,15 +536,15 @@ def _inflate_v2(path, name, header, meta, start, expect):
         streams[key] = ranges
 
     def nbytes(dt, shape):
-        return math.prod(shape) * np.dtype(_ST_DTYPES.get(dt, dt)).itemsize
-    want = {k: [nbytes(*expect[k])] for k in names if k != "layers"}
-    c1 = expect["L"][1][0]
+        return math.prod(shape) * np.dtype(dt).itemsize
+    want = {k: [nbytes(_ST_DTYPES[dt], shape)] for k, (dt, shape) in expect.items() if k in names}
+    c1, *lshape = expect["L"][1]
     levels = meta["coding"].get("wavelet", [0] * c1)
     from .wavelet import coded_dtype
     plain = _ST_DTYPES[expect["L"][0]]
     ldt = [coded_dtype(8 * np.dtype(plain).itemsize) if lev else plain for lev in levels]
-    want["layers"] = [nbytes(dt, expect[t][1][1:]) for k in range(c1)
-                      for t, dt in (("L", ldt[k]), ("R", expect["R"][0]))]
+    want["layers"] = [n for k in range(c1)
+                      for n in (nbytes(ldt[k], lshape), nbytes(_ST_DTYPES[expect["R"][0]], expect["R"][1][1:]))]
     for key, ranges in streams.items():
         for i, ((b, e), n) in enumerate(zip(ranges, want[key])):
             if n > MAX_INFLATE * (e - b) + 64:
@@ -563,8 +568,7 @@ def _inflate_v2(path, name, header, meta, start, expect):
     split.update(R=(data["layers"][1::2], expect["R"]))
     out = {k: np.concatenate([unshuffle(x, _ST_DTYPES[dt]) for x in parts]).reshape(shape)
            for k, (parts, (dt, shape)) in split.items()}
-    dt, shape = expect["L"]
-    out["L"] = np.stack([layer_of(name, k, unshuffle(x, ldt[k]).reshape(shape[1:]), levels[k], plain)
+    out["L"] = np.stack([layer_of(name, k, unshuffle(x, ldt[k]).reshape(lshape), levels[k], plain)
                          for k, x in enumerate(data["layers"][0::2])])
     return out, streams
 
@@ -576,7 +580,7 @@ def layer_of(name, k: int, stored: np.ndarray, levels: int, dtype) -> np.ndarray
         return stored
     from . import wavelet
     bits = 8 * np.dtype(dtype).itemsize
-    if int(stored.max(initial=0)) >> 1 >= 1 << (bits + wavelet.GUARD_BITS):
+    if not wavelet.within_guard(stored, bits):
         _fail(name, f"layer {k}: a wavelet coefficient beyond ±2^{bits + wavelet.GUARD_BITS}")
     x = wavelet.inverse(wavelet.unpack(wavelet.unzigzag(stored, np.int32).ravel(), stored.shape, levels),
                         levels, np.int32)

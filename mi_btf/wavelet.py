@@ -23,12 +23,9 @@ MAX_LEVELS = 8                        #: most levels a file may name
 GUARD_BITS = 4                        #: |coefficient| < 2^(bits + GUARD_BITS), or the writer stores the layer plain
 
 
-def _split(x: np.ndarray):
-    """(e, o, e_right) of the last axis: e[i+1] beside each o[i], mirrored past the end."""
-    e, o = x[..., 0::2], x[..., 1::2]
-    no = o.shape[-1]
-    e_right = e[..., 1:no + 1] if e.shape[-1] > no else np.concatenate([e[..., 1:], e[..., -1:]], axis=-1)
-    return e, o, e_right
+def _right(e: np.ndarray, no: int) -> np.ndarray:
+    """e[i+1] beside each of the `no` odd samples o[i], mirrored past the end."""
+    return e[..., 1:no + 1] if e.shape[-1] > no else np.concatenate([e[..., 1:], e[..., -1:]], axis=-1)
 
 
 def _update(d: np.ndarray, ne: int) -> np.ndarray:
@@ -42,8 +39,8 @@ def _forward_1d(x: np.ndarray) -> np.ndarray:
     n = x.shape[-1]
     if n < 2:
         return x
-    e, o, e_right = _split(x)
-    d = o - ((e[..., :o.shape[-1]] + e_right) >> 1)
+    e, o = x[..., 0::2], x[..., 1::2]
+    d = o - ((e[..., :o.shape[-1]] + _right(e, o.shape[-1])) >> 1)
     s = e + _update(d, e.shape[-1])
     return np.concatenate([s, d], axis=-1)
 
@@ -56,8 +53,7 @@ def _inverse_1d(c: np.ndarray) -> np.ndarray:
     s, d = c[..., :ne], c[..., ne:]
     e = s - _update(d, ne)
     no = d.shape[-1]
-    e_right = e[..., 1:no + 1] if ne > no else np.concatenate([e[..., 1:], e[..., -1:]], axis=-1)
-    o = d + ((e[..., :no] + e_right) >> 1)
+    o = d + ((e[..., :no] + _right(e, no)) >> 1)
     x = np.empty(c.shape, c.dtype)
     x[..., 0::2], x[..., 1::2] = e, o
     return x
@@ -131,6 +127,11 @@ def unzigzag(z: np.ndarray, dtype=np.int64) -> np.ndarray:
     """Inverse of :func:`zigzag`, in the signed `dtype`."""
     z = np.asarray(z, dtype)
     return (z >> 1) ^ -(z & 1)
+
+
+def within_guard(z: np.ndarray, bits: int) -> bool:
+    """Whether the zigzagged coefficients z of a `bits`-bit layer all have |c| < 2^(bits + GUARD_BITS)."""
+    return int(np.max(z, initial=0)) >> 1 < 1 << (bits + GUARD_BITS)
 
 
 def coded_dtype(bits: int):
