@@ -113,22 +113,31 @@ def main():
         rows.append(row)
     if a.merge:
         rows, curves = merged(a.res, rows, curves)
+    report(rows, curves, a.res, a.spp, a.deflate)
+
+
+def report(rows, curves, res, spp, deflate):
+    """Write benchmarks/results/rate{res}.{json,md} and the plot of `rows` and `curves`; the
+    ground-truth columns appear when any row has them (a row run without --twin leaves them empty)."""
+    gt = any("noise_psnr" in r for r in rows)
     cols = [("material", "material", "s"), ("res", "texels", "d"), ("spp", "spp", "d"),
             ("seed_bytes", "seed file (bytes)", "d"), ("seed_psnr", "seed PSNR (dB)", ".2f"),
             ("new_bytes", "v2 file (bytes)", "d"), ("new_psnr", "v2 PSNR (dB)", ".2f"),
             ("db_gain", "dB at equal bytes", "+.2f"), ("new_components", "v2 max k_s", "d")]
-    if a.twin:
+    if gt:
         cols += [("noise_rel_pct", "noise floor (rel. %)", ".2f"), ("noise_psnr", "noise floor (dB)", ".2f"),
                  ("seed_gt_psnr", "seed vs GT (dB)", ".2f"), ("new_gt_psnr", "v2 vs GT (dB)", ".2f"),
                  ("gt_db_gain", "dB vs GT", "+.2f")]
-    plot = plot_curves(curves, a.res)
+    missing = [r["material"] for r in rows if gt and "noise_psnr" not in r]
+    plot = plot_curves(curves, res)
     text = (f"Seed configuration (version 1: subsets of 3, exact SVD, ×10 quantization, C = 8) against "
-            f"`compress --bytes N` (version 2{'' if a.deflate == 'best' else f', --deflate {a.deflate}'}) at the "
-            f"seed file's size, {a.res}² raws at {a.spp} spp. PSNR over "
+            f"`compress --bytes N` (version 2{'' if deflate == 'best' else f', --deflate {deflate}'}) at the "
+            f"seed file's size, {res}² raws at {spp} spp. PSNR over "
             "every measured value against the raw" + (", and against the ground truth (from a second raw "
-                                                       "with another sampling seed)" if a.twin else "")
+                                                       "with another sampling seed)" if gt else "")
+            + (f"; {', '.join(missing)} without a second raw" if missing else "")
             + f":\n\n{table(rows, cols)}\n\nCurves: [{plot.name}](renders/{plot.name})")
-    save(f"rate{a.res}", rows + [{"curves": {m: {"seed": c[0], "v2": c[1]} for m, c in curves.items()}}], text)
+    save(f"rate{res}", rows + [{"curves": {m: {"seed": c[0], "v2": c[1]} for m, c in curves.items()}}], text)
 
 
 def merged(res, rows, curves):
