@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import save, table  # noqa: E402
-from rate_bench import raw_of  # noqa: E402
+from rate_bench import db, raw_of  # noqa: E402
 from weighting_bench import RES, SPP, SCENES, renders  # noqa: E402
 
 SUBSET = 3          #: views per PCA subset, as the default file
@@ -42,37 +42,39 @@ CLUSTERS = 4        #: texel clusters of the local PCA
 FEATURES = 16       #: principal coordinates the clusters are fitted on
 
 
-def reconstruct(raw, model: str, k: int) -> np.ndarray:
-    """(V, Lt, H, W, 3) float32 decode of `raw` by `model` with k components per subset:
-    ``pca`` (A ≈ m 1ᵀ + U_k Σ_k V_kᵀ), ``relative`` (the SVD of (A − m 1ᵀ) D⁻¹, D the column
-    RMS of A, then V_kᵀ D) or ``local`` (:data:`CLUSTERS` texel clusters, one PCA each)."""
+def reconstruct(raw, model: str, k: int):
+    """Decode of `raw` by `model` with k components per subset: ``pca`` (A ≈ m 1ᵀ + U_k Σ_k
+    V_kᵀ), ``relative`` (the SVD of (A − m 1ᵀ) D⁻¹, D the column RMS of A, then V_kᵀ D) or
+    ``local`` (:data:`CLUSTERS` texel clusters, one PCA each). Returns the (V, Lt, H, W, 3)
+    float32 decode, Σ (decode − A)² and max A, from the same single read of the data."""
     from scipy.cluster.vq import kmeans2
 
     from compress.encoder import view_subsets
     v_count, lt, h, w = raw.shape
     out = np.empty((v_count, lt, h, w, 3), np.float32)
+    sse, peak = 0.0, -math.inf
     for views in view_subsets(v_count, SUBSET):
         a = np.hstack([raw.view_block(v) for v in views]).astype(np.float64)       # (H·W, n·Lt·3)
         m = a.mean(axis=1, keepdims=True)
         b = a - m
         d = np.sqrt((a ** 2).mean(axis=0)) + 1e-30 if model == "relative" else np.ones(a.shape[1])
         u, s, vt = np.linalg.svd(b / d, full_matrices=False)
-        rec = m + (u[:, :k] * s[:k]) @ (vt[:k] * d)
         if model == "local":
             _, labels = kmeans2(u[:, :FEATURES] * s[:FEATURES], CLUSTERS, iter=30, minit="++", seed=0)
+            rec = np.empty_like(a)
             for c in np.unique(labels):
                 rows = labels == c
                 uc, sc, vc = np.linalg.svd(b[rows], full_matrices=False)
                 rec[rows] = m[rows] + (uc[:, :k] * sc[:k]) @ vc[:k]
-        elif model not in ("pca", "relative"):
+        elif model in ("pca", "relative"):
+            rec = m + (u[:, :k] * s[:k]) @ (vt[:k] * d)
+        else:
             raise ValueError(model)
+        sse += float(((rec - a) ** 2).sum())
+        peak = max(peak, float(a.max()))
         for j, v in enumerate(views):
             out[v] = rec[:, j * lt * 3:(j + 1) * lt * 3].reshape(h, w, lt, 3).transpose(2, 0, 1, 3)
-    return out
-
-
-def psnr(peak: float, sq: float) -> float:
-    return 20 * math.log10(peak / math.sqrt(sq)) if sq > 0 else math.inf
+    return out, sse, peak
 
 
 def main():
@@ -102,19 +104,16 @@ def main():
             r = {"material": mat, "source": label, "bytes": nbytes, "value_psnr": value_psnr}
             for s in SCENES:
                 sq = float(np.mean((img[s].astype(np.float64) - ref[s]) ** 2))
-                r[f"{s}_psnr"] = psnr(peak[s], sq)
-                r[f"{s}_clean"] = psnr(peak[s], sq - noise[s]) if label != "twin raw" else None
+                r[f"{s}_psnr"] = db(peak[s], sq, 1)
+                r[f"{s}_clean"] = db(peak[s], sq - noise[s], 1)     # the twin's own row: σ², the noise floor
             rows.append(r)
             print(f"  {mat}, {label}: card {r['card_psnr']:.2f} dB, sphere {r['sphere_psnr']:.2f} dB", file=sys.stderr)
 
         row("twin raw", twin)
-        for s in SCENES:
-            rows[-1][f"{s}_clean"] = psnr(peak[s], noise[s])          # the noise floor itself
         row("default file (C = 8, 8-bit)", renders(default), default.stat().st_size, meta["error_report"]["psnr_db"])
-        full = raw.array()
         for label, model, k in models:
-            rec = reconstruct(raw, model, k)
-            vpsnr = psnr(float(full.max()), float(np.mean((rec.astype(np.float64) - full) ** 2)))
+            rec, sse, vpeak = reconstruct(raw, model, k)
+            vpsnr = db(vpeak, sse, rec.size)
             folder = write_raw(tmp / f"{mat}_{model}{k}.raw", rec, raw.view_dirs, raw.light_dirs, store="npy")
             del rec
             row(label, renders(folder, default), None, vpsnr)
