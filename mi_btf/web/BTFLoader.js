@@ -429,9 +429,14 @@ async function viaWebSocket(url, material, btfReady, signal) {
         signal?.addEventListener("abort", () => ws.close());
         ws.onopen = () => ws.send(JSON.stringify({ op: "open", material, from: next, tables: !tablesDone }));
         ws.onerror = () => {};
-        ws.onclose = () => { if (!finished) reject(new Error(`${url}: the stream closed after ${next} components`)); };
         let chain = Promise.resolve();            // one message after another (btfReady awaits)
         ws.onmessage = (ev) => { chain = chain.then(() => handle(ev)); };
+        // The close waits for the messages before it: the retry asks from the components in
+        // hand only once every piece this connection delivered is handled, so no piece is asked
+        // for twice and no two connections decode at once.
+        ws.onclose = () => {
+            chain = chain.then(() => { if (!finished) reject(new Error(`${url}: the stream closed after ${next} components`)); });
+        };
         const handle = async (ev) => {
             if (finished) return;
             try {
@@ -461,8 +466,8 @@ async function viaWebSocket(url, material, btfReady, signal) {
                 const tag = new TextDecoder().decode(data.subarray(0, 4));
                 const k = new DataView(ev.data).getUint32(4, true);
                 btf.wire += data.byteLength;
-                btf.received += data.byteLength - 8;
-                if (tag === "TABL") {
+                if (tag === "TABL" && !tablesDone) {
+                    btf.received += data.byteLength - 8;   // the file's bytes: each piece once
                     const names = Object.keys(header.tensors).filter((n) => n !== "L" && n !== "R");
                     const at = (e) => data.subarray(8 + e.offset, 8 + e.offset + e.bytes);
                     tables = header.meta.version >= 2 ? await v2Tables(header.meta, (name) => at(header.tensors[name]))
@@ -470,6 +475,7 @@ async function viaWebSocket(url, material, btfReady, signal) {
                     btf.setTables(tables);
                     tablesDone = true;
                 } else if (tag === "LAYR" && k === next) {
+                    btf.received += data.byteLength - 8;
                     const lb = header.L_bytes[k];
                     btf.setComponent(k, ...(await decodeComponent(header.meta, header.tensors, k, data.subarray(8, 8 + lb),
                                                                   data.subarray(8 + lb), tables)));
