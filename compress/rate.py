@@ -90,32 +90,58 @@ def subset_weights(weighting: str, view_dirs, groups) -> np.ndarray:
     return np.array([cz[g].mean() for g in groups]) / cz.mean()
 
 
+def _row_stats(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(entropy in bits per value (n,), distinct values (n,)) of each row of the integers
+    q (n, m), m > 0, from the runs of its sorted values (no table as wide as the values)."""
+    n, m = q.shape
+    s = np.sort(q, axis=1)
+    starts = np.ones(s.shape, bool)
+    starts[:, 1:] = s[:, 1:] != s[:, :-1]
+    at = np.flatnonzero(starts)
+    p = np.diff(np.append(at, n * m)) / m                  # each run's share of its row
+    row = at // m
+    return -np.bincount(row, weights=p * np.log2(p), minlength=n), np.bincount(row, minlength=n)
+
+
+def entropy_rows(q: np.ndarray) -> np.ndarray:
+    """(n,) order-0 entropy of each row of the integers q (n, m), in bits per value:
+    H = −Σ_x p_x log₂ p_x with p_x the share of value x in the row."""
+    q = np.asarray(q).reshape(len(q), -1)
+    return _row_stats(q)[0] if q.shape[1] else np.zeros(len(q))
+
+
 def entropy_bits(q: np.ndarray) -> float:
     """Order-0 entropy of the integers q, in bits per value."""
-    counts = np.bincount(np.asarray(q, np.int64).ravel())
-    p = counts[counts > 0] / q.size
-    return float(-(p * np.log2(p)).sum())
+    return float(entropy_rows(np.reshape(q, (1, -1)))[0])
+
+
+def band_rows_bits(q: np.ndarray) -> np.ndarray:
+    """(n,) bits of each row of the integers q (n, m) under one order-0 code per row:
+    m·H plus Miller and Madow's (d − 1) / (2 ln 2) for the d distinct values, which the
+    plug-in entropy of a small band leaves out."""
+    q = np.asarray(q).reshape(len(q), -1)
+    if q.shape[1] == 0:
+        return np.zeros(len(q))
+    h, distinct = _row_stats(q)
+    return h * q.shape[1] + (distinct - 1) / (2 * math.log(2))
 
 
 def band_bits(q: np.ndarray) -> float:
-    """Bits of the integers q (≥ 0) under one order-0 code: n·H plus Miller and Madow's
-    (m − 1) / (2 ln 2) for the m distinct values, which the plug-in entropy of a small band
-    leaves out."""
-    counts = np.bincount(np.asarray(q, np.int64).ravel())
-    m = int((counts > 0).sum())
-    return entropy_bits(q) * q.size + (m - 1) / (2 * math.log(2)) if q.size else 0.0
+    """Bits of the integers q under one order-0 code (:func:`band_rows_bits`)."""
+    return float(band_rows_bits(np.reshape(q, (1, -1)))[0])
 
 
 def layer_bits(q: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """(n, 2) bits per value of each of the n quantized layers q (n, H·W) of one subset
     stored plain (column 0) and as WAVELET_LEVELS levels of 5/3 coefficients (column 1,
-    :mod:`mi_btf.wavelet`, each band one code), by :func:`band_bits`."""
+    :mod:`mi_btf.wavelet`, each band one code), by :func:`band_rows_bits`."""
     from mi_btf import wavelet
     q = np.asarray(q).reshape(len(q), *shape)
     z = wavelet.zigzag(wavelet.forward(q, WAVELET_LEVELS), np.int64)
     bands = wavelet.bands(*shape, WAVELET_LEVELS)
     n = shape[0] * shape[1]
-    return np.array([[band_bits(a) / n, sum(band_bits(b[r, c]) for r, c in bands) / n] for a, b in zip(q, z)])
+    coded = sum(band_rows_bits(z[:, r, c]) for r, c in bands)
+    return np.stack([band_rows_bits(q), coded], axis=1) / n
 
 
 def layer_levels(L: np.ndarray) -> list[int]:
@@ -159,9 +185,9 @@ class Subset:
         if wavelet:
             lbytes = layer_bits(q, self.shape).min(axis=1) * self.n / 8
         else:
-            lbytes = np.array([entropy_bits(x) * self.n / 8 for x in q])
+            lbytes = entropy_rows(q) * self.n / 8
         rq, rr = quantize_r(self.rmat, step=r_steps(self.sigma2, step))
-        rbytes = np.array([entropy_bits(x) * x.size / 8 for x in rq])
+        rbytes = entropy_rows(rq) * rq[0].size / 8
         delta = rr[..., 1].astype(np.float64) / 255.0                          # (1 + K, views)
         r_noise = self.sigma2 * self.rmat.shape[2] * (delta ** 2).sum(axis=1) / 12
         noise = actual ** 2 / 12 * self.n * self.r_norm2 + r_noise
@@ -169,20 +195,15 @@ class Subset:
         return self._memo[key]
 
 
-def _choose(costs, gains, lam):
-    """k_s per subset: as many leading components as the subset has components whose gain
-    per byte is at least λ (the mean is always kept)."""
-    return [int(np.sum(g[1:] >= lam * c[1:])) for c, g in zip(costs, gains)]
-
-
-def _totals(costs, noises, subsets, ks):
-    nbytes = sum(c[0] + c[1:k + 1].sum() for c, k in zip(costs, ks))
-    sse = sum(s.weight * (s.energy - s.sigma2[1:k + 1].sum() + nz[:k + 1].sum())
-              for s, nz, k in zip(subsets, noises, ks))
-    return nbytes + STREAM_OVERHEAD * 2 * (max(ks) + 1), max(sse, 0.0)
-
-
 PSNR_MARGIN = 0.1              #: dB a PSNR target is planned above, for what the prediction misses
+
+
+def _padded(rows, fill: float) -> np.ndarray:
+    """(len(rows), longest row) float64 array of the 1-D `rows`, padded with `fill`."""
+    out = np.full((len(rows), max(len(r) for r in rows)), fill)
+    for i, r in enumerate(rows):
+        out[i, :len(r)] = r
+    return out
 
 
 def _scan(steps, wavelet, subsets, count, peak, fixed_bytes, target_bytes, target_psnr):
@@ -195,12 +216,23 @@ def _scan(steps, wavelet, subsets, count, peak, fixed_bytes, target_bytes, targe
         gains = [s.weight * (s.sigma2 - nz) for s, nz in zip(subsets, noises)]
         ratios = np.concatenate([g[1:] / np.maximum(c[1:], 1e-9) for g, c in zip(gains, costs)])
         lo, hi = -1.0, float(ratios.max(initial=0.0)) + 1.0       # λ = lo keeps every component, hi none
+        # (S, 1 + K_max) tables, padded: a missing component has gain −∞ and is never kept;
+        # cumulative sums give each subset's bytes and SSE at k_s components in one gather
+        cost, gain = _padded(costs, 1.0), _padded(gains, -np.inf)
+        cum_bytes = np.cumsum(_padded(costs, 0.0), axis=1)
+        cum_kept = np.cumsum(_padded([s.sigma2 for s in subsets], 0.0) - _padded(noises, 0.0), axis=1)
+        weight = np.array([s.weight for s in subsets])
+        energy = weight * np.array([s.energy for s in subsets])
+        rows = np.arange(len(subsets))
 
         def at(lam):
-            ks = _choose(costs, gains, lam)
-            nbytes, sse = _totals(costs, noises, subsets, ks)
+            """k_s: as many leading components as the subset has components whose gain per
+            byte is at least λ (the mean is always kept); the predicted bytes and PSNR."""
+            ks = (gain[:, 1:] >= lam * cost[:, 1:]).sum(axis=1)
+            nbytes = cum_bytes[rows, ks].sum() + STREAM_OVERHEAD * 2 * (int(ks.max()) + 1)
+            sse = max(float((energy - weight * cum_kept[rows, ks]).sum()), 0.0)
             psnr = 20 * math.log10(peak / math.sqrt(sse / count)) if sse > 0 and peak > 0 else math.inf
-            return ks, nbytes + fixed_bytes, psnr
+            return [int(k) for k in ks], float(nbytes) + fixed_bytes, psnr
 
         def fits(r):
             return r[1] <= target_bytes if target_bytes is not None else r[2] >= target_psnr
