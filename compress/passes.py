@@ -361,6 +361,27 @@ def _client():
         return None
 
 
+def _refused_at_once(address: str) -> None:
+    """For a ``tcp://host:port`` address, one plain TCP connect first, so that a port where
+    nothing listens is refused at once (ConnectionRefusedError) instead of after the
+    client's 10 s of retries; any other outcome is left to the client."""
+    import socket
+    from urllib.parse import urlsplit
+    try:
+        u = urlsplit(address)
+        host, port = u.hostname, u.port
+    except ValueError:
+        return
+    if u.scheme != "tcp" or not host or port is None:
+        return
+    try:
+        socket.create_connection((host, port), timeout=10).close()
+    except ConnectionRefusedError:
+        raise
+    except OSError:
+        pass
+
+
 @contextlib.contextmanager
 def connect(address: str | None):
     """Run the passes inside on the dask.distributed scheduler at `address` (e.g.
@@ -370,6 +391,7 @@ def connect(address: str | None):
         return
     from distributed import Client
     try:
+        _refused_at_once(address)
         client = Client(address, timeout="10s", set_as_default=True)
     except (OSError, TimeoutError) as e:
         raise OSError(f"--scheduler {address}: no Dask scheduler answers there ({e})") from None
