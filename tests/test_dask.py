@@ -32,6 +32,11 @@ def inputs(tmp_path_factory, cloth_raw):
     return [cloth_raw, btf, z]
 
 
+#: What the schedulers are compared on is the passes, not the deflate coder: the fast one
+#: (tests/test_packed.py compares the two).
+FAST = {"deflate": "fast"}
+
+
 def _psnr(path):
     return read_packed(path).meta["error_report"]["psnr_db"]
 
@@ -39,9 +44,9 @@ def _psnr(path):
 def test_cluster_writes_the_same_bytes_as_the_local_scheduler(tmp_path, cluster, cloth_raw):
     for method in ("randomized", "exact"):
         local, dist = tmp_path / f"local-{method}.btfz", tmp_path / f"dist-{method}.btfz"
-        compress_file(cloth_raw, local, subset_size=3, components=8, method=method, progress=False)
+        compress_file(cloth_raw, local, subset_size=3, components=8, method=method, progress=False, **FAST)
         compress_file(cloth_raw, dist, scheduler=cluster.scheduler_address, subset_size=3, components=8,
-                      method=method, progress=False)
+                      method=method, progress=False, **FAST)
         assert dist.read_bytes() == local.read_bytes(), method
         assert abs(_psnr(dist) - _psnr(local)) < 0.01
 
@@ -50,13 +55,13 @@ def test_batch_on_a_cluster_equals_one_file_at_a_time(tmp_path, cluster, inputs)
     raw, btf, z = inputs
     one = tmp_path / "one"
     one.mkdir()
-    compress_file(raw, one / "raw.btfz", components=6, progress=False)
-    compress_dfmf_file(btf, one / "dfmf.btfz", components=6, progress=False)
+    compress_file(raw, one / "raw.btfz", components=6, progress=False, **FAST)
+    compress_dfmf_file(btf, one / "dfmf.btfz", components=6, progress=False, **FAST)
     from mi_btf.formats import read_ubo2003
     compress_file(read_ubo2003(z, tmp_path / "raw", progress=False), one / "zip.btfz", components=6,
-                  progress=False)
+                  progress=False, **FAST)
     outs = [tmp_path / "local" / n for n in ("raw.btfz", "dfmf.btfz", "zip.btfz")]
-    compress_files(inputs, outs, components=6, progress=False)
+    compress_files(inputs, outs, components=6, progress=False, **FAST)
     assert outs[0].read_bytes() == (one / "raw.btfz").read_bytes()
     assert outs[1].read_bytes() == (one / "dfmf.btfz").read_bytes()
     a, b = read_packed(outs[2]), read_packed(one / "zip.btfz")          # same data; the source name differs
@@ -65,7 +70,7 @@ def test_batch_on_a_cluster_equals_one_file_at_a_time(tmp_path, cluster, inputs)
     assert [p.name for p in (tmp_path / "local").iterdir()] and not any(
         p.name.startswith(".") for p in (tmp_path / "local").iterdir())      # the zip's import is gone
     dist = [tmp_path / "dist" / p.name for p in outs]
-    compress_files(inputs, dist, scheduler=cluster.scheduler_address, components=6, progress=False)
+    compress_files(inputs, dist, scheduler=cluster.scheduler_address, components=6, progress=False, **FAST)
     for o, d in zip(outs, dist):
         assert d.read_bytes() == o.read_bytes(), d.name
 
@@ -73,7 +78,7 @@ def test_batch_on_a_cluster_equals_one_file_at_a_time(tmp_path, cluster, inputs)
 def test_cli_batch_on_a_cluster(tmp_path, cluster, inputs, capsys):
     from mi_btf.cli import main
     out = tmp_path / "out"
-    assert main(["compress", *map(str, inputs), "-o", str(out), "-C", "4", "-q",
+    assert main(["compress", *map(str, inputs), "-o", str(out), "-C", "4", "-q", "--deflate", "fast",
                  "--scheduler", cluster.scheduler_address]) == 0
     text = capsys.readouterr().out
     assert sorted(p.name for p in out.iterdir()) == ["cloth16.btfz", "dfmf.btfz", "jpegs.btfz"]

@@ -440,14 +440,16 @@ def test_serve_offers_the_site_over_its_websocket(cloth_btfz, browser):
 
 @pytest.fixture(scope="module")
 def big_site(tmp_path_factory):
-    """A 64² file of the seed configuration's size (1.41 MB, a low-rank BTF plus noise, rate
-    controlled), in a site of its own: the size at which the 5 % first preview is promised."""
+    """A 64² file at the default settings (a low-rank BTF plus noise: about 1.09 MB, below the
+    seed configuration's 1.41 MB, so its 5 % leave fewer bytes for the header, the tables and
+    the preview), in a site of its own."""
     from compress import compress_file
     from mi_btf.cli import main
     from mi_btf.synth.lowrank import lowrank_raw
     root = tmp_path_factory.mktemp("big")
     lowrank_raw(root / "big.raw", res=64, rank=8, noise=0.01)
-    compress_file(root / "big.raw", root / "big.btfz", target_bytes=1411954, progress=False)
+    compress_file(root / "big.raw", root / "big.btfz", progress=False)
+    assert 1.0e6 < (root / "big.btfz").stat().st_size < 1411954
     assert main(["site", str(root / "site"), str(root / "big.btfz")]) == 0
     return root / "big.btfz", root / "site"
 
