@@ -73,3 +73,25 @@ def format_report(rep: dict) -> str:
                  f"tables {b['tables'] / 1e6:.3f}); ratio {rep['ratio_float32']:.1f}:1 vs float32 raw, "
                  f"{rep['ratio_uint8']:.1f}:1 vs 8-bit raw")
     return "\n".join(lines)
+
+
+def target_note(meta: dict, nbytes: int, cap: int) -> str | None:
+    """What a rate-controlled file (metadata `meta`, `nbytes` bytes) left of its target, or
+    None: a byte target of which less than 99 % is used while some subset holds all `cap`
+    components the rate control may give it (``-C``), or a PSNR target that the error report
+    does not reach."""
+    rate = (meta.get("encoder") or {}).get("rate")
+    if not rate:
+        return None
+    ks = rate["subset_components"]
+    full = sum(k >= cap for k in ks)
+    limit = (f"{full} of {len(ks)} subsets hold all {cap} components -C allows; "
+             "a higher -C lets the rate control use more")
+    if rate.get("target_bytes") is not None:
+        if nbytes >= 0.99 * rate["target_bytes"] or not full:
+            return None
+        return f"--bytes {rate['target_bytes']}: {nbytes} bytes used, {limit}"
+    psnr = meta["error_report"]["psnr_db"]
+    if psnr is None or psnr >= rate["target_psnr"]:
+        return None
+    return f"--psnr {rate['target_psnr']:g} not reached: {psnr:.2f} dB" + (f"; {limit}" if full else "")

@@ -27,8 +27,8 @@ def cmd_compress(a):
     import time
     from pathlib import Path
 
-    from compress.encoder import compress_files
-    from compress.report import format_db, format_report
+    from compress.encoder import RATE_COMPONENTS, compress_files
+    from compress.report import format_db, format_report, target_note
     from .atomic import check_output
 
     if len(a.inputs) > 1:
@@ -51,6 +51,9 @@ def cmd_compress(a):
     for out, meta in zip(outputs, metas):
         print(f"wrote {out} ({os.path.getsize(out) / 1e6:.3f} MB): {meta['subsets']} subsets of "
               f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L")
+        note = target_note(meta, os.path.getsize(out), RATE_COMPONENTS if a.components is None else a.components)
+        if note:
+            print(f"mi-btf: note: {out}: {note}", file=sys.stderr)
         if len(outputs) == 1:
             print(format_report(meta["error_report"]))
         else:
@@ -112,9 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     target = p.add_mutually_exclusive_group()
     target.add_argument("--bytes", type=int_range(1024, 2 ** 50), metavar="N",
                         help="rate control: the component count of every subset and the quantization step "
-                             "that give the best PSNR in at most N file bytes (docs/format.md §3.8)")
+                             "that give the best PSNR in at most N file bytes (docs/format.md §3.8); a note "
+                             "on stderr says when the -C cap leaves more than 1 %% of them unused")
     target.add_argument("--psnr", type=float_range(1.0, 200.0), metavar="DB",
-                        help="rate control: the fewest bytes for at least this PSNR (dB, against the raw)")
+                        help="rate control: the fewest bytes for at least this PSNR (dB, against the raw); "
+                             "a note on stderr says when the file falls short of it")
     p.add_argument("--weight", choices=("values", "views"), default="values",   # compress.rate.WEIGHTINGS
                    help="what --bytes minimises: the squared error of every measured value alike (the PSNR "
                         "against the raw), or each view's weighted by cos θ_view, its share of a rendered "

@@ -215,6 +215,35 @@ def test_cli_refuses_targets_it_cannot_honour(tmp_path, noisy_raw, capsys):
     assert not (tmp_path / "b.btfz").exists()
 
 
+def test_cli_notes_a_target_the_component_cap_keeps_it_from(tmp_path, noisy_raw, capsys):
+    """compress --bytes N with more bytes than -C components fill, and --psnr X beyond their
+    reach: one note on stderr each, naming the file, the bytes (or PSNR) the file has, as
+    its size and error report give them, and the subsets at the cap; exit status 0. A target
+    that is met gets none, a byte target also where subsets are at the cap."""
+    from mi_btf.cli import main
+    big, far = tmp_path / "big.btfz", tmp_path / "far.btfz"
+    assert main(["compress", str(noisy_raw), "-o", str(big), "--bytes", "50000000", "-C", "4", "-q",
+                 "--deflate", "fast"]) == 0
+    subsets = packed.read_packed(big).meta["subsets"]
+    assert capsys.readouterr().err == (
+        f"mi-btf: note: {big}: --bytes 50000000: {big.stat().st_size} bytes used, {subsets} of {subsets} "
+        "subsets hold all 4 components -C allows; a higher -C lets the rate control use more\n")
+    assert main(["compress", str(noisy_raw), "-o", str(far), "--psnr", "150", "-C", "4", "-q",
+                 "--deflate", "fast"]) == 0
+    psnr = packed.read_packed(far).meta["error_report"]["psnr_db"]
+    assert psnr < 150
+    assert capsys.readouterr().err == (
+        f"mi-btf: note: {far}: --psnr 150 not reached: {psnr:.2f} dB; {subsets} of {subsets} subsets hold "
+        "all 4 components -C allows; a higher -C lets the rate control use more\n")
+    size = big.stat().st_size
+    for flags in (["--bytes", str(size // 2)], ["--psnr", f"{psnr - 3:.1f}"]):
+        assert main(["compress", str(noisy_raw), "-o", str(tmp_path / "ok.btfz"), *flags, "-C", "4", "-q",
+                     "--deflate", "fast"]) == 0
+        assert capsys.readouterr().err == "", flags
+        if flags[0] == "--bytes":
+            assert 4 in packed.read_packed(tmp_path / "ok.btfz").meta["encoder"]["rate"]["subset_components"]
+
+
 def test_options_a_packed_file_cannot_hold_are_refused(low_rank_raw, tmp_path):
     """Bit depths other than 8 / 16, an unknown quantization and a negative component count
     are refused before anything is read, by compress and by the tensors it fills alike."""
