@@ -10,11 +10,16 @@ paths), each against the raw's render:
 - the twin raw: the render noise floor, σ² = ‖raw − twin‖² / 2 per pixel;
 - the default file (``compress`` with no options: subsets of 3, C = 8, 8 bits, its height);
 - the per-texel PCA of the same subsets in float64, unquantized, at C = 8, 16 and 32: the
-  model's own error at each size;
+  model's own error at each size; and of subsets of one view at C = 16 and 32 (each view
+  its own basis, 3× the layers at equal C);
 - the same at C = 8 with every column (view, light, channel) divided by its RMS before the
   SVD and multiplied back in R (a relative error measure; R[0] = 1 kept);
 - local PCA (after Müller et al. 2003): the texels of each subset in 4 k-means clusters of
-  their first 16 principal coordinates, C = 8 per cluster (4× the R weights).
+  their first 16 principal coordinates, C = 8 per cluster (4× the R weights);
+- the files of ``compress --weight views --bytes N`` with N = :data:`BYTES_FACTOR` times the
+  default file's bytes, with subsets of one view (``--subset 1``) and with the default
+  subsets of 3 and up to 96 components each (``-C 96``; the default cap of 48 stops short
+  of N): what a file that renders close to the raw costs.
 
 Every raw-like source is rendered with the default file's parallax height, so that all of
 them interpolate as the file does. Reported: PSNR against the raw's render (peak = its
@@ -40,10 +45,11 @@ from weighting_bench import RES, SPP, SCENES, renders  # noqa: E402
 SUBSET = 3          #: views per PCA subset, as the default file
 CLUSTERS = 4        #: texel clusters of the local PCA
 FEATURES = 16       #: principal coordinates the clusters are fitted on
+BYTES_FACTOR = 6    #: the byte target of the large files, in default files
 
 
-def reconstruct(raw, model: str, k: int):
-    """Decode of `raw` by `model` with k components per subset: ``pca`` (A ≈ m 1ᵀ + U_k Σ_k
+def reconstruct(raw, model: str, k: int, subset: int = SUBSET):
+    """Decode of `raw` by `model` with k components per subset of `subset` views: ``pca`` (A ≈ m 1ᵀ + U_k Σ_k
     V_kᵀ), ``relative`` (the SVD of (A − m 1ᵀ) D⁻¹, D the column RMS of A, then V_kᵀ D) or
     ``local`` (:data:`CLUSTERS` texel clusters, one PCA each). Returns the (V, Lt, H, W, 3)
     float32 decode, Σ (decode − A)² and max A, from the same single read of the data."""
@@ -53,7 +59,7 @@ def reconstruct(raw, model: str, k: int):
     v_count, lt, h, w = raw.shape
     out = np.empty((v_count, lt, h, w, 3), np.float32)
     sse, peak = 0.0, -math.inf
-    for views in view_subsets(v_count, SUBSET):
+    for views in view_subsets(v_count, subset):
         a = np.hstack([raw.view_block(v) for v in views]).astype(np.float64)       # (H·W, n·Lt·3)
         m = a.mean(axis=1, keepdims=True)
         b = a - m
@@ -87,8 +93,12 @@ def main():
     from mi_btf.raw import open_raw, write_raw
     set_variant()
     tmp = Path(tempfile.mkdtemp())
-    models = [("PCA C = 8 (float)", "pca", 8), ("PCA C = 16 (float)", "pca", 16), ("PCA C = 32 (float)", "pca", 32),
-              ("relative PCA C = 8 (float)", "relative", 8), (f"local PCA, {CLUSTERS} clusters, C = 8 (float)", "local", 8)]
+    models = [("PCA C = 8 (float)", "pca", 8, SUBSET), ("PCA C = 16 (float)", "pca", 16, SUBSET),
+              ("PCA C = 32 (float)", "pca", 32, SUBSET),
+              ("PCA C = 16, subsets of 1 view (float)", "pca", 16, 1),
+              ("PCA C = 32, subsets of 1 view (float)", "pca", 32, 1),
+              ("relative PCA C = 8 (float)", "relative", 8, SUBSET),
+              (f"local PCA, {CLUSTERS} clusters, C = 8 (float)", "local", 8, SUBSET)]
     rows = []
     for mat in a.materials.split(","):
         raw_path, twin_path = raw_of(mat, 64, a.spp), raw_of(mat, 64, a.spp, seed=1)
@@ -111,13 +121,19 @@ def main():
 
         row("twin raw", twin)
         row("default file (C = 8, 8-bit)", renders(default), default.stat().st_size, meta["error_report"]["psnr_db"])
-        for label, model, k in models:
-            rec, sse, vpeak = reconstruct(raw, model, k)
+        for label, model, k, subset in models:
+            rec, sse, vpeak = reconstruct(raw, model, k, subset)
             vpsnr = db(vpeak, sse, rec.size)
             folder = write_raw(tmp / f"{mat}_{model}{k}.raw", rec, raw.view_dirs, raw.light_dirs, store="npy")
             del rec
             row(label, renders(folder, default), None, vpsnr)
             shutil.rmtree(folder)
+        for flags, kw in (("--subset 1", {"subset_size": 1}), ("-C 96", {"components": 96})):
+            big = tmp / f"{mat}_big.btfz"
+            meta = compress_file(raw_path, big, progress=False, deflate="fast", weighting="views",
+                                 target_bytes=BYTES_FACTOR * default.stat().st_size, **kw)
+            row(f"file: {flags} --weight views --bytes {BYTES_FACTOR}× default", renders(big), big.stat().st_size,
+                meta["error_report"]["psnr_db"])
     cols = [("material", "material", "s"), ("source", "source", "s"), ("bytes", "file bytes", "d"),
             ("value_psnr", "PSNR over values (dB)", ".2f"),
             ("card_psnr", "card vs raw (dB)", ".2f"), ("card_clean", "card vs noise-free raw (dB)", ".2f"),
@@ -125,8 +141,10 @@ def main():
     text = (f"What limits a file's render against its raw's (64² raws at {a.spp} spp; renders {RES}², {SPP} spp, "
             "cosine sampling, every source with the default file's parallax height). \"vs noise-free raw\": "
             "the squared error less the raw's render noise σ² = ‖raw − twin‖² / 2; on the twin raw's row it is "
-            "the noise floor itself, PSNR at σ. Float rows: the model without quantization or coding, subsets "
-            f"of {SUBSET} views:\n\n{table(rows, cols)}")
+            "the noise floor itself, PSNR at σ; inf: a difference within that noise estimate. Float rows: "
+            f"the model without quantization or coding, subsets of {SUBSET} views unless named. The last two rows "
+            "are packed files (version 2, --deflate fast) whose configuration the rate control chose for "
+            f"{BYTES_FACTOR}× the default file's bytes:\n\n{table(rows, cols)}")
     save("floor", rows, text)
 
 
