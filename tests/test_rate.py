@@ -215,20 +215,31 @@ def test_cli_refuses_targets_it_cannot_honour(tmp_path, noisy_raw, capsys):
     assert not (tmp_path / "b.btfz").exists()
 
 
-def test_cli_notes_a_target_the_component_cap_keeps_it_from(tmp_path, noisy_raw, capsys):
+@pytest.fixture(scope="module")
+def small_noisy_raw(tmp_path_factory, ubo):
+    """As :func:`noisy_raw`, 4² texels: the rate control's choices in a few seconds."""
+    rng = np.random.default_rng(4)
+    vals = low_rank_values(12, 81, 81, 4, 4, seed=12)
+    vals = (vals * (1 + 0.02 * rng.standard_normal(vals.shape))).astype(np.float32)
+    path = tmp_path_factory.mktemp("rate") / "small.raw"
+    rawm.write_raw(path, vals, ubo, ubo)
+    return path
+
+
+def test_cli_notes_a_target_the_component_cap_keeps_it_from(tmp_path, small_noisy_raw, capsys):
     """compress --bytes N with more bytes than -C components fill, and --psnr X beyond their
     reach: one note on stderr each, naming the file, the bytes (or PSNR) the file has, as
     its size and error report give them, and the subsets at the cap; exit status 0. A target
     that is met gets none, a byte target also where subsets are at the cap."""
     from mi_btf.cli import main
     big, far = tmp_path / "big.btfz", tmp_path / "far.btfz"
-    assert main(["compress", str(noisy_raw), "-o", str(big), "--bytes", "50000000", "-C", "4", "-q",
+    assert main(["compress", str(small_noisy_raw), "-o", str(big), "--bytes", "50000000", "-C", "4", "-q",
                  "--deflate", "fast"]) == 0
     subsets = packed.read_packed(big).meta["subsets"]
     assert capsys.readouterr().err == (
         f"mi-btf: note: {big}: --bytes 50000000: {big.stat().st_size} bytes used, {subsets} of {subsets} "
         "subsets hold all 4 components -C allows; a higher -C lets the rate control use more\n")
-    assert main(["compress", str(noisy_raw), "-o", str(far), "--psnr", "150", "-C", "4", "-q",
+    assert main(["compress", str(small_noisy_raw), "-o", str(far), "--psnr", "150", "-C", "4", "-q",
                  "--deflate", "fast"]) == 0
     psnr = packed.read_packed(far).meta["error_report"]["psnr_db"]
     assert psnr < 150
@@ -237,7 +248,7 @@ def test_cli_notes_a_target_the_component_cap_keeps_it_from(tmp_path, noisy_raw,
         "all 4 components -C allows; a higher -C lets the rate control use more\n")
     size = big.stat().st_size
     for flags in (["--bytes", str(size // 2)], ["--psnr", f"{psnr - 3:.1f}"]):
-        assert main(["compress", str(noisy_raw), "-o", str(tmp_path / "ok.btfz"), *flags, "-C", "4", "-q",
+        assert main(["compress", str(small_noisy_raw), "-o", str(tmp_path / "ok.btfz"), *flags, "-C", "4", "-q",
                      "--deflate", "fast"]) == 0
         assert capsys.readouterr().err == "", flags
         if flags[0] == "--bytes":
