@@ -17,15 +17,19 @@ from conftest import exactly, low_rank_values
 FAST = {"deflate": "fast"}
 
 
+def _noisy(path, ubo, side: int, noise_seed: int, seed: int):
+    """A raw folder at path: rank-12 values (side² texels) times 1 + 2 % Gaussian noise."""
+    rng = np.random.default_rng(noise_seed)
+    vals = low_rank_values(12, 81, 81, side, side, seed=seed)
+    vals = (vals * (1 + 0.02 * rng.standard_normal(vals.shape))).astype(np.float32)
+    rawm.write_raw(path, vals, ubo, ubo)
+    return path
+
+
 @pytest.fixture(scope="module")
 def noisy_raw(tmp_path_factory, ubo):
     """A BTF of rank 12 per subset-ish structure plus 2 % noise, 16² texels: compressible, not exactly."""
-    rng = np.random.default_rng(3)
-    vals = low_rank_values(12, 81, 81, 16, 16, seed=11)
-    vals = (vals * (1 + 0.02 * rng.standard_normal(vals.shape))).astype(np.float32)
-    path = tmp_path_factory.mktemp("rate") / "noisy.raw"
-    rawm.write_raw(path, vals, ubo, ubo)
-    return path
+    return _noisy(tmp_path_factory.mktemp("rate") / "noisy.raw", ubo, 16, 3, 11)
 
 
 def _seed_file(raw, out):
@@ -218,12 +222,7 @@ def test_cli_refuses_targets_it_cannot_honour(tmp_path, noisy_raw, capsys):
 @pytest.fixture(scope="module")
 def small_noisy_raw(tmp_path_factory, ubo):
     """As :func:`noisy_raw`, 4² texels: the rate control's choices in a few seconds."""
-    rng = np.random.default_rng(4)
-    vals = low_rank_values(12, 81, 81, 4, 4, seed=12)
-    vals = (vals * (1 + 0.02 * rng.standard_normal(vals.shape))).astype(np.float32)
-    path = tmp_path_factory.mktemp("rate") / "small.raw"
-    rawm.write_raw(path, vals, ubo, ubo)
-    return path
+    return _noisy(tmp_path_factory.mktemp("rate") / "small.raw", ubo, 4, 4, 12)
 
 
 def test_cli_notes_a_target_the_component_cap_keeps_it_from(tmp_path, small_noisy_raw, capsys):
