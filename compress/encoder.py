@@ -128,8 +128,7 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
     then the error report's pass; returns (tensors, metadata)."""
     rate = target_bytes is not None or target_psnr is not None
-    if components is None:
-        components = RATE_COMPONENTS if rate else 8
+    components = components_or_default(components, rate)
     check_options(bits, quant, components)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
@@ -169,6 +168,11 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
 
 
 RATE_COMPONENTS = 48           #: components per subset the rate control chooses from (--components)
+
+
+def components_or_default(components: int | None, rate: bool) -> int:
+    """C: `components`, or its default: 8, or :data:`RATE_COMPONENTS` under rate control."""
+    return (RATE_COMPONENTS if rate else 8) if components is None else components
 
 
 def report_job(raw: RawBTF, groups, out: Subsets):
@@ -217,7 +221,7 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighti
         size = file_size(out, raw.view_dirs, raw.light_dirs, info | chosen)
         if size <= target_bytes and (best is None or size > best[2]):
             best = (out, chosen, size)
-        if 0.99 * target_bytes <= size <= target_bytes:
+        if rate.BYTES_FILL * target_bytes <= size <= target_bytes:
             break
         fixed += size - p["bytes"]                   # what the entropy estimate missed, either way
     if best is None:

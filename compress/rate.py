@@ -195,6 +195,7 @@ class Subset:
         return self._memo[key]
 
 
+BYTES_FILL = 0.99              #: the share of a byte target a file that stops the planning fills (less: planned again)
 PSNR_MARGIN = 0.1              #: dB a PSNR target is planned above, for what the prediction misses
 
 

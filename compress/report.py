@@ -19,6 +19,8 @@ import math
 
 import numpy as np
 
+from .rate import BYTES_FILL
+
 
 def prefix_sq_errors(a: np.ndarray | None, lhat: np.ndarray | None, r: np.ndarray, gl: np.ndarray | None = None,
                      x: np.ndarray | None = None, a2: float | None = None):
@@ -77,9 +79,9 @@ def format_report(rep: dict) -> str:
 
 def target_note(meta: dict, nbytes: int, cap: int) -> str | None:
     """What a rate-controlled file (metadata `meta`, `nbytes` bytes) left of its target, or
-    None: a byte target of which less than 99 % is used while some subset holds all `cap`
-    components the rate control may give it (``-C``), or a PSNR target that the error report
-    does not reach."""
+    None: a byte target of which less than :data:`compress.rate.BYTES_FILL` is used while
+    some subset holds all `cap` components the rate control may give it (``-C``), or a PSNR
+    target that the error report does not reach."""
     rate = (meta.get("encoder") or {}).get("rate")
     if not rate:
         return None
@@ -88,7 +90,7 @@ def target_note(meta: dict, nbytes: int, cap: int) -> str | None:
     limit = (f"{full} of {len(ks)} subsets hold all {cap} components -C allows; "
              "a higher -C lets the rate control use more")
     if rate.get("target_bytes") is not None:
-        if nbytes >= 0.99 * rate["target_bytes"] or not full:
+        if nbytes >= BYTES_FILL * rate["target_bytes"] or not full:
             return None
         return f"--bytes {rate['target_bytes']}: {nbytes} bytes used, {limit}"
     psnr = meta["error_report"]["psnr_db"]

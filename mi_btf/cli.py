@@ -27,7 +27,7 @@ def cmd_compress(a):
     import time
     from pathlib import Path
 
-    from compress.encoder import RATE_COMPONENTS, compress_files
+    from compress.encoder import components_or_default, compress_files
     from compress.report import format_db, format_report, target_note
     from .atomic import check_output
 
@@ -49,9 +49,10 @@ def cmd_compress(a):
                            weighting=a.weight)
     wall = time.perf_counter() - t0
     for out, meta in zip(outputs, metas):
-        print(f"wrote {out} ({os.path.getsize(out) / 1e6:.3f} MB): {meta['subsets']} subsets of "
+        size = os.path.getsize(out)
+        print(f"wrote {out} ({size / 1e6:.3f} MB): {meta['subsets']} subsets of "
               f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L")
-        note = target_note(meta, os.path.getsize(out), RATE_COMPONENTS if a.components is None else a.components)
+        note = target_note(meta, size, components_or_default(a.components, rate=True))
         if note:
             print(f"mi-btf: note: {out}: {note}", file=sys.stderr)
         if len(outputs) == 1:
