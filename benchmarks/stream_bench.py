@@ -232,7 +232,7 @@ def browser_transports(btf, pngs):
                                       "site"),
                                      ("static site, streaming GET (no Range)", f"http://127.0.0.1:{port}/", "site"),
                                      ("static site, Range requests", f"http://127.0.0.1:{rport}/", "site")):
-                ctx, page = throttled_page(b, THROTTLE_BPS)
+                ctx, page, _ = throttled_page(b, THROTTLE_BPS)
                 t0 = time.perf_counter()
                 page.goto(url, timeout=120000)
                 page.wait_for_function("window.miBtf && window.miBtf.state.frames > 0 && "
@@ -263,7 +263,7 @@ def browser_transports(btf, pngs):
             page.wait_for_timeout(400)
             page.screenshot(path=str(ROOT / "renders" / "site_sky.png"))
             page.close()
-            ctx, page = throttled_page(b, THROTTLE_BPS)
+            ctx, page, _ = throttled_page(b, THROTTLE_BPS)
             page.goto(f"http://127.0.0.1:{sport}/", timeout=120000)
             marks = page.evaluate("""(async (n) => {
                 const out = []; let bytes = 0;

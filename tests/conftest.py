@@ -206,16 +206,21 @@ def probe_random_pairs(page, w: int, h: int, seed: int, tiling: float = 2.3):
 
 
 def throttled_page(browser, bits_per_s: float = 2e6, latency_ms: float = 20):
-    """(context, page) of a fresh 640 × 480 browser context whose network is throttled to
-    `bits_per_s` both ways with `latency_ms` (CDP Network.emulateNetworkConditions)."""
+    """(context, page, throttle) of a fresh 640 × 480 browser context whose network is
+    throttled to `bits_per_s` both ways with `latency_ms` (CDP Network.emulateNetworkConditions);
+    throttle(bits_per_s, latency_ms) sets new conditions on it (bits_per_s = -1: none)."""
     ctx = browser.new_context(viewport={"width": 640, "height": 480})
     page = ctx.new_page()
     cdp = ctx.new_cdp_session(page)
     cdp.send("Network.enable")
-    cdp.send("Network.emulateNetworkConditions", {"offline": False, "latency": latency_ms,
-                                                  "downloadThroughput": bits_per_s / 8,
-                                                  "uploadThroughput": bits_per_s / 8})
-    return ctx, page
+
+    def throttle(bits, latency=latency_ms):
+        rate = bits / 8 if bits > 0 else -1
+        cdp.send("Network.emulateNetworkConditions", {"offline": False, "latency": latency,
+                                                      "downloadThroughput": rate, "uploadThroughput": rate})
+
+    throttle(bits_per_s)
+    return ctx, page, throttle
 
 
 def launch_chromium(playwright):

@@ -56,9 +56,11 @@ def test_seed_quantization_is_the_documented_fixed_range(low_rank_raw, tmp_path,
 
 def test_bytes_target_fits_and_beats_the_seed_configuration(noisy_raw, tmp_path):
     """--bytes N: a file of at most N bytes that uses most of them, with a clearly better PSNR
-    than the seed configuration's file of N bytes (the independent reference)."""
+    than the seed configuration's file of N bytes (the independent reference). Zlib level 9
+    (--deflate fast) here; the default coder (zopfli) meets a byte target in
+    test_cli_notes_a_target_the_component_cap_keeps_it_from."""
     n, seed_db = _seed_file(noisy_raw, tmp_path / "seed.btfz")
-    meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=n, progress=False)
+    meta = compress_file(noisy_raw, tmp_path / "r.btfz", target_bytes=n, progress=False, **FAST)
     size = (tmp_path / "r.btfz").stat().st_size
     assert 0.95 * n <= size <= n, (size, n)
     assert meta["error_report"]["psnr_db"] > seed_db + 1.0, (meta["error_report"]["psnr_db"], seed_db)
@@ -229,7 +231,8 @@ def test_cli_notes_a_target_the_component_cap_keeps_it_from(tmp_path, small_nois
     """compress --bytes N with more bytes than -C components fill, and --psnr X beyond their
     reach: one note on stderr each, naming the file, the bytes (or PSNR) the file has, as
     its size and error report give them, and the subsets at the cap; exit status 0. A target
-    that is met gets none, a byte target also where subsets are at the cap."""
+    that is met gets none, a byte target also where subsets are at the cap; that one is coded
+    by the default coder (zopfli) and fits its target."""
     from mi_btf.cli import main
     big, far = tmp_path / "big.btfz", tmp_path / "far.btfz"
     assert main(["compress", str(small_noisy_raw), "-o", str(big), "--bytes", "50000000", "-C", "4", "-q",
@@ -246,12 +249,14 @@ def test_cli_notes_a_target_the_component_cap_keeps_it_from(tmp_path, small_nois
         f"mi-btf: note: {far}: --psnr 150 not reached: {psnr:.2f} dB; {subsets} of {subsets} subsets hold "
         "all 4 components -C allows; a higher -C lets the rate control use more\n")
     size = big.stat().st_size
-    for flags in (["--bytes", str(size // 2)], ["--psnr", f"{psnr - 3:.1f}"]):
-        assert main(["compress", str(small_noisy_raw), "-o", str(tmp_path / "ok.btfz"), *flags, "-C", "4", "-q",
-                     "--deflate", "fast"]) == 0
+    for flags in (["--bytes", str(size // 2)], ["--psnr", f"{psnr - 3:.1f}", "--deflate", "fast"]):
+        assert main(["compress", str(small_noisy_raw), "-o", str(tmp_path / "ok.btfz"), *flags, "-C", "4",
+                     "-q"]) == 0
         assert capsys.readouterr().err == "", flags
         if flags[0] == "--bytes":
-            assert 4 in packed.read_packed(tmp_path / "ok.btfz").meta["encoder"]["rate"]["subset_components"]
+            ok = packed.read_packed(tmp_path / "ok.btfz").meta
+            assert 4 in ok["encoder"]["rate"]["subset_components"]
+            assert 0.99 * (size // 2) <= (tmp_path / "ok.btfz").stat().st_size <= size // 2
 
 
 def test_options_a_packed_file_cannot_hold_are_refused(low_rank_raw, tmp_path):
