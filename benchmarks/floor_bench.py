@@ -18,8 +18,8 @@ paths), each against the raw's render:
   their first 16 principal coordinates, C = 8 per cluster (4× the R weights);
 - the files of ``compress --weight views --bytes N`` with N = :data:`BYTES_FACTOR` times the
   default file's bytes, with subsets of one view (``--subset 1``) and with the default
-  subsets of 3 and up to 96 components each (``-C 96``; at the default cap of 48 the rate
-  control can stop short of N): what a file that renders close to the raw costs.
+  subsets of 3 and up to 96 components each (``-C 96``; without -C the rate control raises
+  its cap of 48 while N needs more): what a file that renders close to the raw costs.
 
 Every raw-like source is rendered with the default file's parallax height, so that all of
 them interpolate as the file does. Reported: PSNR against the raw's render (peak = its

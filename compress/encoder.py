@@ -124,10 +124,12 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
                  method: str = "randomized", quant: str = "layer", power_iters: int = 2,
                  oversample: int = 8, seed: int = 0, version: int = packed.VERSION,
                  target_bytes: int | None = None, target_psnr: float | None = None, parallax=None,
-                 deflate: str = "best", weighting: str = "values"):
+                 deflate: str = "best", weighting: str = "values", expect=None):
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
-    then the error report's pass; returns (tensors, metadata)."""
+    then the error report's pass; returns (tensors, metadata). expect(n): n more view reads
+    to come than :func:`reads_of` counts (a rate control that raises its default cap)."""
     rate = target_bytes is not None or target_psnr is not None
+    grow = rate and components is None
     components = components_or_default(components, rate)
     check_options(bits, quant, components)
     if method not in METHODS:
@@ -144,20 +146,36 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     parallax = check_parallax(parallax, version, h, w)
     groups = view_subsets(v_count, subset_size)
     reader = ViewReader(raw)
-    if method == "exact":
-        jobs = [exact_job(reader, views, components, stats=rate) for views in groups]
-    else:
-        jobs = [randomized_job(reader, views, h * w, lt * 3, components, oversample, power_iters, seed + s,
-                               stats=rate) for s, views in enumerate(groups)]
-    pcas = []
-    for wave in waves([len(g) for g in groups], wave_views()):        # bounded state: a wave at a time
-        pcas += yield from lockstep([jobs[s] for s in wave])
+
+    def pca_jobs(which, k):
+        if method == "exact":
+            return [exact_job(reader, groups[s], k, stats=rate) for s in which]
+        return [randomized_job(reader, groups[s], h * w, lt * 3, k, oversample, power_iters, seed + s,
+                               stats=rate) for s in which]
+
+    def pcas_of(which, k):
+        jobs, got = pca_jobs(which, k), []
+        for wave in waves([len(groups[s]) for s in which], wave_views()):   # bounded state: a wave at a time
+            got += yield from lockstep([jobs[j] for j in wave])
+        return got
+
+    pcas = yield from pcas_of(range(len(groups)), components)
     encoder = {"method": method, "power_iters": power_iters, "oversample": oversample, "seed": seed}
     source = {"raw": raw.path.name if raw.path else None, **raw.meta.get("source", {})}
     info = dict(subset_size=int(len(groups[0])), bits=bits, quant=quant, sampling=raw.meta.get("sampling", {}),
                 encoder=encoder, source=source, version=version, parallax=parallax, deflate=deflate)
     if rate:
-        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting)
+        most = min(RATE_COMPONENTS_MAX, RATE_FACTOR_BYTES // (8 * h * w * len(groups)))
+        while grow and components < most:
+            full = _short_of_target(raw, groups, pcas, bits, weighting, components, target_bytes, target_psnr)
+            if not full:
+                break
+            components = min(2 * components, most)
+            if expect is not None:
+                expect(sum(len(groups[s]) for s in full) * passes(method, power_iters))
+            for s, pca in zip(full, (yield from pcas_of(full, components))):
+                pcas[s] = pca
+        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting, components)
     else:
         out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant, version)
         for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
@@ -167,7 +185,34 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     return assemble(out, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak, info)
 
 
-RATE_COMPONENTS = 48           #: components per subset the rate control chooses from (--components)
+RATE_COMPONENTS = 48           #: components per subset the rate control chooses from at first (--components)
+RATE_COMPONENTS_MAX = 192      #: the most the rate control raises that default to
+RATE_FACTOR_BYTES = 4 << 30    #: and no higher than the subsets' factors U (float64, H·W × C each) fit in
+
+
+def _rate_subsets(raw, groups, pcas, bits: int, weighting: str):
+    """([rate.Subset] of the PCAs `pcas` of the subsets `groups`, peak, values in the BTF)."""
+    from . import rate
+    v_count, lt, h, w = raw.shape
+    weights = rate.subset_weights(weighting, raw.view_dirs, groups)
+    subs = [rate.Subset(views, m, us, vt, energy, lt, bits, wt, (h, w))
+            for views, (m, us, vt, (energy, _)), wt in zip(groups, pcas, weights)]
+    return subs, max(p for *_, (_, p) in pcas), v_count * lt * h * w * 3
+
+
+def _short_of_target(raw, groups, pcas, bits, weighting, cap, target_bytes, target_psnr) -> list[int]:
+    """The subsets that hold all `cap` components their PCA could give in a plan
+    (:func:`compress.rate.plan`, by the entropy estimate) that falls short of its target
+    (predicts fewer than BYTES_FILL of the bytes, or a lower PSNR); [] where the plan meets
+    it or no subset is at the cap."""
+    from . import rate
+    subs, peak, count = _rate_subsets(raw, groups, pcas, bits, weighting)
+    p = rate.plan(subs, count, peak, 0, target_bytes=target_bytes, target_psnr=target_psnr)
+    met = (p["bytes"] >= rate.BYTES_FILL * target_bytes if target_bytes is not None
+           else p["psnr"] >= target_psnr + rate.PSNR_MARGIN)
+    if met:
+        return []
+    return [s for s, (k, (_, us, _, _)) in enumerate(zip(p["ks"], pcas)) if k >= cap and us.shape[1] >= cap]
 
 
 def components_or_default(components: int | None, rate: bool) -> int:
@@ -191,7 +236,7 @@ def report_job(raw: RawBTF, groups, out: Subsets):
     return sq, sum_sq, max(peak, 0.0)
 
 
-def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting="values"):
+def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting="values", cap=None):
     """Subsets filled as :func:`compress.rate.plan` chooses for the target, with the byte
     estimate corrected (up to six plans) by the size the coded file actually has; the largest
     file within the target is kept. A job, so that it composes with the others, though it
@@ -199,11 +244,7 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighti
     from . import rate
     v_count, lt, h, w = raw.shape
     bits = info["bits"]
-    weights = rate.subset_weights(weighting, raw.view_dirs, groups)
-    subs = [rate.Subset(views, m, us, vt, energy, lt, bits, wt, (h, w))
-            for views, (m, us, vt, (energy, _)), wt in zip(groups, pcas, weights)]
-    peak = max(p for *_, (_, p) in pcas)
-    count = v_count * lt * h * w * 3
+    subs, peak, count = _rate_subsets(raw, groups, pcas, bits, weighting)
     fixed, best = 0, None
     for attempt in range(6):
         p = rate.plan(subs, count, peak, fixed, target_bytes=target_bytes, target_psnr=target_psnr)
@@ -214,7 +255,8 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighti
             out.store(s, views, mean, us[:, :k], vt[:k])
         chosen = {"components": c, "encoder": {**info["encoder"], "rate": {
             "step": p["step"], "lambda": p["lambda"], "target_bytes": target_bytes, "target_psnr": target_psnr,
-            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]], "weighting": weighting}}}
+            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]], "weighting": weighting,
+            "cap": int(cap)}}}
         if target_bytes is None:
             best = (out, chosen)
             break
@@ -287,9 +329,9 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     level 9) (:func:`mi_btf.packed.zlib_stream`); decoders read either.
     The passes run as Dask graphs on the active scheduler (:mod:`compress.passes`).
     """
-    job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
-                       version, target_bytes, target_psnr, parallax, deflate, weighting)
     with Progress(reads_of(raw, method, power_iters), "compress", progress) as bar:
+        job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
+                           version, target_bytes, target_psnr, parallax, deflate, weighting, expect=bar.expect)
         return run(job, bar)
 
 
@@ -474,7 +516,7 @@ def file_job(src, tmp_dir, expect, subset_size=3, **kw):
         raw = open_raw(src)
         size = _subset_size(origin, subset_size, raw.shape[0])
         expect(reads_of(raw, kw.get("method", "randomized"), kw.get("power_iters", 2)))
-        return (yield from compress_job(raw, size, **kw))
+        return (yield from compress_job(raw, size, expect=expect, **kw))
     finally:
         if folder is not None:
             shutil.rmtree(folder, ignore_errors=True)
@@ -496,13 +538,9 @@ def compress_files(sources, outputs, scheduler: str | None = None, progress: boo
     outputs = [Path(o) for o in outputs]
     metas: list = [None] * len(sources)
     with connect(scheduler), Progress(0, "compress", progress) as bar:
-        def expect(n):
-            bar.bar.total += n
-            bar.bar.refresh()
-
         def one(i):
             near = next(p for p in outputs[i].resolve().parents if p.is_dir())    # creates no folder
-            tensors, meta = yield from file_job(sources[i], near, expect, **kw)
+            tensors, meta = yield from file_job(sources[i], near, bar.expect, **kw)
             packed.write_packed(outputs[i], tensors, meta)
             metas[i] = meta
         run(lockstep([one(i) for i in range(len(sources))]), bar)

@@ -336,6 +336,12 @@ class Progress:
                 self._client.unsubscribe_topic(TOPIC)
         self.bar.close()
 
+    def expect(self, n: int):
+        """n more view reads to come than the bar's total counted."""
+        with self._lock:
+            self.bar.total += n
+            self.bar.refresh()
+
     def tick(self, n: int):
         with self._lock:
             self.bar.update(n)

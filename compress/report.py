@@ -77,14 +77,16 @@ def format_report(rep: dict) -> str:
     return "\n".join(lines)
 
 
-def target_note(meta: dict, nbytes: int, cap: int) -> str | None:
+def target_note(meta: dict, nbytes: int) -> str | None:
     """What a rate-controlled file (metadata `meta`, `nbytes` bytes) left of its target, or
     None: a byte target of which less than :data:`compress.rate.BYTES_FILL` is used while
-    some subset holds all `cap` components the rate control may give it (``-C``), or a PSNR
-    target that the error report does not reach."""
+    some subset holds all the components the rate control could give it (``encoder.rate.cap``:
+    ``-C``, or the default the encoder raised), or a PSNR target that the error report does
+    not reach."""
     rate = (meta.get("encoder") or {}).get("rate")
     if not rate:
         return None
+    cap = rate["cap"]
     ks = rate["subset_components"]
     full = sum(k >= cap for k in ks)
     limit = (f"{full} of {len(ks)} subsets hold all {cap} components -C allows; "

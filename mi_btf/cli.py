@@ -27,7 +27,7 @@ def cmd_compress(a):
     import time
     from pathlib import Path
 
-    from compress.encoder import components_or_default, compress_files
+    from compress.encoder import compress_files
     from compress.report import format_db, format_report, target_note
     from .atomic import check_output
 
@@ -52,7 +52,7 @@ def cmd_compress(a):
         size = os.path.getsize(out)
         print(f"wrote {out} ({size / 1e6:.3f} MB): {meta['subsets']} subsets of "
               f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L")
-        note = target_note(meta, size, components_or_default(a.components, rate=True))
+        note = target_note(meta, size)
         if note:
             print(f"mi-btf: note: {out}: {note}", file=sys.stderr)
         if len(outputs) == 1:
@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset (1 .. views), or 'all'")
     p.add_argument("--components", "-C", type=int_range(0, 4096), default=None,
                    help="principal components per subset, 0 .. 4096 (default: 8; with --bytes or --psnr the "
-                        "most a subset may get, default 48)")
+                        "most a subset may get, default 48, doubled up to 192 while the target needs more)")
     target = p.add_mutually_exclusive_group()
     target.add_argument("--bytes", type=int_range(1024, 2 ** 50), metavar="N",
                         help="rate control: the component count of every subset and the quantization step "

@@ -369,7 +369,8 @@ _RATE = {"step": _NUM, "lambda": _NUM_OR_NULL, "target_bytes": (lambda v: v is N
          "target_psnr": _NUM_OR_NULL, "r_scale": _NUM,
          "subset_components": (lambda v: isinstance(v, list) and all(is_int(x) and x >= 0 for x in v),
                                "a list of integers >= 0"),
-         "weighting": (lambda v: v in ("values", "views"), "'values' or 'views'")}      # compress.rate.WEIGHTINGS
+         "weighting": (lambda v: v in ("values", "views"), "'values' or 'views'"),      # compress.rate.WEIGHTINGS
+         "cap": (lambda v: is_int(v) and 0 <= v <= 4096, "an integer in 0 .. 4096")}
 
 
 def _check_v2(name, meta: dict, c: int):

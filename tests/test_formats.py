@@ -205,7 +205,9 @@ def test_dfmf_colour_model_11_loses_no_more_than_model_0(tmp_path, cloth_raw):
                                                        progress=False)).values)
         return np.linalg.norm(back - ref) / np.linalg.norm(ref)
 
-    e0, e11, e11_log = err(0, 0), err(11, 60), err(11, 0)
+    # 30 of the default 60 L-BFGS iterations (half the time; measured on this raw: 0.1645 at 30,
+    # 0.1639 at 60, against 0.1743 without the fit and 0.1641 for model 0)
+    e0, e11, e11_log = err(0, 0), err(11, 30), err(11, 0)
     assert e11 <= 1.1 * e0, (e11, e0, e11_log)
     assert e11 < 0.97 * e11_log, (e11, e11_log, e0)     # the fit is what closes the gap
 

@@ -494,3 +494,33 @@ def test_wavelet_layers_buy_quality_where_the_layers_are_smooth(ubo, tmp_path, m
                                 np.asarray(p.R, np.float64)[:, v]).reshape(81, 32, 32, 3) - vals[v]) ** 2).sum())
               for v in range(81))
     assert err / vals.size == pytest.approx(with_w["error_report"]["rmse"] ** 2, rel=1e-3)
+
+
+def test_default_cap_grows_while_the_target_needs_more(tmp_path, ubo, finished_bars):
+    """compress --bytes N without -C: where the plan at the default cap (48) falls short of N
+    with subsets holding all 48 components, those subsets' PCA is computed again with the cap
+    doubled (docs/format.md §3.8), up to their rank (an 8² texel subset: 64). Against the same
+    target with -C 48: more of the bytes used and a higher PSNR, both measured (the file's size,
+    the numpy decoder against the raw); the bar counts the second PCA's reads and ends full."""
+    from compress.encoder import RATE_COMPONENTS, passes, reads_of
+    raw_path = _noisy(tmp_path / "n8.raw", ubo, 8, 5, 13)
+    raw = rawm.open_raw(raw_path)
+    target = 4_000_000
+    capped, grown = tmp_path / "capped.btfz", tmp_path / "grown.btfz"
+    opts = dict(target_bytes=target, subset_size=9, **FAST)
+    m48 = compress_file(raw_path, capped, components=RATE_COMPONENTS, progress=False, **opts)
+    mg = compress_file(raw_path, grown, progress=True, **opts)
+    r48, rg = m48["encoder"]["rate"], mg["encoder"]["rate"]
+    assert r48["cap"] == RATE_COMPONENTS and set(r48["subset_components"]) == {RATE_COMPONENTS}
+    assert rg["cap"] == 2 * RATE_COMPONENTS and set(rg["subset_components"]) == {64}     # rank: 8² texels
+    assert capped.stat().st_size * 1.2 < grown.stat().st_size <= target
+
+    def measured_psnr(path):
+        sse = _view_sq_errors(path, raw).sum()
+        return 20 * np.log10(float(raw.array().max()) / np.sqrt(sse / raw.array().size))
+    db48, dbg = measured_psnr(capped), measured_psnr(grown)
+    assert dbg > db48 + 6.0, (dbg, db48)
+    assert mg["error_report"]["psnr_db"] == pytest.approx(dbg, abs=0.01)
+    bars = [b for b in finished_bars if b[0] == "compress"]
+    n = reads_of(raw) + 81 * passes("randomized", 2)                  # every subset again
+    assert bars == [("compress", n, n)], finished_bars
