@@ -55,9 +55,10 @@ export PATH=$VENV/bin:$PATH
 job=${1:-demo}; shift || true
 case "$job" in
     demo)  exec mi-btf demo "$@" ;;
-    # one worker per core (pytest-xdist), a test file per worker so module fixtures are built once;
-    # MI_BTF_TEST_WORKERS=0 runs in this process
-    test)  exec python -m pytest -n "${MI_BTF_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
+    # one worker per core and one more (pytest-xdist; the browser tests mostly wait on a throttled
+    # network), a test file per worker so module fixtures are built once; MI_BTF_TEST_WORKERS=0
+    # runs in this process
+    test)  exec python -m pytest -n "${MI_BTF_TEST_WORKERS:-$(( $(nproc) + 1 ))}" --dist loadfile "$@" ;;
     bench) for b in benchmarks/*_bench.py; do python "$b" "$@"; done ;;
     mi-btf) exec mi-btf "$@" ;;
     *) exec "$job" "$@" ;;
