@@ -56,9 +56,10 @@ job=${1:-demo}; shift || true
 case "$job" in
     demo)  exec mi-btf demo "$@" ;;
     # one worker per core and one more (pytest-xdist; the browser tests mostly wait on a throttled
-    # network), a test file per worker so module fixtures are built once; MI_BTF_TEST_WORKERS=0
-    # runs in this process
-    test)  exec python -m pytest -n "${MI_BTF_TEST_WORKERS:-$(( $(nproc) + 1 ))}" --dist loadfile "$@" ;;
+    # network), a test file per worker so module fixtures are built once, the slowest files first
+    # (tests/conftest.py: SLOW_FIRST); MI_BTF_TEST_WORKERS=0 runs in this process
+    test)  exec python -m pytest -n "${MI_BTF_TEST_WORKERS:-$(( $(nproc) + 1 ))}" --dist loadfile \
+                --no-loadscope-reorder "$@" ;;
     bench) for b in benchmarks/*_bench.py; do python "$b" "$@"; done ;;
     mi-btf) exec mi-btf "$@" ;;
     *) exec "$job" "$@" ;;

@@ -7,6 +7,19 @@ from mi_btf import raw as rawm
 from mi_btf import sampling
 
 
+# The slowest files first (as measured in CI, slowest first), so that no long file starts when
+# the others are done: pytest-xdist hands out whole files in collection order (run.sh: --dist
+# loadfile --no-loadscope-reorder); the other files follow in their own order.
+SLOW_FIRST = ("test_rate.py", "test_site.py", "test_dask.py", "test_sampling.py", "test_drdecode.py",
+              "test_docs.py", "test_store.py", "test_formats.py", "test_fuzz.py", "test_dfmf_direct.py",
+              "test_parallax.py", "test_packed.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))      # stable: a file's own order kept
+
+
 def exactly(text: str) -> str:
     """The regex of `text` and nothing else (for ``pytest.raises(match=...)``)."""
     return "^" + re.escape(text) + "$"
