@@ -130,7 +130,8 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     to come than :func:`reads_of` counts (a rate control that raises its default cap)."""
     rate = target_bytes is not None or target_psnr is not None
     grow = rate and components is None
-    components = components_or_default(components, rate)
+    if components is None:
+        components = RATE_COMPONENTS if rate else 8
     check_options(bits, quant, components)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
@@ -166,8 +167,9 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
                 encoder=encoder, source=source, version=version, parallax=parallax, deflate=deflate)
     if rate:
         most = min(RATE_COMPONENTS_MAX, RATE_FACTOR_BYTES // (8 * h * w * len(groups)))
+        subs, first = _first_plan(raw, groups, pcas, bits, weighting, target_bytes, target_psnr)
         while grow and components < most:
-            full = _short_of_target(raw, groups, pcas, bits, weighting, components, target_bytes, target_psnr)
+            full = _short_of_target(first, pcas, components, target_bytes, target_psnr)
             if not full:
                 break
             components = min(2 * components, most)
@@ -175,7 +177,9 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
                 expect(sum(len(groups[s]) for s in full) * passes(method, power_iters))
             for s, pca in zip(full, (yield from pcas_of(full, components))):
                 pcas[s] = pca
-        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting, components)
+            subs, first = _first_plan(raw, groups, pcas, bits, weighting, target_bytes, target_psnr)
+        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting, components,
+                                          subs, first)
     else:
         out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant, version)
         for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
@@ -190,34 +194,29 @@ RATE_COMPONENTS_MAX = 192      #: the most the rate control raises that default 
 RATE_FACTOR_BYTES = 4 << 30    #: and no higher than the subsets' factors U (float64, H·W × C each) fit in
 
 
-def _rate_subsets(raw, groups, pcas, bits: int, weighting: str):
-    """([rate.Subset] of the PCAs `pcas` of the subsets `groups`, peak, values in the BTF)."""
+def _first_plan(raw, groups, pcas, bits: int, weighting: str, target_bytes, target_psnr):
+    """(([rate.Subset] of the PCAs `pcas` of the subsets `groups`, values in the BTF, peak),
+    the plan (:func:`compress.rate.plan`) of those subsets for the target by the entropy
+    estimate alone)."""
     from . import rate
     v_count, lt, h, w = raw.shape
     weights = rate.subset_weights(weighting, raw.view_dirs, groups)
     subs = [rate.Subset(views, m, us, vt, energy, lt, bits, wt, (h, w))
             for views, (m, us, vt, (energy, _)), wt in zip(groups, pcas, weights)]
-    return subs, max(p for *_, (_, p) in pcas), v_count * lt * h * w * 3
+    subsets = (subs, v_count * lt * h * w * 3, max(p for *_, (_, p) in pcas))     # rate.plan's order
+    return subsets, rate.plan(*subsets, 0, target_bytes=target_bytes, target_psnr=target_psnr)
 
 
-def _short_of_target(raw, groups, pcas, bits, weighting, cap, target_bytes, target_psnr) -> list[int]:
-    """The subsets that hold all `cap` components their PCA could give in a plan
-    (:func:`compress.rate.plan`, by the entropy estimate) that falls short of its target
-    (predicts fewer than BYTES_FILL of the bytes, or a lower PSNR); [] where the plan meets
-    it or no subset is at the cap."""
+def _short_of_target(p: dict, pcas, cap: int, target_bytes, target_psnr) -> list[int]:
+    """The subsets that hold all `cap` components their PCA could give in the plan `p`
+    (:func:`_first_plan`) where it falls short of its target (predicts fewer than BYTES_FILL
+    of the bytes, or a lower PSNR); [] where the plan meets it or no subset is at the cap."""
     from . import rate
-    subs, peak, count = _rate_subsets(raw, groups, pcas, bits, weighting)
-    p = rate.plan(subs, count, peak, 0, target_bytes=target_bytes, target_psnr=target_psnr)
     met = (p["bytes"] >= rate.BYTES_FILL * target_bytes if target_bytes is not None
            else p["psnr"] >= target_psnr + rate.PSNR_MARGIN)
     if met:
         return []
     return [s for s, (k, (_, us, _, _)) in enumerate(zip(p["ks"], pcas)) if k >= cap and us.shape[1] >= cap]
-
-
-def components_or_default(components: int | None, rate: bool) -> int:
-    """C: `components`, or its default: 8, or :data:`RATE_COMPONENTS` under rate control."""
-    return (RATE_COMPONENTS if rate else 8) if components is None else components
 
 
 def report_job(raw: RawBTF, groups, out: Subsets):
@@ -236,18 +235,19 @@ def report_job(raw: RawBTF, groups, out: Subsets):
     return sq, sum_sq, max(peak, 0.0)
 
 
-def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting="values", cap=None):
+def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting, cap: int, subsets, first):
     """Subsets filled as :func:`compress.rate.plan` chooses for the target, with the byte
-    estimate corrected (up to six plans) by the size the coded file actually has; the largest
-    file within the target is kept. A job, so that it composes with the others, though it
-    reads nothing."""
+    estimate corrected (up to six plans, the first `first` of `subsets`, both from
+    :func:`_first_plan`) by the size the coded file actually has; the largest file within
+    the target is kept. `cap`: the most components a subset could get. A job, so that it
+    composes with the others, though it reads nothing."""
     from . import rate
     v_count, lt, h, w = raw.shape
     bits = info["bits"]
-    subs, peak, count = _rate_subsets(raw, groups, pcas, bits, weighting)
     fixed, best = 0, None
     for attempt in range(6):
-        p = rate.plan(subs, count, peak, fixed, target_bytes=target_bytes, target_psnr=target_psnr)
+        p = first if attempt == 0 else rate.plan(*subsets, fixed, target_bytes=target_bytes,
+                                                   target_psnr=target_psnr)
         c = max(p["ks"])
         out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=np.array(p["steps"]))
         for s, (views, (mean, us, vt, _)) in enumerate(zip(groups, pcas)):
