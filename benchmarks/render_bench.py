@@ -92,8 +92,8 @@ def tiled_btfz(btf: Path, times: int, parallax: bool = True) -> Path:
                **tables_of("view", p.view_tri), **tables_of("light", p.light_tri)}
     if parallax and p.parallax_height is not None:
         tensors["parallax_height"] = np.tile(np.asarray(p.parallax_height), (times, times))
-    coded, chunks = code_tensors(tensors, "fast")            # timing only: the fast coder
-    meta = dict(p.meta, height=h, width=w, preview_factor=f, coding={"codec": "deflate", "chunks": chunks})
+    coded, coding = code_tensors(tensors, "fast")            # timing only: the fast coder
+    meta = dict(p.meta, height=h, width=w, preview_factor=f, coding=coding)
     meta.pop("error_report", None)
     meta["source"] = dict(meta.get("source", {}), note=f"{btf.name} layers tiled {times} x {times} (benchmark)")
     return write_packed(out, coded, meta)

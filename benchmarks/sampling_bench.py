@@ -1,19 +1,21 @@
 """Cosine against data-driven sampling of the btf BSDF: RMSE at equal spp and at equal time.
 
 scenes/preview_sphere.xml (sphere, environment map and a directional sun), the same with
-Mitsuba's uniform emitter choice, with the sky alone and with the sun alone, and
-scenes/studio.xml (sphere under a softbox area light and a dim environment map), with the
-glossy sample materials (embossed, leather), path tracer depth 3, llvm or cuda; and the
-studio with the direct integrator on BSDF samples alone (no light sampling), which shows
-the sampler by itself, as for glossy indirect reflections. The path tracer samples one
+the sun's former share of the emitter samples (16 of 17) and with Mitsuba's uniform
+emitter choice, with the sky alone and with the sun alone, and scenes/studio.xml (sphere
+under a softbox area light and a dim environment map), with the glossy sample materials
+(embossed, leather; every sample material in the first two scenes), path tracer depth 3,
+llvm or cuda; and the studio with the direct integrator on BSDF samples alone (no light
+sampling), which shows the sampler by itself, as for glossy indirect reflections. The path tracer samples one
 emitter per vertex; with sun and sky that choice is noise of its own, which no BSDF
 sampler reaches: the text gives its share of the cosine sampler's squared error under a
 uniform choice, that scene's minus the sun's and the sky's alone. The reference is a
 4 096-spp render (data-driven sampling; both samplers are unbiased). Relative RMSE
 ||img − ref|| / ||ref|| is the mean over ``--seeds`` renders. Equal time: the cosine
 sampler at ``--spp`` and the data-driven one at the spp that takes as long, from the
-median of three warm timings each. Writes benchmarks/results/sampling.{json,md} and the
-equal-time renders side by side in renders/sampling_SCENE_MATERIAL.png.
+median of seven warm timings each, in rounds that alternate the two. Writes
+benchmarks/results/sampling.{json,md} and the equal-time renders side by side in
+renders/sampling_SCENE_MATERIAL.png.
 
 Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 3] [--update-readme]
 """
@@ -29,13 +31,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, sample_btfz, save, table  # noqa: E402
 
 SPHERE, STUDIO = ROOT / "scenes" / "preview_sphere.xml", ROOT / "scenes" / "studio.xml"
-#: (label, scene file, BSDF samples only, emitter class left out, name of the renders, scene parameters)
-SCENES = [("sun + sky", SPHERE, False, None, "preview_sphere", {}),
-          ("sun + sky, uniform emitter choice", SPHERE, False, None, "preview_sphere_uniform", {"sun_weight": 1}),
-          ("sky only", SPHERE, False, "DirectionalEmitter", "preview_sphere_sky", {}),
-          ("sun only", SPHERE, False, "EnvironmentMapEmitter", "preview_sphere_sun", {}),
-          ("softbox + sky", STUDIO, False, None, "studio", {}),
-          ("softbox + sky, BSDF samples only", STUDIO, True, None, "studio_bsdf_only", {})]
+GLOSSY = ("embossed", "leather")
+EVERY = ("cloth", "stone") + GLOSSY
+#: (label, scene file, BSDF samples only, emitter class left out, name of the renders, scene parameters, materials)
+SCENES = [("sun + sky", SPHERE, False, None, "preview_sphere", {}, EVERY),
+          ("sun + sky, sun 16 of 17 emitter samples", SPHERE, False, None, "preview_sphere_16", {"sun_weight": 16},
+           EVERY),
+          ("sun + sky, uniform emitter choice", SPHERE, False, None, "preview_sphere_uniform", {"sun_weight": 1},
+           GLOSSY),
+          ("sky only", SPHERE, False, "DirectionalEmitter", "preview_sphere_sky", {}, GLOSSY),
+          ("sun only", SPHERE, False, "EnvironmentMapEmitter", "preview_sphere_sun", {}, GLOSSY),
+          ("softbox + sky", STUDIO, False, None, "studio", {}, GLOSSY),
+          ("softbox + sky, BSDF samples only", STUDIO, True, None, "studio_bsdf_only", {}, GLOSSY)]
 
 
 def _render(scene, spp, seed):
@@ -62,15 +69,18 @@ def _rebuilt(scene, bsdf_only: bool = False, drop: str | None = None):
     return mi.load_dict(d)
 
 
-def _timed(scene, spp):
-    """Median of three warm renders (s), after one that traces and compiles."""
-    _render(scene, spp, 999)
-    times = []
-    for s in range(3):
-        t = time.perf_counter()
-        _render(scene, spp, 1000 + s)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+def _timed(scenes: dict, spp: int, rounds: int = 7) -> dict:
+    """Median seconds of a warm render of each scene, after one that traces and compiles,
+    in `rounds` rounds that alternate the order, so that drifting machine load hits all alike."""
+    for sc in scenes.values():
+        _render(sc, spp, 999)
+    times = {k: [] for k in scenes}
+    for r in range(rounds):
+        for k in (list(scenes) if r % 2 == 0 else list(scenes)[::-1]):
+            t = time.perf_counter()
+            _render(scenes[k], spp, 1000 + r)
+            times[k].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def main():
@@ -87,7 +97,7 @@ def main():
     from mi_btf.render import load_scene
 
     rows = []
-    for (label, path, only, drop, tag, params), material in ((sc, m) for sc in SCENES for m in ("embossed", "leather")):
+    for (label, path, only, drop, tag, params, _), material in ((sc, m) for sc in SCENES for m in sc[6]):
         btf = sample_btfz(material, a.material_res)
         scenes = {s: load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles, **params) for s in ("cosine", "data")}
         if only or drop:
@@ -95,7 +105,7 @@ def main():
         assert drop is None or len(scenes["data"].emitters()) == 1, "an emitter type to leave out that is not there"
         ref = sum(_render(scenes["data"], 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
         rel = lambda img: float(np.sqrt(np.mean((img - ref) ** 2)) / np.sqrt(np.mean(ref ** 2)))
-        per_spp = {s: _timed(scenes[s], a.spp) / a.spp for s in scenes}
+        per_spp = {s: t / a.spp for s, t in _timed(scenes, a.spp).items()}
         spp_eq = {"cosine": a.spp, "data": max(1, int(round(a.spp * per_spp["cosine"] / per_spp["data"])))}
         shown = {}
         for s in ("cosine", "data"):
@@ -115,7 +125,7 @@ def main():
         strip = np.concatenate([shown["cosine"], np.ones((a.res, 4, 3)), shown["data"], np.ones((a.res, 4, 3)), ref], 1)
         write_png(ROOT / "renders" / f"sampling_{tag}_{material}.png", srgb(strip))
     split = []
-    for m in ("embossed", "leather"):
+    for m in GLOSSY:
         mse = {r["scene"]: r["mse_equal_spp"] for r in rows if r["material"] == m and r["sampling"] == "cosine"}
         uniform = "sun + sky, uniform emitter choice"
         share = (mse[uniform] - mse["sun only"] - mse["sky only"]) / mse[uniform]
@@ -128,9 +138,9 @@ def main():
             f"light + dim environment map) at {a.res}², texture tiles {a.tiles}, path tracer depth 3, sample files "
             f"{a.material_res}²; relative RMSE against a {a.ref_spp}-spp reference, mean of {a.seeds} renders; "
             "equal time: the data-driven sampler at the spp that costs what the cosine sampler's "
-            f"{a.spp} spp cost (median of 3 warm timings). The path tracer samples one emitter per "
-            "vertex; the scene gives the sun 16 of 17 emitter samples (`sun_weight`), as the sky is also "
-            "reached by BSDF samples. With Mitsuba's uniform choice (`-D sun_weight=1`), the choice itself "
+            f"{a.spp} spp cost (median of 7 warm timings, interleaved). The path tracer samples one emitter per "
+            "vertex; the scene gives the sun 256 of 257 emitter samples (`sun_weight`; 16 of 17 before), as "
+            "the sky is also reached by BSDF samples. With Mitsuba's uniform choice (`-D sun_weight=1`), the choice itself "
             f"carries {' and '.join(split)} of the cosine sampler's squared error at {a.spp} spp (that "
             "scene's minus the sun's and the sky's alone), which no BSDF sampler reaches.\n\n"
             + table(rows, [("scene", "scene", "s"), ("material", "material", "s"), ("sampling", "sampling", "s"),
@@ -139,8 +149,7 @@ def main():
                            ("rmse_equal_time", "RMSE at equal time", ".4f"), ("ratio_time", "/ cosine", ".2f")])
             + "\n\nRenders at equal time (cosine | data-driven | reference): "
             + ", ".join(f"[{n}](../../renders/{n})" for n in
-                        (f"sampling_{sc[4]}_{m}.png" for sc in SCENES
-                         for m in ("embossed", "leather"))))
+                        (f"sampling_{sc[4]}_{m}.png" for sc in SCENES for m in sc[6])))
     save("sampling", rows, text)
 
 

@@ -191,6 +191,7 @@ def _make_class():
             flags = self._lobe | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
             self.m_components = [flags]
             self.m_flags = flags
+            self._memo = None           # (variable indices, their arrays, view): see _view()
 
         def _set_uv(self, m):
             ex, ey, hand = uv_frame(m)
@@ -216,61 +217,77 @@ def _make_class():
             return mi.Point2f(a * si.uv.x + b * si.uv.y + self._uv_off[0],
                               c * si.uv.x + d * si.uv.y + self._uv_off[1])
 
-        def _view(self, si, active):
-            """Texture-frame view direction and its Hatka–Haindl lookup (shared by the
-            decode and the sampling density)."""
+        def _view(self, si):
+            """What depends on the interaction alone, shared by the decode and the sampling
+            density: (texture-frame view direction, its Hatka–Haindl lookup, the lanes with
+            a view above the surface, texel uv, each view vertex's texel cluster). Computed once per interaction:
+            the path tracer's eval_pdf() (emitter sample) and sample() (BSDF sample) of one
+            bounce get the same `si`, and a walk (a loop) is never merged by value numbering,
+            so the second call reuses the first's variables (kept alive by the memo, so that
+            their indices cannot be reused while it holds them). The gathers here are masked
+            by the view alone, not by the caller's mask (which differs between the two)."""
+            key = (si.wi, si.uv)
+            ids = tuple(int(c.index) for v in key for c in v)
+            if dr.grad_enabled(key):            # differentiated directions: no reuse across AD scopes
+                ids = None
+            elif self._memo is not None and self._memo[0] == ids:
+                return self._memo[2]
             wv = self._texture_frame(si.wi)
+            up = mi.Bool(si.wi.z > 0)
             tab = self.raw.view if self.raw is not None else self._view_tab
-            return wv, drdecode.lookup(tab, wv, active)
+            uv = self._uv(si)
+            look = drdecode.lookup(tab, wv, up)
+            kappa = None
+            if self.sampling != "cosine":         # each view vertex's cluster where the decode reads it
+                par = self.raw.parallax if self.raw is not None else self._parallax
+                uv_of = drdecode.vertex_uv(par, uv, wv, up)
+                kappa = [importance.label(self._imp, uv_of(v), up) for v in look[0]]
+            view = (wv, look, up, uv, kappa)
+            self._memo = None if ids is None else (ids, key, view)
+            return view
 
         def _value(self, si, wo, active, view):
-            wv, look = view
+            wv, look, up, uv, _ = view
             wl = self._texture_frame(wo)
-            uv = self._uv(si)
-            active = active & (si.wi.z > 0) & (wo.z > 0)
+            active = active & up & (wo.z > 0)
             if self.raw is not None:
-                val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active, look)
+                val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active, look, up)
             else:
                 data = drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light, self._parallax)
                 if self._packets is None:         # L or R carry gradients: decode the tensors
-                    val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active, look)
+                    val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active, look, up)
                 else:
                     val = drdecode.decode_packets(data, self._packets, uv, wv, wl, self.components,
-                                                  self.filter, active, look)
+                                                  self.filter, active, look, up)
             return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
 
-        def _pdf(self, si, wo, active, view, kappa=None):
-            """The sampling density; kappa: the query's texel cluster, if the caller has it
-            (sample()), else looked up here (lanes outside `ok` give 0 either way)."""
-            _, (vi, wvt) = view
-            ok = active & (si.wi.z > 0) & (wo.z > 0)
+        def _pdf(self, si, wo, active, view):
+            """The sampling density of wo (lanes outside `active` and below the horizon give 0)."""
+            _, (vi, wvt), up, _, kappa = view
+            ok = active & up & (wo.z > 0)
             if self.sampling == "cosine":
                 return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
-            if kappa is None:
-                kappa = importance.label(self._imp, self._uv(si), ok)
             return importance.pdf(self._imp, kappa, vi, wvt, self._texture_frame(wo), ok)
 
         def eval(self, ctx, si, wo, active=True):
-            return self._value(si, wo, active, self._view(si, active))
+            return self._value(si, wo, active, self._view(si))
 
         def pdf(self, ctx, si, wo, active=True):
-            return self._pdf(si, wo, active, self._view(si, active))
+            return self._pdf(si, wo, active, self._view(si))
 
         def eval_pdf(self, ctx, si, wo, active=True):
-            view = self._view(si, active)
+            view = self._view(si)
             return self._value(si, wo, active, view), self._pdf(si, wo, active, view)
 
         def sample(self, ctx, si, sample1, sample2, active=True):
-            active = active & (si.wi.z > 0)
-            view = self._view(si, active)
-            _, (vi, wvt) = view
-            kappa = None
+            view = self._view(si)
+            _, (vi, wvt), up, _, kappa = view
+            active = active & up
             if self.sampling == "cosine":
                 wo = mi.warp.square_to_cosine_hemisphere(sample2)
             else:
-                kappa = importance.label(self._imp, self._uv(si), active)
                 wo = self._from_texture_frame(importance.sample(self._imp, kappa, vi, wvt, sample1, sample2, active))
-            pdf = self._pdf(si, wo, active, view, kappa)
+            pdf = self._pdf(si, wo, active, view)
             active = active & (pdf > 0)
             bs = dr.zeros(mi.BSDFSample3f)
             bs.wo = wo
@@ -289,6 +306,7 @@ def _make_class():
             callback.put("scale", self.scale, flags)
 
         def parameters_changed(self, keys=[]):
+            self._memo = None
             if self.raw is None:
                 s, h, w, k1 = self.L.shape
                 v, lt, kr, ch = self.R.shape

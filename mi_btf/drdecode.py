@@ -189,13 +189,14 @@ class Parallax:
         return Parallax(mi.Float(aligned(hmap, np.float32).ravel()), mi.Float(aligned(t, np.float32).ravel()), (h, w))
 
 
-def vertex_taps(par: "Parallax | None", uv, wv, filter: str, active=True):
-    """taps(v) -> (texel indices, weights) of :func:`texel_taps` for view vertex v (UInt32
-    measured index): at uv, or with `par` at uv + h(uv) (t(wv) − t(v))."""
+def vertex_uv(par: "Parallax | None", uv, wv, active=True):
+    """uv_of(v) -> Point2f: where view vertex v (UInt32 measured index) is fetched for a
+    query at uv (Point2f) seen from wv: uv itself, or with `par` uv + h(uv) (t(wv) − t(v))
+    (docs/format.md §3.9; h(uv) and t(wv) computed once for the three vertices)."""
     import drjit as dr
     import mitsuba as mi
     if par is None:
-        return lambda v, h, w: texel_taps(uv, h, w, filter)
+        return lambda v: uv
     ph, pw = par.shape
     idx, wts = texel_taps(uv, ph, pw)
     hq = sum(tw * dr.gather(mi.Float, par.height, i, active) for i, tw in zip(idx, wts))
@@ -203,10 +204,17 @@ def vertex_taps(par: "Parallax | None", uv, wv, filter: str, active=True):
     z = dr.maximum(d.z, Z_FLOOR)
     tq = (d.x / z, d.y * (pw / ph) / z)
 
-    def taps(v, h, w):
+    def uv_of(v):
         ta = _gather_packet(par.t, v, 2, active)
-        return texel_taps(mi.Point2f(uv.x + hq * (tq[0] - ta[0]), uv.y + hq * (tq[1] - ta[1])), h, w, filter)
-    return taps
+        return mi.Point2f(uv.x + hq * (tq[0] - ta[0]), uv.y + hq * (tq[1] - ta[1]))
+    return uv_of
+
+
+def vertex_taps(par: "Parallax | None", uv, wv, filter: str, active=True):
+    """taps(v) -> (texel indices, weights) of :func:`texel_taps` for view vertex v (UInt32
+    measured index) at :func:`vertex_uv`."""
+    uv_of = vertex_uv(par, uv, wv, active)
+    return lambda v, h, w: texel_taps(uv_of(v), h, w, filter)
 
 
 @dataclass
@@ -261,26 +269,29 @@ def _gather_f(arr, idx, active=True):
 
 
 def decode(data: Packed, uv, wv, wl, components: int | None = None, filter: str = "bilinear", active=True,
-           view=None):
+           view=None, view_active=None):
     """Color3f: decoded value (apparent BRDF × cos θ_light) at uv (Point2f) for view
     wv and light wl (Vector3f, texture frame), using the first `components`.
-    ``view``: the result of :func:`lookup` for wv, when the caller has it already."""
+    ``view``: the result of :func:`lookup` for wv, when the caller has it already;
+    ``view_active``: the mask of the reads that depend on uv and wv alone (a superset of
+    `active`; default `active`), so that two decodes of one interaction share them."""
     import drjit as dr
     import mitsuba as mi
 
     c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    vi, wvt = view if view is not None else lookup(data.view, wv, active)
+    up = active if view_active is None else view_active
+    vi, wvt = view if view is not None else lookup(data.view, wv, up)
     li, wlt = light_lookup(data.light, wl, active)
-    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
+    taps_of = vertex_taps(data.parallax, uv, wv, filter, up)
     Lf, Rf = data.L.array, data.R.array
     out = mi.Color3f(0.0)
     kf = c + 1                                       # stride: components stored per texel / pair
     for a in range(3):
         taps, twts = taps_of(vi[a], h, w)
-        sub = dr.gather(mi.UInt32, data.subset, vi[a], active)
+        sub = dr.gather(mi.UInt32, data.subset, vi[a], up)
         rows = [(sub * (h * w) + t) * kf for t in taps]
-        lay = [sum(tw * _gather_f(Lf, r + k, active) for r, tw in zip(rows, twts)) for k in range(k1)]
+        lay = [sum(tw * _gather_f(Lf, r + k, up) for r, tw in zip(rows, twts)) for k in range(k1)]
         for b in range(3):
             acc = mi.Color3f(0.0)
             rb = (vi[a] * lt + li[b]) * (kf * 3)
@@ -356,7 +367,7 @@ def _gather_packet(arr, index, width: int, active):
 
 
 def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int | None = None,
-                   filter: str = "bilinear", active=True, view=None):
+                   filter: str = "bilinear", active=True, view=None, view_active=None):
     """:func:`decode` from the packet copy: the same sum, with the three view vertices
     as a symbolic loop (which keeps the megakernel small) and each texel's and pair's
     values read as whole packets."""
@@ -365,12 +376,13 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
 
     c, _, h, w, _, lt = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    vi, wvt = view if view is not None else lookup(data.view, wv, active)
+    up = active if view_active is None else view_active
+    vi, wvt = view if view is not None else lookup(data.view, wv, up)
     li, wlt = light_lookup(data.light, wl, active)
-    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
+    taps_of = vertex_taps(data.parallax, uv, wv, filter, up)
     if data.parallax is None:
         fixed = taps_of(None, h, w)
-    subs = [dr.gather(mi.UInt32, data.subset, vi[a], active) for a in range(3)]
+    subs = [dr.gather(mi.UInt32, data.subset, vi[a], up) for a in range(3)]
     pick = lambda xs, a: dr.select(a == 0, xs[0], dr.select(a == 1, xs[1], xs[2]))
     pr = -(-k1 * 3 // PACKET)                  # R packets that hold the first k1 components
 
@@ -420,14 +432,15 @@ def raw_to_device(raw, view_tri, light_tri, parallax_height=None) -> Raw:
                Tables.from_numpy(light_tri, raw.light_dirs), Parallax.from_numpy(parallax_height, raw.view_dirs))
 
 
-def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True, view=None):
+def decode_raw(data: Raw, uv, wv, wl, filter: str = "bilinear", active=True, view=None, view_active=None):
     """Color3f: raw BTF values with the same interpolation as :func:`decode`."""
     import mitsuba as mi
 
     v_count, lt, h, w = data.shape
-    vi, wvt = view if view is not None else lookup(data.view, wv, active)
+    up = active if view_active is None else view_active
+    vi, wvt = view if view is not None else lookup(data.view, wv, up)
     li, wlt = light_lookup(data.light, wl, active)
-    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
+    taps_of = vertex_taps(data.parallax, uv, wv, filter, up)
     out = mi.Color3f(0.0)
     for a in range(3):
         taps, twts = taps_of(vi[a], h, w)

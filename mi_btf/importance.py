@@ -257,20 +257,23 @@ def texel_label(tables: Tables, uv) -> np.ndarray:
     return tables.labels[row, col]
 
 
-def reference_pdf(tables: Tables, uv, view_idx, view_w, wo, mix: float = COSINE_MIX) -> np.ndarray:
+def reference_pdf(tables: Tables, uv, view_idx, view_w, wo, mix: float = COSINE_MIX, uv_of=None) -> np.ndarray:
     """(N,) numpy reference of :func:`pdf`: the density of light directions wo (N, 3, texture
     frame) at texture coordinates uv (N, 2) for views with Hatka–Haindl indices view_idx
-    (N, 3) and weights view_w (N, 3)."""
+    (N, 3) and weights view_w (N, 3); each vertex a with the cluster of the texel at
+    uv_of(view_idx[:, a]) (:func:`mi_btf.decode.parallax_uv`, where the decode fetches it;
+    None: at uv)."""
     wo = np.asarray(wo, np.float64).reshape(-1, 3)
     k_count, v_count, n, _ = tables.shape
     cell = cell_of(wo, n)
-    kappa = texel_label(tables, uv)
+    vidx = np.asarray(view_idx)
+    kappa = [texel_label(tables, uv if uv_of is None else uv_of(vidx[:, a])) for a in range(3)]
     flat = tables.pmf.reshape(k_count, v_count, -1)
     dw = 2 * np.pi / (n * n)
     data = np.zeros(len(wo))
     cos = np.maximum(wo[:, 2], 0) / np.pi
     for a in range(3):
-        data += np.asarray(view_w)[:, a] * flat[kappa, np.asarray(view_idx)[:, a], cell] / dw
+        data += np.asarray(view_w)[:, a] * flat[kappa[a], vidx[:, a], cell] / dw
     return np.where(wo[:, 2] > 0, mix * cos + (1 - mix) * data, 0.0)
 
 
@@ -318,24 +321,26 @@ def label(dev: Device, uv, active=True):
 
 
 def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
-    """Vector3f light direction (texture frame) in cluster kappa (UInt32) for view vertices
-    vi (3 UInt32) with weights wv (3 Float), from uniform u1 (Float) and u2 (Point2f): the
-    cosine lobe for u1 < α, else the vertex that (u1 − α) / (1 − α) picks by weight, a cell
-    of its table by the alias method on u2.x (whose remainder places the point across the
-    cell) and u2.y (down the cell)."""
+    """Vector3f light direction (texture frame) for view vertices vi (3 UInt32) with
+    weights wv (3 Float) and clusters kappa (3 UInt32: each vertex's texel's), from uniform
+    u1 (Float) and u2 (Point2f): the cosine lobe for u1 < α, else the vertex that
+    (u1 − α) / (1 − α) picks by weight, a cell of its cluster's table by the alias method on
+    u2.x (whose remainder places the point across the cell) and u2.y (down the cell)."""
     import drjit as dr
     import mitsuba as mi
     from .drdecode import _gather_packet
     cos_dir = mi.warp.square_to_cosine_hemisphere(u2)
     a = (u1 - dev.mix) / (1.0 - dev.mix)
-    v = dr.select(a < wv[0], vi[0], dr.select(a < wv[0] + wv[1], vi[1], vi[2]))
+    first, second = a < wv[0], a < wv[0] + wv[1]
+    v = dr.select(first, vi[0], dr.select(second, vi[1], vi[2]))
+    k = dr.select(first, kappa[0], dr.select(second, kappa[1], kappa[2]))
     use_data = active & (u1 >= dev.mix)
     n = dev.n
     m = n * n
     x = u2.x * m
     i = mi.UInt32(dr.minimum(dr.floor(x), m - 1))
     frac = dr.clip(x - mi.Float(i), 0.0, 1.0)
-    prob, alias = _gather_packet(dev.alias, (kappa * dev.views + v) * m + i, 2, use_data)
+    prob, alias = _gather_packet(dev.alias, (k * dev.views + v) * m + i, 2, use_data)
     keep = frac < prob
     cell = dr.select(keep, i, dr.reinterpret_array(mi.UInt32, alias))
     ux = dr.select(keep, frac / dr.maximum(prob, 1e-20), (frac - prob) / dr.maximum(1.0 - prob, 1e-20))
@@ -347,8 +352,9 @@ def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
 
 
 def pdf(dev: Device, kappa, vi, wv, wo, active=True):
-    """Float density of light directions wo (Vector3f, texture frame) in cluster kappa for
-    view vertices vi with weights wv: α cos θ / π + (1 − α) Σ_a w_a P_{κ v_a}(cell) / Δω."""
+    """Float density of light directions wo (Vector3f, texture frame) for view vertices vi
+    with weights wv and clusters kappa (3 UInt32):
+    α cos θ / π + (1 − α) Σ_a w_a P_{κ_a v_a}(cell) / Δω."""
     import drjit as dr
     import mitsuba as mi
     n = dev.n
@@ -358,8 +364,7 @@ def pdf(dev: Device, kappa, vi, wv, wo, active=True):
     cell = mi.UInt32(row * n + col)
     cos = dr.maximum(wo.z, 0.0) * dr.inv_pi
     inv_dw = n * n / (2.0 * dr.pi)
-    base = kappa * dev.views
     data = mi.Float(0.0)
     for a in range(3):
-        data += wv[a] * dr.gather(mi.Float, dev.pmf, (base + vi[a]) * (n * n) + cell, active) * inv_dw
+        data += wv[a] * dr.gather(mi.Float, dev.pmf, (kappa[a] * dev.views + vi[a]) * (n * n) + cell, active) * inv_dw
     return dr.select(active & (wo.z > 0), dev.mix * cos + (1.0 - dev.mix) * data, 0.0)

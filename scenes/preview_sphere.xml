@@ -9,9 +9,10 @@
     <default name="height_from" value=""/>
     <default name="tiles" value="6"/>
     <!-- The sun, a delta light, is reached by emitter samples only; the sky also by BSDF
-         samples (MIS). Giving the sun 16 of 17 emitter samples (Mitsuba's default choice is
-         uniform) halves the noise with data-driven sampling (benchmarks/sampling_bench.py). -->
-    <default name="sun_weight" value="16"/>
+         samples (MIS). Giving the sun 256 of 257 emitter samples (Mitsuba's default choice is
+         uniform; 16 of 17 before) lowers the noise of every sample material with either sampler
+         (benchmarks/sampling_bench.py). -->
+    <default name="sun_weight" value="256"/>
 
     <integrator type="path"><integer name="max_depth" value="3"/></integrator>
 

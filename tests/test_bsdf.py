@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from conftest import local_si, mi_eval, mi_eval_dr, random_queries
-from mi_btf.decode import decode, decode_raw, interpolate
+from mi_btf.decode import decode, decode_raw, interpolate, parallax_uv
 from mi_btf.interp import triangulate
 from mi_btf.packed import read_packed
 from mi_btf.raw import open_raw
@@ -206,8 +206,46 @@ def test_weight_is_eval_over_pdf(mi, cloth_btfz):
     p = read_packed(cloth_btfz)
     tables = importance.build_tables(*importance.cluster_means_packed(p), p.light_tri, p.light_dirs)
     vi, vw = lookup(p.view_tri, wi)
-    ref = importance.reference_pdf(tables, uv, vi, vw, np.asarray(bs.wo.numpy()).T)
+    assert p.parallax_height is not None        # each vertex's cluster at its shifted uv
+    uv_of = parallax_uv(p.parallax_height, p.view_dirs, uv, wi)
+    ref = importance.reference_pdf(tables, uv, vi, vw, np.asarray(bs.wo.numpy()).T, uv_of=uv_of)
     assert np.allclose(bsdf.pdf(ctx, si, bs.wo).numpy(), ref, rtol=1e-4)
+
+
+def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
+    """eval_pdf() and sample() of one interaction (as the path tracer calls them) walk the
+    view triangulation once; the reuse gives what a BSDF that never saw the first call
+    gives, also where the first call's mask left lanes out, and a new interaction
+    (other arrays) is looked up again."""
+    import drjit as dr
+    from mi_btf import drdecode
+    bsdf, fresh = (_scene_bsdf(mi, filename=str(cloth_btfz)) for _ in range(2))
+    walks = []                                  # True: a walk over the view triangulation
+    lookup = drdecode.lookup
+    monkeypatch.setattr(drdecode, "lookup", lambda tab, d, active=True: (
+        walks.append(tab is bsdf._view_tab), lookup(tab, d, active))[1])
+    n = 500
+    uv, wi, wo = random_queries(n, seed=12)
+    rng = np.random.default_rng(13)
+
+    def si_of(wi):
+        si = dr.zeros(mi.SurfaceInteraction3f, n)
+        si.wi, si.uv = mi.Vector3f(*wi.T.astype(np.float32)), mi.Point2f(*uv.T.astype(np.float32))
+        return si
+    si, ctx = si_of(wi), mi.BSDFContext()
+    u1, u2 = mi.Float(rng.random(n).astype(np.float32)), mi.Point2f(*rng.random((2, n)).astype(np.float32))
+    wo = mi.Vector3f(*wo.T.astype(np.float32))
+    half = mi.Bool(np.arange(n) % 2 == 0)
+    got = [*bsdf.eval_pdf(ctx, si, wo, half), *bsdf.sample(ctx, si, u1, u2)]
+    assert walks.count(True) == 1
+    want = [*fresh.eval_pdf(ctx, si_of(wi), wo, half), *fresh.sample(ctx, si_of(wi), u1, u2)]
+    for g, w in zip([got[0], got[1], got[2].wo, got[2].pdf, got[3]], [want[0], want[1], want[2].wo, want[2].pdf, want[3]]):
+        assert np.array_equal(np.asarray(g.numpy()), np.asarray(w.numpy()))
+    assert np.asarray(got[1].numpy())[1::2].max() == 0 and np.asarray(got[2].pdf.numpy()).min() > 0
+    other, before = si_of(wi[::-1].copy()), walks.count(True)
+    val = bsdf.eval(ctx, other, wo)
+    assert walks.count(True) == before + 1
+    assert np.array_equal(np.asarray(val.numpy()), np.asarray(fresh.eval(ctx, si_of(wi[::-1].copy()), wo).numpy()))
 
 
 def test_traverse_update_and_gradient(mi, cloth_btfz):

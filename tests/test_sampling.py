@@ -6,6 +6,7 @@ import pytest
 
 from conftest import local_si, random_queries
 from mi_btf import importance
+from mi_btf.decode import parallax_uv
 from mi_btf.interp import lookup, triangulate
 from mi_btf.raw import open_raw
 
@@ -72,7 +73,10 @@ def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
         si = local_si(wi, uv)
         vi, vw = lookup(vt, wi)
         got = np.asarray(bsdf.pdf(ctx, si, mi.Vector3f(*wo.T.astype(np.float32))).numpy())
-        assert np.allclose(got, importance.reference_pdf(tables, uv, vi, vw, wo), rtol=1e-4, atol=1e-7), name
+        uv_of = None
+        if mode == "packed" and p.parallax_height is not None:
+            uv_of = parallax_uv(p.parallax_height, p.view_dirs, uv, wi)
+        assert np.allclose(got, importance.reference_pdf(tables, uv, vi, vw, wo, uv_of=uv_of), rtol=1e-4, atol=1e-7), name
         s1 = mi.Float(rng.random(n).astype(np.float32))
         s2 = mi.Point2f(*rng.random((2, n)).astype(np.float32))
         bs, w = bsdf.sample(ctx, si, s1, s2)
