@@ -58,6 +58,9 @@ def _stat_key(kind, path, *extra):
 #: A material is flagged glossy (not diffuse) when some view's sampling table peaks more
 #: than this many times higher than a cosine lobe (:func:`mi_btf.importance.glossiness`).
 GLOSSY_PEAK = 3.0
+#: interactions whose view lookup a BSDF keeps: a ``twosided`` parent calls it for the front
+#: and the flipped back side, in eval_pdf and again in sample
+MEMO = 4
 
 
 def _sampling(clusters, light_tri, light_dirs):
@@ -191,7 +194,7 @@ def _make_class():
             flags = self._lobe | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
             self.m_components = [flags]
             self.m_flags = flags
-            self._memo = None           # (variable indices, their arrays, view): see _view()
+            self._memo = []             # [(variable indices, their arrays, view)], newest first: see _view()
 
         def _set_uv(self, m):
             ex, ey, hand = uv_frame(m)
@@ -220,18 +223,20 @@ def _make_class():
         def _view(self, si):
             """What depends on the interaction alone, shared by the decode and the sampling
             density: (texture-frame view direction, its Hatka–Haindl lookup, the lanes with
-            a view above the surface, texel uv, each view vertex's texel cluster). Computed once per interaction:
-            the path tracer's eval_pdf() (emitter sample) and sample() (BSDF sample) of one
-            bounce get the same `si`, and a walk (a loop) is never merged by value numbering,
-            so the second call reuses the first's variables (kept alive by the memo, so that
-            their indices cannot be reused while it holds them). The gathers here are masked
-            by the view alone, not by the caller's mask (which differs between the two)."""
+            a view above the surface, texel uv, each view vertex's texel cluster). Computed
+            once per interaction: the path tracer's eval_pdf() (emitter sample) and sample()
+            (BSDF sample) of one bounce get the same `si`, and a walk (a loop) is never
+            merged by value numbering, so a later call reuses an earlier one's variables
+            (the memo of the last MEMO interactions holds their arrays, so that their
+            indices cannot be reused while it does). The gathers here are masked by the view
+            alone, not by the caller's mask (which differs between the calls)."""
             key = (si.wi, si.uv)
             ids = tuple(int(c.index) for v in key for c in v)
             if dr.grad_enabled(key):            # differentiated directions: no reuse across AD scopes
                 ids = None
-            elif self._memo is not None and self._memo[0] == ids:
-                return self._memo[2]
+            for hit in self._memo:
+                if hit[0] == ids:
+                    return hit[2]
             wv = self._texture_frame(si.wi)
             up = mi.Bool(si.wi.z > 0)
             tab = self.raw.view if self.raw is not None else self._view_tab
@@ -243,7 +248,8 @@ def _make_class():
                 uv_of = drdecode.vertex_uv(par, uv, wv, up)
                 kappa = [importance.label(self._imp, uv_of(v), up) for v in look[0]]
             view = (wv, look, up, uv, kappa)
-            self._memo = None if ids is None else (ids, key, view)
+            if ids is not None:
+                self._memo = [(ids, key, view)] + self._memo[:MEMO - 1]
             return view
 
         def _value(self, si, wo, active, view):
@@ -306,7 +312,7 @@ def _make_class():
             callback.put("scale", self.scale, flags)
 
         def parameters_changed(self, keys=[]):
-            self._memo = None
+            self._memo = []
             if self.raw is None:
                 s, h, w, k1 = self.L.shape
                 v, lt, kr, ch = self.R.shape
