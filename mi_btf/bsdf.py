@@ -228,12 +228,14 @@ def _make_class():
             (BSDF sample) of one bounce get the same `si`, and a walk (a loop) is never
             merged by value numbering, so a later call reuses an earlier one's variables
             (the memo of the last MEMO interactions holds their arrays, so that their
-            indices cannot be reused while it does). The gathers here are masked by the view
-            alone, not by the caller's mask (which differs between the calls)."""
+            indices cannot be reused while it does; only while tracing a symbolic loop or
+            call, where they are symbolic and hold no memory). The gathers here are masked by
+            the view alone, not by the caller's mask (which differs between the calls)."""
             key = (si.wi, si.uv)
             ids = tuple(int(c.index) for v in key for c in v)
-            if dr.grad_enabled(key):            # differentiated directions: no reuse across AD scopes
-                ids = None
+            if dr.grad_enabled(key) or not dr.flag(dr.JitFlag.SymbolicScope):
+                ids = None      # differentiated directions (no reuse across AD scopes), or evaluated
+                                # arrays, which the memo would keep alive after a wavefront render
             for hit in self._memo:
                 if hit[0] == ids:
                     return hit[2]

@@ -213,10 +213,11 @@ def test_weight_is_eval_over_pdf(mi, cloth_btfz):
 
 
 def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
-    """eval_pdf() and sample() of one interaction (as the path tracer calls them) walk the
-    view triangulation once; the reuse gives what a BSDF that never saw the first call
-    gives, also where the first call's mask left lanes out, and a new interaction
-    (other arrays) is looked up again."""
+    """eval_pdf() and sample() of one interaction, traced in a symbolic loop as the path
+    tracer calls them, walk the view triangulation once; the reuse gives what a BSDF that
+    never saw the first call gives, also where the first call's mask left lanes out; a new
+    interaction (other arrays) is looked up again, and evaluated calls (outside a symbolic
+    loop, whose arrays a memo would keep alive) are each looked up."""
     import drjit as dr
     from mi_btf import drdecode
     bsdf, fresh = (_scene_bsdf(mi, filename=str(cloth_btfz)) for _ in range(2))
@@ -227,25 +228,40 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
     n = 500
     uv, wi, wo = random_queries(n, seed=12)
     rng = np.random.default_rng(13)
+    ctx = mi.BSDFContext()
+    u1, u2 = mi.Float(rng.random(n).astype(np.float32)), mi.Point2f(*rng.random((2, n)).astype(np.float32))
+    wo = mi.Vector3f(*wo.T.astype(np.float32))
+    half = mi.Bool(np.arange(n) % 2 == 0)
 
     def si_of(wi):
         si = dr.zeros(mi.SurfaceInteraction3f, n)
         si.wi, si.uv = mi.Vector3f(*wi.T.astype(np.float32)), mi.Point2f(*uv.T.astype(np.float32))
         return si
-    si, ctx = si_of(wi), mi.BSDFContext()
-    u1, u2 = mi.Float(rng.random(n).astype(np.float32)), mi.Point2f(*rng.random((2, n)).astype(np.float32))
-    wo = mi.Vector3f(*wo.T.astype(np.float32))
-    half = mi.Bool(np.arange(n) % 2 == 0)
-    got = [*bsdf.eval_pdf(ctx, si, wo, half), *bsdf.sample(ctx, si, u1, u2)]
+
+    def pair(b, si):
+        (val, pdf), (bs, weight) = b.eval_pdf(ctx, si, wo, half), b.sample(ctx, si, u1, u2)
+        return [val, pdf, bs.wo, bs.pdf, weight]
+
+    def traced(fn):
+        """fn()'s arrays, computed in the body of a one-iteration symbolic loop."""
+        init = [dr.zeros(t, n) for t in (mi.Color3f, mi.Float, mi.Vector3f, mi.Float, mi.Color3f)]
+        with dr.scoped_set_flag(dr.JitFlag.OptimizeLoops, False):        # the body traced once
+            _, out = dr.while_loop((dr.zeros(mi.UInt32, n), init), lambda i, _: i < 1,
+                                   lambda i, _: (i + 1, fn()))
+        return [np.asarray(x.numpy()) for x in out]
+
+    got = traced(lambda: pair(bsdf, si_of(wi)))
     assert walks.count(True) == 1
-    want = [*fresh.eval_pdf(ctx, si_of(wi), wo, half), *fresh.sample(ctx, si_of(wi), u1, u2)]
-    for g, w in zip([got[0], got[1], got[2].wo, got[2].pdf, got[3]], [want[0], want[1], want[2].wo, want[2].pdf, want[3]]):
-        assert np.array_equal(np.asarray(g.numpy()), np.asarray(w.numpy()))
-    assert np.asarray(got[1].numpy())[1::2].max() == 0 and np.asarray(got[2].pdf.numpy()).min() > 0
-    other, before = si_of(wi[::-1].copy()), walks.count(True)
-    val = bsdf.eval(ctx, other, wo)
-    assert walks.count(True) == before + 1
-    assert np.array_equal(np.asarray(val.numpy()), np.asarray(fresh.eval(ctx, si_of(wi[::-1].copy()), wo).numpy()))
+    want = [np.asarray(x.numpy()) for x in pair(fresh, si_of(wi))]
+    assert walks.count(True) == 3                # evaluated: eval_pdf and sample each look up
+    for g, w in zip(got, want):
+        assert np.array_equal(g, w)
+    assert got[1][1::2].max() == 0 and got[3].min() > 0
+    flipped = traced(lambda: [*pair(bsdf, si_of(wi))[:2], *pair(bsdf, si_of(wi[::-1].copy()))[2:]])
+    assert walks.count(True) == 5
+    want = [*pair(fresh, si_of(wi))[:2], *pair(fresh, si_of(wi[::-1].copy()))[2:]]
+    for g, w in zip(flipped, want):
+        assert np.array_equal(g, np.asarray(w.numpy()))
 
 
 def test_traverse_update_and_gradient(mi, cloth_btfz):
