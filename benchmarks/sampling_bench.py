@@ -138,9 +138,10 @@ def main():
             f"light + dim environment map) at {a.res}², texture tiles {a.tiles}, path tracer depth 3, sample files "
             f"{a.material_res}²; relative RMSE against a {a.ref_spp}-spp reference, mean of {a.seeds} renders; "
             "equal time: the data-driven sampler at the spp that costs what the cosine sampler's "
-            f"{a.spp} spp cost (median of 7 warm timings, interleaved). The path tracer samples one emitter per "
-            "vertex; the scene gives the sun 256 of 257 emitter samples (`sun_weight`; 16 of 17 before), as "
-            "the sky is also reached by BSDF samples. With Mitsuba's uniform choice (`-D sun_weight=1`), the choice itself "
+            f"{a.spp} spp cost (median of 7 warm timings, interleaved). The path tracer samples one "
+            "emitter per vertex; the scene gives the sun 256 of 257 emitter samples (`sun_weight`; 16 of 17 "
+            "before), as the sky is also reached by BSDF samples. With Mitsuba's uniform choice "
+            "(`-D sun_weight=1`), the choice itself "
             f"carries {' and '.join(split)} of the cosine sampler's squared error at {a.spp} spp (that "
             "scene's minus the sun's and the sky's alone), which no BSDF sampler reaches.\n\n"
             + table(rows, [("scene", "scene", "s"), ("material", "material", "s"), ("sampling", "sampling", "s"),

@@ -76,7 +76,8 @@ def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
         uv_of = None
         if mode == "packed" and p.parallax_height is not None:
             uv_of = parallax_uv(p.parallax_height, p.view_dirs, uv, wi)
-        assert np.allclose(got, importance.reference_pdf(tables, uv, vi, vw, wo, uv_of=uv_of), rtol=1e-4, atol=1e-7), name
+        ref = importance.reference_pdf(tables, uv, vi, vw, wo, uv_of=uv_of)
+        assert np.allclose(got, ref, rtol=1e-4, atol=1e-7), name
         s1 = mi.Float(rng.random(n).astype(np.float32))
         s2 = mi.Point2f(*rng.random((2, n)).astype(np.float32))
         bs, w = bsdf.sample(ctx, si, s1, s2)
