@@ -47,8 +47,10 @@ if kind == "principled":
     to_uv = re.search(r'<transform name="to_uv">.*?</transform>', block.group(1), re.S)
     tex = ('<texture type="bitmap" name="base_color"><string name="filename" value="%s"/>'
            '<boolean name="raw" value="true"/>%s</texture>' % (tmp / "albedo.exr", to_uv.group(0) if to_uv else ""))
-    text = text[:block.start()] + '<bsdf type="principled">' + tex + '<float name="roughness" value="0.6"/></bsdf>' \\
-        + text[block.end():]
+    principled = '<bsdf type="principled">' + tex + '<float name="roughness" value="0.6"/></bsdf>'
+    if re.search(r'<boolean name="twosided" value="true"/>', block.group(1)):
+        principled = '<bsdf type="twosided">' + principled + '</bsdf>'     # what principled needs for both sides
+    text = text[:block.start()] + principled + text[block.end():]
     (tmp / scene_path.name).write_text(text)
     mi.file_resolver().prepend(str(scene_path.parent))
     del params["btf"]

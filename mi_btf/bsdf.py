@@ -161,6 +161,7 @@ def _make_class():
             if self.sampling not in ("data", "cosine"):
                 raise ValueError(f"btf: sampling must be 'data' or 'cosine', not {self.sampling!r}")
             self.precision = props.get("precision", "auto")
+            self.twosided = bool(props.get("twosided", False))
             requested = props.get("components", -1)       # raw mode: always all the data
             height_from = props.get("height_from", "")
             if fname is not None and height_from:
@@ -192,6 +193,8 @@ def _make_class():
             self.glossiness = gloss
             self._lobe = mi.BSDFFlags.GlossyReflection if gloss > GLOSSY_PEAK else mi.BSDFFlags.DiffuseReflection
             flags = self._lobe | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
+            if self.twosided:
+                flags = flags | mi.BSDFFlags.BackSide
             self.m_components = [flags]
             self.m_flags = flags
             self._memo = []             # [(variable indices, their arrays, view)], newest first: see _view()
@@ -239,8 +242,12 @@ def _make_class():
             for hit in self._memo:
                 if hit[0] == ids:
                     return hit[2]
-            wv = self._texture_frame(si.wi)
-            up = mi.Bool(si.wi.z > 0)
+            wi, flip = si.wi, mi.Bool(False)
+            if self.twosided:                   # the back side as the front, mirrored through the surface
+                flip = si.wi.z < 0
+                wi = mi.Vector3f(si.wi.x, si.wi.y, dr.abs(si.wi.z))
+            wv = self._texture_frame(wi)
+            up = mi.Bool(wi.z > 0)
             tab = self.raw.view if self.raw is not None else self._view_tab
             uv = self._uv(si)
             look = drdecode.lookup(tab, wv, up)
@@ -249,13 +256,19 @@ def _make_class():
                 par = self.raw.parallax if self.raw is not None else self._parallax
                 uv_of = drdecode.vertex_uv(par, uv, wv, up)
                 kappa = [importance.label(self._imp, uv_of(v), up) for v in look[0]]
-            view = (wv, look, up, uv, kappa)
+            view = (wv, look, up, uv, kappa, flip)
             if ids is not None:
                 self._memo = [(ids, key, view)] + self._memo[:MEMO - 1]
             return view
 
+        @staticmethod
+        def _mirrored(wo, flip):
+            """wo mirrored through the surface where `flip` (a back-side query of a two-sided BSDF)."""
+            return mi.Vector3f(wo.x, wo.y, dr.select(flip, -wo.z, wo.z))
+
         def _value(self, si, wo, active, view):
-            wv, look, up, uv, _ = view
+            wv, look, up, uv, _, flip = view
+            wo = self._mirrored(wo, flip) if self.twosided else wo
             wl = self._texture_frame(wo)
             active = active & up & (wo.z > 0)
             if self.raw is not None:
@@ -271,7 +284,8 @@ def _make_class():
 
         def _pdf(self, si, wo, active, view):
             """The sampling density of wo (lanes outside `active` and below the horizon give 0)."""
-            _, (vi, wvt), up, _, kappa = view
+            _, (vi, wvt), up, _, kappa, flip = view
+            wo = self._mirrored(wo, flip) if self.twosided else wo
             ok = active & up & (wo.z > 0)
             if self.sampling == "cosine":
                 return dr.select(ok, mi.warp.square_to_cosine_hemisphere_pdf(wo), 0.0)
@@ -289,12 +303,14 @@ def _make_class():
 
         def sample(self, ctx, si, sample1, sample2, active=True):
             view = self._view(si)
-            _, (vi, wvt), up, _, kappa = view
+            _, (vi, wvt), up, _, kappa, flip = view
             active = active & up
             if self.sampling == "cosine":
                 wo = mi.warp.square_to_cosine_hemisphere(sample2)
             else:
                 wo = self._from_texture_frame(importance.sample(self._imp, kappa, vi, wvt, sample1, sample2, active))
+            if self.twosided:
+                wo = self._mirrored(wo, flip)
             pdf = self._pdf(si, wo, active, view)
             active = active & (pdf > 0)
             bs = dr.zeros(mi.BSDFSample3f)
@@ -329,7 +345,7 @@ def _make_class():
 
         def to_string(self):
             src = f"raw={self.path!r}" if self.raw is not None else f"filename={self.path!r}, components={self.components}"
-            return f"BTF[{src}, filter={self.filter!r}, sampling={self.sampling!r}]"
+            return f"BTF[{src}, filter={self.filter!r}, sampling={self.sampling!r}, twosided={self.twosided}]"
 
     return BTFBSDF
 

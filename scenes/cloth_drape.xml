@@ -40,13 +40,14 @@
     <shape type="ply" id="cloth">
         <string name="filename" value="meshes/cloth.ply"/>
         <boolean name="face_normals" value="false"/>
-        <bsdf type="twosided">
-            <bsdf type="btf">
-                <string name="filename" value="$btf"/>
-                <string name="sampling" value="$sampling"/>
-                <string name="height_from" value="$height_from"/>
-                <transform name="to_uv"><scale value="$tiles"/></transform>
-            </bsdf>
+        <!-- both sides of the cloth: the btf's own option decodes once per query (Mitsuba's
+             twosided wrapper would run the whole BSDF for each side, docs/format.md §4) -->
+        <bsdf type="btf">
+            <string name="filename" value="$btf"/>
+            <string name="sampling" value="$sampling"/>
+            <string name="height_from" value="$height_from"/>
+            <boolean name="twosided" value="true"/>
+            <transform name="to_uv"><scale value="$tiles"/></transform>
         </bsdf>
     </shape>
     <shape type="sphere">

@@ -264,6 +264,38 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
         assert np.array_equal(g, np.asarray(w.numpy()))
 
 
+def test_twosided_option_equals_the_twosided_wrapper(mi, cloth_btfz):
+    """<boolean name="twosided" value="true"/> gives what Mitsuba's twosided BSDF around
+    the one-sided btf gives (eval, pdf, sample) for queries from both sides, and flags both sides."""
+    import drjit as dr
+    own = _scene_bsdf(mi, filename=str(cloth_btfz), twosided=True)
+    scene = mi.load_dict({"type": "scene", "plane": {"type": "rectangle", "bsdf": {
+        "type": "twosided", "inner": {"type": "btf", "filename": str(cloth_btfz)}}}})
+    wrapped = scene.shapes()[0].bsdf()
+    n = 1000
+    uv, wi, wo = random_queries(n, seed=14)
+    rng = np.random.default_rng(15)
+    sign = np.where(rng.random((2, n)) < 0.5, -1.0, 1.0)       # back-side views, lights on either side
+    wi[:, 2] *= sign[0]
+    wo[:, 2] *= sign[1]
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi, si.uv = mi.Vector3f(*wi.T.astype(np.float32)), mi.Point2f(*uv.T.astype(np.float32))
+    ctx = mi.BSDFContext()
+    wo_ = mi.Vector3f(*wo.T.astype(np.float32))
+    u1, u2 = mi.Float(rng.random(n).astype(np.float32)), mi.Point2f(*rng.random((2, n)).astype(np.float32))
+    arrays = lambda b: [b.eval(ctx, si, wo_), b.pdf(ctx, si, wo_), *b.eval_pdf(ctx, si, wo_),
+                        *(lambda bs, w: (bs.wo, bs.pdf, w))(*b.sample(ctx, si, u1, u2))]
+    got, want = ([np.asarray(x.numpy()) for x in arrays(b)] for b in (own, wrapped))
+    for g, w in zip(got, want):
+        assert np.allclose(g, w, rtol=1e-6, atol=1e-9)
+    back = wi[:, 2] < 0
+    val = got[0].max(axis=0)                                # (3, n) arrays
+    assert val[back & (wo[:, 2] < 0)].max() > 0 and val[back & (wo[:, 2] > 0)].max() == 0
+    assert got[4][2][back & (got[5] > 0)].max() < 0         # back-side samples leave below the surface
+    assert own.flags() & mi.BSDFFlags.BackSide and not _scene_bsdf(mi, filename=str(cloth_btfz)).flags() & \
+        mi.BSDFFlags.BackSide
+
+
 def test_traverse_update_and_gradient(mi, cloth_btfz):
     """scale, L and R are parameters: updating scale rescales eval, and the gradient of
     a loss w.r.t. L matches the finite difference (eval is linear in L)."""
