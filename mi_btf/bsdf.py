@@ -226,7 +226,8 @@ def _make_class():
         def _view(self, si):
             """What depends on the interaction alone, shared by the decode and the sampling
             density: (texture-frame view direction, its Hatka–Haindl lookup, the lanes with
-            a view above the surface, texel uv, each view vertex's texel cluster). Computed
+            a view above the surface, texel uv, each view vertex's texel cluster, the lanes
+            seen from below that a two-sided BSDF mirrors to the front). Computed
             once per interaction: the path tracer's eval_pdf() (emitter sample) and sample()
             (BSDF sample) of one bounce get the same `si`, and a walk (a loop) is never
             merged by value numbering, so a later call reuses an earlier one's variables
