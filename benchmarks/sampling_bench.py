@@ -6,9 +6,9 @@ emitter choice, with the sky alone and with the sun alone, and scenes/studio.xml
 under a softbox area light and a dim environment map), with the glossy sample materials
 (embossed, leather; every sample material in the first two scenes), path tracer depth 3,
 llvm or cuda; and the studio with the direct integrator on BSDF samples alone (no light
-sampling), which shows the sampler by itself, as for glossy indirect reflections. The path tracer samples one
-emitter per vertex; with sun and sky that choice is noise of its own, which no BSDF
-sampler reaches: the text gives its share of the cosine sampler's squared error under a
+sampling), which shows the sampler by itself, as for glossy indirect reflections. The path
+tracer samples one emitter per vertex; with sun and sky that choice is noise of its own,
+which no BSDF sampler reaches: the text gives its share of the cosine sampler's squared error under a
 uniform choice, that scene's minus the sun's and the sky's alone. The reference is a
 4 096-spp render (data-driven sampling; both samplers are unbiased). Relative RMSE
 ||img − ref|| / ||ref|| is the mean over ``--seeds`` renders. Equal time: the cosine
