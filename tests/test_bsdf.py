@@ -233,10 +233,7 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
     wo = mi.Vector3f(*wo.T.astype(np.float32))
     half = mi.Bool(np.arange(n) % 2 == 0)
 
-    def si_of(wi):
-        si = dr.zeros(mi.SurfaceInteraction3f, n)
-        si.wi, si.uv = mi.Vector3f(*wi.T.astype(np.float32)), mi.Point2f(*uv.T.astype(np.float32))
-        return si
+    si_of = lambda wi: local_si(wi, uv)          # new arrays on every call: a new interaction
 
     def pair(b, si):
         (val, pdf), (bs, weight) = b.eval_pdf(ctx, si, wo, half), b.sample(ctx, si, u1, u2)
@@ -267,7 +264,6 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
 def test_twosided_option_equals_the_twosided_wrapper(mi, cloth_btfz):
     """<boolean name="twosided" value="true"/> gives what Mitsuba's twosided BSDF around
     the one-sided btf gives (eval, pdf, sample) for queries from both sides, and flags both sides."""
-    import drjit as dr
     own = _scene_bsdf(mi, filename=str(cloth_btfz), twosided=True)
     scene = mi.load_dict({"type": "scene", "plane": {"type": "rectangle", "bsdf": {
         "type": "twosided", "inner": {"type": "btf", "filename": str(cloth_btfz)}}}})
@@ -278,9 +274,7 @@ def test_twosided_option_equals_the_twosided_wrapper(mi, cloth_btfz):
     sign = np.where(rng.random((2, n)) < 0.5, -1.0, 1.0)       # back-side views, lights on either side
     wi[:, 2] *= sign[0]
     wo[:, 2] *= sign[1]
-    si = dr.zeros(mi.SurfaceInteraction3f, n)
-    si.wi, si.uv = mi.Vector3f(*wi.T.astype(np.float32)), mi.Point2f(*uv.T.astype(np.float32))
-    ctx = mi.BSDFContext()
+    si, ctx = local_si(wi, uv), mi.BSDFContext()
     wo_ = mi.Vector3f(*wo.T.astype(np.float32))
     u1, u2 = mi.Float(rng.random(n).astype(np.float32)), mi.Point2f(*rng.random((2, n)).astype(np.float32))
     arrays = lambda b: [b.eval(ctx, si, wo_), b.pdf(ctx, si, wo_), *b.eval_pdf(ctx, si, wo_),
