@@ -14,6 +14,7 @@ from mi_btf.raw import COLOUR_SPACE, CONVENTION, FormatError, RawBTF, open_raw
 from .passes import Pass, Progress, ViewReader, lockstep, run, wave_views, waves
 from .pca import exact_job, passes, randomized_job
 from .quantize import QUANT_MODES, dequantize_layers, quantize_layers, quantize_r, quantize_step, seed_ranges, split_seed
+from . import rate as rate_mod
 from .rate import check_weighting
 from .report import prefix_sq_errors, summarize
 
@@ -101,10 +102,11 @@ class Subsets:
         self.lhat.append(dequantize_layers(q, rng, self.bits).T)        # (H·W, C+1) float32
 
 
-def report_kernel(a: np.ndarray, lhat: np.ndarray, gram: np.ndarray, v: int, r: np.ndarray):
+def report_kernel(a: np.ndarray, lhat: np.ndarray, gram: np.ndarray, v: int, r: np.ndarray, weight: float = 1.0):
     """Error-report share of view v's raw block a (H·W, Lt·3) against the decoded layers
     lhat (H·W, C+1) of its subset and its weights r (C+1, Lt·3): (prefix squared errors,
-    Σ a², max a, v if a holds a non-finite value else a large number)."""
+    Σ a², max a, v if a holds a non-finite value else a large number, (weight · the whole
+    file's squared error, weight · Σ a²))."""
     x, a2 = np.zeros((len(r), len(r))), 0.0
     step = max(1, REPORT_BLOCK // (8 * a.shape[1]))                   # texels in float64 at once
     for t in range(0, len(a), step):
@@ -112,23 +114,25 @@ def report_kernel(a: np.ndarray, lhat: np.ndarray, gram: np.ndarray, v: int, r: 
         a2 += float(np.vdot(a64, a64))
         x += lhat[t:t + step].astype(np.float64).T @ (a64 @ r.T)
     bad = v if not math.isfinite(a2) and not np.all(np.isfinite(a)) else 1 << 62     # Σ a² is finite unless…
-    return prefix_sq_errors(None, None, r, gram, x=x, a2=a2), a2, float(a.max()), bad
+    sq = prefix_sq_errors(None, None, r, gram, x=x, a2=a2)
+    return sq, a2, float(a.max()), bad, np.array([weight * sq[-1], weight * a2])
 
 
 def report_add(x, y):
     """Combine two :func:`report_kernel` results."""
-    return x[0] + y[0], x[1] + y[1], max(x[2], y[2]), min(x[3], y[3])
+    return x[0] + y[0], x[1] + y[1], max(x[2], y[2]), min(x[3], y[3]), x[4] + y[4]
 
 
 def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = None, bits: int = 8,
                  method: str = "randomized", quant: str = "layer", power_iters: int = 2,
                  oversample: int = 8, seed: int = 0, version: int = packed.VERSION,
                  target_bytes: int | None = None, target_psnr: float | None = None, parallax=None,
-                 deflate: str = "best", weighting: str = "values", expect=None):
+                 deflate: str = "best", weighting: str = "values", expect=None, target_snr: float | None = None):
     """Job (:mod:`compress.passes`) of :func:`compress`: the PCA of every subset side by side,
     then the error report's pass; returns (tensors, metadata). expect(n): n more view reads
     to come than :func:`reads_of` counts (a rate control that raises its default cap)."""
-    rate = target_bytes is not None or target_psnr is not None
+    targets = {"target_bytes": target_bytes, "target_psnr": target_psnr, "target_snr": target_snr}
+    rate = any(t is not None for t in targets.values())
     grow = rate and components is None
     if components is None:
         components = RATE_COMPONENTS if rate else 8
@@ -138,11 +142,11 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     if version not in packed.VERSIONS:
         raise ValueError(f"format version must be one of {packed.VERSIONS}, not {version}")
     if rate and (version < 2 or quant != "layer"):
-        raise ValueError("--bytes and --psnr write version-2 files with quant 'layer'")
-    if target_bytes is not None and target_psnr is not None:
-        raise ValueError("give --bytes or --psnr, not both")
+        raise ValueError("--bytes, --psnr and --snr write version-2 files with quant 'layer'")
+    if sum(t is not None for t in targets.values()) > 1:
+        raise ValueError("give one of --bytes, --psnr and --snr")
     packed.check_deflate(deflate)
-    check_weighting(weighting, target_bytes)
+    check_weighting(weighting, target_bytes, target_snr)
     v_count, lt, h, w = raw.shape
     parallax = check_parallax(parallax, version, h, w)
     groups = view_subsets(v_count, subset_size)
@@ -167,9 +171,9 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
                 encoder=encoder, source=source, version=version, parallax=parallax, deflate=deflate)
     if rate:
         most = min(RATE_COMPONENTS_MAX, RATE_FACTOR_BYTES // (8 * h * w * len(groups)))
-        subs, first = _first_plan(raw, groups, pcas, bits, weighting, target_bytes, target_psnr)
+        subs, first = _first_plan(raw, groups, pcas, bits, weighting, targets)
         while grow and components < most:
-            full = _short_of_target(first, pcas, components, target_bytes, target_psnr)
+            full = _short_of_target(first, pcas, components, targets)
             if not full:
                 break
             components = min(2 * components, most)
@@ -177,15 +181,21 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
                 expect(sum(len(groups[s]) for s in full) * passes(method, power_iters))
             for s, pca in zip(full, (yield from pcas_of(full, components))):
                 pcas[s] = pca
-            subs, first = _first_plan(raw, groups, pcas, bits, weighting, target_bytes, target_psnr)
-        out = yield from _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting, components,
-                                          subs, first)
+            subs, first = _first_plan(raw, groups, pcas, bits, weighting, targets)
+        out = yield from _rate_controlled(raw, groups, pcas, info, targets, weighting, components, subs, first)
     else:
         out = Subsets(components, len(groups), h, w, v_count, lt, bits, quant, version)
         for s, (views, (mean, us, vt)) in enumerate(zip(groups, pcas)):
             out.store(s, views, mean, us, vt)
         info["components"] = components
-    sq, sum_sq, peak = yield from report_job(raw, groups, out)
+    weights = rate_mod.subset_weights(weighting, raw.view_dirs, groups)
+    sq, sum_sq, peak, (w_sq, w_sum_sq) = yield from report_job(raw, groups, out, weights)
+    if target_snr is not None:          # what the file reached, measured as the target is set
+        r = info["encoder"]["rate"]
+        _, noise = signal_noise(raw, groups, pcas, weights)
+        fitted = rate_mod.fitted_noise(noise, h * w, [len(g) * lt * 3 for g in groups], r["subset_components"])
+        r["snr_db"] = rate_mod.snr_of(w_sq, w_sum_sq, r["noise"], fitted)
+        r["snr_db"] = None if math.isinf(r["snr_db"]) else r["snr_db"]
     return assemble(out, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak, info)
 
 
@@ -194,48 +204,78 @@ RATE_COMPONENTS_MAX = 192      #: the most the rate control raises that default 
 RATE_FACTOR_BYTES = 4 << 30    #: and no higher than the subsets' factors U (float64, H·W × C each) fit in
 
 
-def _first_plan(raw, groups, pcas, bits: int, weighting: str, target_bytes, target_psnr):
-    """(([rate.Subset] of the PCAs `pcas` of the subsets `groups`, values in the BTF, peak),
-    the plan (:func:`compress.rate.plan`) of those subsets for the target by the entropy
-    estimate alone)."""
+def signal_noise(raw: RawBTF, groups, pcas, weights) -> tuple[float, np.ndarray]:
+    """(Σ_s w_s ‖A_s‖², (S,) w_s Σ_{v ∈ s} noise_v): the raw's weighted signal energy, from
+    each subset's centred energy E_s and texel means m_s (‖A_s‖² = E_s + n_s ‖m_s‖², n_s its
+    columns), and each subset's weighted noise energy (:attr:`mi_btf.raw.RawBTF.noise`; 0
+    where the raw does not know it)."""
+    lt = raw.shape[1]
+    noise = raw.noise
+    signal = sum(wt * (energy + len(views) * lt * 3 * float(np.dot(m, m)))
+                 for views, (m, _, _, (energy, _)), wt in zip(groups, pcas, weights))
+    per = (np.zeros(len(groups)) if noise is None
+           else np.array([wt * noise[views].sum() for views, wt in zip(groups, weights)]))
+    return float(signal), per
+
+
+def _first_plan(raw, groups, pcas, bits: int, weighting: str, targets: dict):
+    """(([rate.Subset] of the PCAs `pcas` of the subsets `groups`, values in the BTF, peak,
+    the other arguments of :func:`compress.rate.plan`), the plan of those subsets for the
+    `targets` by the entropy estimate alone)."""
     from . import rate
     v_count, lt, h, w = raw.shape
     weights = rate.subset_weights(weighting, raw.view_dirs, groups)
     subs = [rate.Subset(views, m, us, vt, energy, lt, bits, wt, (h, w))
             for views, (m, us, vt, (energy, _)), wt in zip(groups, pcas, weights)]
-    subsets = (subs, v_count * lt * h * w * 3, max(p for *_, (_, p) in pcas))     # rate.plan's order
-    return subsets, rate.plan(*subsets, 0, target_bytes=target_bytes, target_psnr=target_psnr)
+    signal, noise = signal_noise(raw, groups, pcas, weights)
+    subsets = (subs, v_count * lt * h * w * 3, max(p for *_, (_, p) in pcas),     # rate.plan's order
+               {**targets, "signal": signal, "noise": noise})
+    return subsets, _plan(subsets, 0)
 
 
-def _short_of_target(p: dict, pcas, cap: int, target_bytes, target_psnr) -> list[int]:
+def _plan(subsets, fixed: int) -> dict:
+    from . import rate
+    subs, count, peak, kw = subsets
+    return rate.plan(subs, count, peak, fixed, **kw)
+
+
+def _short_of_target(p: dict, pcas, cap: int, targets: dict) -> list[int]:
     """The subsets that hold all `cap` components their PCA could give in the plan `p`
     (:func:`_first_plan`) where it falls short of its target (predicts fewer than BYTES_FILL
-    of the bytes, or a lower PSNR); [] where the plan meets it or no subset is at the cap."""
+    of the bytes, or a lower PSNR or SNR); [] where the plan meets it or no subset is at the cap."""
     from . import rate
-    met = (p["bytes"] >= rate.BYTES_FILL * target_bytes if target_bytes is not None
-           else p["psnr"] >= target_psnr + rate.PSNR_MARGIN)
+    if targets["target_bytes"] is not None:
+        met = p["bytes"] >= rate.BYTES_FILL * targets["target_bytes"]
+    elif targets["target_psnr"] is not None:
+        met = p["psnr"] >= targets["target_psnr"] + rate.PSNR_MARGIN
+    else:
+        met = p["snr"] >= targets["target_snr"] + rate.PSNR_MARGIN
     if met:
         return []
     return [s for s, (k, (_, us, _, _)) in enumerate(zip(p["ks"], pcas)) if k >= cap and us.shape[1] >= cap]
 
 
-def report_job(raw: RawBTF, groups, out: Subsets):
+def report_job(raw: RawBTF, groups, out: Subsets, weights=None):
     """Job of the error report: decode what the file holds (quantized L, R as the readers see
-    it) against the raw data; returns (prefix squared errors, Σ x², peak)."""
+    it) against the raw data; returns (prefix squared errors, Σ x², peak, (Σ w e², Σ w x²)
+    of the whole file with each subset's values weighted by its entry of `weights`, 1 if
+    None)."""
     v_count, lt = raw.shape[:2]
     c1, R, lhat = out.c1, out.R, out.lhat
+    weights = np.ones(len(groups)) if weights is None else weights
     grams = [x.astype(np.float64).T @ x.astype(np.float64) for x in lhat]
     parts = yield [Pass(ViewReader(raw), [int(v) for v in views], report_kernel, shared=(lhat[s], grams[s]),
-                        per=[(int(v), np.asarray(R[:, v], np.float64).reshape(c1, lt * 3)) for v in views],
+                        per=[(int(v), np.asarray(R[:, v], np.float64).reshape(c1, lt * 3), float(weights[s]))
+                             for v in views],
                         reduce=report_add)
                    for s, views in enumerate(groups)]
-    sq, sum_sq, peak, bad = functools.reduce(report_add, parts)
+    sq, sum_sq, peak, bad, weighted = functools.reduce(report_add, parts)
     if bad < v_count:
         raise FormatError(raw.path / "values" if raw.path else "raw BTF", f"view {bad} has non-finite values")
-    return sq, sum_sq, max(peak, 0.0)
+    return sq, sum_sq, max(peak, 0.0), tuple(weighted)
 
 
-def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighting, cap: int, subsets, first):
+def _rate_controlled(raw, groups, pcas, info, targets: dict, weighting, cap: int, subsets, first):
     """Subsets filled as :func:`compress.rate.plan` chooses for the target, with the byte
     estimate corrected (up to six plans, the first `first` of `subsets`, both from
     :func:`_first_plan`) by the size the coded file actually has; the largest file within
@@ -244,19 +284,21 @@ def _rate_controlled(raw, groups, pcas, info, target_bytes, target_psnr, weighti
     from . import rate
     v_count, lt, h, w = raw.shape
     bits = info["bits"]
+    target_bytes = targets["target_bytes"]
     fixed, best = 0, None
     for attempt in range(6):
-        p = first if attempt == 0 else rate.plan(*subsets, fixed, target_bytes=target_bytes,
-                                                   target_psnr=target_psnr)
+        p = first if attempt == 0 else _plan(subsets, fixed)
         c = max(p["ks"])
         out = Subsets(c, len(groups), h, w, v_count, lt, bits, "layer", 2, step=np.array(p["steps"]))
         for s, (views, (mean, us, vt, _)) in enumerate(zip(groups, pcas)):
             k = p["ks"][s]
             out.store(s, views, mean, us[:, :k], vt[:k])
         chosen = {"components": c, "encoder": {**info["encoder"], "rate": {
-            "step": p["step"], "lambda": p["lambda"], "target_bytes": target_bytes, "target_psnr": target_psnr,
-            "r_scale": rate.R_SCALE, "subset_components": [int(k) for k in p["ks"]], "weighting": weighting,
-            "cap": int(cap)}}}
+            "step": p["step"], "lambda": p["lambda"], "target_bytes": target_bytes,
+            "target_psnr": targets["target_psnr"], "r_scale": rate.R_SCALE,
+            "subset_components": [int(k) for k in p["ks"]], "weighting": weighting, "cap": int(cap),
+            **({"target_snr": targets["target_snr"], "noise": float(subsets[3]["noise"].sum())}
+               if targets["target_snr"] is not None else {})}}}
         if target_bytes is None:
             best = (out, chosen)
             break
@@ -304,7 +346,7 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
              method: str = "randomized", quant: str = "layer", power_iters: int = 2,
              oversample: int = 8, seed: int = 0, progress: bool = True, version: int = packed.VERSION,
              target_bytes: int | None = None, target_psnr: float | None = None, parallax=None,
-             deflate: str = "best", weighting: str = "values"):
+             deflate: str = "best", weighting: str = "values", target_snr: float | None = None):
     """Compress an opened raw BTF. Returns (tensors, metadata) for :func:`packed.write_packed`.
 
     subset_size: views per PCA (1 .. V; V = all views at once).
@@ -314,12 +356,13 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     'exact' (full SVD of the whole subset matrix, as the seed).
     quant: 'layer' (per-layer ranges) or 'seed' (the thesis' fixed ×10 scheme).
     version: packed format version written (2: deflate-coded, 8-bit R; 1: as mi-btf 0.1).
-    target_bytes / target_psnr: rate control (:mod:`compress.rate`): the step and the
-    component count of every subset chosen for at most this many file bytes, or at
-    least this PSNR (dB).
-    weighting: what a byte target minimises (:data:`compress.rate.WEIGHTINGS`): ``values``,
-    the squared error of every measured value alike (the PSNR against the raw), or
-    ``views``, each view's by cos θ_view, its share of a rendered surface.
+    target_bytes / target_psnr / target_snr: rate control (:mod:`compress.rate`): the step
+    and the component count of every subset chosen for at most this many file bytes, or at
+    least this PSNR (dB), or at least this SNR (dB, :func:`compress.rate.snr_of`: against
+    the raw's signal, its own noise, where ``btf.json`` records it, not counted as error).
+    weighting: what a byte or SNR target weighs (:data:`compress.rate.WEIGHTINGS`):
+    ``values``, the squared error of every measured value alike (the PSNR against the raw),
+    or ``views``, each view's by cos θ_view, its share of a rendered surface.
     parallax: True to estimate the tile's height from the compressed factors
     (:func:`compress.parallax.estimate_height`), or an (H, W) height map (tile widths, e.g. a
     measured one) to store as it is, so that decoders correct the parallax between the views
@@ -331,7 +374,8 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     """
     with Progress(reads_of(raw, method, power_iters), "compress", progress) as bar:
         job = compress_job(raw, subset_size, components, bits, method, quant, power_iters, oversample, seed,
-                           version, target_bytes, target_psnr, parallax, deflate, weighting, expect=bar.expect)
+                           version, target_bytes, target_psnr, parallax, deflate, weighting, expect=bar.expect,
+                           target_snr=target_snr)
         return run(job, bar)
 
 
@@ -494,14 +538,16 @@ def file_job(src, tmp_dir, expect, subset_size=3, **kw):
     import shutil
     import tempfile
     kind = input_kind(src)
-    check_weighting(kw.get("weighting", "values"), kw.get("target_bytes"))
+    if kw.pop("snr_default", False) and kind == "dfmf":     # the default target: a DFMF file keeps its fixed C
+        kw.update(target_snr=None, weighting="values")
+    check_weighting(kw.get("weighting", "values"), kw.get("target_bytes"), kw.get("target_snr"))
     if kind == "dfmf":
         from mi_btf.formats.bonn_btf import read_header
         n_views = len(read_header(src)["views"])
         size = _subset_size(src, subset_size, n_views)
-        if kw.get("target_bytes") is not None or kw.get("target_psnr") is not None:
-            raise ValueError(f"{src}: --bytes and --psnr need a raw BTF; a DFMF file converts from its factors "
-                             "at a fixed --components (or import it with 'mi-btf import' first)")
+        if any(kw.get(t) is not None for t in ("target_bytes", "target_psnr", "target_snr")):
+            raise ValueError(f"{src}: --bytes, --psnr and --snr need a raw BTF; a DFMF file converts from its "
+                             "factors at a fixed --components (or import it with 'mi-btf import' first)")
         expect(n_views)
         opts = {k: v for k, v in kw.items() if k in DFMF_OPTIONS}
         [[out]] = yield [Pass(None, [0], _dfmf_kernel, shared=(str(src), {**opts, "subset_size": size}),

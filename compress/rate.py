@@ -43,6 +43,7 @@ from .quantize import quantize_r, quantize_step
 
 WEIGHTINGS = ("values", "views")      #: every measured value counts alike, or each view by cos θ_view (module doc)
 
+DEFAULT_SNR = 20.0               #: dB: ``mi-btf compress``'s target without -C, --bytes or --psnr (module doc)
 R_SCALE = 5.0                    #: R step = R_SCALE · Δ / σ_j (measured on cloth and stone: 5 beats 1, 2, 4, 8 and 63 fixed levels)
 STREAM_OVERHEAD = 24             #: bytes a zlib stream adds (header, checksum, block headers), about
 STEPS_PER_OCTAVE = 4
@@ -72,11 +73,11 @@ def _known_weighting(weighting: str) -> str:
     return weighting
 
 
-def check_weighting(weighting: str, target_bytes) -> str:
+def check_weighting(weighting: str, target_bytes, target_snr=None) -> str:
     """`weighting` if it is one of :data:`WEIGHTINGS` and, unless ``values``, comes with a
-    byte target; else ValueError."""
-    if _known_weighting(weighting) != "values" and target_bytes is None:
-        raise ValueError(f"--weight {weighting} applies to a byte target (--bytes)")
+    byte or SNR target; else ValueError."""
+    if _known_weighting(weighting) != "values" and target_bytes is None and target_snr is None:
+        raise ValueError(f"--weight {weighting} applies to a byte or SNR target (--bytes, --snr)")
     return weighting
 
 
@@ -207,16 +208,23 @@ def _padded(rows, fill: float) -> np.ndarray:
     return out
 
 
-def _scan(steps, wavelet, subsets, count, peak, fixed_bytes, target_bytes, target_psnr):
-    """The best (key, Δ, (λ, ks, bytes, psnr)) over the layer steps `steps` (Δ) for the
-    target, λ bisected at each; None where nothing fits. wavelet: layer costs with 5/3
-    coefficients where they are smaller (:meth:`Subset.at_step`)."""
+def _scan(steps, wavelet, subsets, quality, fixed_bytes, target_bytes, target_psnr, penalties=None):
+    """The best (key, Δ, (λ, ks, bytes, dB)) over the layer steps `steps` (Δ) for the
+    target, λ bisected at each; None where nothing fits. quality(sse, ks): the dB a weighted
+    SSE at k_s components gives, which `target_psnr` bounds (a PSNR or an SNR, :func:`plan`).
+    penalties: per subset, (1 + K,) what each component costs the error against the
+    noise-free values besides its gain (:func:`noise_penalties`); with them, a component is
+    kept only where its gain exceeds it (λ ≥ 0). wavelet: layer costs with 5/3 coefficients
+    where they are smaller (:meth:`Subset.at_step`)."""
     best = None
     for step in steps:
         costs, noises = zip(*(s.at_step(step * s.step_scale, wavelet) for s in subsets))
         gains = [s.weight * (s.sigma2 - nz) for s, nz in zip(subsets, noises)]
+        if penalties is not None:
+            gains = [g - pen[:len(g)] for g, pen in zip(gains, penalties)]
         ratios = np.concatenate([g[1:] / np.maximum(c[1:], 1e-9) for g, c in zip(gains, costs)])
-        lo, hi = -1.0, float(ratios.max(initial=0.0)) + 1.0       # λ = lo keeps every component, hi none
+        lo = -1.0 if penalties is None else 0.0
+        hi = float(ratios.max(initial=0.0)) + 1.0                 # λ = lo keeps every component, hi none
         # (S, 1 + K_max) tables, padded: a missing component has gain −∞ and is never kept;
         # cumulative sums give each subset's bytes and SSE at k_s components in one gather
         cost, gain = _padded(costs, 1.0), _padded(gains, -np.inf)
@@ -232,8 +240,7 @@ def _scan(steps, wavelet, subsets, count, peak, fixed_bytes, target_bytes, targe
             ks = (gain[:, 1:] >= lam * cost[:, 1:]).sum(axis=1)
             nbytes = cum_bytes[rows, ks].sum() + STREAM_OVERHEAD * 2 * (int(ks.max()) + 1)
             sse = max(float((energy - weight * cum_kept[rows, ks]).sum()), 0.0)
-            psnr = 20 * math.log10(peak / math.sqrt(sse / count)) if sse > 0 and peak > 0 else math.inf
-            return [int(k) for k in ks], float(nbytes) + fixed_bytes, psnr
+            return [int(k) for k in ks], float(nbytes) + fixed_bytes, quality(sse, ks)
 
         def fits(r):
             return r[1] <= target_bytes if target_bytes is not None else r[2] >= target_psnr
@@ -262,32 +269,92 @@ def _scan(steps, wavelet, subsets, count, peak, fixed_bytes, target_bytes, targe
     return best
 
 
+def psnr_of(sse: float, count: int, peak: float) -> float:
+    """20 log10(peak / √(sse / count)) dB; ∞ for an exact file."""
+    return 20 * math.log10(peak / math.sqrt(sse / count)) if sse > 0 and peak > 0 else math.inf
+
+
+def fitted_noise(noise, n: int, cols, ks) -> float:
+    r"""The share of a raw's noise that a file with k_s components per subset reproduces:
+
+    .. math::  F = \sum_s N_s \, \frac{n + k_s (n + m_s - k_s)}{n\, m_s},
+
+    N_s the subset's (weighted) noise energy, n its texels, m_s its columns: white noise puts
+    the same energy in every direction of the n m_s values, and the file's subset (its mean,
+    a multiple of one fixed column, and a rank-k_s part) spans n + k_s (n + m_s − k_s) of them.
+    0 without noise."""
+    noise = np.asarray(noise, np.float64)
+    if not noise.any():
+        return 0.0
+    ks, cols = np.asarray(ks, np.float64), np.asarray(cols, np.float64)
+    return float((noise * (n + ks * (n + cols - ks)) / (n * cols)).sum())
+
+
+def noise_penalties(noise, n: int, cols, k_max) -> list[np.ndarray]:
+    """Per subset, (1 + K_s,) 2 × the noise component j of the subset reproduces
+    (:func:`fitted_noise`: N_s (n + m_s − 2j + 1) / (n m_s) for j ≥ 1): its gain against the
+    raw counts that noise as signal, and against the noise-free values it is error instead."""
+    j = [np.arange(k + 1, dtype=np.float64) for k in k_max]
+    return [2 * nz * np.where(jj == 0, 0.0, n + m - 2 * jj + 1) / (n * m) for nz, m, jj in zip(noise, cols, j)]
+
+
+def snr_of(sse: float, signal: float, noise: float = 0.0, fitted: float = 0.0) -> float:
+    r"""The file's signal-to-error ratio against the raw's noise-free values, in dB:
+
+    .. math::  \mathrm{SNR} = 10 \log_{10} \frac{S - N}{\mathrm{SSE} - N + 2F},
+
+    SSE the (weighted) squared error against the raw, S the raw's Σ w x², N its own noise
+    energy Σ w E[n²] and F the part of it the file reproduces (:func:`fitted_noise`): against
+    the noise-free values the error is SSE less the noise the file leaves out (N − F) plus the
+    noise it keeps (F). With N = 0, 10 log10(S / SSE); ∞ for an exact file."""
+    err = sse - noise + 2 * fitted
+    return 10 * math.log10((signal - noise) / err) if err > 0 and signal > noise else math.inf
+
+
 def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, target_bytes: int | None = None,
-         target_psnr: float | None = None) -> dict:
-    """The step Δ and counts k_s for a target: at most `target_bytes` (best predicted PSNR)
-    or at least `target_psnr` dB (fewest predicted bytes). count: values in the BTF; peak:
-    its largest value; fixed_bytes: the file's bytes besides layers and weights. Each
-    subset's SSE counts with its `weight`, and its layers take the step Δ / √weight.
+         target_psnr: float | None = None, target_snr: float | None = None, signal: float = 0.0,
+         noise=0.0) -> dict:
+    """The step Δ and counts k_s for a target: at most `target_bytes` (best predicted PSNR),
+    at least `target_psnr` dB, or at least `target_snr` dB of :func:`snr_of` with the
+    raw's weighted `signal` Σ w x² and each subset's weighted `noise` energy N_s ((S,), or 0)
+    (fewest predicted bytes). count:
+    values in the BTF; peak: its largest value; fixed_bytes: the file's bytes besides layers
+    and weights. Each subset's SSE counts with its `weight`, and its layers take the step
+    Δ / √weight.
 
     The quarter-octave grid of Δ is scanned with plain layer costs first, then, with the 5/3
     wavelet's where it is cheaper, the octave either side of the best Δ found.
 
-    Returns {"step", "steps", "lambda", "ks", "bytes", "psnr"} (Δ, each subset's layer step,
-    predicted bytes and PSNR, the latter of the weighted SSE)."""
-    if (target_bytes is None) == (target_psnr is None):
-        raise ValueError("give exactly one of target_bytes and target_psnr")
-    if target_psnr is not None:
-        target_psnr += PSNR_MARGIN
+    Returns {"step", "steps", "lambda", "ks", "bytes", "psnr", "snr"} (Δ, each subset's layer
+    step, predicted bytes, PSNR and SNR (None without a `signal`), both of the weighted SSE)."""
+    if sum(t is not None for t in (target_bytes, target_psnr, target_snr)) != 1:
+        raise ValueError("give exactly one of target_bytes, target_psnr and target_snr")
+    if target_snr is not None and not signal > 0:
+        raise ValueError("an SNR target needs the raw's signal energy")
+    noise = np.broadcast_to(np.asarray(noise, np.float64), (len(subsets),))
+    total = float(noise.sum())
+    cols = [s.r_norm2[0] for s in subsets]
+    fit = lambda ks: fitted_noise(noise, subsets[0].n, cols, ks)          # noqa: E731
+    if target_snr is not None:
+        quality, target_db = (lambda sse, ks: snr_of(sse, signal, total, fit(ks))), target_snr + PSNR_MARGIN
+    else:
+        quality = lambda sse, ks: psnr_of(sse, count, peak)               # noqa: E731
+        target_db = None if target_psnr is None else target_psnr + PSNR_MARGIN
     spread = max(float(np.abs(s.layers).max()) for s in subsets) or 1.0
     steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
-    args = (subsets, count, peak, fixed_bytes, target_bytes, target_psnr)
-    best = _scan(steps, False, *args)                    # plain costs: cheap, to find the octave
+    args = (subsets, quality, fixed_bytes, target_bytes, target_db)
+    pens = (noise_penalties(noise, subsets[0].n, cols, [len(s.sigma2) - 1 for s in subsets])
+            if target_snr is not None and total > 0 else None)
+    best = _scan(steps, False, *args, penalties=pens)    # plain costs: cheap, to find the octave
     if best is not None:
         i = steps.index(best[1])
         steps = steps[max(i - STEPS_PER_OCTAVE, 0):i + STEPS_PER_OCTAVE + 1]
-    best = _scan(steps, True, *args) or best
+    best = _scan(steps, True, *args, penalties=pens) or best
     if best is None:
         raise ValueError(f"no configuration fits in {target_bytes} bytes: the mean layers alone need more")
-    _, step, (lam, ks, nbytes, psnr) = best
+    _, step, (lam, ks, nbytes, _) = best
+    sse = sum(s.weight * (s.energy - float((s.sigma2[:k + 1] - s.at_step(step * s.step_scale)[1][:k + 1]).sum()))
+              for s, k in zip(subsets, ks))                       # as _scan's at(λ) predicts it
     return {"step": step, "steps": [step * s.step_scale for s in subsets], "lambda": lam, "ks": ks,
-            "bytes": int(nbytes), "psnr": psnr}
+            "bytes": int(nbytes), "psnr": psnr_of(max(sse, 0.0), count, peak),
+            "snr": snr_of(max(sse, 0.0), signal, total, fit(ks)) if signal > 0 else None}

@@ -82,7 +82,7 @@ def target_note(meta: dict, nbytes: int) -> str | None:
     None: a byte target of which less than :data:`compress.rate.BYTES_FILL` is used while
     some subset holds all the components the rate control could give it (``encoder.rate.cap``:
     ``-C``, or the default the encoder raised), or a PSNR target that the error report does
-    not reach."""
+    not reach, or an SNR target that ``encoder.rate.snr_db`` does not."""
     rate = (meta.get("encoder") or {}).get("rate")
     if not rate:
         return None
@@ -95,7 +95,10 @@ def target_note(meta: dict, nbytes: int) -> str | None:
         if nbytes >= BYTES_FILL * rate["target_bytes"] or not full:
             return None
         return f"--bytes {rate['target_bytes']}: {nbytes} bytes used, {limit}"
-    psnr = meta["error_report"]["psnr_db"]
-    if psnr is None or psnr >= rate["target_psnr"]:
+    if rate.get("target_snr") is not None:
+        got, target, flag = rate.get("snr_db"), rate["target_snr"], "--snr"
+    else:
+        got, target, flag = meta["error_report"]["psnr_db"], rate["target_psnr"], "--psnr"
+    if got is None or got >= target:
         return None
-    return f"--psnr {rate['target_psnr']:g} not reached: {psnr:.2f} dB" + (f"; {limit}" if full else "")
+    return f"{flag} {target:g} not reached: {got:.2f} dB" + (f"; {limit}" if full else "")

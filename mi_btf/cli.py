@@ -23,6 +23,19 @@ def _subset(text: str):
     return "all" if text == "all" else int_range(1, 1 << 16)(text)
 
 
+def _snr_target(a) -> dict:
+    """The SNR target and weighting of ``mi-btf compress`` options `a`: --snr as given, or,
+    with no target and no -C (and a file rate control can write), the default SNR target
+    (compress.rate.DEFAULT_SNR), which a DFMF input does without; --weight defaults to
+    ``views`` for an SNR target and ``values`` for the others."""
+    from compress.rate import DEFAULT_SNR
+    default = (a.snr is None and a.bytes is None and a.psnr is None and a.components is None
+               and a.format_version >= 2 and a.quant == "layer")
+    snr = DEFAULT_SNR if default else a.snr
+    weighting = a.weight or ("views" if snr is not None else "values")
+    return {"target_snr": snr, "weighting": weighting, "snr_default": default}
+
+
 def cmd_compress(a):
     import time
     from pathlib import Path
@@ -46,12 +59,17 @@ def cmd_compress(a):
                            subset_size=a.subset, components=a.components, bits=a.bits, method=a.method,
                            quant=a.quant, power_iters=a.power_iters, seed=a.seed, version=a.format_version,
                            target_bytes=a.bytes, target_psnr=a.psnr, parallax=a.parallax, deflate=a.deflate,
-                           weighting=a.weight)
+                           **_snr_target(a))
     wall = time.perf_counter() - t0
     for out, meta in zip(outputs, metas):
         size = os.path.getsize(out)
         print(f"wrote {out} ({size / 1e6:.3f} MB): {meta['subsets']} subsets of "
               f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L")
+        rate = meta["encoder"].get("rate") or {}
+        if rate.get("target_snr") is not None:
+            reached = "exact" if rate["snr_db"] is None else f"{rate['snr_db']:.2f} dB"
+            print(f"  SNR {reached} (target {rate['target_snr']:g} dB, --weight {rate['weighting']}"
+                  f"{', the raw' + chr(39) + 's noise not counted' if rate['noise'] > 0 else ''})")
         note = target_note(meta, size)
         if note:
             print(f"mi-btf: note: {out}: {note}", file=sys.stderr)
@@ -83,6 +101,11 @@ def cmd_info(a):
         print(format_report(rep))
 
 
+def _default_snr() -> float:
+    from compress.rate import DEFAULT_SNR
+    return DEFAULT_SNR
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="mi-btf", description=__doc__, formatter_class=HelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -111,8 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "threaded scheduler)")
     p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset (1 .. views), or 'all'")
     p.add_argument("--components", "-C", type=int_range(0, 4096), default=None,
-                   help="principal components per subset, 0 .. 4096 (default: 8; with --bytes or --psnr the "
-                        "most a subset may get, default 48, doubled up to 192 while the target needs more)")
+                   help="principal components per subset, 0 .. 4096 (without a target: no rate control, and "
+                        "with none of -C, --bytes, --psnr, --snr the default --snr target; with a target the "
+                        "most a subset may get, default 48, doubled up to 192 while the target needs more; a "
+                        "DFMF file and --format-version 1 take a fixed C, default 8)")
     target = p.add_mutually_exclusive_group()
     target.add_argument("--bytes", type=int_range(1024, 2 ** 50), metavar="N",
                         help="rate control: the component count of every subset and the quantization step "
@@ -121,10 +146,16 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--psnr", type=float_range(1.0, 200.0), metavar="DB",
                         help="rate control: the fewest bytes for at least this PSNR (dB, against the raw); "
                              "a note on stderr says when the file falls short of it")
-    p.add_argument("--weight", choices=("values", "views"), default="values",   # compress.rate.WEIGHTINGS
-                   help="what --bytes minimises: the squared error of every measured value alike (the PSNR "
-                        "against the raw), or each view's weighted by cos θ_view, its share of a rendered "
-                        "surface (better renders, a lower PSNR; docs/format.md §3.8)")
+    target.add_argument("--snr", type=float_range(1.0, 200.0), metavar="DB",
+                        help="rate control: the fewest bytes for at least this signal-to-error ratio (dB, "
+                             "against the raw's values, with each view weighted as --weight says and the "
+                             "raw's own noise, where its btf.json records it, not counted as error; "
+                             f"docs/format.md §3.8); the default target is --snr {_default_snr():g} --weight views")
+    p.add_argument("--weight", choices=("values", "views"), default=None,   # compress.rate.WEIGHTINGS
+                   help="what --bytes and --snr weigh: the squared error of every measured value alike (the "
+                        "PSNR against the raw), or each view's weighted by cos θ_view, its share of a rendered "
+                        "surface (better renders, a lower PSNR; docs/format.md §3.8); default: views for "
+                        "--snr, values for --bytes")
     p.add_argument("--format-version", type=int, choices=(1, 2), default=2,
                    help="packed format version to write: 2 (deflate-coded, 8-bit R, a preview layer) or 1 "
                         "(read by mi-btf 0.1)")

@@ -370,7 +370,9 @@ _RATE = {"step": _NUM, "lambda": _NUM_OR_NULL, "target_bytes": (lambda v: v is N
          "subset_components": (lambda v: isinstance(v, list) and all(is_int(x) and x >= 0 for x in v),
                                "a list of integers >= 0"),
          "weighting": (lambda v: v in ("values", "views"), "'values' or 'views'"),      # compress.rate.WEIGHTINGS
-         "cap": (lambda v: is_int(v) and 0 <= v <= 4096, "an integer in 0 .. 4096")}
+         "cap": (lambda v: is_int(v) and 0 <= v <= 4096, "an integer in 0 .. 4096"),
+         "target_snr": _NUM_OR_NULL, "snr_db": _NUM_OR_NULL,
+         "noise": (lambda v: _NUM[0](v) and v >= 0, "a number >= 0")}
 
 
 def _check_v2(name, meta: dict, c: int):

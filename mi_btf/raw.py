@@ -129,6 +129,14 @@ class RawBTF:
         v, l, h, w, _ = self.values.shape
         return v, l, h, w
 
+    @property
+    def noise(self) -> np.ndarray | None:
+        """(V,) float64 estimated noise energy of each view, Σ over its lights, texels and
+        channels of the expected squared error of a stored value (``btf.json`` field
+        ``noise``, docs/format.md §2), or None where the writer did not know it."""
+        nz = self.meta.get("noise")
+        return None if nz is None else np.asarray(nz["energy"], np.float64)
+
     def view_block(self, v: int) -> np.ndarray:
         """(H·W, Lt·3) float32: all lights of view v in the per-texel
         arrangement (columns ordered light-major, then RGB)."""
@@ -389,6 +397,17 @@ def _open_zarr(zpath: Path, shape: list):
         raise FormatError(meta_path, f"zarr cannot open it ({type(e).__name__}: {e})") from None
 
 
+def _check_noise(jpath, nz, v_count: int):
+    """The optional ``noise`` field of btf.json: {"energy": V numbers >= 0, "estimator": string}."""
+    energy = nz.get("energy") if isinstance(nz, dict) else None
+    if (not isinstance(nz, dict) or set(nz) - {"energy", "estimator"} or not isinstance(nz.get("estimator", ""), str)
+            or not isinstance(energy, list) or len(energy) != v_count
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0
+                       for x in energy)):
+        raise FormatError(jpath, f"field 'noise' must be {{\"energy\": [{v_count} numbers >= 0, one per view], "
+                                 f"\"estimator\": string}}; it is {json.dumps(nz)[:60]}")
+
+
 def open_raw(path, mmap: bool = True) -> RawBTF:
     """Open and validate a raw BTF folder; values are memory-mapped (``values.npy``) or
     read a chunk at a time (``values.zarr``), never loaded on opening."""
@@ -425,6 +444,8 @@ def open_raw(path, mmap: bool = True) -> RawBTF:
         ld = sampling.check_directions(doc.get("light_dirs"), "light_dirs")
     except (ValueError, TypeError) as e:
         raise FormatError(jpath, f"field {e}") from None
+    if "noise" in doc:
+        _check_noise(jpath, doc["noise"], len(vd))
     shape = doc.get("shape")
     if (not isinstance(shape, list) or len(shape) != 5 or not all(is_int(s) and s > 0 for s in shape)
             or shape[4] != 3 or shape[0] != len(vd) or shape[1] != len(ld) or max(shape[2:4]) > 1 << 15):

@@ -285,12 +285,12 @@ def test_targets_that_cannot_be_met_are_refused_word_for_word(low_rank_raw, tmp_
     btf = write_bonn_btf(low_rank_raw, tmp_path / "d.btf", components=2, progress=False)
     cases = [
         (lambda: compress_file(low_rank_raw, tmp_path / "x.btfz", target_bytes=10 ** 6, target_psnr=40,
-                               progress=False), "give --bytes or --psnr, not both"),
+                               progress=False), "give one of --bytes, --psnr and --snr"),
         (lambda: compress_file(low_rank_raw, tmp_path / "x.btfz", target_bytes=100, progress=False),
          "no configuration fits in 100 bytes: the mean layers alone need more"),
         (lambda: compress_files([btf], [tmp_path / "x.btfz"], target_psnr=40, progress=False),
-         f"{btf}: --bytes and --psnr need a raw BTF; a DFMF file converts from its factors at a fixed "
-         "--components (or import it with 'mi-btf import' first)"),
+         f"{btf}: --bytes, --psnr and --snr need a raw BTF; a DFMF file converts from its factors at a "
+         "fixed --components (or import it with 'mi-btf import' first)"),
         (lambda: compress_files([low_rank_raw], [tmp_path / "x.btfz"], subset_size=82, progress=False),
          f"--subset 82: {low_rank_raw} has only 81 views (use 1..81 or 'all')"),
         (lambda: compress_files([btf], [tmp_path / "x.btfz"], subset_size=90, progress=False),
@@ -299,9 +299,9 @@ def test_targets_that_cannot_be_met_are_refused_word_for_word(low_rank_raw, tmp_
     for kw, message in (({"method": "svd"}, "method must be one of ('randomized', 'exact'), not 'svd'"),
                         ({"version": 3}, "format version must be one of (1, 2), not 3"),
                         ({"version": 1, "target_bytes": 10 ** 5},
-                         "--bytes and --psnr write version-2 files with quant 'layer'"),
-                        ({"quant": "seed", "target_psnr": 30}, "--bytes and --psnr write version-2 files with quant "
-                                                               "'layer'")):
+                         "--bytes, --psnr and --snr write version-2 files with quant 'layer'"),
+                        ({"quant": "seed", "target_snr": 30}, "--bytes, --psnr and --snr write version-2 files with "
+                                                              "quant 'layer'")):
         cases.append((lambda kw=kw: compress_file(low_rank_raw, tmp_path / "x.btfz", progress=False, **kw), message))
     for call, message in cases:
         with pytest.raises(ValueError, match=exactly(message)):
@@ -450,12 +450,15 @@ def test_view_weighting_trades_grazing_views_for_the_rest(noisy_raw, tmp_path):
         assert np.any(sc == np.float32(step / np.sqrt(wts[s]) * 255)), (s, sc, step / np.sqrt(wts[s]) * 255)
 
 
-def test_view_weighting_needs_a_byte_target(noisy_raw, tmp_path, capsys):
-    """--weight views without --bytes, and an unknown weighting: one error each, nothing written."""
+def test_view_weighting_needs_a_byte_or_snr_target(noisy_raw, tmp_path, capsys):
+    """--weight views with neither --bytes nor --snr (here -C 8, which turns the default target
+    off), and an unknown weighting: one error each, nothing written."""
     from mi_btf.cli import main
-    assert main(["compress", str(noisy_raw), "-o", str(tmp_path / "a.btfz"), "--weight", "views", "-q"]) == 2
-    assert capsys.readouterr().err == "mi-btf: error: --weight views applies to a byte target (--bytes)\n"
-    for kw, message in (({"weighting": "views", "target_psnr": 30}, "--weight views applies to a byte target (--bytes)"),
+    assert main(["compress", str(noisy_raw), "-o", str(tmp_path / "a.btfz"), "--weight", "views", "-C", "8",
+                 "-q"]) == 2
+    assert capsys.readouterr().err == "mi-btf: error: --weight views applies to a byte or SNR target (--bytes, --snr)\n"
+    for kw, message in (({"weighting": "views", "target_psnr": 30},
+                         "--weight views applies to a byte or SNR target (--bytes, --snr)"),
                         ({"weighting": "lights", "target_bytes": 10 ** 5},
                          "weighting must be one of ('values', 'views'), not 'lights'")):
         with pytest.raises(ValueError, match=exactly(message)):
@@ -524,3 +527,146 @@ def test_default_cap_grows_while_the_target_needs_more(tmp_path, ubo, finished_b
     bars = [b for b in finished_bars if b[0] == "compress"]
     n = reads_of(raw) + 81 * passes("randomized", 2)                  # every subset again
     assert bars == [("compress", n, n)], finished_bars
+
+
+def _weighted_snr(path, raw_path, clean=None) -> float:
+    """10 log10(Σ w x² / Σ w (decode − x)²) over every value of the file at `path` against
+    the raw at `raw_path` (or, for the error, against the values `clean`), each view weighted
+    by its subset's mean cos θ_view over the mean over all views (docs/format.md §3.8): numpy,
+    the reference decoder's formula Σ_k L̂_k R_k."""
+    p = packed.read_packed(path)
+    raw = rawm.open_raw(raw_path)
+    lay, r = p.layers().astype(np.float64), np.asarray(p.R, np.float64)
+    cz = np.asarray(p.view_dirs, np.float64)[:, 2]
+    sub = np.asarray(p.view_subset)
+    w = np.array([cz[sub == sub[v]].mean() for v in range(len(cz))]) / cz.mean()
+    sig = err = 0.0
+    for v in range(len(cz)):
+        x = raw.view(v).astype(np.float64)
+        dec = np.einsum("khw,klc->lhwc", lay[:, sub[v]], r[:, v])
+        sig += w[v] * float((x ** 2).sum())
+        err += w[v] * float(((dec - (x if clean is None else clean[v])) ** 2).sum())
+    return 10 * np.log10(sig / err)
+
+
+def test_snr_target_is_reached_and_recorded(noisy_raw, tmp_path):
+    """--snr X (views weighted by default in the CLI, here asked for): the file's SNR, measured
+    by an independent numpy decode against the raw, reaches X within 0.05 dB and equals the
+    recorded ``encoder.rate.snr_db``; a file 20 % smaller falls short of X. A raw without a
+    noise field counts all of its error (``noise`` 0)."""
+    meta = compress_file(noisy_raw, tmp_path / "s.btfz", target_snr=30.0, weighting="views", progress=False, **FAST)
+    rate = meta["encoder"]["rate"]
+    got = _weighted_snr(tmp_path / "s.btfz", noisy_raw)
+    assert got >= 30.0 - 0.05 and rate["snr_db"] == pytest.approx(got, abs=1e-6)
+    assert rate["target_snr"] == 30.0 and rate["noise"] == 0.0 and rate["weighting"] == "views"
+    assert rate["target_bytes"] is None and rate["target_psnr"] is None
+    size = (tmp_path / "s.btfz").stat().st_size
+    compress_file(noisy_raw, tmp_path / "b.btfz", target_bytes=int(0.8 * size), weighting="views", progress=False,
+                  **FAST)
+    assert _weighted_snr(tmp_path / "b.btfz", noisy_raw) < 30.0
+
+
+def test_snr_target_leaves_the_raws_own_noise_out(tmp_path):
+    """A low-rank BTF plus Gaussian noise of known σ (`mi-btf generate`, whose btf.json records
+    the noise energy σ² per value): under --snr X the file keeps the rank's components, not the
+    noise, and its SNR against the noise-free values (an independent reference: the same BTF
+    generated with σ = 0) reaches X within 0.3 dB; the same raw without its noise field
+    falls short of X at the component cap, because no file reproduces the noise."""
+    import json
+    import shutil
+    from mi_btf.synth.lowrank import lowrank_raw
+    noisy, clean = tmp_path / "n.raw", tmp_path / "c.raw"
+    lowrank_raw(noisy, res=16, rank=3, noise=0.02, seed=5, progress=False)
+    lowrank_raw(clean, res=16, rank=3, noise=0.0, seed=5, progress=False)
+    raw = rawm.open_raw(noisy)
+    assert raw.noise == pytest.approx(np.full(81, 0.02 ** 2 * 81 * 16 * 16 * 3), rel=1e-12)
+    clean_values = rawm.open_raw(clean).array().astype(np.float64)
+    target = 28.0
+    meta = compress_file(noisy, tmp_path / "n.btfz", target_snr=target, weighting="views", progress=False, **FAST)
+    ks = meta["encoder"]["rate"]["subset_components"]
+    assert max(ks) <= 4, ks                            # the mean and 3 components carry the rank-3 field
+    assert _weighted_snr(tmp_path / "n.btfz", noisy, clean_values) >= target - 0.3
+    blind = tmp_path / "blind.raw"
+    shutil.copytree(noisy, blind)
+    doc = json.loads((blind / "btf.json").read_text())
+    del doc["noise"]
+    (blind / "btf.json").write_text(json.dumps(doc))
+    meta = compress_file(blind, tmp_path / "b.btfz", target_snr=target, weighting="views", components=8,
+                         progress=False, **FAST)
+    assert meta["encoder"]["rate"]["snr_db"] < target and min(meta["encoder"]["rate"]["subset_components"]) == 8
+
+
+def test_snr_of_counts_the_error_against_the_noise_free_values():
+    """rate.snr_of = 10 log10((S − N) / (SSE − N + 2F)) (docs/format.md §3.8), ∞ within the
+    noise; rate.fitted_noise F = Σ_s N_s (n + k_s (n + m_s − k_s)) / (n m_s), and the
+    per-component penalties rate control ranks components by add up to 2 (F(k) − F(0))."""
+    from compress.rate import fitted_noise, noise_penalties, snr_of
+    assert snr_of(1.5, 101.0, 1.0, 0.25) == pytest.approx(20.0)
+    assert snr_of(1.0, 100.0) == pytest.approx(20.0)
+    assert snr_of(1.0, 100.0, 1.0) == np.inf
+    assert fitted_noise([1.0, 2.0], 4, [6, 6], [0, 2]) == pytest.approx(4 / 24 + 2 * (4 + 2 * 8) / 24)
+    assert fitted_noise([0.0, 0.0], 4, [6, 6], [3, 2]) == 0.0
+    pens = noise_penalties([1.0, 2.0], 4, [6, 9], [5, 7])
+    for nz, m, pen in zip([1.0, 2.0], [6, 9], pens):
+        for k in range(len(pen)):
+            want = 2 * (fitted_noise([nz], 4, [m], [k]) - fitted_noise([nz], 4, [m], [0]))
+            assert pen[:k + 1].sum() == pytest.approx(want)
+
+
+def test_cli_default_is_the_snr_target(cloth_raw, low_rank_raw, tmp_path, capsys):
+    """mi-btf compress with none of -C, --bytes, --psnr and --snr: rate control for
+    --snr DEFAULT_SNR with views weighted, the raw's recorded noise left out (the synthesised
+    cloth records it); what it reached is printed, with a note where it falls short. -C N,
+    --format-version 1 and a DFMF input keep the fixed configuration (C = 8 by default)."""
+    from compress.rate import DEFAULT_SNR
+    from mi_btf.cli import main
+    from mi_btf.formats import write_bonn_btf
+    assert main(["compress", str(cloth_raw), "-o", str(tmp_path / "d.btfz"), "-q"]) == 0
+    out = capsys.readouterr()
+    p = packed.read_packed(tmp_path / "d.btfz")
+    rate = p.meta["encoder"]["rate"]
+    assert rate["target_snr"] == DEFAULT_SNR and rate["weighting"] == "views"
+    assert rate["noise"] == pytest.approx(rawm.open_raw(cloth_raw).noise @ _view_weights(p), rel=1e-9)
+    assert rate["snr_db"] == pytest.approx(_weighted_snr_less_noise(tmp_path / "d.btfz", cloth_raw, p), abs=1e-6)
+    assert f"SNR {rate['snr_db']:.2f} dB (target {DEFAULT_SNR:g} dB, --weight views, the raw's noise not counted)" \
+        in out.out
+    assert (f"--snr {DEFAULT_SNR:g} not reached: {rate['snr_db']:.2f} dB" in out.err) == (rate["snr_db"] < DEFAULT_SNR)
+    for flags in (["-C", "8"], ["--format-version", "1"]):
+        assert main(["compress", str(cloth_raw), "-o", str(tmp_path / "f.btfz"), "-q", *flags]) == 0
+        meta = packed.read_packed(tmp_path / "f.btfz").meta
+        assert meta["components"] == 8 and "rate" not in meta["encoder"]
+    btf = write_bonn_btf(low_rank_raw, tmp_path / "l.btf", components=2, progress=False)
+    assert main(["compress", str(btf), "-o", str(tmp_path / "b.btfz"), "-q"]) == 0
+    meta = packed.read_packed(tmp_path / "b.btfz").meta
+    assert meta["components"] == 8 and "rate" not in meta["encoder"]
+
+
+def _view_weights(p) -> np.ndarray:
+    """(V,) each view's weight under --weight views: its subset's mean cos θ_view over the
+    mean over all views."""
+    cz = np.asarray(p.view_dirs, np.float64)[:, 2]
+    sub = np.asarray(p.view_subset)
+    return np.array([cz[sub == sub[v]].mean() for v in range(len(cz))]) / cz.mean()
+
+
+def _weighted_snr_less_noise(path, raw_path, p) -> float:
+    """docs/format.md §3.8's SNR of a file against a raw with recorded noise, from an
+    independent numpy decode: 10 log10((S − N) / (SSE − N + 2F))."""
+    raw = rawm.open_raw(raw_path)
+    w = _view_weights(p)
+    lay, r = p.layers().astype(np.float64), np.asarray(p.R, np.float64)
+    sub = np.asarray(p.view_subset)
+    sig = err = 0.0
+    for v in range(len(w)):
+        x = raw.view(v).astype(np.float64)
+        dec = np.einsum("khw,klc->lhwc", lay[:, sub[v]], r[:, v])
+        sig += w[v] * float((x ** 2).sum())
+        err += w[v] * float(((dec - x) ** 2).sum())
+    n, ks = p.meta["height"] * p.meta["width"], p.meta["encoder"]["rate"]["subset_components"]
+    fitted = 0.0
+    for s, k in enumerate(ks):
+        views = np.flatnonzero(sub == s)
+        m = len(views) * p.meta["lights"] * 3
+        fitted += (w[views] * raw.noise[views]).sum() * (n + k * (n + m - k)) / (n * m)
+    nz = float(raw.noise @ w)
+    return 10 * np.log10((sig - nz) / (err - nz + 2 * fitted))

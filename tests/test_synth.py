@@ -371,3 +371,47 @@ def test_render_btf_fills_the_array_it_is_given(variant, ubo):
     got = R.render_btf("stone", ubo[[0, 9]], ubo[[0, 5, 9]], res=4, spp=1, mesh_res=16, out=out)
     assert got is out and np.isfinite(out).all()
     assert np.array_equal(out, R.render_btf("stone", ubo[[0, 9]], ubo[[0, 5, 9]], res=4, spp=1, mesh_res=16))
+
+
+def test_noise_estimate_matches_two_sampling_seeds(variant, ubo):
+    """render_view(noise=True): the checkerboard split of each texel's 64 samples estimates
+    the noise energy of the stored means; the independent reference is half the squared
+    difference of two renders with different sampling seeds (the same material). Within 25 %
+    in energy at three views (measured 0.94–1.06 here); a flat material has none; 1 spp gives no estimate."""
+    ss = R.build_scene("leather", 64)
+    for v in (0, 30, 70):
+        a, est = R.render_view(ss, ubo[v], ubo[::8], res=16, spp=64, seed=0, noise=True)
+        b = R.render_view(ss, ubo[v], ubo[::8], res=16, spp=64, seed=1)
+        twin = float(((a.astype(np.float64) - b) ** 2).sum()) / 2
+        assert 0.75 < est / twin < 1.25, (v, est, twin)
+    assert np.array_equal(a, R.render_view(ss, ubo[70], ubo[::8], res=16, spp=64, seed=0))  # values unchanged
+    assert R.render_view(R.build_scene("lambert"), ubo[5], ubo[::9], res=4, spp=4, noise=True)[1] == 0.0
+    assert R.render_view(ss, ubo[5], ubo[::9], res=4, spp=1, noise=True)[1] is None
+
+
+def test_split_halves_cover_every_row_and_column_of_the_strata():
+    """split_halves: half of the samples (the black cells of the √spp grid's checkerboard),
+    each half with one sample in every row and column of cells pair (so both cover the
+    texel); every other sample where spp is not a square."""
+    for spp in (4, 16, 64):
+        k = int(np.sqrt(spp))
+        black = R.split_halves(spp).reshape(k, k)
+        assert black.sum() == spp // 2 and (black.sum(0) == k // 2).all() and (black.sum(1) == k // 2).all()
+        assert not (black[:, 1:] & black[:, :-1]).any()
+    assert R.split_halves(6).tolist() == [True, False] * 3
+
+
+def test_synth_raw_records_its_noise(variant, tmp_path):
+    """synth_raw writes btf.json's noise field (docs/format.md §2): one energy per view, each
+    the estimate render_view gives for that view; none at 1 spp."""
+    from mi_btf import sampling
+    dirs = sampling.directions("ubo2003")
+    R.synth_raw("stone", tmp_path / "s.raw", res=4, spp=4, seed=2, mesh_res=16, progress=False)
+    raw = rawm.open_raw(tmp_path / "s.raw")
+    ss = R.build_scene("stone", 16)
+    for v in (0, 44):
+        img, est = R.render_view(ss, dirs[v], dirs, 4, 4, 2, noise=True)
+        assert raw.noise[v] == pytest.approx(est, rel=1e-12) and np.array_equal(raw.view(v), img)
+    assert raw.meta["noise"]["estimator"] == "split" and len(raw.noise) == 81 and (raw.noise > 0).all()
+    R.synth_raw("stone", tmp_path / "one.raw", res=4, spp=1, seed=2, mesh_res=16, progress=False)
+    assert rawm.open_raw(tmp_path / "one.raw").noise is None

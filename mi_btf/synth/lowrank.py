@@ -49,7 +49,8 @@ def lowrank_raw(path, sampling_name: str = "ubo2003", res: int = 256, rank: int 
     b = rng.random((rank, v_count, lt, 3), dtype=np.float32) / np.float32(rank)
     b *= dirs[None, None, :, 2, None].astype(np.float32)
     meta = {"source": {"kind": "mi-btf generate", "rank": rank, "noise": noise, "seed": seed, "res": res},
-            "material": f"lowrank{rank}"}
+            "material": f"lowrank{rank}",
+            "noise": {"estimator": "exact", "energy": [float(noise) ** 2 * lt * res * res * 3] * v_count}}
     t0 = time.perf_counter()
     with RawWriter(path, dirs, dirs, res, res, meta, store=store, compression=compression) as wr:
         def one(v):

@@ -217,9 +217,40 @@ def _direct_all_lights(scene, si, valid, lights, weight=None):
     return out
 
 
+def split_halves(spp: int) -> np.ndarray:
+    """(spp,) bool: one half of a texel's samples, the black cells of a checkerboard over
+    the √spp × √spp strata of :func:`_stratified` (every other sample where spp is not a
+    square), so that each half covers the whole texel."""
+    k = int(round(np.sqrt(spp)))
+    if k * k == spp:
+        cy, cx = np.divmod(np.arange(spp), k)
+        return (cy + cx) % 2 == 0
+    return np.arange(spp) % 2 == 0
+
+
+def split_noise(samples: np.ndarray) -> float:
+    r"""Estimated noise energy of the per-texel means of `samples` (..., spp, 3), spp ≥ 2:
+    Σ E[(x̄ − E x̄)²] over every mean x̄, from the means a, b of the two halves of
+    :func:`split_halves` (n_a, n_b samples), whose difference has the variance
+    σ² (1/n_a + 1/n_b) where x̄ has σ² / spp:
+
+    .. math::  \hat E = \sum (a - b)^2 \, n_a n_b / \mathrm{spp}^2 .
+
+    Measured against two renders with different sampling seeds (64² texels, 64 spp, six
+    views from 0° to 75°): within 1–10 % (relative RMS) on the leather and within 3 % on
+    the cloth; at 16 spp it reads 5–20 % high (aliasing of sub-texel detail into the
+    halves' difference)."""
+    black = split_halves(samples.shape[-2])
+    na, nb = int(black.sum()), int((~black).sum())
+    d = samples[..., black, :].mean(axis=-2, dtype=np.float64) - samples[..., ~black, :].mean(axis=-2, dtype=np.float64)
+    return float(np.vdot(d.ravel(), d.ravel())) * na * nb / (na + nb) ** 2
+
+
 def render_view(ss: SynthScene, view_dir, light_dirs, res: int = 64, spp: int = 4, seed: int = 0,
-                bounce: bool = True) -> np.ndarray:
-    """(Lt, H, W, 3) float32: the rectified images of one view under every light.
+                bounce: bool = True, noise: bool = False):
+    """(Lt, H, W, 3) float32: the rectified images of one view under every light; with
+    `noise`, (images, the estimated noise energy of these values, :func:`split_noise`:
+    0 for a flat material, which has no sampling noise, None at 1 spp).
 
     view_dir: (3,) unit vector, local frame; light_dirs: (Lt, 3) unit vectors with z > 0.
     Deterministic for (seed, view_dir).
@@ -239,10 +270,14 @@ def render_view(ss: SynthScene, view_dir, light_dirs, res: int = 64, spp: int = 
         wgt = dr.select(hit, wgt, 0.0)
         dr.eval(si2, hit, wgt)
         acc += _direct_all_lights(ss.scene, si2, hit, lights, weight=wgt)
-    img = acc.reshape(len(lights), h * w, spp, 3).mean(axis=2)
+    samples = acc.reshape(len(lights), h * w, spp, 3)
+    img = samples.mean(axis=2)
     out = np.empty_like(img)
     out[:, morton_order(h, w)] = img
-    return out.reshape(len(lights), h, w, 3)
+    out = out.reshape(len(lights), h, w, 3)
+    if not noise:
+        return out
+    return out, (0.0 if ss.material.flat else split_noise(samples) if spp >= 2 else None)
 
 
 def render_furnace(ss: SynthScene, view_dir, res: int = 32, spp: int = 16, seed: int = 0) -> np.ndarray:
@@ -271,12 +306,15 @@ def render_furnace(ss: SynthScene, view_dir, res: int = 32, spp: int = 16, seed:
 
 
 def render_btf(material: Material | str, view_dirs, light_dirs, res: int = 64, spp: int = 4, seed: int = 0,
-               mesh_res: int = 128, out=None, progress: bool = False, geometry_seed: int = 0) -> np.ndarray:
+               mesh_res: int = 128, out=None, progress: bool = False, geometry_seed: int = 0,
+               noise_out=None) -> np.ndarray:
     """(V, Lt, H, W, 3) float32 rectified BTF of a sample material at any directions.
 
     `seed` drives the sampling (texel jitter, bounce directions); `geometry_seed` the
     microgeometry (its noise), so two seeds compare sampling noise of one material.
     `out`: optional preallocated (e.g. memory-mapped) array to fill view by view.
+    `noise_out`: optional (V,) float64 array to fill with each view's estimated noise
+    energy (:func:`render_view` with `noise`; NaN at 1 spp).
     """
     from tqdm import tqdm
 
@@ -286,7 +324,11 @@ def render_btf(material: Material | str, view_dirs, light_dirs, res: int = 64, s
     if out is None:
         out = np.empty((len(view_dirs), len(light_dirs), res, res, 3), np.float32)
     for v in tqdm(range(len(view_dirs)), desc=f"synth {ss.material.name}", unit="view", disable=not progress):
-        out[v] = render_view(ss, view_dirs[v], light_dirs, res, spp, seed)
+        if noise_out is None:
+            out[v] = render_view(ss, view_dirs[v], light_dirs, res, spp, seed)
+        else:
+            out[v], e = render_view(ss, view_dirs[v], light_dirs, res, spp, seed, noise=True)
+            noise_out[v] = np.nan if e is None else e
     return out
 
 
@@ -319,8 +361,11 @@ def synth_raw(name: str, path, res: int = 64, spp: int = 4, seed: int = 0, sampl
     meta = {"source": {"kind": "mi-btf synth", "material": name, "res": res, "spp": spp, "seed": seed,
                        "geometry_seed": geometry_seed, "mesh_res": mesh_res}, "material": name}
     t0 = time.perf_counter()
+    energy = np.zeros(len(dirs))
     with RawWriter(path, dirs, dirs, res, res, meta, store=store, compression=compression) as wr:
         render_btf(name, dirs, dirs, res, spp, seed, mesh_res, out=wr.values, progress=progress,
-                   geometry_seed=geometry_seed)
+                   geometry_seed=geometry_seed, noise_out=energy)
+        if np.isfinite(energy).all():                 # no estimate at 1 spp: the field is left out
+            wr.meta["noise"] = {"estimator": "split", "energy": energy.tolist()}
     dr.sync_thread()
     return time.perf_counter() - t0
