@@ -32,6 +32,12 @@ where a view direction v covers a share of a surface's pixels proportional to co
 measured directions have about equal solid angles): subset s counts with weight
 w_s = mean over its views of cos θ_v / mean over all views of cos θ_v in SSE and gains, and
 its layers are quantized with the step Δ / √w_s (equal weighted noise in every layer).
+
+An SNR target (``--snr``, and the default of ``mi-btf compress``) bounds instead the error
+against the raw's noise-free values, with the raw's recorded noise energy N (of which a file
+of k_s components per subset reproduces F, :func:`fitted_noise`) left out:
+SNR = 10 log10((S − N) / (SSE − N + 2F)) (:func:`snr_of`); components are then ranked by
+their gain less the noise they would reproduce (:func:`noise_penalties`).
 """
 from __future__ import annotations
 
@@ -43,7 +49,7 @@ from .quantize import quantize_r, quantize_step
 
 WEIGHTINGS = ("values", "views")      #: every measured value counts alike, or each view by cos θ_view (module doc)
 
-DEFAULT_SNR = 20.0               #: dB: ``mi-btf compress``'s target without -C, --bytes or --psnr (module doc)
+DEFAULT_SNR = 22.0               #: dB: ``mi-btf compress``'s target without -C, --bytes, --psnr or --snr (docs/format.md §3.8)
 R_SCALE = 5.0                    #: R step = R_SCALE · Δ / σ_j (measured on cloth and stone: 5 beats 1, 2, 4, 8 and 63 fixed levels)
 STREAM_OVERHEAD = 24             #: bytes a zlib stream adds (header, checksum, block headers), about
 STEPS_PER_OCTAVE = 4

@@ -134,10 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "threaded scheduler)")
     p.add_argument("--subset", type=_subset, default=3, help="views per PCA subset (1 .. views), or 'all'")
     p.add_argument("--components", "-C", type=int_range(0, 4096), default=None,
-                   help="principal components per subset, 0 .. 4096 (without a target: no rate control, and "
-                        "with none of -C, --bytes, --psnr, --snr the default --snr target; with a target the "
-                        "most a subset may get, default 48, doubled up to 192 while the target needs more; a "
-                        "DFMF file and --format-version 1 take a fixed C, default 8)")
+                   help="principal components per subset, 0 .. 4096: a fixed C, without rate control (for a "
+                        "DFMF file and --format-version 1 the default is 8); with a target, the most a subset "
+                        "may get (default 48, doubled up to 192 while the target needs more). With none of -C, "
+                        "--bytes, --psnr and --snr, the default --snr target applies")
     target = p.add_mutually_exclusive_group()
     target.add_argument("--bytes", type=int_range(1024, 2 ** 50), metavar="N",
                         help="rate control: the component count of every subset and the quantization step "
@@ -147,9 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="rate control: the fewest bytes for at least this PSNR (dB, against the raw); "
                              "a note on stderr says when the file falls short of it")
     target.add_argument("--snr", type=float_range(1.0, 200.0), metavar="DB",
-                        help="rate control: the fewest bytes for at least this signal-to-error ratio (dB, "
-                             "against the raw's values, with each view weighted as --weight says and the "
-                             "raw's own noise, where its btf.json records it, not counted as error; "
+                        help="rate control: the fewest bytes for at least this signal-to-error ratio (dB) "
+                             "against the raw's noise-free values, each view weighted as --weight says (the "
+                             "raw's own noise, where its btf.json records it, is not counted as error; "
                              f"docs/format.md §3.8); the default target is --snr {_default_snr():g} --weight views")
     p.add_argument("--weight", choices=("values", "views"), default=None,   # compress.rate.WEIGHTINGS
                    help="what --bytes and --snr weigh: the squared error of every measured value alike (the "

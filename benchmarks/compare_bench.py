@@ -1,0 +1,90 @@
+"""`mi-btf compare` at the defaults, on every sample material: compressed vs raw render.
+
+For each material, its 64² raw at 64 spp (rate_bench.py's cache, which records the raw's
+noise, docs/format.md §2) is compressed twice through the command line, as a user would:
+``mi-btf compress RAW -o FILE`` (the default: the SNR target, docs/format.md §3.8) and
+``mi-btf compress RAW -o FILE -C 8`` (the default before it); each file is then compared
+with ``mi-btf compare FILE --raw RAW --material M`` at its defaults (scenes/sample_card.xml,
+256², 64 spp, data-driven sampling; the microgeometry at 256 spp). Reported: the file's bytes
+and SNR, the compress time, and the PSNR of each render against the raw's and the ground
+truth's. Results: benchmarks/results/compare.{json,md}; the renders side by side (the
+default file, the raw, their difference, per material) in renders/compare_defaults.png.
+
+Usage: python benchmarks/compare_bench.py [--materials cloth,stone,embossed,leather] [--update-readme]
+"""
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, save, table  # noqa: E402
+from rate_bench import raw_of  # noqa: E402
+
+FILES = {"default": [], "-C 8": ["-C", "8"]}
+
+
+def side_by_side(rows_of_images, out: Path):
+    """One PNG of the sRGB PNGs given, one row per material: [(label, [png paths])]."""
+    from PIL import Image, ImageDraw
+    tiles = [[Image.open(p).convert("RGB") for p in paths] for _, paths in rows_of_images]
+    w, h = tiles[0][0].size
+    pad = 90
+    sheet = Image.new("RGB", (pad + w * len(tiles[0]), h * len(tiles)), "white")
+    draw = ImageDraw.Draw(sheet)
+    for r, ((label, _), imgs) in enumerate(zip(rows_of_images, tiles)):
+        draw.text((6, r * h + h // 2), label, fill="black")
+        for c, im in enumerate(imgs):
+            sheet.paste(im, (pad + c * w, r * h))
+    sheet.save(out)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--materials", default="cloth,stone,embossed,leather")
+    a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
+    from mi_btf.cli import main as cli
+    from mi_btf.packed import read_packed
+    from mi_btf.raw import open_raw
+    tmp = Path(tempfile.mkdtemp())
+    rows, sheet = [], []
+    for m in a.materials.split(","):
+        raw = raw_of(m, 64, 64)
+        if open_raw(raw).noise is None:
+            print(f"  {raw}: no noise field (cached before synth recorded it); delete it to render it again",
+                  file=sys.stderr)
+        for label, flags in FILES.items():
+            f = tmp / f"{m}_{label.replace(' ', '').replace('-', '')}.btfz"
+            t0 = time.perf_counter()
+            assert cli(["compress", str(raw), "-o", str(f), "-q", *flags]) == 0
+            secs = time.perf_counter() - t0
+            out = tmp / f"{f.stem}_compare"
+            assert cli(["compare", str(f), "--raw", str(raw), "--material", m, "-o", str(out), "-q"]) == 0
+            met = json.loads((out / "metrics.json").read_text())["metrics"]
+            rate = read_packed(f).meta["encoder"].get("rate") or {}
+            rows.append({"material": m, "file": label, "bytes": f.stat().st_size, "compress_s": secs,
+                         "snr": rate.get("snr_db"), "max_k": max(rate["subset_components"]) if rate else 8,
+                         "vs_raw": met["compressed_vs_raw"]["psnr_db"],
+                         "vs_gt": met["compressed_vs_ground_truth"]["psnr_db"],
+                         "raw_vs_gt": met["raw_vs_ground_truth"]["psnr_db"]})
+            print(f"  {m}, {label}: {rows[-1]['bytes']} bytes, card vs raw {rows[-1]['vs_raw']:.2f} dB",
+                  file=sys.stderr)
+            if label == "default":
+                sheet.append((m, [out / "compressed.png", out / "raw.png", out / "diff_compressed_vs_raw.png"]))
+    side_by_side(sheet, ROOT / "renders" / "compare_defaults.png")
+    cols = [("material", "material", "s"), ("file", "compress options", "s"), ("bytes", "bytes", "d"),
+            ("max_k", "max k_s", "d"), ("snr", "SNR (dB)", ".2f"), ("compress_s", "compress (s)", ".0f"),
+            ("vs_raw", "compressed vs raw (dB)", ".2f"), ("vs_gt", "compressed vs ground truth (dB)", ".2f"),
+            ("raw_vs_gt", "raw vs ground truth (dB)", ".2f")]
+    text = ("`mi-btf compress RAW -o FILE` (the default: `--snr 22 --weight views`) and with `-C 8` (the "
+            "default before), then `mi-btf compare FILE --raw RAW --material M` at its defaults (card, 256², "
+            "64 spp, data-driven sampling), 64² raws at 64 spp; PSNR of the card renders:\n\n"
+            f"{table(rows, cols)}\n\nRenders (default file, raw, difference): "
+            "[compare_defaults.png](renders/compare_defaults.png)")
+    save("compare", rows, text)
+
+
+if __name__ == "__main__":
+    main()
