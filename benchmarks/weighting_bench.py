@@ -1,6 +1,6 @@
 """What a byte target minimises, seen in renders: ``compress --bytes N`` with ``--weight values``
 (every measured value alike) against ``--weight views`` (each view by cos θ_view), at the size
-N of the default file (subsets of 3, C = 8), per material, on the 64-spp raws of
+N of the former default file (subsets of 3, C = 8), per material, on the 64-spp raws of
 rate_bench.py.
 
 Each file and its raw render the comparison card (scenes/sample_card.xml, 45° views) and the
@@ -48,9 +48,9 @@ def main():
     rows = []
     for m in a.materials.split(","):
         raw = raw_of(m, 64, a.spp)
-        files = {"default (C = 8)": (tmp / f"{m}_default.btfz", {})}
-        meta = compress_file(raw, files["default (C = 8)"][0], progress=False, deflate="fast")
-        n = files["default (C = 8)"][0].stat().st_size
+        files = {"C = 8 (the former default)": (tmp / f"{m}_default.btfz", {})}
+        meta = compress_file(raw, files["C = 8 (the former default)"][0], progress=False, deflate="fast")
+        n = files["C = 8 (the former default)"][0].stat().st_size
         files["--bytes N --weight values"] = (tmp / f"{m}_values.btfz", {"target_bytes": n, "weighting": "values"})
         files["--bytes N --weight views"] = (tmp / f"{m}_views.btfz", {"target_bytes": n, "weighting": "views"})
         for label, (path, opts) in files.items():
@@ -68,7 +68,7 @@ def main():
             ("value_psnr", "PSNR over values (dB)", ".2f"), ("card_psnr", "card render vs raw (dB)", ".2f"),
             ("sphere_psnr", "sphere render vs raw (dB)", ".2f")]
     text = (f"`compress --bytes N` minimising the error of every value (`--weight values`) or of every view "
-            f"weighted by cos θ_view (`--weight views`), N = the default file's size; 64² raws at {a.spp} spp. "
+            f"weighted by cos θ_view (`--weight views`), N = the size of the file at C = 8; 64² raws at {a.spp} spp. "
             f"Renders {RES}², {SPP} spp, cosine sampling, against the same render of the raw:\n\n"
             f"{table(rows, cols)}")
     save("weighting", rows, text)

@@ -33,9 +33,10 @@ measured directions have about equal solid angles): subset s counts with weight
 w_s = mean over its views of cos θ_v / mean over all views of cos θ_v in SSE and gains, and
 its layers are quantized with the step Δ / √w_s (equal weighted noise in every layer).
 
-An SNR target (``--snr``, and the default of ``mi-btf compress``) bounds instead the error
-against the raw's noise-free values, with the raw's recorded noise energy N (of which a file
-of k_s components per subset reproduces F, :func:`fitted_noise`) left out:
+An SNR target (``--snr``, and the default of ``mi-btf compress``) bounds instead the error a
+file adds beyond the raw's recorded noise energy N (of which, for white noise, a file of k_s
+components per subset reproduces F, :func:`fitted_noise`), which for white noise is the
+error against the raw's noise-free values:
 SNR = 10 log10((S − N) / (SSE − N + 2F)) (:func:`snr_of`); components are then ranked by
 their gain less the noise they would reproduce (:func:`noise_penalties`).
 """
@@ -305,14 +306,17 @@ def noise_penalties(noise, n: int, cols, k_max) -> list[np.ndarray]:
 
 
 def snr_of(sse: float, signal: float, noise: float = 0.0, fitted: float = 0.0) -> float:
-    r"""The file's signal-to-error ratio against the raw's noise-free values, in dB:
+    r"""The file's signal-to-error ratio beyond the raw's own noise, in dB (for white noise,
+    against the raw's noise-free values):
 
     .. math::  \mathrm{SNR} = 10 \log_{10} \frac{S - N}{\mathrm{SSE} - N + 2F},
 
     SSE the (weighted) squared error against the raw, S the raw's Σ w x², N its own noise
-    energy Σ w E[n²] and F the part of it the file reproduces (:func:`fitted_noise`): against
-    the noise-free values the error is SSE less the noise the file leaves out (N − F) plus the
-    noise it keeps (F). With N = 0, 10 log10(S / SSE); ∞ for an exact file."""
+    energy Σ w E[n²] and F the part of white noise the file reproduces (:func:`fitted_noise`):
+    against the noise-free values the error is SSE less the noise the file leaves out (N − F)
+    plus the noise it keeps (F). Noise correlated across lights (``mi-btf synth``'s) is
+    reproduced more than F, and the figure overstates the fidelity to the noise-free values
+    (docs/format.md §3.8). With N = 0, 10 log10(S / SSE); ∞ for an exact file."""
     err = sse - noise + 2 * fitted
     return 10 * math.log10((signal - noise) / err) if err > 0 and signal > noise else math.inf
 

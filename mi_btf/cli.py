@@ -148,8 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "a note on stderr says when the file falls short of it")
     target.add_argument("--snr", type=float_range(1.0, 200.0), metavar="DB",
                         help="rate control: the fewest bytes for at least this signal-to-error ratio (dB) "
-                             "against the raw's noise-free values, each view weighted as --weight says (the "
-                             "raw's own noise, where its btf.json records it, is not counted as error; "
+                             "against the raw, each view weighted as --weight says, with the raw's own noise, "
+                             "where its btf.json records it, not counted as error; "
                              f"docs/format.md §3.8); the default target is --snr {_default_snr():g} --weight views")
     p.add_argument("--weight", choices=("values", "views"), default=None,   # compress.rate.WEIGHTINGS
                    help="what --bytes and --snr weigh: the squared error of every measured value alike (the "
