@@ -26,18 +26,24 @@ from rate_bench import raw_of  # noqa: E402
 FILES = {"default": [], "-C 8": ["-C", "8"]}
 
 
-def side_by_side(rows_of_images, out: Path):
-    """One PNG of the sRGB PNGs given, one row per material: [(label, [png paths])]."""
+HEADS = ("compressed (default)", "raw", "|compressed - raw| (white: 99th percentile)")
+
+
+def side_by_side(rows_of_images, out: Path, heads=HEADS):
+    """One PNG of the sRGB PNGs given, one row per material: [(label, [png paths])], under
+    a row of column heads."""
     from PIL import Image, ImageDraw
     tiles = [[Image.open(p).convert("RGB") for p in paths] for _, paths in rows_of_images]
     w, h = tiles[0][0].size
-    pad = 90
-    sheet = Image.new("RGB", (pad + w * len(tiles[0]), h * len(tiles)), "white")
+    pad, top = 90, 24
+    sheet = Image.new("RGB", (pad + w * len(tiles[0]), top + h * len(tiles)), "white")
     draw = ImageDraw.Draw(sheet)
+    for c, head in enumerate(heads):
+        draw.text((pad + c * w + 6, 6), head, fill="black")
     for r, ((label, _), imgs) in enumerate(zip(rows_of_images, tiles)):
-        draw.text((6, r * h + h // 2), label, fill="black")
+        draw.text((6, top + r * h + h // 2), label, fill="black")
         for c, im in enumerate(imgs):
-            sheet.paste(im, (pad + c * w, r * h))
+            sheet.paste(im, (pad + c * w, top + r * h))
     sheet.save(out)
 
 
