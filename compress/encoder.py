@@ -234,6 +234,8 @@ def _first_plan(raw, groups, pcas, bits: int, weighting: str, targets: dict):
 
 
 def _plan(subsets, fixed: int) -> dict:
+    """:func:`compress.rate.plan` of the `subsets` of :func:`_first_plan` with `fixed` bytes
+    besides layers and weights."""
     from . import rate
     subs, count, peak, kw = subsets
     return rate.plan(subs, count, peak, fixed, **kw)
