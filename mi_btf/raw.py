@@ -397,13 +397,22 @@ def _open_zarr(zpath: Path, shape: list):
         raise FormatError(meta_path, f"zarr cannot open it ({type(e).__name__}: {e})") from None
 
 
+def _float64_number(x) -> bool:
+    """A JSON number (not a boolean) that float64 holds as a finite value."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:                 # an integer beyond float64
+        return False
+
+
 def _check_noise(jpath, nz, v_count: int):
     """The optional ``noise`` field of btf.json: {"energy": V numbers >= 0, "estimator": string}."""
     energy = nz.get("energy") if isinstance(nz, dict) else None
     if (not isinstance(nz, dict) or set(nz) - {"energy", "estimator"} or not isinstance(nz.get("estimator", ""), str)
             or not isinstance(energy, list) or len(energy) != v_count
-            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0
-                       for x in energy)):
+            or not all(_float64_number(x) and x >= 0 for x in energy)):
         raise FormatError(jpath, f"field 'noise' must be {{\"energy\": [{v_count} numbers >= 0, one per view], "
                                  f"\"estimator\": string}}; it is {json.dumps(nz)[:60]}")
 

@@ -174,6 +174,7 @@ RAW_MUSTS = [
     ("noise energy not one per view", _doc("noise", {"energy": [1.0] * 80}), "[81 numbers >= 0, one per view]"),
     ("noise energy negative", _doc("noise", {"energy": [1.0] * 80 + [-1e-9]}), "field 'noise' must be"),
     ("noise energy a string", _doc("noise", {"energy": [1.0] * 80 + ["1"]}), "field 'noise' must be"),
+    ("noise energy beyond float64", _doc("noise", {"energy": [1.0] * 80 + [10 ** 400]}), "field 'noise' must be"),
     ("noise estimator not a string", _doc("noise", {"energy": [1.0] * 81, "estimator": 2}), "field 'noise' must be"),
     ("noise member unknown", _doc("noise", {"energy": [1.0] * 81, "spp": 4}), "field 'noise' must be"),
     ("view_dirs missing", _doc("view_dirs", KeyError), "view_dirs: expected an (N >= 3, 3) array"),
