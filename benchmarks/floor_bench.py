@@ -8,7 +8,8 @@ the preview sphere (every view), 256², 32 spp, cosine sampling (every source tr
 paths), each against the raw's render:
 
 - the twin raw: the render noise floor, σ² = ‖raw − twin‖² / 2 per pixel;
-- the default file (``compress`` with no options: subsets of 3, C = 8, 8 bits, its height);
+- the default file of the Python API (``compress_file`` with no options: subsets of 3, C = 8,
+  8 bits, its height; the command line now defaults to an SNR target);
 - the per-texel PCA of the same subsets in float64, unquantized, at C = 8, 16 and 32: the
   model's own error at each size; and of subsets of one view at C = 16 and 32 (each view
   its own basis, 3× the layers at equal C);
