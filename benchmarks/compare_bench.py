@@ -10,7 +10,12 @@ and SNR, the compress time, and the PSNR of each render against the raw's and th
 truth's. Results: benchmarks/results/compare.{json,md}; the renders side by side (the
 default file, the raw, their difference, per material) in renders/compare_defaults.png.
 
-Usage: python benchmarks/compare_bench.py [--materials cloth,stone,embossed,leather] [--update-readme]
+With ``--res 256 --spp 32`` the same on 256² raws (22–70 minutes each to synthesise, by
+machine and material), into benchmarks/results/compare256.{json,md} and
+renders/compare_defaults_256.png.
+
+Usage: python benchmarks/compare_bench.py [--materials cloth,stone,embossed,leather] [--res 64] [--spp 64]
+[--update-readme]
 """
 import argparse
 import json
@@ -50,6 +55,8 @@ def side_by_side(rows_of_images, out: Path, heads=HEADS):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--materials", default="cloth,stone,embossed,leather")
+    ap.add_argument("--res", type=int, default=64, help="texels per side of the raws")
+    ap.add_argument("--spp", type=int, default=64, help="samples per texel of the raws")
     a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
     from mi_btf.cli import main as cli
     from mi_btf.packed import read_packed
@@ -57,7 +64,7 @@ def main():
     tmp = Path(tempfile.mkdtemp())
     rows, sheet = [], []
     for m in a.materials.split(","):
-        raw = raw_of(m, 64, 64)
+        raw = raw_of(m, a.res, a.spp)
         if open_raw(raw).noise is None:
             print(f"  {raw}: no noise field (cached before synth recorded it); delete it to render it again",
                   file=sys.stderr)
@@ -79,17 +86,18 @@ def main():
                   file=sys.stderr)
             if label == "default":
                 sheet.append((m, [out / "compressed.png", out / "raw.png", out / "diff_compressed_vs_raw.png"]))
-    side_by_side(sheet, ROOT / "renders" / "compare_defaults.png")
+    suffix = "" if a.res == 64 else f"_{a.res}"
+    side_by_side(sheet, ROOT / "renders" / f"compare_defaults{suffix}.png")
     cols = [("material", "material", "s"), ("file", "compress options", "s"), ("bytes", "bytes", "d"),
             ("max_k", "max k_s", "d"), ("snr", "SNR (dB)", ".2f"), ("compress_s", "compress (s)", ".0f"),
             ("vs_raw", "compressed vs raw (dB)", ".2f"), ("vs_gt", "compressed vs ground truth (dB)", ".2f"),
             ("raw_vs_gt", "raw vs ground truth (dB)", ".2f")]
     text = ("`mi-btf compress RAW -o FILE` (the default: `--snr 22 --weight views`) and with `-C 8` (the "
             "default before), then `mi-btf compare FILE --raw RAW --material M` at its defaults (card, 256², "
-            "64 spp, data-driven sampling), 64² raws at 64 spp; PSNR of the card renders:\n\n"
+            f"64 spp, data-driven sampling), {a.res}² raws at {a.spp} spp; PSNR of the card renders:\n\n"
             f"{table(rows, cols)}\n\nRenders (default file, raw, difference): "
-            "[compare_defaults.png](renders/compare_defaults.png)")
-    save("compare", rows, text)
+            f"[compare_defaults{suffix}.png](renders/compare_defaults{suffix}.png)")
+    save("compare" + ("" if a.res == 64 else str(a.res)), rows, text)
 
 
 if __name__ == "__main__":

@@ -67,9 +67,9 @@ def cmd_compress(a):
               f"{meta['subset_size']} views, C = {meta['components']}, {meta['bits']}-bit L")
         rate = meta["encoder"].get("rate") or {}
         if rate.get("target_snr") is not None:
-            reached = "exact" if rate["snr_db"] is None else f"{rate['snr_db']:.2f} dB"
-            print(f"  SNR {reached} (target {rate['target_snr']:g} dB, --weight {rate['weighting']}"
-                  f"{', the raw' + chr(39) + 's noise not counted' if rate['noise'] > 0 else ''})")
+            reached = "∞ (no error beyond the noise)" if rate["snr_db"] is None else f"{rate['snr_db']:.2f} dB"
+            noise = ", the raw's noise not counted" if rate["noise"] > 0 else ""
+            print(f"  SNR {reached} (target {rate['target_snr']:g} dB, --weight {rate['weighting']}{noise})")
         note = target_note(meta, size)
         if note:
             print(f"mi-btf: note: {out}: {note}", file=sys.stderr)
@@ -149,8 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--snr", type=float_range(1.0, 200.0), metavar="DB",
                         help="rate control: the fewest bytes for at least this signal-to-error ratio (dB) "
                              "against the raw, each view weighted as --weight says, with the raw's own noise, "
-                             "where its btf.json records it, not counted as error; "
-                             f"docs/format.md §3.8); the default target is --snr {_default_snr():g} --weight views")
+                             "where its btf.json records it, not counted as error (docs/format.md §3.8); "
+                             f"the default target is --snr {_default_snr():g} --weight views")
     p.add_argument("--weight", choices=("values", "views"), default=None,   # compress.rate.WEIGHTINGS
                    help="what --bytes and --snr weigh: the squared error of every measured value alike (the "
                         "PSNR against the raw), or each view's weighted by cos θ_view, its share of a rendered "
