@@ -192,10 +192,8 @@ def compress_job(raw: RawBTF, subset_size: int = 3, components: int | None = Non
     sq, sum_sq, peak, (w_sq, w_sum_sq) = yield from report_job(raw, groups, out, weights)
     if target_snr is not None:          # what the file reached, measured as the target is set
         r = info["encoder"]["rate"]
-        _, noise = signal_noise(raw, groups, pcas, weights)
-        fitted = rate_mod.fitted_noise(noise, h * w, [len(g) * lt * 3 for g in groups], r["subset_components"])
-        r["snr_db"] = rate_mod.snr_of(w_sq, w_sum_sq, r["noise"], fitted)
-        r["snr_db"] = None if math.isinf(r["snr_db"]) else r["snr_db"]
+        snr = rate_mod.subset_snr(subs[0], w_sq, w_sum_sq, subs[3]["noise"], r["subset_components"])
+        r["snr_db"] = None if math.isinf(snr) else snr
     return assemble(out, raw.view_dirs, raw.light_dirs, sq, sum_sq, peak, info)
 
 

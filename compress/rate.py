@@ -216,7 +216,7 @@ def _padded(rows, fill: float) -> np.ndarray:
 
 
 def _scan(steps, wavelet, subsets, quality, fixed_bytes, target_bytes, target_psnr, penalties=None):
-    """The best (key, Δ, (λ, ks, bytes, dB)) over the layer steps `steps` (Δ) for the
+    """The best (key, Δ, (λ, ks, bytes, dB, weighted SSE)) over the layer steps `steps` (Δ) for the
     target, λ bisected at each; None where nothing fits. quality(sse, ks): the dB a weighted
     SSE at k_s components gives, which `target_psnr` bounds (a PSNR or an SNR, :func:`plan`).
     penalties: per subset, (1 + K,) what each component costs the error against the
@@ -243,11 +243,11 @@ def _scan(steps, wavelet, subsets, quality, fixed_bytes, target_bytes, target_ps
 
         def at(lam):
             """k_s: as many leading components as the subset has components whose gain per
-            byte is at least λ (the mean is always kept); the predicted bytes and PSNR."""
+            byte is at least λ (the mean is always kept); the predicted bytes, dB and SSE."""
             ks = (gain[:, 1:] >= lam * cost[:, 1:]).sum(axis=1)
             nbytes = cum_bytes[rows, ks].sum() + STREAM_OVERHEAD * 2 * (int(ks.max()) + 1)
             sse = max(float((energy - weight * cum_kept[rows, ks]).sum()), 0.0)
-            return [int(k) for k in ks], float(nbytes) + fixed_bytes, quality(sse, ks)
+            return [int(k) for k in ks], float(nbytes) + fixed_bytes, quality(sse, ks), sse
 
         def fits(r):
             return r[1] <= target_bytes if target_bytes is not None else r[2] >= target_psnr
@@ -305,6 +305,14 @@ def noise_penalties(noise, n: int, cols, k_max) -> list[np.ndarray]:
     return [2 * nz * np.where(jj == 0, 0.0, n + m - 2 * jj + 1) / (n * m) for nz, m, jj in zip(noise, cols, j)]
 
 
+def subset_snr(subsets: list[Subset], sse: float, signal: float, noise, ks) -> float:
+    """:func:`snr_of` of a file of k_s components per subset (their texels and columns from
+    `subsets`), with each subset's weighted `noise` energy N_s ((S,), or 0)."""
+    noise = np.broadcast_to(np.asarray(noise, np.float64), (len(subsets),))
+    fitted = fitted_noise(noise, subsets[0].n, [s.r_norm2[0] for s in subsets], ks)
+    return snr_of(sse, signal, float(noise.sum()), fitted)
+
+
 def snr_of(sse: float, signal: float, noise: float = 0.0, fitted: float = 0.0) -> float:
     r"""The file's signal-to-error ratio beyond the raw's own noise, in dB (for white noise,
     against the raw's noise-free values):
@@ -342,19 +350,18 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     if target_snr is not None and not signal > 0:
         raise ValueError("an SNR target needs the raw's signal energy")
     noise = np.broadcast_to(np.asarray(noise, np.float64), (len(subsets),))
-    total = float(noise.sum())
-    cols = [s.r_norm2[0] for s in subsets]
-    fit = lambda ks: fitted_noise(noise, subsets[0].n, cols, ks)          # noqa: E731
     if target_snr is not None:
-        quality, target_db = (lambda sse, ks: snr_of(sse, signal, total, fit(ks))), target_snr + PSNR_MARGIN
+        quality = lambda sse, ks: subset_snr(subsets, sse, signal, noise, ks)   # noqa: E731
+        target_db = target_snr + PSNR_MARGIN
     else:
         quality = lambda sse, ks: psnr_of(sse, count, peak)               # noqa: E731
         target_db = None if target_psnr is None else target_psnr + PSNR_MARGIN
     spread = max(float(np.abs(s.layers).max()) for s in subsets) or 1.0
     steps = [spread * 2.0 ** (-i / STEPS_PER_OCTAVE) for i in range(4 * STEPS_PER_OCTAVE, 16 * STEPS_PER_OCTAVE + 1)]
     args = (subsets, quality, fixed_bytes, target_bytes, target_db)
-    pens = (noise_penalties(noise, subsets[0].n, cols, [len(s.sigma2) - 1 for s in subsets])
-            if target_snr is not None and total > 0 else None)
+    pens = (noise_penalties(noise, subsets[0].n, [s.r_norm2[0] for s in subsets],
+                            [len(s.sigma2) - 1 for s in subsets])
+            if target_snr is not None and noise.any() else None)
     best = _scan(steps, False, *args, penalties=pens)    # plain costs: cheap, to find the octave
     if best is not None:
         i = steps.index(best[1])
@@ -362,9 +369,7 @@ def plan(subsets: list[Subset], count: int, peak: float, fixed_bytes: int, targe
     best = _scan(steps, True, *args, penalties=pens) or best
     if best is None:
         raise ValueError(f"no configuration fits in {target_bytes} bytes: the mean layers alone need more")
-    _, step, (lam, ks, nbytes, _) = best
-    sse = sum(s.weight * (s.energy - float((s.sigma2[:k + 1] - s.at_step(step * s.step_scale)[1][:k + 1]).sum()))
-              for s, k in zip(subsets, ks))                       # as _scan's at(λ) predicts it
+    _, step, (lam, ks, nbytes, _, sse) = best
     return {"step": step, "steps": [step * s.step_scale for s in subsets], "lambda": lam, "ks": ks,
-            "bytes": int(nbytes), "psnr": psnr_of(max(sse, 0.0), count, peak),
-            "snr": snr_of(max(sse, 0.0), signal, total, fit(ks)) if signal > 0 else None}
+            "bytes": int(nbytes), "psnr": psnr_of(sse, count, peak),
+            "snr": subset_snr(subsets, sse, signal, noise, ks) if signal > 0 else None}

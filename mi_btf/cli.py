@@ -28,10 +28,9 @@ def _snr_target(a) -> dict:
     with no target and no -C (and a file rate control can write), the default SNR target
     (compress.rate.DEFAULT_SNR), which a DFMF input does without; --weight defaults to
     ``views`` for an SNR target and ``values`` for the others."""
-    from compress.rate import DEFAULT_SNR
     default = (a.snr is None and a.bytes is None and a.psnr is None and a.components is None
                and a.format_version >= 2 and a.quant == "layer")
-    snr = DEFAULT_SNR if default else a.snr
+    snr = _default_snr() if default else a.snr
     weighting = a.weight or ("views" if snr is not None else "values")
     return {"target_snr": snr, "weighting": weighting, "snr_default": default}
 
