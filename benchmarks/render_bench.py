@@ -13,6 +13,7 @@ own peak RSS (VmHWM). Reported: median and range over the interpreters, and the 
 principled ratio of the medians and of the slowest btf interpreter.
 
 Usage: python benchmarks/render_bench.py [--spp 32] [--res 256] [--repeat 10] [--update-readme]
+       python benchmarks/render_bench.py --scene "preview sphere" --file 64² --repeat 3 --name render_probe
 """
 import argparse
 import sys
@@ -106,6 +107,12 @@ def main():
     ap.add_argument("--spp", type=int, default=32, help="samples per pixel")
     ap.add_argument("--res", type=int, default=256, help="image side in pixels")
     ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case and BSDF, interleaved")
+    ap.add_argument("--scene", choices=("preview sphere", "cloth drape"), action="append",
+                    help="only this scene (repeatable; default both)")
+    ap.add_argument("--file", choices=("64²", "256² (tiled)"), action="append",
+                    help="only this file (repeatable; default both)")
+    ap.add_argument("--name", default="render",
+                    help="results/NAME.{json,md} (default render; a partial run should name its own)")
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
     a = ap.parse_args()
     b64 = sample_btfz("cloth", 64)
@@ -113,7 +120,7 @@ def main():
              "256² (tiled)": (tiled_btfz(b64, 4), tiled_btfz(b64, 4, parallax=False))}
     scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
     kinds = ("principled", "btf", "btf, no height")
-    cases = [(s, f) for s in scenes for f in files]
+    cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
     runs = {(c, k): [] for c in cases for k in kinds}
     for rep in range(a.repeat):
         for case in cases:
@@ -150,7 +157,7 @@ def main():
                            ("first_s", "first render (s)", ".2f"), ("compile_s", "compile (s)", ".2f"),
                            ("kernels", "kernels", "d"), ("ops", "operations", "s"),
                            ("peak_rss_mb", "peak RSS (MB)", ".0f")]))
-    save("render", rows, text)
+    save(a.name, rows, text)
 
 
 if __name__ == "__main__":

@@ -227,7 +227,9 @@ def _make_class():
             """What depends on the interaction alone, shared by the decode and the sampling
             density: (texture-frame view direction, its Hatka–Haindl lookup, the lanes with
             a view above the surface, texel uv, each view vertex's texel cluster, the lanes
-            seen from below that a two-sided BSDF mirrors to the front). Computed
+            seen from below that a two-sided BSDF mirrors to the front, and the view
+            vertices' filtered layers (:func:`~mi_btf.drdecode.vertex_layers`; None for a raw
+            BTF or while L or R carry gradients)). Computed
             once per interaction: the path tracer's eval_pdf() (emitter sample) and sample()
             (BSDF sample) of one bounce get the same `si`, and a walk (a loop) is never
             merged by value numbering, so a later call reuses an earlier one's variables
@@ -257,10 +259,17 @@ def _make_class():
                 par = self.raw.parallax if self.raw is not None else self._parallax
                 uv_of = drdecode.vertex_uv(par, uv, wv, up)
                 kappa = [importance.label(self._imp, uv_of(v), up) for v in look[0]]
-            view = (wv, look, up, uv, kappa, flip)
+            layers = None
+            if self.raw is None and self._packets is not None:    # read once for every decode of si
+                layers = drdecode.vertex_layers(self._data(), self._packets, uv, wv, look[0], self.components,
+                                                self.filter, up)
+            view = (wv, look, up, uv, kappa, flip, layers)
             if ids is not None:
                 self._memo = [(ids, key, view)] + self._memo[:MEMO - 1]
             return view
+
+        def _data(self):
+            return drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light, self._parallax)
 
         @staticmethod
         def _mirrored(wo, flip):
@@ -268,24 +277,24 @@ def _make_class():
             return mi.Vector3f(wo.x, wo.y, dr.select(flip, -wo.z, wo.z))
 
         def _value(self, si, wo, active, view):
-            wv, look, up, uv, _, flip = view
+            wv, look, up, uv, _, flip, layers = view
             wo = self._mirrored(wo, flip) if self.twosided else wo
             wl = self._texture_frame(wo)
             active = active & up & (wo.z > 0)
             if self.raw is not None:
                 val = drdecode.decode_raw(self.raw, uv, wv, wl, self.filter, active, look, up)
             else:
-                data = drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light, self._parallax)
+                data = self._data()
                 if self._packets is None:         # L or R carry gradients: decode the tensors
                     val = drdecode.decode(data, uv, wv, wl, self.components, self.filter, active, look, up)
                 else:
                     val = drdecode.decode_packets(data, self._packets, uv, wv, wl, self.components,
-                                                  self.filter, active, look, up)
+                                                  self.filter, active, look, up, layers)
             return dr.select(active, dr.maximum(val, 0.0) * self.scale, 0.0)
 
         def _pdf(self, si, wo, active, view):
             """The sampling density of wo (lanes outside `active` and below the horizon give 0)."""
-            _, (vi, wvt), up, _, kappa, flip = view
+            _, (vi, wvt), up, _, kappa, flip, _ = view
             wo = self._mirrored(wo, flip) if self.twosided else wo
             ok = active & up & (wo.z > 0)
             if self.sampling == "cosine":
@@ -304,7 +313,7 @@ def _make_class():
 
         def sample(self, ctx, si, sample1, sample2, active=True):
             view = self._view(si)
-            _, (vi, wvt), up, _, kappa, flip = view
+            _, (vi, wvt), up, _, kappa, flip, _ = view
             active = active & up
             if self.sampling == "cosine":
                 wo = mi.warp.square_to_cosine_hemisphere(sample2)

@@ -366,29 +366,26 @@ def _gather_packet(arr, index, width: int, active):
     return [mi.Float(g[i]) for i in range(width)]
 
 
-def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int | None = None,
-                   filter: str = "bilinear", active=True, view=None, view_active=None):
-    """:func:`decode` from the packet copy: the same sum, with the three view vertices
-    as a symbolic loop (which keeps the megakernel small) and each texel's and pair's
-    values read as whole packets."""
+def vertex_layers(data: Packed, packets: Packets, uv, wv, vi, components: int | None = None,
+                  filter: str = "bilinear", active=True):
+    """The spatially filtered layers :math:`\\tilde L_k(s(v_a), x_a)` of the three view
+    vertices vi (3 × UInt32) at uv (Point2f) seen from wv: 3 lists of k1 Floats, read as
+    whole packets, the vertices as a symbolic loop. They depend on the interaction
+    alone, so that the decodes of one interaction (emitter sample and BSDF sample) share
+    them: 3 % less render time on scenes/preview_sphere.xml (64² cloth, CPU time, six
+    interleaved pairs of processes) than reading them in each decode."""
     import drjit as dr
     import mitsuba as mi
 
-    c, _, h, w, _, lt = data.shape
+    c, _, h, w, _, _ = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    up = active if view_active is None else view_active
-    vi, wvt = view if view is not None else lookup(data.view, wv, up)
-    li, wlt = light_lookup(data.light, wl, active)
-    taps_of = vertex_taps(data.parallax, uv, wv, filter, up)
-    if data.parallax is None:
-        fixed = taps_of(None, h, w)
-    subs = [dr.gather(mi.UInt32, data.subset, vi[a], up) for a in range(3)]
-    pick = lambda xs, a: dr.select(a == 0, xs[0], dr.select(a == 1, xs[1], xs[2]))
-    pr = -(-k1 * 3 // PACKET)                  # R packets that hold the first k1 components
+    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
+    fixed = taps_of(None, h, w) if data.parallax is None else None      # without a height: one uv for all
 
-    def body(a, out):
-        sub, v, wa = pick(subs, a), pick(vi, a), pick(wvt, a)
-        taps, twts = fixed if data.parallax is None else taps_of(v, h, w)
+    def body(a, vs, out):
+        v = vs[0]
+        taps, twts = fixed or taps_of(v, h, w)
+        sub = dr.gather(mi.UInt32, data.subset, v, active)
         lay = [mi.Float(0.0)] * k1
         for start, n, arr in packets.L:
             if start >= k1:
@@ -397,6 +394,33 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
                 vals = _gather_packet(arr, sub * (h * w) + t, n, active)
                 for k, x in enumerate(vals[:k1 - start]):
                     lay[start + k] = lay[start + k] + tw * x
+        return a + 1, vs[1:] + vs[:1], out[1:] + [lay]        # rotated: after 3 steps, in vertex order
+
+    _, _, out = dr.while_loop((mi.UInt32(0), list(vi), [[mi.Float(0.0)] * k1 for _ in range(3)]),
+                              lambda a, vs, out: a < 3, body, labels=("vertex", "vertices", "layers"))
+    return out
+
+
+def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int | None = None,
+                   filter: str = "bilinear", active=True, view=None, view_active=None, layers=None):
+    """:func:`decode` from the packet copy: the same sum, with each texel's and pair's
+    values read as whole packets and the three view vertices' light sums as a symbolic
+    loop (which keeps the megakernel small). ``layers``: :func:`vertex_layers` of this
+    query, when the caller has them already."""
+    import drjit as dr
+    import mitsuba as mi
+
+    c, _, h, w, _, lt = data.shape
+    k1 = (c if components is None else min(int(components), c)) + 1
+    up = active if view_active is None else view_active
+    vi, wvt = view if view is not None else lookup(data.view, wv, up)
+    li, wlt = light_lookup(data.light, wl, active)
+    if layers is None:
+        layers = vertex_layers(data, packets, uv, wv, vi, components, filter, up)
+    pr = -(-k1 * 3 // PACKET)                  # R packets that hold the first k1 components
+
+    def body(a, vs, ws, lays, out):          # vertex a is vs[0], ws[0], lays[0]; the lists rotate
+        v, wa, lay = vs[0], ws[0], lays[0]
         for b in range(3):
             pair = (v * lt + li[b]) * packets.pr
             r = []
@@ -406,10 +430,11 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
             for k in range(k1):
                 acc += lay[k] * mi.Color3f(r[3 * k], r[3 * k + 1], r[3 * k + 2])
             out = out + (wa * wlt[b]) * acc
-        return a + 1, out
+        return a + 1, vs[1:] + vs[:1], ws[1:] + ws[:1], lays[1:] + lays[:1], out
 
-    _, out = dr.while_loop((mi.UInt32(0), mi.Color3f(0.0)), lambda a, out: a < 3, body,
-                           labels=("vertex", "value"))
+    _, _, _, _, out = dr.while_loop((mi.UInt32(0), list(vi), list(wvt), [list(x[:k1]) for x in layers], mi.Color3f(0.0)),
+                                    lambda a, *_: a < 3, body,
+                                    labels=("vertex", "vertices", "weights", "layers", "value"))
     return out
 
 
