@@ -18,6 +18,7 @@ benchmarks/results/sampling.{json,md} and the equal-time renders side by side in
 renders/sampling_SCENE_MATERIAL.png.
 
 Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 3] [--update-readme]
+       python benchmarks/sampling_bench.py --scene preview_sphere --material leather --name sampling_probe
 """
 import argparse
 import statistics
@@ -91,13 +92,20 @@ def main():
     ap.add_argument("--seeds", type=int, default=3, help="renders averaged per RMSE")
     ap.add_argument("--tiles", type=int, default=1, help="texture tiles across the sphere (few: the sampler, not the pixel footprint, dominates the noise)")
     ap.add_argument("--material-res", type=int, default=32, help="texels per side of the sample files")
+    ap.add_argument("--scene", action="append", choices=[sc[4] for sc in SCENES],
+                    help="only this scene, by its render name (repeatable; default all)")
+    ap.add_argument("--material", action="append", choices=EVERY, help="only this material (repeatable)")
+    ap.add_argument("--name", default="sampling",
+                    help="results/NAME.{json,md} (default sampling; a partial run should name its own)")
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
     a = ap.parse_args()
     from mi_btf.imageio import srgb, write_png
     from mi_btf.render import load_scene
 
     rows = []
-    for (label, path, only, drop, tag, params, _), material in ((sc, m) for sc in SCENES for m in sc[6]):
+    chosen = [(sc, m) for sc in SCENES for m in sc[6]
+              if (a.scene is None or sc[4] in a.scene) and (a.material is None or m in a.material)]
+    for (label, path, only, drop, tag, params, _), material in chosen:
         btf = sample_btfz(material, a.material_res)
         scenes = {s: load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles, **params) for s in ("cosine", "data")}
         if only or drop:
@@ -123,11 +131,13 @@ def main():
             r["ratio_spp"] = r["rmse_equal_spp"] / cos_row["rmse_equal_spp"]
             r["ratio_time"] = r["rmse_equal_time"] / cos_row["rmse_equal_time"]
         strip = np.concatenate([shown["cosine"], np.ones((a.res, 4, 3)), shown["data"], np.ones((a.res, 4, 3)), ref], 1)
-        write_png(ROOT / "renders" / f"sampling_{tag}_{material}.png", srgb(strip))
+        write_png(ROOT / "renders" / f"{a.name}_{tag}_{material}.png", srgb(strip))
     split = []
+    uniform = "sun + sky, uniform emitter choice"
     for m in GLOSSY:
         mse = {r["scene"]: r["mse_equal_spp"] for r in rows if r["material"] == m and r["sampling"] == "cosine"}
-        uniform = "sun + sky, uniform emitter choice"
+        if not {uniform, "sun only", "sky only"} <= set(mse):
+            continue                                   # a partial run
         share = (mse[uniform] - mse["sun only"] - mse["sky only"]) / mse[uniform]
         split.append(f"{m} {100 * share:.0f} %")
         for r in rows:
@@ -141,17 +151,18 @@ def main():
             f"{a.spp} spp cost (median of 7 warm timings, interleaved). The path tracer samples one "
             "emitter per vertex; the scene gives the sun 256 of 257 emitter samples (`sun_weight`; 16 of 17 "
             "before), as the sky is also reached by BSDF samples. With Mitsuba's uniform choice "
-            "(`-D sun_weight=1`), the choice itself "
-            f"carries {' and '.join(split)} of the cosine sampler's squared error at {a.spp} spp (that "
-            "scene's minus the sun's and the sky's alone), which no BSDF sampler reaches.\n\n"
+            + (("(`-D sun_weight=1`), the choice itself "
+                f"carries {' and '.join(split)} of the cosine sampler's squared error at {a.spp} spp (that "
+                "scene's minus the sun's and the sky's alone), which no BSDF sampler reaches.") if split else
+               "(`-D sun_weight=1`): not in this partial run.") + "\n\n"
             + table(rows, [("scene", "scene", "s"), ("material", "material", "s"), ("sampling", "sampling", "s"),
                            ("rmse_equal_spp", f"RMSE at {a.spp} spp", ".4f"), ("ratio_spp", "/ cosine", ".2f"),
                            ("ms_per_spp", "ms per spp", ".1f"), ("spp_time", "spp at equal time", "d"),
                            ("rmse_equal_time", "RMSE at equal time", ".4f"), ("ratio_time", "/ cosine", ".2f")])
             + "\n\nRenders at equal time (cosine | data-driven | reference): "
             + ", ".join(f"[{n}](../../renders/{n})" for n in
-                        (f"sampling_{sc[4]}_{m}.png" for sc in SCENES for m in sc[6])))
-    save("sampling", rows, text)
+                        (f"{a.name}_{sc[4]}_{m}.png" for sc, m in chosen)))
+    save(a.name, rows, text)
 
 
 if __name__ == "__main__":
