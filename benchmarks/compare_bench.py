@@ -14,8 +14,12 @@ With ``--res 256 --spp 32`` the same on 256² raws (22–70 minutes each to synt
 machine and material), into benchmarks/results/compare256.{json,md} and
 renders/compare_defaults_256.png.
 
+``--keep`` keeps the rows of the materials not run now from the earlier results (their
+table rows, and their rows of the side-by-side sheet), so that the 256² materials can be
+added one at a time.
+
 Usage: python benchmarks/compare_bench.py [--materials cloth,stone,embossed,leather] [--res 64] [--spp 64]
-[--update-readme]
+[--keep] [--update-readme]
 """
 import argparse
 import json
@@ -34,22 +38,36 @@ FILES = {"default": [], "-C 8": ["-C", "8"]}
 HEADS = ("compressed (default)", "raw", "|compressed - raw| (white: 99th percentile)")
 
 
-def side_by_side(rows_of_images, out: Path, heads=HEADS):
+PAD, TOP = 90, 24      # the sheet's label column and head row (pixels)
+
+
+def side_by_side(rows_of_images, out: Path, heads=HEADS, kept=()):
     """One PNG of the sRGB PNGs given, one row per material: [(label, [png paths])], under
-    a row of column heads."""
+    a row of column heads; ``kept``: [(label, row image)] rows of an earlier sheet
+    (:func:`sheet_rows`), placed first."""
     from PIL import Image, ImageDraw
     tiles = [[Image.open(p).convert("RGB") for p in paths] for _, paths in rows_of_images]
     w, h = tiles[0][0].size
-    pad, top = 90, 24
-    sheet = Image.new("RGB", (pad + w * len(tiles[0]), top + h * len(tiles)), "white")
+    sheet = Image.new("RGB", (PAD + w * len(tiles[0]), TOP + h * (len(kept) + len(tiles))), "white")
     draw = ImageDraw.Draw(sheet)
     for c, head in enumerate(heads):
-        draw.text((pad + c * w + 6, 6), head, fill="black")
-    for r, ((label, _), imgs) in enumerate(zip(rows_of_images, tiles)):
-        draw.text((6, top + r * h + h // 2), label, fill="black")
+        draw.text((PAD + c * w + 6, 6), head, fill="black")
+    for r, (_, row) in enumerate(kept):
+        sheet.paste(row.resize((sheet.width, h)) if row.size != (sheet.width, h) else row, (0, TOP + r * h))
+    for r, ((label, _), imgs) in enumerate(zip(rows_of_images, tiles), start=len(kept)):
+        draw.text((6, TOP + r * h + h // 2), label, fill="black")
         for c, im in enumerate(imgs):
-            sheet.paste(im, (pad + c * w, top + r * h))
+            sheet.paste(im, (PAD + c * w, TOP + r * h))
     sheet.save(out)
+
+
+def sheet_rows(png: Path, labels) -> dict:
+    """{label: row image} of an earlier :func:`side_by_side` sheet whose rows were `labels`
+    (in order): each row with its label column."""
+    from PIL import Image
+    im = Image.open(png).convert("RGB")
+    h = (im.height - TOP) // len(labels)
+    return {m: im.crop((0, TOP + r * h, im.width, TOP + (r + 1) * h)) for r, m in enumerate(labels)}
 
 
 def main():
@@ -57,6 +75,8 @@ def main():
     ap.add_argument("--materials", default="cloth,stone,embossed,leather")
     ap.add_argument("--res", type=int, default=64, help="texels per side of the raws")
     ap.add_argument("--spp", type=int, default=64, help="samples per texel of the raws")
+    ap.add_argument("--keep", action="store_true",
+                    help="keep the earlier results of the materials not run now (rows and sheet rows)")
     a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
     from mi_btf.cli import main as cli
     from mi_btf.packed import read_packed
@@ -87,7 +107,19 @@ def main():
             if label == "default":
                 sheet.append((m, [out / "compressed.png", out / "raw.png", out / "diff_compressed_vs_raw.png"]))
     suffix = "" if a.res == 64 else f"_{a.res}"
-    side_by_side(sheet, ROOT / "renders" / f"compare_defaults{suffix}.png")
+    name = "compare" + ("" if a.res == 64 else str(a.res))
+    png = ROOT / "renders" / f"compare_defaults{suffix}.png"
+    kept = []
+    earlier = ROOT / "benchmarks" / "results" / f"{name}.json"
+    if a.keep and earlier.is_file() and png.is_file():
+        old = [r for r in json.loads(earlier.read_text()) if r["material"] not in a.materials.split(",")]
+        old_all = json.loads(earlier.read_text())
+        labels = list(dict.fromkeys(r["material"] for r in old_all))
+        imgs = sheet_rows(png, labels)
+        keep_m = list(dict.fromkeys(r["material"] for r in old))
+        kept = [(m, imgs[m]) for m in keep_m]
+        rows = old + rows
+    side_by_side(sheet, png, kept=kept)
     cols = [("material", "material", "s"), ("file", "compress options", "s"), ("bytes", "bytes", "d"),
             ("max_k", "max k_s", "d"), ("snr", "SNR (dB)", ".2f"), ("compress_s", "compress (s)", ".0f"),
             ("vs_raw", "compressed vs raw (dB)", ".2f"), ("vs_gt", "compressed vs ground truth (dB)", ".2f"),
@@ -97,7 +129,7 @@ def main():
             f"64 spp, data-driven sampling), {a.res}² raws at {a.spp} spp; PSNR of the card renders:\n\n"
             f"{table(rows, cols)}\n\nRenders (default file, raw, difference): "
             f"[compare_defaults{suffix}.png](renders/compare_defaults{suffix}.png)")
-    save("compare" + ("" if a.res == 64 else str(a.res)), rows, text)
+    save(name, rows, text)
 
 
 if __name__ == "__main__":

@@ -214,7 +214,7 @@ def test_weight_is_eval_over_pdf(mi, cloth_btfz):
 
 def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
     """eval_pdf() and sample() of one interaction, traced in a symbolic loop as the path
-    tracer calls them, walk the view triangulation once; the reuse gives what a BSDF that
+    tracer calls them, walk the view triangulation and read the filtered layers once; the reuse gives what a BSDF that
     never saw the first call gives, also where the first call's mask left lanes out; a new
     interaction (other arrays) is looked up again, and evaluated calls (outside a symbolic
     loop, whose arrays a memo would keep alive) are each looked up."""
@@ -225,6 +225,9 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
     lookup = drdecode.lookup
     monkeypatch.setattr(drdecode, "lookup", lambda tab, d, active=True: (
         walks.append(tab is bsdf._view_tab), lookup(tab, d, active))[1])
+    reads = []                                  # the view vertices' filtered layers, read
+    layers = drdecode.vertex_layers
+    monkeypatch.setattr(drdecode, "vertex_layers", lambda *a, **k: (reads.append(1), layers(*a, **k))[1])
     n = 500
     uv, wi, wo = random_queries(n, seed=12)
     rng = np.random.default_rng(13)
@@ -248,9 +251,9 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
         return [np.asarray(x.numpy()) for x in out]
 
     got = traced(lambda: pair(bsdf, si_of(wi)))
-    assert walks.count(True) == 1
+    assert walks.count(True) == 1 and len(reads) == 1
     want = [np.asarray(x.numpy()) for x in pair(fresh, si_of(wi))]
-    assert walks.count(True) == 3                # evaluated: eval_pdf and sample each look up
+    assert walks.count(True) == 3 and len(reads) == 3     # evaluated: eval_pdf and sample each look up
     for g, w in zip(got, want):
         assert np.array_equal(g, w)
     assert got[1][1::2].max() == 0 and got[3].min() > 0
