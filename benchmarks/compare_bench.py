@@ -112,12 +112,10 @@ def main():
     kept = []
     earlier = ROOT / "benchmarks" / "results" / f"{name}.json"
     if a.keep and earlier.is_file() and png.is_file():
-        old = [r for r in json.loads(earlier.read_text()) if r["material"] not in a.materials.split(",")]
-        old_all = json.loads(earlier.read_text())
-        labels = list(dict.fromkeys(r["material"] for r in old_all))
-        imgs = sheet_rows(png, labels)
-        keep_m = list(dict.fromkeys(r["material"] for r in old))
-        kept = [(m, imgs[m]) for m in keep_m]
+        before = json.loads(earlier.read_text())
+        imgs = sheet_rows(png, list(dict.fromkeys(r["material"] for r in before)))
+        old = [r for r in before if r["material"] not in a.materials.split(",")]
+        kept = [(m, imgs[m]) for m in dict.fromkeys(r["material"] for r in old)]
         rows = old + rows
     side_by_side(sheet, png, kept=kept)
     cols = [("material", "material", "s"), ("file", "compress options", "s"), ("bytes", "bytes", "d"),

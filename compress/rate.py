@@ -98,10 +98,25 @@ def subset_weights(weighting: str, view_dirs, groups) -> np.ndarray:
     return np.array([cz[g].mean() for g in groups]) / cz.mean()
 
 
+#: _row_stats counts values in a table of n · (max − min + 1) bins up to this many, else sorts
+COUNT_BINS = 1 << 22
+
+
 def _row_stats(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(entropy in bits per value (n,), distinct values (n,)) of each row of the integers
-    q (n, m), m > 0, from the runs of its sorted values (no table as wide as the values)."""
+    q (n, m), m > 0: from one table of counts per row where the rows' value range is
+    narrow (at most COUNT_BINS bins in all; the 8-bit layers and their wavelet bands), else
+    from the runs of its sorted values (no table as wide as the values)."""
     n, m = q.shape
+    lo, hi = int(q.min()), int(q.max())
+    if n * (hi - lo + 1) <= COUNT_BINS:
+        width = hi - lo + 1
+        counts = np.bincount(((q - lo).astype(np.int64) + np.arange(n)[:, None] * width).ravel(),
+                             minlength=n * width).reshape(n, width)
+        p = counts / m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = -np.where(counts > 0, p * np.log2(np.where(counts > 0, p, 1.0)), 0.0).sum(axis=1)
+        return h, (counts > 0).sum(axis=1)
     s = np.sort(q, axis=1)
     starts = np.ones(s.shape, bool)
     starts[:, 1:] = s[:, 1:] != s[:, :-1]

@@ -670,3 +670,24 @@ def _weighted_snr_less_noise(path, raw_path, p) -> float:
         fitted += (w[views] * raw.noise[views]).sum() * (n + k * (n + m - k)) / (n * m)
     nz = float(raw.noise @ w)
     return 10 * np.log10((sig - nz) / (err - nz + 2 * fitted))
+
+
+def test_row_stats_count_and_sort_agree(monkeypatch):
+    """The table of counts (narrow value ranges) and the sorted runs (wide ones) give the same
+    entropy and distinct values per row, for negative, narrow, wide and constant rows; and
+    each equals Shannon's entropy of the row's histogram."""
+    from scipy.stats import entropy
+    from compress import rate
+    rng = np.random.default_rng(4)
+    for shape, lo, hi in [((27, 4096), 0, 256), ((5, 999), -300, 70000), ((3, 7), 0, 3), ((2, 500), 5, 6),
+                          ((4, 64), -(1 << 40), 1 << 40)]:
+        q = rng.integers(lo, hi, shape)
+        counted = rate._row_stats(q)
+        with monkeypatch.context() as m:
+            m.setattr(rate, "COUNT_BINS", 0)
+            sorted_ = rate._row_stats(q)
+        assert np.allclose(counted[0], sorted_[0], rtol=1e-12, atol=1e-12)
+        assert np.array_equal(counted[1], sorted_[1])
+        for row, h, d in zip(q, *counted):
+            _, n = np.unique(row, return_counts=True)
+            assert h == pytest.approx(entropy(n, base=2), abs=1e-12) and d == len(n)
