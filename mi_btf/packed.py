@@ -130,6 +130,9 @@ def v2_names(present) -> list[str]:
     return [k for k in V2_ORDER if k not in V2_OPTIONAL or k in present]
 
 
+#: code_tensors codes both forms of a layer at the writer's effort where their zlib sizes
+#: differ by less than this share, else only the smaller
+CLOSE = 0.05
 DEFLATE = ("best", "fast")        #: writer efforts: zopfli (smallest streams) or zlib level 9 (fastest)
 
 
@@ -158,29 +161,38 @@ def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best", levels=No
     tables) as zlib streams (:func:`zlib_stream` at `effort`). L and R become one tensor
     ``layers`` of 2(C+1) streams, L[k] then R[k] for k = 0 … C; every other tensor is one
     stream. levels: (C+1,) 5/3 wavelet levels to try for each L[k] (:mod:`mi_btf.wavelet`;
-    0: plain), or None for all plain; a layer keeps the form whose stream is smaller, and
-    stays plain where a coefficient would reach the guard a reader rejects.
+    0: plain), or None for all plain; a layer keeps the form whose zlib (level 9) stream is
+    smaller, coded then at `effort` (so that zopfli codes each layer once), and stays plain
+    where a coefficient would reach the guard a reader rejects.
     Returns (name -> coded bytes in file order, the metadata's ``coding`` object)."""
     parts = {}
-    levels = [0] * len(tensors["L"]) if levels is None else [int(x) for x in levels]
-    for name in v2_names(tensors):
-        if name == "layers":
-            L, R = tensors["L"], tensors["R"]
-            parts[name] = [x for k in range(len(L)) for x in (L[k], R[k])]
-        else:
-            parts[name] = [tensors[name]]
+    L, R = tensors["L"], tensors["R"]
+    levels = [0] * len(L) if levels is None else [int(x) for x in levels]
     from concurrent.futures import ThreadPoolExecutor
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:          # both coders release the GIL
+        from .wavelet import within_guard
+        bits = 8 * L.dtype.itemsize
+        coeffs = {k: layer_stream(L[k], lev) for k, lev in enumerate(levels) if lev}
+        coeffs = {k: z for k, z in coeffs.items() if within_guard(z, bits)}
+        levels = [lev if k in coeffs else 0 for k, lev in enumerate(levels)]
+        sizes = {k: (pool.submit(lambda a: len(zlib_stream(shuffle(a), "fast")), L[k]),
+                     pool.submit(lambda a: len(zlib_stream(shuffle(a), "fast")), z)) for k, z in coeffs.items()}
+        close = {}                  # layers whose two zlib sizes are within CLOSE: coded both ways at `effort`
+        for k, (plain, coded) in sizes.items():
+            if effort != "fast" and abs(coded.result() - plain.result()) < CLOSE * min(coded.result(), plain.result()):
+                close[k] = pool.submit(zlib_stream, shuffle(coeffs[k]), effort)
+            elif coded.result() >= plain.result():
+                levels[k] = 0
+        for name in v2_names(tensors):
+            if name == "layers":
+                parts[name] = [x for k in range(len(L)) for x in (coeffs[k] if levels[k] and k not in close else L[k],
+                                                                  R[k])]
+            else:
+                parts[name] = [tensors[name]]
         pending = {name: [pool.submit(zlib_stream, shuffle(a), effort) for a in arrays]
                    for name, arrays in parts.items()}
-        from .wavelet import within_guard
-        bits = 8 * tensors["L"].dtype.itemsize
-        coeffs = {k: layer_stream(tensors["L"][k], lev) for k, lev in enumerate(levels) if lev}
-        tries = {k: pool.submit(zlib_stream, shuffle(z), effort) for k, z in coeffs.items() if within_guard(z, bits)}
-        for k in set(coeffs) - set(tries):
-            levels[k] = 0
         streams = {name: [f.result() for f in fs] for name, fs in pending.items()}
-        for k, f in tries.items():
+        for k, f in close.items():          # stream 2k holds the plain layer: keep the smaller
             if len(f.result()) < len(streams["layers"][2 * k]):
                 streams["layers"][2 * k] = f.result()
             else:

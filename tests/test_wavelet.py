@@ -109,3 +109,24 @@ def test_band_bits_corrects_the_plug_in_entropy():
     mm = np.mean([rate.band_bits(d) / 64 for d in draws])
     plug = np.mean([rate.entropy_bits(d) for d in draws])
     assert 0 < np.log2(40) - mm < (np.log2(40) - plug) / 3, (mm, plug)
+
+
+@pytest.mark.parametrize("close", [0.0, 1.0])
+def test_each_layer_keeps_the_smaller_stream_at_its_effort(monkeypatch, close):
+    """Whether the zlib sizes pick a layer's form (CLOSE 0) or both forms are coded with
+    zopfli (CLOSE 1), each layer's stream is the smaller zopfli stream of its two forms here
+    (clearly smooth and clearly noisy layers), and the coding says which."""
+    from compress import rate
+    from mi_btf import packed
+    monkeypatch.setattr(packed, "CLOSE", close)
+    y, x = np.mgrid[0:32, 0:32]
+    smooth = np.rint(60 + 3 * x + 1.4 * y).clip(0, 255)
+    noise = np.random.default_rng(5).integers(0, 256, (32, 32))
+    L = np.stack([np.stack([smooth, smooth.T]), np.stack([noise, noise.T])]).astype(np.uint8)
+    tensors = {name: np.zeros(2, np.float32) for name in packed.V2_ORDER} | {"L": L, "R": np.zeros((2, 3, 3, 3), np.uint8)}
+    _, coding = packed.code_tensors(tensors, "best", rate.layer_levels(L))
+    lev = rate.WAVELET_LEVELS
+    forms = [[len(packed.zlib_stream(packed.shuffle(a), "best")) for a in (L[k], packed.layer_stream(L[k], lev))]
+             for k in range(2)]
+    assert coding["chunks"]["layers"][0::2] == [min(f) for f in forms]
+    assert coding.get("wavelet", [0, 0]) == [lev if f[1] < f[0] else 0 for f in forms] == [lev, 0]
