@@ -161,9 +161,10 @@ def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best", levels=No
     tables) as zlib streams (:func:`zlib_stream` at `effort`). L and R become one tensor
     ``layers`` of 2(C+1) streams, L[k] then R[k] for k = 0 … C; every other tensor is one
     stream. levels: (C+1,) 5/3 wavelet levels to try for each L[k] (:mod:`mi_btf.wavelet`;
-    0: plain), or None for all plain; a layer keeps the form whose zlib (level 9) stream is
-    smaller, coded then at `effort` (so that zopfli codes each layer once), and stays plain
-    where a coefficient would reach the guard a reader rejects.
+    0: plain), or None for all plain; a layer keeps the form whose stream is smaller: the
+    zlib (level 9) streams decide, and only where they are within :data:`CLOSE` of each
+    other are both forms coded at `effort` (so that zopfli codes most layers once); it
+    stays plain where a coefficient would reach the guard a reader rejects.
     Returns (name -> coded bytes in file order, the metadata's ``coding`` object)."""
     parts = {}
     L, R = tensors["L"], tensors["R"]
