@@ -114,9 +114,7 @@ def _row_stats(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         counts = np.bincount(((q - lo).astype(np.int64) + np.arange(n)[:, None] * width).ravel(),
                              minlength=n * width).reshape(n, width)
         p = counts / m
-        with np.errstate(divide="ignore", invalid="ignore"):
-            h = -np.where(counts > 0, p * np.log2(np.where(counts > 0, p, 1.0)), 0.0).sum(axis=1)
-        return h, (counts > 0).sum(axis=1)
+        return -(p * np.log2(np.where(counts > 0, p, 1.0))).sum(axis=1), (counts > 0).sum(axis=1)
     s = np.sort(q, axis=1)
     starts = np.ones(s.shape, bool)
     starts[:, 1:] = s[:, 1:] != s[:, :-1]

@@ -350,8 +350,7 @@ def _make_class():
                 if dr.grad_enabled(self.L) or dr.grad_enabled(self.R):
                     self._packets = None
                 elif "L" in keys or "R" in keys or self._packets is None:
-                    data = drdecode.Packed(self.L, self.R, self._subset, self._view_tab, self._light)
-                    self._packets = drdecode.packets_of(data)
+                    self._packets = drdecode.packets_of(self._data())
 
         def to_string(self):
             src = f"raw={self.path!r}" if self.raw is not None else f"filename={self.path!r}, components={self.components}"

@@ -384,7 +384,7 @@ def vertex_layers(data: Packed, packets: Packets, uv, wv, vi, components: int | 
 
     def body(a, vs, out):
         v = vs[0]
-        taps, twts = fixed or taps_of(v, h, w)
+        taps, twts = fixed if fixed is not None else taps_of(v, h, w)
         sub = dr.gather(mi.UInt32, data.subset, v, active)
         lay = [mi.Float(0.0)] * k1
         for start, n, arr in packets.L:

@@ -176,23 +176,28 @@ def code_tensors(tensors: dict[str, np.ndarray], effort: str = "best", levels=No
         coeffs = {k: layer_stream(L[k], lev) for k, lev in enumerate(levels) if lev}
         coeffs = {k: z for k, z in coeffs.items() if within_guard(z, bits)}
         levels = [lev if k in coeffs else 0 for k, lev in enumerate(levels)]
-        sizes = {k: (pool.submit(lambda a: len(zlib_stream(shuffle(a), "fast")), L[k]),
-                     pool.submit(lambda a: len(zlib_stream(shuffle(a), "fast")), z)) for k, z in coeffs.items()}
+        trials = {k: [pool.submit(zlib_stream, shuffle(a), "fast") for a in (L[k], z)] for k, z in coeffs.items()}
         close = {}                  # layers whose two zlib sizes are within CLOSE: coded both ways at `effort`
-        for k, (plain, coded) in sizes.items():
-            if effort != "fast" and abs(coded.result() - plain.result()) < CLOSE * min(coded.result(), plain.result()):
+        final = {}                  # layer streams already coded at `effort` (the trials, when it is "fast")
+        for k, (plain, coded) in trials.items():
+            p, c = len(plain.result()), len(coded.result())
+            if effort != "fast" and abs(c - p) < CLOSE * min(c, p):
                 close[k] = pool.submit(zlib_stream, shuffle(coeffs[k]), effort)
-            elif coded.result() >= plain.result():
+            elif c >= p:
                 levels[k] = 0
+            if effort == "fast":
+                final[k] = (coded if levels[k] else plain).result()
         for name in v2_names(tensors):
             if name == "layers":
                 parts[name] = [x for k in range(len(L)) for x in (coeffs[k] if levels[k] and k not in close else L[k],
                                                                   R[k])]
             else:
                 parts[name] = [tensors[name]]
-        pending = {name: [pool.submit(zlib_stream, shuffle(a), effort) for a in arrays]
+        pending = {name: [None if name == "layers" and i % 2 == 0 and i // 2 in final else
+                          pool.submit(zlib_stream, shuffle(a), effort) for i, a in enumerate(arrays)]
                    for name, arrays in parts.items()}
-        streams = {name: [f.result() for f in fs] for name, fs in pending.items()}
+        streams = {name: [final[i // 2] if f is None else f.result() for i, f in enumerate(fs)]
+                   for name, fs in pending.items()}
         for k, f in close.items():          # stream 2k holds the plain layer: keep the smaller
             if len(f.result()) < len(streams["layers"][2 * k]):
                 streams["layers"][2 * k] = f.result()
