@@ -6,15 +6,16 @@ rate_bench.py), its height from ``compress --parallax`` (the estimate the packed
 and per θ_view band --pairs random (view, light) pairs (view uniform in θ within the band,
 light uniform in solid angle up to 75°), rendered as ground truth at the same spp with another
 sampling seed. Each pair is decoded at every texel centre by the numpy reference
-(``mi_btf.decode.decode_raw``: the raw data, so only the interpolation is measured) today and
-with the height, with the bilinear filter (the BSDF's default) and with nearest texels (at
+(``mi_btf.decode.decode_raw``: the raw data, so only the interpolation is measured) with no
+height, with the tile's single height h* (what the writer stored before it estimated a map)
+and with the height map it stores now, with the bilinear filter (the BSDF's default) and with nearest texels (at
 texel centres bilinear reads one texel; with a shifted uv it blends two, which blurs).
 Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS ground truth);
 "all" pools the bands up to 75° with equal pairs each. The ground truth's own noise is in
 every figure (the raw and the ground truth are both rendered at --spp).
 
-Results: benchmarks/results/parallax.{json,md} (and README.md with --update-readme); crops at θ_view 70° (ground truth | today |
-with height) in renders/parallax_MATERIAL.png.
+Results: benchmarks/results/parallax.{json,md} (and README.md with --update-readme); crops at θ_view 70° (ground truth | no
+height | height map) in renders/parallax_MATERIAL.png.
 
 Usage: python benchmarks/parallax_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
        [--spp 64] [--pairs 60] [--update-readme]
@@ -31,7 +32,7 @@ from _common import ROOT, save, table  # noqa: E402
 from rate_bench import raw_of  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75), (75, 85))
-VARIANTS = ("today", "height", "today_nearest", "height_nearest")
+VARIANTS = ("today", "single", "height", "today_nearest", "height_nearest")
 
 
 def pairs_in(rng, lo, hi, n):
@@ -48,8 +49,18 @@ def rel(err, ref):
             100 * np.sqrt(np.mean(err.mean(axis=1) ** 2)) / np.sqrt(np.mean(ref.mean(axis=1) ** 2)))
 
 
+def one_height(raw, res: int) -> np.ndarray:
+    """(res, res) the tile's single height h* (what the writer stored at every texel before
+    it estimated a map), from the raw's light- and colour-mean view images."""
+    from compress.parallax import alignment_views, estimate_height
+    d = np.asarray(raw.view_dirs, np.float64)
+    views = alignment_views(d)
+    img = np.stack([np.asarray(raw.view(v), np.float64).mean(axis=(0, 3)).ravel() for v in views])
+    return np.full((res, res), estimate_height(img, d[views], res, res), np.float32)
+
+
 def crops(material, raw, vt, lt, hmap, res, spp):
-    """(H, 3W + 2, 3) linear image: ground truth | today | with height at θ_view 70°."""
+    """(H, 3W + 2, 3) linear image: ground truth | no height | height map at θ_view 70°."""
     from mi_btf.decode import decode_raw
     from mi_btf.synth.render import render_pairs
     tv, pv, tl, pl = np.radians([70.0, 30.0, 35.0, 200.0])
@@ -90,6 +101,7 @@ def main():
         raw = open_raw(path)
         raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
         vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+        single = one_height(raw, a.res)
         texels = a.res * a.res
         ys, xs = np.mgrid[0:a.res, 0:a.res]
         uv = np.stack([(xs.ravel() + 0.5) / a.res, (ys.ravel() + 0.5) / a.res], 1)
@@ -104,9 +116,10 @@ def main():
                 vq, lq = np.tile(view[i], (texels, 1)), np.tile(light[i], (texels, 1))
                 for k in VARIANTS:
                     f = "nearest" if k.endswith("nearest") else "bilinear"
-                    hm = hmap if k.startswith("height") else None
+                    hm = hmap if k.startswith("height") else single if k == "single" else None
                     errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, parallax_height=hm) - gt[i])
-            row = {"material": m, "band": f"{lo}–{hi}°", "pairs": a.pairs, "height": float(hmap.mean())}
+            row = {"material": m, "band": f"{lo}–{hi}°", "pairs": a.pairs, "height": float(hmap.mean()),
+                   "spread": float(hmap.std())}
             for k in VARIANTS:
                 e = np.stack(errs[k])
                 row[f"{k}_texel"], row[f"{k}_mean"] = rel(e, gt)
@@ -117,7 +130,8 @@ def main():
             rows.append(row)
             print(f"  {m} θ_view {lo}–{hi}°: " + ", ".join(f"{k} {row[k + '_texel']:.1f}/{row[k + '_mean']:.2f}"
                                                         for k in VARIANTS), file=sys.stderr, flush=True)
-        row = {"material": m, "band": "all ≤ 75°", "pairs": a.pairs * 3, "height": float(hmap.mean())}
+        row = {"material": m, "band": "all ≤ 75°", "pairs": a.pairs * 3, "height": float(hmap.mean()),
+               "spread": float(hmap.std())}
         ref = np.concatenate(pooled_ref)
         for k in VARIANTS:
             row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(pooled[k]), ref)
@@ -127,17 +141,20 @@ def main():
         write_png(ROOT / "renders" / f"parallax_{m}.png", srgb(img))           # 4 × 4 pixels per texel
         del meta
     cols = [("material", "material", "s"), ("band", "θ_view", "s"), ("pairs", "pairs", "d"),
-            ("height", "height (tile widths)", ".4f"),
-            ("today_texel", "today, per texel", ".1f"), ("height_texel", "with height, per texel", ".1f"),
-            ("today_nearest_texel", "today, nearest", ".1f"), ("height_nearest_texel", "with height, nearest", ".1f"),
-            ("today_mean", "today, tile mean", ".2f"), ("height_mean", "with height, tile mean", ".2f")]
+            ("height", "height: mean", ".4f"), ("spread", "height: std", ".4f"),
+            ("today_texel", "no height, per texel", ".1f"), ("single_texel", "one height, per texel", ".1f"),
+            ("height_texel", "height map, per texel", ".1f"),
+            ("today_nearest_texel", "no height, nearest", ".1f"), ("height_nearest_texel", "height map, nearest", ".1f"),
+            ("today_mean", "no height, tile mean", ".2f"), ("single_mean", "one height, tile mean", ".2f"),
+            ("height_mean", "height map, tile mean", ".2f")]
     links = ", ".join(f"[{m}](renders/parallax_{m}.png)" for m in a.materials.split(","))
     text = (f"Interpolation of the raw BTF against the microgeometry ground truth, {a.res}² texels at {a.spp} spp, "
             f"{a.pairs} random (view, light) pairs per θ_view band (lights up to 75°), evaluated at texel centres; "
-            "relative RMSE in %, today (no height) and with the parallax height `mi-btf compress` stores "
+            "relative RMSE in %, with no height, the tile's single height h* (what `mi-btf compress` stored "
+            "before) and the height map it stores now "
             "(docs/format.md §3.9), bilinear (the BSDF's default) and nearest texels; \"all\" pools the bands "
             "up to 75°:\n\n" + table(rows, cols)
-            + f"\n\nCrops at θ_view 70° (ground truth | today | with height): {links}\n")
+            + f"\n\nCrops at θ_view 70° (ground truth | no height | height map): {links}\n")
     save("parallax", rows, text)
 
 

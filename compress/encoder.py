@@ -363,8 +363,8 @@ def compress(raw: RawBTF, subset_size: int = 3, components: int | None = None, b
     weighting: what a byte or SNR target weighs (:data:`compress.rate.WEIGHTINGS`):
     ``values``, the squared error of every measured value alike (the PSNR against the raw),
     or ``views``, each view's by cos θ_view, its share of a rendered surface.
-    parallax: True to estimate the tile's height from the compressed factors
-    (:func:`compress.parallax.estimate_height`), or an (H, W) height map (tile widths, e.g. a
+    parallax: True to estimate every texel's height from the compressed factors
+    (:func:`compress.parallax.estimate_height_map`), or an (H, W) height map (tile widths, e.g. a
     measured one) to store as it is, so that decoders correct the parallax between the views
     they blend (version 2, docs/format.md §3.9); False for none; None (default): True for
     version 2, False for version 1.
@@ -399,7 +399,7 @@ def assemble(out: Subsets, view_dirs, light_dirs, sq, sum_sq, peak, info) -> tup
         factor = preview_factor(h, w)
         tensors.update(R=out.R_q, R_range=out.R_range, preview=preview_layer(L[0], factor))
         if info.get("parallax", False) is not False:           # True or a map (check_parallax)
-            tensors["parallax_height"] = tile_height(out, view_dirs, h, w, info["parallax"])
+            tensors["parallax_height"] = parallax_height(out, view_dirs, h, w, info["parallax"])
         if out.coded is None:               # rate control sized the file already: the same bytes
             from .rate import layer_levels
             out.coded = packed.code_tensors(tensors, info.get("deflate", "best"), layer_levels(L))
@@ -455,17 +455,17 @@ def check_parallax(parallax, version: int, h: int, w: int):
     return a
 
 
-def tile_height(out: Subsets, view_dirs, h: int, w: int, given=True) -> np.ndarray:
+def parallax_height(out: Subsets, view_dirs, h: int, w: int, given=True) -> np.ndarray:
     """(H, W) float32 parallax height: `given` (an (H, W) map) as it is, or for True the
-    tile's single height estimated once from what the filled subsets `out` hold
-    (:mod:`compress.parallax`), at every texel."""
-    from .parallax import alignment_views, estimate_height, view_images
+    height of every texel estimated once from what the filled subsets `out` hold
+    (:func:`compress.parallax.estimate_height_map`, around the tile's single height)."""
+    from .parallax import alignment_views, estimate_height_map, view_images
     if given is not True:
         return np.asarray(given, np.float32)
     if out.height is None:
         views = alignment_views(view_dirs)
-        hstar = estimate_height(view_images(out.lhat, out.R, out.view_subset, views), np.asarray(view_dirs)[views], h, w)
-        out.height = np.full((h, w), hstar, np.float32)
+        out.height = estimate_height_map(view_images(out.lhat, out.R, out.view_subset, views),
+                                         np.asarray(view_dirs)[views], h, w).astype(np.float32)
     return out.height
 
 

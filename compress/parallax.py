@@ -18,11 +18,26 @@ with the nadir view's,
 
 the cross-correlation of each view with the nadir at the shift its height predicts, over
 the tile's Fourier series (the tile is periodic, so the shift is exact at any fraction of
-a texel), on a grid of candidates refined by a parabola through the best three. One
-height for the whole tile: on the cloth sample, a per-texel estimate (the same alignment
-per texel, smoothed over 3 × 3) decoded no closer to the ground truth than the tile's
-single height (``benchmarks/parallax_probe.py``); the file stores a per-texel map, so a
-measured or better estimated height can be stored as it is.
+a texel), on a grid of candidates refined by a parabola through the best three.
+
+Then the height of every texel (:func:`estimate_height_map`), around h*: for candidates c
+within ±:data:`MAP_SPREAD` of h*, the squared difference of each view's image shifted by
+c·t(v) from the nadir's, summed over the views and smoothed by a periodic Gaussian G_σ of
+:data:`MAP_SIGMA` tile widths (at least :data:`MAP_MIN_SIGMA` texels: the window each
+texel's height is judged over), relative to its median at h*, plus a Gaussian prior of
+width s = :data:`MAP_PRIOR` around h* (where the images barely prefer a height, as on small
+or noisy tiles, it falls back towards h*),
+
+.. math::
+
+    E_x(c) = \frac{G_σ * \sum_v \big(M_v(x - c\,t(v)) - M_0(x)\big)^2}{\operatorname{median}_x E^{data}_x(h^\ast)}
+             + \frac{(c - h^\ast)^2}{2 s^2}, \qquad h(x) = \arg\min_c E_x(c),
+
+refined by a parabola. Its x is the point's position (the nadir sees x at x), so decoders
+find the point a query sees by a few fixed-point steps (docs/format.md §3.9). Measured on
+the 64² samples at 64 spp against their microgeometry, the map lowers the stone's error
+per texel at θ_view 60–75° by about 2 points below the tile's single height and leaves the
+cloth, the embossed and the leather within ±0.4 points (``benchmarks/parallax_bench.py``).
 """
 from __future__ import annotations
 
@@ -34,6 +49,12 @@ MAX_THETA = 60.0          #: degrees; views beyond it change appearance more tha
 MAX_HEIGHT = 0.25         #: tile widths searched either side of the reference plane
 FREQUENCIES = 16          #: Fourier terms used per axis and sign (the alignment is coarse-scale)
 ALIGN_SIDE = 64           #: texels per side the images are block-averaged down to (at least), bounding memory
+MAP_SPREAD = 0.15         #: tile widths either side of h* searched per texel (the stone's relief spans 0.12)
+MAP_STEP = 0.0025         #: tile widths between the per-texel candidates (then refined by a parabola)
+MAP_SIGMA = 1.0 / 32      #: tile widths, the Gaussian window the per-texel cost is smoothed over (2 texels at 64²)
+MAP_MIN_SIGMA = 2.0       #: texels, the least window (small or noisy tiles: a 16² cloth at 4 spp varied ±0.1 without it)
+MAP_PRIOR = 0.05          #: tile widths, the spread of the Gaussian prior around h* that weak evidence falls back to
+MAP_SIDE = 128            #: texels per side the images are block-averaged down to (at least) for the map, then upsampled
 
 
 def alignment_views(view_dirs: np.ndarray) -> np.ndarray:
@@ -52,6 +73,17 @@ def view_images(lhat: list, r: np.ndarray, view_subset: np.ndarray, views) -> np
     return np.stack([np.asarray(lhat[int(view_subset[v])], np.float64) @ rbar[:, i] for i, v in enumerate(views)])
 
 
+def _block_mean(img: np.ndarray, side: int) -> np.ndarray:
+    """(V, H/b, W/b) block means of images (V, H, W) over b × b blocks, b the largest power of
+    two that divides H and W and leaves at least `side` texels a side (the same phases at a
+    coarser grid, bounded memory)."""
+    _, height, width = img.shape
+    b = 1
+    while height % (2 * b) == 0 and width % (2 * b) == 0 and min(height, width) // (2 * b) >= side:
+        b *= 2
+    return img.reshape(len(img), height // b, b, width // b, b).mean(axis=(2, 4))
+
+
 def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, width: int) -> float:
     """Tile height h* (tile widths) that best aligns the views' images (V, H·W; any views, of
     which those of :func:`alignment_views` are used) with the nadir view's (module docstring);
@@ -62,12 +94,8 @@ def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, widt
     use = [int(v) for v in alignment_views(d) if v != nadir]
     if not use:
         return 0.0
-    img = np.asarray(images, np.float64).reshape(len(d), height, width)
-    block = 1                                          # block averages: the same phases, bounded memory
-    while height % (2 * block) == 0 and width % (2 * block) == 0 and min(height, width) // (2 * block) >= ALIGN_SIDE:
-        block *= 2
-    img = img.reshape(len(d), height // block, block, width // block, block).mean(axis=(2, 4))
-    height, width = height // block, width // block
+    img = _block_mean(np.asarray(images, np.float64).reshape(len(d), height, width), ALIGN_SIDE)
+    height, width = img.shape[1:]
     img = img / np.where(np.abs(img.mean(axis=(1, 2))) > 0, img.mean(axis=(1, 2)), 1.0)[:, None, None]
     f = np.fft.fft2(img)
     ky = np.fft.fftfreq(height, 1.0 / height)
@@ -87,3 +115,72 @@ def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, widt
     den = y0 - 2 * y1 + y2
     off = 0.5 * (y0 - y2) / den if den < 0 else 0.0
     return float(cand[i] + np.clip(off, -1, 1) * (cand[1] - cand[0]))
+
+
+def periodic_blur(a: np.ndarray, sigma: float) -> np.ndarray:
+    """(..., H, W) arrays blurred by a periodic Gaussian of `sigma` texels (per axis, through
+    the FFT: the tile repeats)."""
+    h, w = a.shape[-2:]
+    g = np.exp(-2 * (np.pi * sigma) ** 2 * (np.fft.fftfreq(h)[:, None] ** 2 + np.fft.fftfreq(w)[None, :] ** 2))
+    return np.real(np.fft.ifft2(np.fft.fft2(a) * g))
+
+
+def _parabola(cost: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """(H, W) minimiser of cost (n, H, W) over the candidates: the best candidate moved to the
+    vertex of the parabola through it and its neighbours (at most one step)."""
+    i = np.clip(np.argmin(cost, axis=0), 1, len(cand) - 2)[None]
+    y0, y1, y2 = (np.take_along_axis(cost, i + d, 0)[0] for d in (-1, 0, 1))
+    den = y0 - 2 * y1 + y2
+    off = np.where(den > 0, 0.5 * (y0 - y2) / np.where(den > 0, den, 1.0), 0.0)
+    return cand[i[0]] + np.clip(off, -1, 1) * (cand[1] - cand[0])
+
+
+def estimate_height_map(images: np.ndarray, view_dirs: np.ndarray, height: int, width: int,
+                        h0: float | None = None) -> np.ndarray:
+    """(H, W) float64 height of every texel (tile widths; module docstring) from the views'
+    images (V, H·W) as for :func:`estimate_height`, searched within ±MAP_SPREAD of `h0`
+    (default: :func:`estimate_height` of the same images). Images are block-averaged to at
+    least MAP_SIDE texels a side first and the map upsampled bilinearly (periodic) to H × W.
+    A tile without views besides the nadir within MAX_THETA gets h0 everywhere."""
+    d = np.asarray(view_dirs, np.float64)
+    if h0 is None:
+        h0 = estimate_height(images, d, height, width)
+    nadir = int(np.argmax(d[:, 2]))
+    use = [int(v) for v in alignment_views(d) if v != nadir]
+    if not use:
+        return np.full((height, width), h0)
+    img = _block_mean(np.asarray(images, np.float64).reshape(len(d), height, width), MAP_SIDE)
+    full = (height, width)
+    height, width = img.shape[1:]
+    img = img / np.where(np.abs(img.mean(axis=(1, 2))) > 0, img.mean(axis=(1, 2)), 1.0)[:, None, None]
+    f = np.fft.fft2(img[use])                                           # (U, H, W)
+    t = parallax_t(d[use], height, width)                                # (U, 2) tile units
+    ky = np.fft.fftfreq(height, 1.0 / height)
+    kx = np.fft.fftfreq(width, 1.0 / width)
+    cand = h0 + np.arange(-MAP_SPREAD, MAP_SPREAD + MAP_STEP / 2, MAP_STEP)
+    cost = np.empty((len(cand), height, width))
+    for i, c in enumerate(cand):                                        # M_v(x − c t(v)): a phase per axis
+        ey = np.exp(-2j * np.pi * c * ky[None, :] * t[:, 1, None])          # (U, H)
+        ex = np.exp(-2j * np.pi * c * kx[None, :] * t[:, 0, None])          # (U, W)
+        shifted = np.real(np.fft.ifft2(f * ey[:, :, None] * ex[:, None, :]))
+        cost[i] = ((shifted - img[nadir]) ** 2).sum(axis=0)
+    cost = periodic_blur(cost, max(MAP_SIGMA * width, MAP_MIN_SIGMA))
+    i0 = int(np.argmin(np.abs(cand - h0)))
+    scale = np.median(cost[i0])
+    cost = cost / (scale if scale > 0 else 1.0) + ((cand - h0) ** 2 / (2 * MAP_PRIOR ** 2))[:, None, None]
+    return _upsample(_parabola(cost, cand), *full)
+
+
+def _upsample(a: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(height, width) periodic bilinear resampling of a (h, w) map at the finer grid's texel
+    centres (the identity where the shapes agree)."""
+    h, w = a.shape
+    if (h, w) == (height, width):
+        return a
+    y = (np.arange(height) + 0.5) * h / height - 0.5
+    x = (np.arange(width) + 0.5) * w / width - 0.5
+    y0, x0 = np.floor(y).astype(int), np.floor(x).astype(int)
+    fy, fx = (y - y0)[:, None], (x - x0)[None, :]
+    r0, r1, c0, c1 = y0 % h, (y0 + 1) % h, x0 % w, (x0 + 1) % w
+    return ((1 - fy) * ((1 - fx) * a[np.ix_(r0, c0)] + fx * a[np.ix_(r0, c1)])
+            + fy * ((1 - fx) * a[np.ix_(r1, c0)] + fx * a[np.ix_(r1, c1)]))

@@ -13,8 +13,9 @@ triangles are blended with weights ``w_view[a] · w_light[b] · cos θ_light / c
 (the apparent BRDF is blended on the light side), and texels are
 filtered bilinearly with wrap-around (texel centres at ``(i + ½) / W``).
 With a parallax height h (docs/format.md §3.9), view vertex a is fetched at
-``uv + h(uv) · (t(q) − t(v_a))``, ``t(d) = (d_x, d_y · W / H) / max(d_z, Z_FLOOR)``
-(:func:`parallax_uv`).
+``uv + h_q · (t(q) − t(v_a))``, ``t(d) = (d_x, d_y · W / H) / max(d_z, Z_FLOOR)``, where
+h_q is the height of the point the query sees, found by PARALLAX_STEPS fixed-point steps
+``h ← h(uv + h · t(q))`` from ``h(uv)`` (:func:`parallax_uv`).
 """
 from __future__ import annotations
 
@@ -50,6 +51,9 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
 #: docs/format.md §3.9: t(d) grows as tan θ up to z = Z_FLOOR (θ = 89.4°), so a direction on
 #: the horizon shifts by at most 100 heights
 Z_FLOOR = 0.01
+#: docs/format.md §3.9: fixed-point steps h ← h(uv + h·t(q)) from h(uv) towards the height of
+#: the point a query sees (a constant map needs none: every step gives the same h)
+PARALLAX_STEPS = 2
 
 
 def parallax_t(d, height: int, width: int) -> np.ndarray:
@@ -64,15 +68,24 @@ def parallax_t(d, height: int, width: int) -> np.ndarray:
 def parallax_uv(hmap, view_dirs, uv, view):
     """uv_of(vertex) -> (N, 2): the uv at which view vertex `vertex` (N,) (measured view
     indices) is fetched for queries at uv (N, 2) seen from `view` (N, 3),
-    uv + h(uv) (t(view) − t(view_dirs[vertex])), h bilinear in the (H, W) height map `hmap`
-    (tile widths) (docs/format.md §3.9). h(uv) and t(view) are computed once, for all three
-    vertices."""
+    uv + h_q (t(view) − t(view_dirs[vertex])) (docs/format.md §3.9), with h bilinear in the
+    (H, W) height map `hmap` (tile widths) and
+
+    .. math::  h^{(0)} = h(uv), \quad h^{(i+1)} = h\big(uv + h^{(i)}\, t(q)\big), \quad h_q = h^{(n)},
+
+    n = PARALLAX_STEPS: the height of the point x = uv + h(x) t(q) the query sees. h_q and
+    t(view) are computed once, for all three vertices."""
     hmap = np.asarray(hmap, np.float64)
     h, w = hmap.shape
     vd = np.asarray(view_dirs, np.float64)
-    rows, cols, wts = texel_taps(uv, h, w)
-    hq = (hmap[rows, cols] * wts).sum(axis=1)[:, None]
     uv, tq = np.asarray(uv, np.float64).reshape(-1, 2), parallax_t(view, h, w)
+
+    def height_at(p):
+        rows, cols, wts = texel_taps(p, h, w)
+        return (hmap[rows, cols] * wts).sum(axis=1)[:, None]
+    hq = height_at(uv)
+    for _ in range(PARALLAX_STEPS):
+        hq = height_at(uv + hq * tq)
     return lambda vertex: uv + hq * (tq - parallax_t(vd[vertex], h, w))
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .arrays import aligned
-from .decode import Z_FLOOR
+from .decode import PARALLAX_STEPS, Z_FLOOR
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
@@ -172,11 +172,14 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
 @dataclass
 class Parallax:
     """A file's parallax height on the device (docs/format.md §3.9): the (H, W) height map
-    (Float (H·W,), tile widths) and t(v) of every measured view (Float (V·2,))."""
+    (Float (H·W,), tile widths) and t(v) of every measured view (Float (V·2,)); `constant`:
+    every texel has the same height (then the fixed-point steps are skipped: they change
+    nothing)."""
 
     height: object
     t: object
     shape: tuple
+    constant: bool = False
 
     @staticmethod
     def from_numpy(hmap, view_dirs) -> "Parallax | None":
@@ -186,23 +189,32 @@ class Parallax:
             return None
         h, w = np.shape(hmap)
         t = parallax_t(view_dirs, h, w)
-        return Parallax(mi.Float(aligned(hmap, np.float32).ravel()), mi.Float(aligned(t, np.float32).ravel()), (h, w))
+        hmap = aligned(hmap, np.float32)
+        return Parallax(mi.Float(hmap.ravel()), mi.Float(aligned(t, np.float32).ravel()), (h, w),
+                        bool(np.all(hmap == hmap.flat[0])))
 
 
 def vertex_uv(par: "Parallax | None", uv, wv, active=True):
     """uv_of(v) -> Point2f: where view vertex v (UInt32 measured index) is fetched for a
-    query at uv (Point2f) seen from wv: uv itself, or with `par` uv + h(uv) (t(wv) − t(v))
-    (docs/format.md §3.9; h(uv) and t(wv) computed once for the three vertices)."""
+    query at uv (Point2f) seen from wv: uv itself, or with `par` uv + h_q (t(wv) − t(v))
+    (docs/format.md §3.9: h_q after PARALLAX_STEPS fixed-point steps h ← h(uv + h t(wv)) from
+    h(uv), as :func:`mi_btf.decode.parallax_uv`; h_q and t(wv) computed once for the three
+    vertices)."""
     import drjit as dr
     import mitsuba as mi
     if par is None:
         return lambda v: uv
     ph, pw = par.shape
-    idx, wts = texel_taps(uv, ph, pw)
-    hq = sum(tw * dr.gather(mi.Float, par.height, i, active) for i, tw in zip(idx, wts))
+
+    def height_at(p):
+        idx, wts = texel_taps(p, ph, pw)
+        return sum(tw * dr.gather(mi.Float, par.height, i, active) for i, tw in zip(idx, wts))
+    hq = height_at(uv)
     d = to_hemisphere(wv)
     z = dr.maximum(d.z, Z_FLOOR)
     tq = (d.x / z, d.y * (pw / ph) / z)
+    for _ in range(0 if par.constant else PARALLAX_STEPS):     # a constant map: every step gives h(uv)
+        hq = height_at(mi.Point2f(uv.x + hq * tq[0], uv.y + hq * tq[1]))
 
     def uv_of(v):
         ta = _gather_packet(par.t, v, 2, active)

@@ -125,13 +125,26 @@ def test_device_walk_stops_after_as_many_steps_as_the_reference(dd, cloth_btfz):
     assert (got == want).mean() > 0.99
 
 
+def height_points(hmap, uv, view):
+    """The uvs (N, 2) at which the height map is read for queries at uv seen from view:
+    uv, then uv + h t(q) after each fixed-point step (docs/format.md §3.9)."""
+    rows, cols = hmap.shape
+    t = ref.parallax_t(view, rows, cols)
+    points, q = [uv], uv
+    for _ in range(ref.PARALLAX_STEPS):
+        r, c, w = ref.texel_taps(q, rows, cols)
+        q = uv + (hmap[r, c] * w).sum(axis=1)[:, None] * t
+        points.append(q)
+    return points
+
+
 @pytest.mark.parametrize("side", ["view", "light"])
 @pytest.mark.parametrize("file", ["cloth_flat", "cloth_parallax"])
 def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, request, file, side):
     """d(decode)/d(direction) of the attached path (the edge distances taken again with the
     direction attached, and with a height the parallax-shifted uv) against central differences
-    of the float64 reference, at queries whose triangles (and shifted texels) do not change
-    within the difference step (1e-5: near the horizon t ∝ 1/z bends fast)."""
+    of the float64 reference, at queries whose triangles (and shifted texels, and the texels
+    of every height-map read) do not change within the difference step (1e-5: near the horizon t ∝ 1/z bends fast)."""
     import drjit as dr
     import mitsuba as mi
     p = read_packed(request.getfixturevalue(file))
@@ -160,6 +173,8 @@ def test_gradient_with_respect_to_a_direction_matches_finite_differences(dd, req
                 for i in range(3):
                     cell = lambda q: np.floor(ref.parallax_uv(p.parallax_height, p.view_dirs, uv, q)(vi[:, i]) * 16 - 0.5)
                     same &= (cell(moved) == cell(base)).all(axis=1)
+                for q_a, q_b in zip(height_points(p.parallax_height, uv, moved), height_points(p.parallax_height, uv, base)):
+                    same &= (np.floor(q_a * 16 - 0.5) == np.floor(q_b * 16 - 0.5)).all(axis=1)
         fd[:, k] = (f[0] - f[1]) / (2 * h)
     assert same.mean() > 0.8
     scale = np.abs(fd[same]).max()

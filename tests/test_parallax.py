@@ -38,8 +38,8 @@ def shifted_btf(h0: float) -> RawBTF:
 
 @pytest.mark.parametrize("h0", [0.04, -0.03, 0.0])
 def test_compress_finds_the_height_the_views_were_shifted_by(h0):
-    """--parallax estimates h from the compressed factors within 1e-3 tile widths, and stores
-    it at every texel."""
+    """--parallax estimates every texel's h from the compressed factors within 1e-3 tile
+    widths of the one height the views were shifted by."""
     from compress import compress
     from mi_btf.packed import read_packed
     tensors, meta = compress(shifted_btf(h0), components=4, progress=False, parallax=True)
@@ -50,8 +50,7 @@ def test_compress_finds_the_height_the_views_were_shifted_by(h0):
     with tempfile.TemporaryDirectory() as d:
         p = read_packed(write_packed(Path(d) / "s.btfz", tensors, meta))
         assert p.parallax_height.shape == (RES, RES) and p.parallax_height.dtype == np.float32
-        assert np.all(p.parallax_height == p.parallax_height[0, 0])
-        assert abs(float(p.parallax_height[0, 0]) - h0) < 1e-3, p.parallax_height[0, 0]
+        assert np.abs(p.parallax_height - h0).max() < 1e-3, np.abs(p.parallax_height - h0).max()
 
 
 def test_the_estimate_does_not_depend_on_the_light_term_or_scale():
@@ -66,9 +65,73 @@ def test_the_estimate_does_not_depend_on_the_light_term_or_scale():
     assert abs(a - 0.05) < 1e-3 and abs(a - b) < 1e-6
 
 
-def _queries(n, seed, theta_max):
+def relief(x, y):
+    """A periodic height field (tile widths): 0.05 ± 0.04."""
+    return 0.05 + 0.04 * np.sin(2 * np.pi * x) * np.cos(2 * np.pi * y)
+
+
+def seen(p, t):
+    """(N, 2) the point x = p + relief(x) t that a view of parallax direction t (N, 2) or (2,)
+    sees at p (N, 2): the fixed point, iterated to convergence (the map contracts where
+    |∇relief| |t| < 1: here up to θ = 75°)."""
+    x = np.array(p, np.float64)
+    for _ in range(60):
+        x = p + relief(x[..., 0], x[..., 1])[..., None] * t
+    return x
+
+
+def relief_btf(res: int) -> RawBTF:
+    """The UBO2003-sampled analytic BTF of the pattern on the relief: view v shows
+    pattern(x) at texel p, with x the point of :func:`seen`."""
+    dirs = sampling.directions("ubo2003").astype(np.float64)
+    c = (np.arange(res) + 0.5) / res
+    y, x = np.meshgrid(c, c, indexing="ij")
+    p = np.stack([x, y], -1)
+    t = dirs[:, :2] / dirs[:, 2:]
+    img = np.stack([pattern(*np.moveaxis(seen(p, t[v]), -1, 0)) for v in range(len(dirs))])
+    vals = img[:, None, :, :, None] * lambert(dirs)[None, :, None, None, None] * np.array([1.0, 0.8, 0.6])
+    return RawBTF(vals.astype(np.float32), dirs.astype(np.float32), dirs.astype(np.float32))
+
+
+def test_a_varying_height_is_estimated_per_texel_and_decoded_at_the_point_seen():
+    """On a relief of 0.05 ± 0.04 tile widths (64², views shifted point by point):
+    estimate_height_map recovers the relief within a fifth of its own spread (RMS), and a
+    query between the measured views at θ 40–60° decoded with that map (the fixed-point
+    steps of docs/format.md §3.9) lies within 0.8 % of the peak of the analytic value,
+    less than half the error of the relief's mean height at every texel, and less than
+    without the steps (h read at uv itself)."""
+    import mi_btf.decode as dec
+    from compress.parallax import estimate_height_map
+    from mi_btf.decode import decode_raw
+    from mi_btf.interp import triangulate
+    res = 64
+    raw = relief_btf(res)
+    c = (np.arange(res) + 0.5) / res
+    y, x = np.meshgrid(c, c, indexing="ij")
+    truth = relief(x, y)
+    imgs = np.asarray(raw.values[:, 0, :, :, 0], np.float64).reshape(len(raw.view_dirs), -1)
+    hmap = estimate_height_map(imgs, raw.view_dirs, res, res)
+    assert np.sqrt(np.mean((hmap - truth) ** 2)) < 0.2 * truth.std(), np.sqrt(np.mean((hmap - truth) ** 2))
+    vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+    uv, view, light = _queries(3000, 3, 60, theta_min=40)
+    xs = seen(uv, view[:, :2] / view[:, 2:])
+    want = (pattern(xs[:, 0], xs[:, 1]) * lambert(light))[:, None] * [1.0, 0.8, 0.6]
+    peak = np.abs(want).max()
+    err = lambda m: np.abs(decode_raw(raw, vt, lt, uv, view, light, parallax_height=m.astype(np.float32)) - want).max()
+    with_map = err(hmap)
+    assert with_map < 0.008 * peak, with_map / peak
+    assert with_map < 0.5 * err(np.full_like(hmap, truth.mean()))
+    steps, dec.PARALLAX_STEPS = dec.PARALLAX_STEPS, 0
+    try:
+        at_uv = err(hmap)
+    finally:
+        dec.PARALLAX_STEPS = steps
+    assert with_map < 0.5 * at_uv, (with_map / peak, at_uv / peak)
+
+
+def _queries(n, seed, theta_max, theta_min=0):
     rng = np.random.default_rng(seed)
-    tv = np.radians(rng.uniform(0, theta_max, n))
+    tv = np.radians(rng.uniform(theta_min, theta_max, n))
     pv = rng.uniform(0, 2 * np.pi, n)
     view = np.stack([np.sin(tv) * np.cos(pv), np.sin(tv) * np.sin(pv), np.cos(tv)], 1)
     tl = np.radians(rng.uniform(0, 70, n))
@@ -100,8 +163,9 @@ def test_decoding_with_the_height_sees_the_point_the_query_sees():
 
 def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_flat):
     """The file's height is the map it was given; decoding it equals fetching each view vertex
-    at uv + h(uv)(t(q) − t(v)) from the same layers (docs/format.md §3.9), computed here from
-    the formula with the map sampled bilinearly by hand."""
+    at uv + h_q (t(q) − t(v)) from the same layers, h_q after 2 steps h ← h(uv + h t(q)) from
+    h(uv) (docs/format.md §3.9), computed here from the formula with the map sampled
+    bilinearly by hand."""
     from conftest import height_map
     from mi_btf.decode import decode, interpolate, packed_fetch, texel_taps
     from mi_btf.interp import lookup
@@ -113,14 +177,19 @@ def test_a_packed_file_decodes_with_its_height(cloth_parallax, cloth_flat):
     uv, view, light = _queries(400, 5, 85)
     got = decode(p, uv, view, light)
     # by hand: h at uv, bilinear with wrap-around; t with z floored at 0.01
-    x, y = uv[:, 0] * 16 - 0.5, uv[:, 1] * 16 - 0.5
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = x - x0, y - y0
     H = p.parallax_height.astype(np.float64)
     g = lambda r, c: H[r % 16, c % 16]
-    hq = ((1 - fx) * (1 - fy) * g(y0, x0) + fx * (1 - fy) * g(y0, x0 + 1) + (1 - fx) * fy * g(y0 + 1, x0)
-          + fx * fy * g(y0 + 1, x0 + 1))
+
+    def h_at(q):
+        x, y = q[:, 0] * 16 - 0.5, q[:, 1] * 16 - 0.5
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - x0, y - y0
+        return ((1 - fx) * (1 - fy) * g(y0, x0) + fx * (1 - fy) * g(y0, x0 + 1) + (1 - fx) * fy * g(y0 + 1, x0)
+                + fx * fy * g(y0 + 1, x0 + 1))
     tq = view[:, :2] / np.maximum(view[:, 2:], 0.01)
+    hq = h_at(uv)
+    for _ in range(2):
+        hq = h_at(uv + hq[:, None] * tq)
     vi, _ = lookup(p.view_tri, view)
     fetch = packed_fetch(p)
     # the reference's blend with one vertex's taps swapped in at a time: only vertex a's uv moves

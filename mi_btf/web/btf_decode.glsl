@@ -4,7 +4,7 @@
 //   2. Hatka-Haindl weights w_i ~ |d . n_i| (n_i: edge normal opposite vertex i), sum 1
 //   3. light weights w_b cos(theta_l) / cos(theta_b): the apparent BRDF is blended (cosineWeights)
 //   4. sum over the 3 x 3 (view, light) pairs of sum_k L_k(s(v), uv_v) R[k, v, l], with
-//      uv_v = uv + h(uv) (t(q) - t(v)) for a file with a parallax height (docs/format.md 3.9), else uv
+//      uv_v = uv + h_q (t(q) - t(v)) for a file with a parallax height (docs/format.md 3.9), else uv
 // L layers are filtered by the hardware (bilinear + mipmaps; PCA is linear, so filtering
 // the layers filters the BTF), then dequantized: offset + scale * q.
 // A uniform sky of unit radiance, skyBTF: per view and component the light integral of R
@@ -91,6 +91,16 @@ vec2 parallaxT(vec3 d) {
     return vec2(d.x, d.y * n.x / n.y) / max(d.z, Z_FLOOR);
 }
 
+// h_q: the height of the point a query at uv seen with parallax direction tq sees, after
+// PARALLAX_STEPS fixed-point steps h <- h(uv + h tq) from h(uv) (docs/format.md 3.9)
+#define PARALLAX_STEPS 2
+float queryHeight(vec2 uv, vec2 tq) {
+    if (uParallax != 1) return 0.0;
+    float h = heightAt(uv);
+    for (int i = 0; i < PARALLAX_STEPS; ++i) h = heightAt(uv + h * tq);
+    return h;
+}
+
 // The uv view vertex v is fetched at, for a query at uv seen with parallax direction tq, height hq
 vec2 vertexUV(vec2 uv, float hq, vec2 tq, int v) {
     return uParallax == 1 ? uv + hq * (tq - texelFetch(uViewT, ivec2(v, 0), 0).rg) : uv;
@@ -115,8 +125,8 @@ vec3 decodeBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv, vec3 wl) {
     lookupDir(uVPlanes, uVIndex, uVAdj, uVGrid, wv, vi, wvw);
     lookupDir(uLPlanes, uLIndex, uLAdj, uLGrid, wl, li, wlw);
     wlw = cosineWeights(li, wlw, wl);
-    float hq = uParallax == 1 ? heightAt(uv) : 0.0;
     vec2 tq = parallaxT(wv);
+    float hq = queryHeight(uv, tq);
     vec3 acc = vec3(0.0);
     for (int a = 0; a < 3; ++a) {
         int v = vi[a];
@@ -134,8 +144,8 @@ vec3 skyBTF(vec2 uv, vec2 gx, vec2 gy, vec3 wv) {
     ivec3 vi;
     vec3 wvw;
     lookupDir(uVPlanes, uVIndex, uVAdj, uVGrid, wv, vi, wvw);
-    float hq = uParallax == 1 ? heightAt(uv) : 0.0;
     vec2 tq = parallaxT(wv);
+    float hq = queryHeight(uv, tq);
     vec3 acc = vec3(0.0);
     for (int a = 0; a < 3; ++a) {
         int v = vi[a];
