@@ -36,8 +36,12 @@ or noisy tiles, it falls back towards h*),
 refined by a parabola. Its x is the point's position (the nadir sees x at x), so decoders
 find the point a query sees by a few fixed-point steps (docs/format.md §3.9). Measured on
 the 64² samples at 64 spp against their microgeometry, the map lowers the stone's error
-per texel at θ_view 60–75° by about 2 points below the tile's single height and leaves the
-cloth, the embossed and the leather within ±0.4 points (``benchmarks/parallax_bench.py``).
+per texel at θ_view 60–75° by about 2 points below the tile's single height (the map's
+standard deviation: 0.014 tile widths) and moved the cloth's, the embossed's and the
+leather's by at most 0.4 points (0.0006–0.003), while a varying map costs the renderer two
+more height reads per interaction (``benchmarks/render_bench.py``: about 5 % of a render).
+So a map that varies by less than :data:`MAP_MIN_STD` is stored as h* at every texel,
+where the decoders skip the steps.
 """
 from __future__ import annotations
 
@@ -54,6 +58,7 @@ MAP_STEP = 0.0025         #: tile widths between the per-texel candidates (then 
 MAP_SIGMA = 1.0 / 32      #: tile widths, the Gaussian window the per-texel cost is smoothed over (2 texels at 64²)
 MAP_MIN_SIGMA = 2.0       #: texels, the least window (small or noisy tiles: a 16² cloth at 4 spp varied ±0.1 without it)
 MAP_PRIOR = 0.05          #: tile widths, the spread of the Gaussian prior around h* that weak evidence falls back to
+MAP_MIN_STD = 0.005       #: tile widths: a map that varies less is stored as h* at every texel (module docstring)
 MAP_SIDE = 128            #: texels per side the images are block-averaged down to (at least) for the map, then upsampled
 
 
@@ -141,7 +146,8 @@ def estimate_height_map(images: np.ndarray, view_dirs: np.ndarray, height: int, 
     images (V, H·W) as for :func:`estimate_height`, searched within ±MAP_SPREAD of `h0`
     (default: :func:`estimate_height` of the same images). Images are block-averaged to at
     least MAP_SIDE texels a side first and the map upsampled bilinearly (periodic) to H × W.
-    A tile without views besides the nadir within MAX_THETA gets h0 everywhere."""
+    A map whose standard deviation is below MAP_MIN_STD, and a tile without views besides
+    the nadir within MAX_THETA, give h0 at every texel."""
     d = np.asarray(view_dirs, np.float64)
     if h0 is None:
         h0 = estimate_height(images, d, height, width)
@@ -168,7 +174,8 @@ def estimate_height_map(images: np.ndarray, view_dirs: np.ndarray, height: int, 
     i0 = int(np.argmin(np.abs(cand - h0)))
     scale = np.median(cost[i0])
     cost = cost / (scale if scale > 0 else 1.0) + ((cand - h0) ** 2 / (2 * MAP_PRIOR ** 2))[:, None, None]
-    return _upsample(_parabola(cost, cand), *full)
+    hmap = _upsample(_parabola(cost, cand), *full)
+    return hmap if hmap.std() >= MAP_MIN_STD else np.full(full, h0)
 
 
 def _upsample(a: np.ndarray, height: int, width: int) -> np.ndarray:

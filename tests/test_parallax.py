@@ -38,8 +38,9 @@ def shifted_btf(h0: float) -> RawBTF:
 
 @pytest.mark.parametrize("h0", [0.04, -0.03, 0.0])
 def test_compress_finds_the_height_the_views_were_shifted_by(h0):
-    """--parallax estimates every texel's h from the compressed factors within 1e-3 tile
-    widths of the one height the views were shifted by."""
+    """--parallax estimates h from the compressed factors within 1e-3 tile widths of the one
+    height the views were shifted by, and stores it at every texel: a per-texel map that
+    varies less than MAP_MIN_STD is stored as the tile's height."""
     from compress import compress
     from mi_btf.packed import read_packed
     tensors, meta = compress(shifted_btf(h0), components=4, progress=False, parallax=True)
@@ -50,7 +51,8 @@ def test_compress_finds_the_height_the_views_were_shifted_by(h0):
     with tempfile.TemporaryDirectory() as d:
         p = read_packed(write_packed(Path(d) / "s.btfz", tensors, meta))
         assert p.parallax_height.shape == (RES, RES) and p.parallax_height.dtype == np.float32
-        assert np.abs(p.parallax_height - h0).max() < 1e-3, np.abs(p.parallax_height - h0).max()
+        assert np.all(p.parallax_height == p.parallax_height[0, 0])
+        assert abs(float(p.parallax_height[0, 0]) - h0) < 1e-3, p.parallax_height[0, 0]
 
 
 def test_the_estimate_does_not_depend_on_the_light_term_or_scale():
