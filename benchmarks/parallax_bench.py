@@ -8,14 +8,15 @@ light uniform in solid angle up to 75°), rendered as ground truth at the same s
 sampling seed. Each pair is decoded at every texel centre by the numpy reference
 (``mi_btf.decode.decode_raw``: the raw data, so only the interpolation is measured) with no
 height, with the tile's single height h* (what the writer stored before it estimated a map)
-and with the height map it stores now, with the bilinear filter (the BSDF's default) and with nearest texels (at
-texel centres bilinear reads one texel; with a shifted uv it blends two, which blurs).
+and with the height map it stores now, with the bilinear filter (the BSDF's default) and
+with nearest texels (at texel centres bilinear reads one texel; with a shifted uv it blends
+two, which blurs).
 Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS ground truth);
 "all" pools the bands up to 75° with equal pairs each. The ground truth's own noise is in
 every figure (the raw and the ground truth are both rendered at --spp).
 
-Results: benchmarks/results/parallax.{json,md} (and README.md with --update-readme); crops at θ_view 70° (ground truth | no
-height | height map) in renders/parallax_MATERIAL.png.
+Results: benchmarks/results/parallax.{json,md} (and README.md with --update-readme); crops
+at θ_view 70° (ground truth | no height | height map) in renders/parallax_MATERIAL.png.
 
 Usage: python benchmarks/parallax_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
        [--spp 64] [--pairs 60] [--update-readme]

@@ -1,8 +1,10 @@
 """Probe for the parallax correction, from before it entered the format: does a per-texel
 height estimated from the BTF itself make the blend of neighbouring views closer to the
-microgeometry ground truth at grazing views? numpy only. Its per-texel estimate came out no
-better than one height per tile, which is what the format's writer stores
-(compress/parallax.py); the decoders' own table is benchmarks/parallax_bench.py.
+microgeometry ground truth at grazing views? numpy only. On the cloth its per-texel estimate
+came out no better than one height per tile. It reads the height at the query's uv; the
+format's writer now estimates a map that the decoders read at the point the query sees,
+which helps where the relief varies, as on the stone (compress/parallax.py, docs/format.md
+§3.9); the decoders' own table is benchmarks/parallax_bench.py.
 
 A point at height h (tile units) above the reference plane appears in the rectified image of
 view d at p − h·t(d), t(d) = (d_x, d_y) / d_z. A query pixel p_q of view q therefore shows
