@@ -131,6 +131,25 @@ def test_a_varying_height_is_estimated_per_texel_and_decoded_at_the_point_seen()
     assert with_map < 0.5 * at_uv, (with_map / peak, at_uv / peak)
 
 
+def test_compress_stores_the_map_of_a_varying_relief():
+    """Through the encoder (the images of the compressed factors): a relief of 0.05 ± 0.04
+    at 32² is stored as a map, not one height (whose RMS error would be the relief's whole
+    spread), within 0.3 of its spread (RMS; the 2-texel window, 1/16 of the tile here,
+    flattens the relief's peaks a little)."""
+    import tempfile
+
+    from compress import compress
+    from mi_btf.packed import read_packed, write_packed
+    res = 32
+    tensors, meta = compress(relief_btf(res), components=4, progress=False, parallax=True)
+    c = (np.arange(res) + 0.5) / res
+    y, x = np.meshgrid(c, c, indexing="ij")
+    truth = relief(x, y)
+    with tempfile.TemporaryDirectory() as d:
+        h = read_packed(write_packed(Path(d) / "r.btfz", tensors, meta)).parallax_height.astype(np.float64)
+    assert np.sqrt(np.mean((h - truth) ** 2)) < 0.3 * truth.std(), np.sqrt(np.mean((h - truth) ** 2))
+
+
 def _queries(n, seed, theta_max, theta_min=0):
     rng = np.random.default_rng(seed)
     tv = np.radians(rng.uniform(theta_min, theta_max, n))
