@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mi_btf.decode import parallax_t
+from mi_btf.decode import parallax_t, texel_taps
 
 MAX_THETA = 60.0          #: degrees; views beyond it change appearance more than position
 MAX_HEIGHT = 0.25         #: tile widths searched either side of the reference plane
@@ -78,15 +78,20 @@ def view_images(lhat: list, r: np.ndarray, view_subset: np.ndarray, views) -> np
     return np.stack([np.asarray(lhat[int(view_subset[v])], np.float64) @ rbar[:, i] for i, v in enumerate(views)])
 
 
-def _block_mean(img: np.ndarray, side: int) -> np.ndarray:
-    """(V, H/b, W/b) block means of images (V, H, W) over b × b blocks, b the largest power of
-    two that divides H and W and leaves at least `side` texels a side (the same phases at a
-    coarser grid, bounded memory)."""
-    _, height, width = img.shape
+def _aligned_images(images, d: np.ndarray, height: int, width: int, side: int):
+    """(img (V, H/b, W/b), nadir, use): the views' images (V, H·W) block-averaged over b × b
+    blocks, b the largest power of two that divides H and W and leaves at least `side`
+    texels a side (the same phases at a coarser grid, bounded memory), each normalised by
+    its mean; the nadir view (largest z of `d`) and the other views of
+    :func:`alignment_views` (empty: nothing to align)."""
+    nadir = int(np.argmax(d[:, 2]))
+    use = [int(v) for v in alignment_views(d) if v != nadir]
     b = 1
     while height % (2 * b) == 0 and width % (2 * b) == 0 and min(height, width) // (2 * b) >= side:
         b *= 2
-    return img.reshape(len(img), height // b, b, width // b, b).mean(axis=(2, 4))
+    img = np.asarray(images, np.float64).reshape(len(d), height // b, b, width // b, b).mean(axis=(2, 4))
+    mean = img.mean(axis=(1, 2))
+    return img / np.where(np.abs(mean) > 0, mean, 1.0)[:, None, None], nadir, use
 
 
 def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, width: int) -> float:
@@ -95,13 +100,10 @@ def estimate_height(images: np.ndarray, view_dirs: np.ndarray, height: int, widt
     0 where no view besides the nadir is within MAX_THETA. Images are block-averaged to at
     least ALIGN_SIDE texels a side first (a power of two that divides both sides)."""
     d = np.asarray(view_dirs, np.float64)
-    nadir = int(np.argmax(d[:, 2]))
-    use = [int(v) for v in alignment_views(d) if v != nadir]
+    img, nadir, use = _aligned_images(images, d, height, width, ALIGN_SIDE)
     if not use:
         return 0.0
-    img = _block_mean(np.asarray(images, np.float64).reshape(len(d), height, width), ALIGN_SIDE)
     height, width = img.shape[1:]
-    img = img / np.where(np.abs(img.mean(axis=(1, 2))) > 0, img.mean(axis=(1, 2)), 1.0)[:, None, None]
     f = np.fft.fft2(img)
     ky = np.fft.fftfreq(height, 1.0 / height)
     kx = np.fft.fftfreq(width, 1.0 / width)
@@ -151,14 +153,11 @@ def estimate_height_map(images: np.ndarray, view_dirs: np.ndarray, height: int, 
     d = np.asarray(view_dirs, np.float64)
     if h0 is None:
         h0 = estimate_height(images, d, height, width)
-    nadir = int(np.argmax(d[:, 2]))
-    use = [int(v) for v in alignment_views(d) if v != nadir]
-    if not use:
-        return np.full((height, width), h0)
-    img = _block_mean(np.asarray(images, np.float64).reshape(len(d), height, width), MAP_SIDE)
     full = (height, width)
+    img, nadir, use = _aligned_images(images, d, height, width, MAP_SIDE)
+    if not use:
+        return np.full(full, h0)
     height, width = img.shape[1:]
-    img = img / np.where(np.abs(img.mean(axis=(1, 2))) > 0, img.mean(axis=(1, 2)), 1.0)[:, None, None]
     f = np.fft.fft2(img[use])                                           # (U, H, W)
     t = parallax_t(d[use], height, width)                                # (U, 2) tile units
     ky = np.fft.fftfreq(height, 1.0 / height)
@@ -180,14 +179,10 @@ def estimate_height_map(images: np.ndarray, view_dirs: np.ndarray, height: int, 
 
 def _upsample(a: np.ndarray, height: int, width: int) -> np.ndarray:
     """(height, width) periodic bilinear resampling of a (h, w) map at the finer grid's texel
-    centres (the identity where the shapes agree)."""
-    h, w = a.shape
-    if (h, w) == (height, width):
+    centres, with the decoders' taps (:func:`mi_btf.decode.texel_taps`; the identity where
+    the shapes agree)."""
+    if a.shape == (height, width):
         return a
-    y = (np.arange(height) + 0.5) * h / height - 0.5
-    x = (np.arange(width) + 0.5) * w / width - 0.5
-    y0, x0 = np.floor(y).astype(int), np.floor(x).astype(int)
-    fy, fx = (y - y0)[:, None], (x - x0)[None, :]
-    r0, r1, c0, c1 = y0 % h, (y0 + 1) % h, x0 % w, (x0 + 1) % w
-    return ((1 - fy) * ((1 - fx) * a[np.ix_(r0, c0)] + fx * a[np.ix_(r0, c1)])
-            + fy * ((1 - fx) * a[np.ix_(r1, c0)] + fx * a[np.ix_(r1, c1)]))
+    y, x = np.meshgrid((np.arange(height) + 0.5) / height, (np.arange(width) + 0.5) / width, indexing="ij")
+    rows, cols, wts = texel_taps(np.stack([x.ravel(), y.ravel()], 1), *a.shape)
+    return (a[rows, cols] * wts).sum(axis=1).reshape(height, width)
