@@ -39,7 +39,8 @@ the 64² samples at 64 spp against their microgeometry, the map lowers the stone
 per texel at θ_view 60–75° by about 2 points below the tile's single height (the map's
 standard deviation: 0.014 tile widths) and moved the cloth's, the embossed's and the
 leather's by at most 0.4 points (0.0006–0.003), while a varying map costs the renderer two
-more height reads per interaction (``benchmarks/render_bench.py``: about 5 % of a render).
+more height reads per interaction (one ``benchmarks/render_bench.py`` run: 1.02–1.14× the
+render time per row, against the same file without a height).
 So a map that varies by less than :data:`MAP_MIN_STD` is stored as h* at every texel,
 where the decoders skip the steps.
 """
