@@ -88,13 +88,24 @@ def table(rows: list[dict], cols: list[tuple[str, str, str]]) -> str:
     return "\n".join([head, sep, *body])
 
 
+LINK = r"(\]\()(?!https?:|/|#)([^)]+\))"   # a relative Markdown link target
+
+
+def relink(text: str, prefix: str) -> str:
+    """`text` with every relative Markdown link target ``](x)`` prefixed by `prefix`."""
+    import re
+    return re.sub(LINK, lambda m: m.group(1) + prefix + m.group(2), text)
+
+
 def save(name: str, rows: list[dict], text: str):
     """Write results/NAME.{json,md}; with ``--update-readme`` on the command line, also
-    the table into README.md between ``<!-- results:NAME -->`` and ``<!-- /results -->``."""
+    the table into README.md between ``<!-- results:NAME -->`` and ``<!-- /results -->``.
+    Links in `text` are relative to the repository root (README.md's); the copy in
+    results/ gets them relative to itself."""
     import re
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"{name}.json").write_text(json.dumps(rows, indent=1))
-    (RESULTS / f"{name}.md").write_text(text + "\n")
+    (RESULTS / f"{name}.md").write_text(relink(text, os.path.relpath(ROOT, RESULTS) + "/") + "\n")
     readme = ROOT / "README.md"
     doc = readme.read_text()
     pat = re.compile(rf"(<!-- results:{re.escape(name)} -->\n).*?(<!-- /results -->)", re.S)

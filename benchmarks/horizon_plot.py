@@ -102,7 +102,7 @@ def main():
             + table(rows, [("theta", "θ_light (°)", "g"), ("lam_before", "Lambert, before", ".3f"),
                            ("lam_after", "Lambert, after", ".3f"), ("cloth_before", "cloth, before", ".2f"),
                            ("cloth_after", "cloth, after", ".2f")])
-            + f"\n\nPlot: [renders/{plot.name}](../../renders/{plot.name})")
+            + f"\n\nPlot: [renders/{plot.name}](renders/{plot.name})")
     save("horizon", rows, text)
 
 

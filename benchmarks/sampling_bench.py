@@ -160,7 +160,7 @@ def main():
                            ("ms_per_spp", "ms per spp", ".1f"), ("spp_time", "spp at equal time", "d"),
                            ("rmse_equal_time", "RMSE at equal time", ".4f"), ("ratio_time", "/ cosine", ".2f")])
             + "\n\nRenders at equal time (cosine | data-driven | reference): "
-            + ", ".join(f"[{n}](../../renders/{n})" for n in
+            + ", ".join(f"[{n}](renders/{n})" for n in
                         (f"{a.name}_{sc[4]}_{m}.png" for sc, m in chosen)))
     save(a.name, rows, text)
 

@@ -116,3 +116,35 @@ def test_every_must_of_the_docs_names_a_test_that_exists():
                   if isinstance(t, ast.Name)}
         assert test in names and test.startswith("test_"), (path, test)
         assert not case_table or case_table in names, (path, case_table)
+
+
+def _relative_links(doc: Path) -> list[str]:
+    """Relative Markdown link targets of `doc` (no scheme, no bare anchor), anchors cut."""
+    return [t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", doc.read_text())
+            if not re.match(r"[a-z]+:|#", t)]
+
+
+def test_every_relative_link_of_the_docs_and_results_resolves():
+    docs = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "benchmarks" / "results").glob("*.md"))]
+    broken = [f"{d.relative_to(ROOT)}: {t}" for d in docs for t in _relative_links(d) if not (d.parent / t).exists()]
+    assert sum(len(_relative_links(d)) for d in docs) > 20          # the check sees links at all
+    assert not broken
+
+
+def test_benchmark_results_link_from_their_own_folder(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import _common
+    from _common import relink
+    text = "[a](renders/x.png), [b](https://h/renders/y.png), [c](#top), [d](docs/format.md#s)"
+    assert relink(text, "../../") == ("[a](../../renders/x.png), [b](https://h/renders/y.png), [c](#top), "
+                                      "[d](../../docs/format.md#s)")
+    (tmp_path / "renders").mkdir()
+    (tmp_path / "renders" / "x.png").write_bytes(b"")
+    (tmp_path / "README.md").write_text("<!-- results:t -->\nold\n<!-- /results -->\n")
+    monkeypatch.setattr(_common, "ROOT", tmp_path)
+    monkeypatch.setattr(_common, "RESULTS", tmp_path / "benchmarks" / "results")
+    monkeypatch.setattr(sys, "argv", ["bench", "--update-readme"])
+    _common.save("t", [], "see [x](renders/x.png)")
+    for doc in (tmp_path / "README.md", tmp_path / "benchmarks" / "results" / "t.md"):
+        (target,) = _relative_links(doc)
+        assert (doc.parent / target).resolve() == (tmp_path / "renders" / "x.png").resolve()
