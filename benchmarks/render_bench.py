@@ -1,8 +1,10 @@
 """Rendering cost of the btf BSDF against Mitsuba's principled BSDF with a bitmap base colour.
 
 The same scene, resolution and spp; the BTF material swapped for ``principled`` with the
-BTF's head-on colour as a bitmap (same UV tiling), and the btf BSDF on the same file without
-its parallax height (docs/format.md §3.9). Cases: two scenes (scenes/preview_sphere.xml,
+BTF's head-on colour as a bitmap (same UV tiling), the btf BSDF on the same file without
+its parallax height (docs/format.md §3.9), and, for the 64² file, the btf BSDF on the raw
+folder the file was compressed from (float32 values, the same interpolation, no height: the
+packed decode's own yardstick, to compare with "no height"). Cases: two scenes (scenes/preview_sphere.xml,
 scenes/cloth_drape.xml) × two files (the 64² cloth and a 256² file, the 64² layers tiled
 4 × 4, so that its memory traffic is that of a 256² file).
 Each (case, BSDF) runs in ``--repeat`` fresh interpreters with empty kernel caches,
@@ -22,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, sample_btfz, save, table  # noqa: E402
+from _common import ROOT, run_measured, sample_btfz, sample_raw, save, table  # noqa: E402
 
 CODE = """
 import json, re, statistics, tempfile, time
@@ -119,13 +121,14 @@ def main():
     files = {"64²": (tiled_btfz(b64, 1), tiled_btfz(b64, 1, parallax=False)),
              "256² (tiled)": (tiled_btfz(b64, 4), tiled_btfz(b64, 4, parallax=False))}
     scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
-    kinds = ("principled", "btf", "btf, no height")
+    raw = sample_raw("cloth", 64)                       # what b64 was compressed from
+    kinds_of = lambda f: ("principled", "btf", "btf, no height") + (("btf, raw folder",) if f == "64²" else ())
     cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
-    runs = {(c, k): [] for c in cases for k in kinds}
+    runs = {(c, k): [] for c in cases for k in kinds_of(c[1])}
     for rep in range(a.repeat):
         for case in cases:
-            for kind in kinds:
-                btf = files[case[1]][kind == "btf, no height"]
+            for kind in kinds_of(case[1]):
+                btf = raw if kind == "btf, raw folder" else files[case[1]][kind == "btf, no height"]
                 r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
                                              scene=str(scenes[case[0]])), cold_kernels=True)
                 runs[case, kind].append(r)
@@ -134,7 +137,7 @@ def main():
     rows = []
     for case in cases:
         base = float(np.median([r["warm_s"] for r in runs[case, "principled"]]))
-        for kind in kinds:
+        for kind in kinds_of(case[1]):
             rs = runs[case, kind]
             w = np.array([r["warm_s"] for r in rs])
             rows.append({"scene": case[0], "file": case[1], "bsdf": kind, "processes": len(rs),
