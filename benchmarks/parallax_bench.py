@@ -10,7 +10,7 @@ sampling seed. Each pair is decoded at every texel centre by the numpy reference
 height, with the tile's single height h* (what the writer stored before it estimated a map)
 and with the height map it stores now, with the bilinear filter (the BSDF's default) and
 with nearest texels (at texel centres bilinear reads one texel; with a shifted uv it blends
-two, which blurs).
+two, which blurs), and the map with the bicubic filter (Catmull-Rom: sharper between texels).
 Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS ground truth);
 "all" pools the bands up to 75° with equal pairs each. The ground truth's own noise is in
 every figure (the raw and the ground truth are both rendered at --spp).
@@ -33,7 +33,8 @@ from _common import ROOT, save, table  # noqa: E402
 from rate_bench import raw_of  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75), (75, 85))
-VARIANTS = ("today", "single", "height", "today_nearest", "height_nearest")
+VARIANTS = ("today", "single", "height", "today_nearest", "height_nearest", "height_bicubic")
+FILTER_OF = {"nearest": "nearest", "bicubic": "bicubic"}     #: variant suffix -> filter (else bilinear)
 
 
 def pairs_in(rng, lo, hi, n):
@@ -116,7 +117,7 @@ def main():
             for i in range(a.pairs):
                 vq, lq = np.tile(view[i], (texels, 1)), np.tile(light[i], (texels, 1))
                 for k in VARIANTS:
-                    f = "nearest" if k.endswith("nearest") else "bilinear"
+                    f = FILTER_OF.get(k.rsplit("_", 1)[-1], "bilinear")
                     hm = hmap if k.startswith("height") else single if k == "single" else None
                     errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, parallax_height=hm) - gt[i])
             row = {"material": m, "band": f"{lo}–{hi}°", "pairs": a.pairs, "height": float(hmap.mean()),
@@ -144,16 +145,17 @@ def main():
     cols = [("material", "material", "s"), ("band", "θ_view", "s"), ("pairs", "pairs", "d"),
             ("height", "height: mean", ".4f"), ("spread", "height: std", ".4f"),
             ("today_texel", "no height, per texel", ".1f"), ("single_texel", "one height, per texel", ".1f"),
-            ("height_texel", "height map, per texel", ".1f"),
+            ("height_texel", "height map, per texel", ".1f"), ("height_bicubic_texel", "height map, bicubic", ".1f"),
             ("today_nearest_texel", "no height, nearest", ".1f"), ("height_nearest_texel", "height map, nearest", ".1f"),
             ("today_mean", "no height, tile mean", ".2f"), ("single_mean", "one height, tile mean", ".2f"),
-            ("height_mean", "height map, tile mean", ".2f")]
+            ("height_mean", "height map, tile mean", ".2f"), ("height_bicubic_mean", "height map, bicubic, tile mean", ".2f")]
     links = ", ".join(f"[{m}](renders/parallax_{m}.png)" for m in a.materials.split(","))
     text = (f"Interpolation of the raw BTF against the microgeometry ground truth, {a.res}² texels at {a.spp} spp, "
             f"{a.pairs} random (view, light) pairs per θ_view band (lights up to 75°), evaluated at texel centres; "
             "relative RMSE in %, with no height, the tile's single height h* (what `mi-btf compress` stored "
             "before) and the height map it stores now "
-            "(docs/format.md §3.9), bilinear (the BSDF's default) and nearest texels; \"all\" pools the bands "
+            "(docs/format.md §3.9), bilinear (the BSDF's default), nearest texels and the bicubic (Catmull-Rom) "
+            "filter (the BSDF's `filter=\"bicubic\"`); \"all\" pools the bands "
             "up to 75°:\n\n" + table(rows, cols)
             + f"\n\nCrops at θ_view 70° (ground truth | no height | height map): {links}\n")
     save("parallax", rows, text)

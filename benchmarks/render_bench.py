@@ -4,7 +4,8 @@ The same scene, resolution and spp; the BTF material swapped for ``principled`` 
 BTF's head-on colour as a bitmap (same UV tiling), the btf BSDF on the same file without
 its parallax height (docs/format.md §3.9), and, for the 64² file, the btf BSDF on the raw
 folder the file was compressed from (float32 values, the same interpolation, no height: the
-packed decode's own yardstick, to compare with "no height"). Cases: two scenes (scenes/preview_sphere.xml,
+packed decode's own yardstick, to compare with "no height") and the file with the bicubic
+filter (``-D filter=bicubic``: 16 texels per view vertex instead of 4). Cases: two scenes (scenes/preview_sphere.xml,
 scenes/cloth_drape.xml) × two files (the 64² cloth and a 256² file, the 64² layers tiled
 4 × 4, so that its memory traffic is that of a 256² file).
 Each (case, BSDF) runs in ``--repeat`` fresh interpreters with empty kernel caches,
@@ -36,7 +37,7 @@ import drjit as dr, mitsuba as mi
 import mi_btf
 mi_btf.register()
 kind, btf, spp, res, scene_path = {kind!r}, {btf!r}, {spp}, {res}, Path({scene!r})
-params = dict(btf=btf, res=str(res), spp=str(spp))
+params = dict(btf=btf, res=str(res), spp=str(spp), filter="bicubic" if kind == "btf, bicubic" else "bilinear")
 if kind == "principled":
     # the same XML with the btf BSDF replaced by principled + the BTF's head-on colour
     from mi_btf.decode import decode_image
@@ -56,7 +57,7 @@ if kind == "principled":
     text = text[:block.start()] + principled + text[block.end():]
     (tmp / scene_path.name).write_text(text)
     mi.file_resolver().prepend(str(scene_path.parent))
-    del params["btf"]
+    del params["btf"], params["filter"]
     scene_path = tmp / scene_path.name
 scene = mi.load_file(str(scene_path), parallel=False, **params)
 dr.set_flag(dr.JitFlag.KernelHistory, True)
@@ -122,7 +123,7 @@ def main():
              "256² (tiled)": (tiled_btfz(b64, 4), tiled_btfz(b64, 4, parallax=False))}
     scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
     raw = sample_raw("cloth", 64)                       # what b64 was compressed from
-    kinds_of = lambda f: ("principled", "btf", "btf, no height") + (("btf, raw folder",) if f == "64²" else ())
+    kinds_of = lambda f: ("principled", "btf", "btf, no height") + (("btf, raw folder", "btf, bicubic") if f == "64²" else ())
     cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
     runs = {(c, k): [] for c in cases for k in kinds_of(c[1])}
     for rep in range(a.repeat):

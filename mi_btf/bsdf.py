@@ -7,7 +7,7 @@ r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
         <transform name="to_uv"><scale x="4" y="4"/></transform>
         <float name="scale" value="1"/>
         <integer name="components" value="8"/>           <!-- first k; default (-1) all -->
-        <string name="filter" value="bilinear"/>          <!-- or nearest -->
+        <string name="filter" value="bilinear"/>          <!-- or nearest, bicubic (Catmull-Rom) -->
         <string name="sampling" value="data"/>            <!-- or cosine -->
         <string name="raw" value="cloth.raw"/>            <!-- instead of filename; a raw
                                                               folder given as filename works too -->
@@ -155,8 +155,8 @@ def _make_class():
             if (fname is None) == (rawname is None):
                 raise ValueError("btf: give exactly one of 'filename' (packed .btfz) or 'raw' (raw BTF folder)")
             self.filter = props.get("filter", "bilinear")
-            if self.filter not in ("bilinear", "nearest"):
-                raise ValueError(f"btf: filter must be 'bilinear' or 'nearest', not {self.filter!r}")
+            if self.filter not in drdecode.FILTERS:
+                raise ValueError(f"btf: filter must be 'bilinear', 'nearest' or 'bicubic', not {self.filter!r}")
             self.sampling = props.get("sampling", "data")
             if self.sampling not in ("data", "cosine"):
                 raise ValueError(f"btf: sampling must be 'data' or 'cosine', not {self.sampling!r}")

@@ -24,24 +24,47 @@ import numpy as np
 from .interp import cosine_weights, lookup
 
 
+FILTERS = ("bilinear", "nearest", "bicubic")      #: the spatial filters of every decoder but the shader's
+
+
+def catmull_rom(f):
+    r"""(N, 4) weights of texels i − 1 … i + 2 at fraction f (N,) ∈ [0, 1) past texel i: the
+    Catmull-Rom spline (Keys' cubic convolution with a = −½), which passes through every
+    texel value and reproduces quadratics exactly:
+
+    .. math:: w_{-1} = \tfrac12(-f^3 + 2f^2 - f),\; w_0 = \tfrac12(3f^3 - 5f^2 + 2),\;
+              w_1 = \tfrac12(-3f^3 + 4f^2 + f),\; w_2 = \tfrac12(f^3 - f^2).
+    """
+    f = np.asarray(f, np.float64)
+    f2, f3 = f * f, f * f * f
+    return np.stack([0.5 * (-f3 + 2 * f2 - f), 0.5 * (3 * f3 - 5 * f2 + 2), 0.5 * (-3 * f3 + 4 * f2 + f),
+                     0.5 * (f3 - f2)], axis=1)
+
+
 def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     """Texel rows, columns (N, K) int64 and weights (N, K) float64 for uv (N, 2).
 
     ``u`` runs along columns (x), ``v`` along rows (y); both wrap with period 1.
-    ``filter`` is 'bilinear' (K = 4) or 'nearest' (K = 1).
+    ``filter`` is 'bilinear' (K = 4), 'nearest' (K = 1) or 'bicubic' (K = 16: the
+    Catmull-Rom spline, :func:`catmull_rom`, row-major over the 4 × 4 texels around uv).
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     if filter == "nearest":
         c = np.floor(uv[:, 0] * width).astype(np.int64) % width
         r = np.floor(uv[:, 1] * height).astype(np.int64) % height
         return r[:, None], c[:, None], np.ones((len(uv), 1))
-    if filter != "bilinear":
-        raise ValueError(f"filter must be 'bilinear' or 'nearest', not {filter!r}")
+    if filter not in FILTERS:
+        raise ValueError(f"filter must be 'bilinear', 'nearest' or 'bicubic', not {filter!r}")
     x = uv[:, 0] * width - 0.5
     y = uv[:, 1] * height - 0.5
     x0, y0 = np.floor(x), np.floor(y)
     fx, fy = x - x0, y - y0
     x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    if filter == "bicubic":
+        wx, wy = catmull_rom(fx), catmull_rom(fy)
+        rows = np.repeat(y0[:, None] + np.arange(-1, 3), 4, axis=1) % height
+        cols = np.tile(x0[:, None] + np.arange(-1, 3), (1, 4)) % width
+        return rows, cols, (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)
     cols = np.stack([x0, x0 + 1, x0, x0 + 1], axis=1) % width
     rows = np.stack([y0, y0, y0 + 1, y0 + 1], axis=1) % height
     wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
@@ -66,7 +89,7 @@ def parallax_t(d, height: int, width: int) -> np.ndarray:
 
 
 def parallax_uv(hmap, view_dirs, uv, view):
-    """uv_of(vertex) -> (N, 2): the uv at which view vertex `vertex` (N,) (measured view
+    r"""uv_of(vertex) -> (N, 2): the uv at which view vertex `vertex` (N,) (measured view
     indices) is fetched for queries at uv (N, 2) seen from `view` (N, 3),
     uv + h_q (t(view) − t(view_dirs[vertex])) (docs/format.md §3.9), with h bilinear in the
     (H, W) height map `hmap` (tile widths) and

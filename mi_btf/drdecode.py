@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .arrays import aligned
-from .decode import PARALLAX_STEPS, Z_FLOOR
+from .decode import FILTERS, PARALLAX_STEPS, Z_FLOOR
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
@@ -143,6 +143,13 @@ def light_lookup(tab: Tables, d, active=True):
     return idx, [wb * z * dr.gather(type(z), tab.rcp_z, ib, active) for ib, wb in zip(idx, w)]
 
 
+def _catmull_rom(f):
+    """The 4 weights of :func:`mi_btf.decode.catmull_rom` at fraction f (Float)."""
+    f2 = f * f
+    f3 = f2 * f
+    return [0.5 * (-f3 + 2 * f2 - f), 0.5 * (3 * f3 - 5 * f2 + 2), 0.5 * (-3 * f3 + 4 * f2 + f), 0.5 * (f3 - f2)]
+
+
 def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     """Flat texel indices (row·W + col, UInt32) and weights (Float) of the spatial
     filter at uv (Point2f); wraps with period 1, texel centres at (i + ½) / W."""
@@ -153,8 +160,8 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
         c = _mod(mi.Int32(dr.floor(uv.x * width)), width)
         r = _mod(mi.Int32(dr.floor(uv.y * height)), height)
         return [mi.UInt32(r * width + c)], [mi.Float(1.0)]
-    if filter != "bilinear":
-        raise ValueError(f"filter must be 'bilinear' or 'nearest', not {filter!r}")
+    if filter not in FILTERS:
+        raise ValueError(f"filter must be 'bilinear', 'nearest' or 'bicubic', not {filter!r}")
     x = uv.x * width - 0.5
     y = uv.y * height - 0.5
     x0, y0 = dr.floor(x), dr.floor(y)
@@ -163,6 +170,12 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     x0 = x0 - dr.floor(x0 / width) * width
     y0 = y0 - dr.floor(y0 / height) * height
     c0, r0 = _mod(mi.Int32(x0), width), _mod(mi.Int32(y0), height)
+    if filter == "bicubic":                  # mi_btf.decode.catmull_rom, 4 × 4 texels row-major
+        wx, wy = _catmull_rom(fx), _catmull_rom(fy)
+        cols = [_mod(c0 + i, width) for i in range(-1, 3)]
+        rows = [_mod(r0 + j, height) * width for j in range(-1, 3)]
+        return ([mi.UInt32(r + c) for r in rows for c in cols],
+                [wr * wc for wr in wy for wc in wx])
     c1, r1 = _mod(c0 + 1, width), _mod(r0 + 1, height)
     idx = [mi.UInt32(r * width + c) for r, c in ((r0, c0), (r0, c1), (r1, c0), (r1, c1))]
     wts = [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]

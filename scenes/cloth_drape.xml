@@ -4,6 +4,7 @@
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
     <default name="sampling" value="data"/>
+    <default name="filter" value="bilinear"/>  <!-- the btf spatial filter: or nearest, bicubic -->
     <default name="res" value="320"/>
     <!-- A raw BTF folder as $btf renders with the parallax height of this packed file. -->
     <default name="height_from" value=""/>
@@ -45,6 +46,7 @@
         <bsdf type="btf">
             <string name="filename" value="$btf"/>
             <string name="sampling" value="$sampling"/>
+            <string name="filter" value="$filter"/>
             <string name="height_from" value="$height_from"/>
             <boolean name="twosided" value="true"/>
             <transform name="to_uv"><scale value="$tiles"/></transform>

@@ -4,6 +4,7 @@
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
     <default name="sampling" value="data"/>
+    <default name="filter" value="bilinear"/>  <!-- the btf spatial filter: or nearest, bicubic -->
     <default name="res" value="256"/>
     <default name="tiles" value="5"/>
     <default name="max_depth" value="2"/>
@@ -36,6 +37,7 @@
         <bsdf type="btf">
             <string name="filename" value="$btf"/>
             <string name="sampling" value="$sampling"/>
+            <string name="filter" value="$filter"/>
             <integer name="components" value="$components"/>
             <string name="height_from" value="$height_from"/>
             <transform name="to_uv"><scale value="$tiles"/></transform>

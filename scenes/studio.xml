@@ -6,6 +6,7 @@
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
     <default name="sampling" value="data"/>
+    <default name="filter" value="bilinear"/>  <!-- the btf spatial filter: or nearest, bicubic -->
     <default name="res" value="320"/>
     <default name="tiles" value="2"/>
 
@@ -40,6 +41,7 @@
         <bsdf type="btf">
             <string name="filename" value="$btf"/>
             <string name="sampling" value="$sampling"/>
+            <string name="filter" value="$filter"/>
             <transform name="to_uv"><scale x="2" y="1"/><scale value="$tiles"/></transform>
         </bsdf>
     </shape>

@@ -69,7 +69,7 @@ def test_raw_mode_matches_reference(mi, cloth_raw):
 def test_components_and_filter(mi, cloth_btfz):
     p = read_packed(cloth_btfz)
     uv, wi, wo = _f32(*random_queries(200, seed=4))
-    for k, filt in ((0, "bilinear"), (3, "nearest")):
+    for k, filt in ((0, "bilinear"), (3, "nearest"), (2, "bicubic")):
         bsdf = _scene_bsdf(mi, filename=str(cloth_btfz), components=k, filter=filt, precision="single")
         ref = np.maximum(decode(p, uv, wi, wo, components=k, filter=filt), 0)
         assert np.all(np.abs(mi_eval(bsdf, uv, wi, wo) - ref) <= 1e-5 * np.abs(ref) + 2e-7)

@@ -58,10 +58,11 @@ def test_device_decoders_at_their_defaults_match_numpy(dd, request, file, which)
 
 
 @pytest.mark.parametrize("which", ["decode", "decode_packets"])
-@pytest.mark.parametrize("components, filter", [(3, "bilinear"), (0, "nearest"), (None, "nearest")])
+@pytest.mark.parametrize("components, filter", [(3, "bilinear"), (0, "nearest"), (None, "nearest"), (None, "bicubic"),
+                                                (2, "bicubic")])
 @pytest.mark.parametrize("file", ["cloth_flat", "cloth_parallax"])
 def test_device_decoders_options_match_numpy(dd, request, file, which, components, filter):
-    """Fewer components, nearest texels; a lookup passed in as `view` is the one it would make;
+    """Fewer components, nearest texels, the bicubic filter; a lookup passed in as `view` is the one it would make;
     lanes masked off give 0 and leave the others as they were."""
     import mitsuba as mi
     p = read_packed(request.getfixturevalue(file))
@@ -80,7 +81,7 @@ def test_device_decoders_options_match_numpy(dd, request, file, which, component
 
 @pytest.mark.parametrize("parallax", [False, True])
 def test_raw_decoder_matches_numpy(dd, cloth_raw, parallax):
-    """decode_raw at its defaults, with nearest texels, and with a lookup passed in; without and
+    """decode_raw at its defaults, with nearest texels, bicubic, and with a lookup passed in; without and
     with a parallax height map."""
     import mitsuba as mi
     from conftest import height_map
@@ -94,13 +95,15 @@ def test_raw_decoder_matches_numpy(dd, cloth_raw, parallax):
     close(host(dd.decode_raw(data, uvd, wvd, wld)), ref.decode_raw(raw, vt, lt, uv, wv, wl, parallax_height=hm))
     close(host(dd.decode_raw(data, uvd, wvd, wld, filter="nearest", view=dd.lookup(data.view, wvd))),
           ref.decode_raw(raw, vt, lt, uv, wv, wl, filter="nearest", parallax_height=hm))
+    close(host(dd.decode_raw(data, uvd, wvd, wld, filter="bicubic")),
+          ref.decode_raw(raw, vt, lt, uv, wv, wl, filter="bicubic", parallax_height=hm))
 
 
 def test_an_unknown_filter_is_refused_as_by_the_reference(dd):
     import mitsuba as mi
     for call in (lambda: dd.texel_taps(mi.Point2f(0.5, 0.5), 4, 4, "cubic"),
                  lambda: ref.texel_taps(np.zeros((1, 2)), 4, 4, "cubic")):
-        with pytest.raises(ValueError, match="filter must be 'bilinear' or 'nearest', not 'cubic'"):
+        with pytest.raises(ValueError, match="filter must be 'bilinear', 'nearest' or 'bicubic', not 'cubic'"):
             call()
 
 
@@ -194,3 +197,26 @@ def test_directions_of_any_length_or_below_the_horizon_decode_as_the_reference(d
     wl[1::3, 2] *= -0.2
     got = host(dd.decode(data, uvd, mi.Vector3f(*wv.T), mi.Vector3f(*wl.T)))
     close(got, ref.decode(as_on_device(p, half=False), uv, wv, wl))
+
+
+@pytest.mark.parametrize("filter, exact", [("bicubic", True), ("bilinear", False)])
+def test_the_bicubic_filter_reproduces_a_quadratic_image_exactly(dd, filter, exact):
+    """Catmull-Rom passes through every texel and reproduces quadratics: an image
+    f(x, y) = 1 + 2x + 3y² + xy sampled at the texel centres (away from the wrap) is read
+    back exactly between them by both decoders' taps, which bilinear filtering (exact only
+    for bilinear functions) is not; at texel centres both give the texel."""
+    import mitsuba as mi
+    w = 32
+    x = (np.arange(w) + 0.5) / w
+    f = lambda u, v: 1 + 2 * u + 3 * v * v + u * v
+    img = f(x[None, :], x[:, None])
+    uv = np.random.default_rng(3).uniform(0.2, 0.8, (300, 2))
+    rows, cols, wts = ref.texel_taps(uv, w, w, filter)
+    assert np.allclose(wts.sum(axis=1), 1.0, atol=1e-12)
+    err = np.abs((img[rows, cols] * wts).sum(axis=1) - f(uv[:, 0], uv[:, 1])).max()
+    assert (err < 1e-12) if exact else (err > 1e-4)
+    idx, tw = dd.texel_taps(mi.Point2f(*uv.astype(np.float32).T), w, w, filter)
+    got = sum(np.asarray(t) * img.ravel()[np.asarray(i)] for i, t in zip(idx, tw))
+    assert np.abs(got - f(uv[:, 0], uv[:, 1])).max() < (2e-5 if exact else 1.0)
+    centres = ref.texel_taps(np.stack([x[[3, 17]], x[[9, 5]]], 1), w, w, filter)
+    assert np.allclose((img[centres[0], centres[1]] * centres[2]).sum(axis=1), img[[9, 5], [3, 17]], atol=1e-12)
