@@ -13,7 +13,8 @@ interleaved, so that drifting machine load hits both alike. Per interpreter: the
 three warm renders, the first render (tracing + compilation), the kernel compile time, the
 largest kernel's operation count and hash (Dr.Jit's kernel history) and the interpreter's
 own peak RSS (VmHWM). Reported: median and range over the interpreters, and the btf /
-principled ratio of the medians and of the slowest btf interpreter.
+principled ratio of the medians, of the slowest btf interpreter to principled's median, and
+of the slowest to principled's slowest (which shows how much of the former is the machine).
 
 Usage: python benchmarks/render_bench.py [--spp 32] [--res 256] [--repeat 10] [--update-readme]
        python benchmarks/render_bench.py --scene "preview sphere" --file 64² --repeat 3 --name render_probe
@@ -138,12 +139,14 @@ def main():
     rows = []
     for case in cases:
         base = float(np.median([r["warm_s"] for r in runs[case, "principled"]]))
+        base_max = float(max(r["warm_s"] for r in runs[case, "principled"]))
         for kind in kinds_of(case[1]):
             rs = runs[case, kind]
             w = np.array([r["warm_s"] for r in rs])
             rows.append({"scene": case[0], "file": case[1], "bsdf": kind, "processes": len(rs),
                          "warm_s": float(np.median(w)), "range": f"{w.min():.3f}–{w.max():.3f}",
                          "ratio": float(np.median(w)) / base, "ratio_slowest": float(w.max()) / base,
+                         "ratio_slowest_both": float(w.max()) / base_max,
                          "first_s": float(np.median([r["first_s"] for r in rs])),
                          "compile_s": float(np.median([r["compile_s"] for r in rs])),
                          "kernels": len({(r["ops"], r["hash"]) for r in rs}),
@@ -152,12 +155,14 @@ def main():
                          "variant": rs[0]["variant"]})
     text = (f"{a.res}², {a.spp} spp, {rows[0]['variant']}; each row: {a.repeat} fresh interpreters with empty "
             "kernel caches, all cases interleaved; render = median of 3 warm renders per interpreter; ratio = "
-            "median / principled median, slowest = slowest interpreter / principled median; kernels = distinct "
+            "median / principled median, slowest = slowest interpreter / principled median (and / principled's "
+            "slowest interpreter, as noisy as it); kernels = distinct "
             "(operation count, hash) of the largest kernel over the interpreters; peak RSS = the interpreter's "
             "own VmHWM (median).\n\n"
             + table(rows, [("scene", "scene", "s"), ("file", "file", "s"), ("bsdf", "BSDF", "s"),
                            ("warm_s", "render (s)", ".3f"), ("range", "range (s)", "s"),
                            ("ratio", "ratio", ".2f"), ("ratio_slowest", "slowest", ".2f"),
+                           ("ratio_slowest_both", "slowest / principled's slowest", ".2f"),
                            ("first_s", "first render (s)", ".2f"), ("compile_s", "compile (s)", ".2f"),
                            ("kernels", "kernels", "d"), ("ops", "operations", "s"),
                            ("peak_rss_mb", "peak RSS (MB)", ".0f")]))
