@@ -27,18 +27,18 @@ from .interp import cosine_weights, lookup
 FILTERS = ("bilinear", "nearest", "bicubic")      #: the spatial filters of every decoder but the shader's
 
 
-def catmull_rom(f):
-    r"""(N, 4) weights of texels i − 1 … i + 2 at fraction f (N,) ∈ [0, 1) past texel i: the
+def catmull_rom(f) -> list:
+    r"""The 4 weights of texels i − 1 … i + 2 at fraction f ∈ [0, 1) past texel i: the
     Catmull-Rom spline (Keys' cubic convolution with a = −½), which passes through every
-    texel value and reproduces quadratics exactly:
+    texel value and reproduces quadratics exactly. Arithmetic only, so that the numpy
+    reference (f: (N,) float64) and the Dr.Jit decoder (f: Float) share it:
 
     .. math:: w_{-1} = \tfrac12(-f^3 + 2f^2 - f),\; w_0 = \tfrac12(3f^3 - 5f^2 + 2),\;
               w_1 = \tfrac12(-3f^3 + 4f^2 + f),\; w_2 = \tfrac12(f^3 - f^2).
     """
-    f = np.asarray(f, np.float64)
-    f2, f3 = f * f, f * f * f
-    return np.stack([0.5 * (-f3 + 2 * f2 - f), 0.5 * (3 * f3 - 5 * f2 + 2), 0.5 * (-3 * f3 + 4 * f2 + f),
-                     0.5 * (f3 - f2)], axis=1)
+    f2 = f * f
+    f3 = f2 * f
+    return [0.5 * (-f3 + 2 * f2 - f), 0.5 * (3 * f3 - 5 * f2 + 2), 0.5 * (-3 * f3 + 4 * f2 + f), 0.5 * (f3 - f2)]
 
 
 def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
@@ -61,7 +61,7 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     fx, fy = x - x0, y - y0
     x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
     if filter == "bicubic":
-        wx, wy = catmull_rom(fx), catmull_rom(fy)
+        wx, wy = np.stack(catmull_rom(fx), axis=1), np.stack(catmull_rom(fy), axis=1)
         rows = np.repeat(y0[:, None] + np.arange(-1, 3), 4, axis=1) % height
         cols = np.tile(x0[:, None] + np.arange(-1, 3), (1, 4)) % width
         return rows, cols, (wy[:, :, None] * wx[:, None, :]).reshape(-1, 16)

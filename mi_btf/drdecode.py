@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .arrays import aligned
-from .decode import FILTERS, PARALLAX_STEPS, Z_FLOOR
+from .decode import FILTERS, PARALLAX_STEPS, Z_FLOOR, catmull_rom
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
@@ -143,13 +143,6 @@ def light_lookup(tab: Tables, d, active=True):
     return idx, [wb * z * dr.gather(type(z), tab.rcp_z, ib, active) for ib, wb in zip(idx, w)]
 
 
-def _catmull_rom(f):
-    """The 4 weights of :func:`mi_btf.decode.catmull_rom` at fraction f (Float)."""
-    f2 = f * f
-    f3 = f2 * f
-    return [0.5 * (-f3 + 2 * f2 - f), 0.5 * (3 * f3 - 5 * f2 + 2), 0.5 * (-3 * f3 + 4 * f2 + f), 0.5 * (f3 - f2)]
-
-
 def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     """Flat texel indices (row·W + col, UInt32) and weights (Float) of the spatial
     filter at uv (Point2f); wraps with period 1, texel centres at (i + ½) / W."""
@@ -171,7 +164,7 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     y0 = y0 - dr.floor(y0 / height) * height
     c0, r0 = _mod(mi.Int32(x0), width), _mod(mi.Int32(y0), height)
     if filter == "bicubic":                  # mi_btf.decode.catmull_rom, 4 × 4 texels row-major
-        wx, wy = _catmull_rom(fx), _catmull_rom(fy)
+        wx, wy = catmull_rom(fx), catmull_rom(fy)
         cols = [_mod(c0 + i, width) for i in range(-1, 3)]
         rows = [_mod(r0 + j, height) * width for j in range(-1, 3)]
         return ([mi.UInt32(r + c) for r in rows for c in cols],
