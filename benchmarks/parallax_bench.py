@@ -16,10 +16,11 @@ Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS gro
 every figure (the raw and the ground truth are both rendered at --spp).
 
 Results: benchmarks/results/parallax.{json,md} (and README.md with --update-readme); crops
-at θ_view 70° (ground truth | no height | height map) in renders/parallax_MATERIAL.png.
+at θ_view 70° (ground truth | no height | height map | height map, bicubic) in
+renders/parallax_MATERIAL.png.
 
 Usage: python benchmarks/parallax_bench.py [--materials cloth,stone,embossed,leather] [--res 64]
-       [--spp 64] [--pairs 60] [--update-readme]
+       [--spp 64] [--pairs 60] [--crops-only] [--update-readme]
 """
 import argparse
 import sys
@@ -62,7 +63,8 @@ def one_height(raw, res: int) -> np.ndarray:
 
 
 def crops(material, raw, vt, lt, hmap, res, spp):
-    """(H, 3W + 2, 3) linear image: ground truth | no height | height map at θ_view 70°."""
+    """(H, 4W + 3, 3) linear image: ground truth | no height | height map | height map, bicubic
+    at θ_view 70°."""
     from mi_btf.decode import decode_raw
     from mi_btf.synth.render import render_pairs
     tv, pv, tl, pl = np.radians([70.0, 30.0, 35.0, 200.0])
@@ -74,8 +76,17 @@ def crops(material, raw, vt, lt, hmap, res, spp):
     vq, lq = np.tile(view, (len(uv), 1)), np.tile(light, (len(uv), 1))
     a = decode_raw(raw, vt, lt, uv, vq, lq).reshape(res, res, 3)
     b = decode_raw(raw, vt, lt, uv, vq, lq, parallax_height=hmap).reshape(res, res, 3)
+    c = decode_raw(raw, vt, lt, uv, vq, lq, filter="bicubic", parallax_height=hmap).reshape(res, res, 3)
     gap = np.ones((res, 1, 3)) * gt.max()
-    return np.concatenate([gt, gap, a, gap, b], axis=1)
+    return np.concatenate([gt, gap, a, gap, b, gap, c], axis=1)
+
+
+def write_crops(material, raw, vt, lt, hmap, res, spp):
+    """renders/parallax_MATERIAL.png: :func:`crops`, 4 × 4 pixels per texel, sRGB."""
+    from mi_btf.imageio import srgb, write_png
+    img = crops(material, raw, vt, lt, hmap, res, spp)
+    img = np.repeat(np.repeat(img / max(float(np.percentile(img, 99)), 1e-6) * 0.8, 4, axis=0), 4, axis=1)
+    write_png(ROOT / "renders" / f"parallax_{material}.png", srgb(img))
 
 
 def main():
@@ -84,11 +95,11 @@ def main():
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--pairs", type=int, default=60, help="random (view, light) pairs per θ_view band")
+    ap.add_argument("--crops-only", action="store_true", help="only the crops in renders/ (no table)")
     a, _ = ap.parse_known_args()
     from compress import compress_file
     from mi_btf.decode import decode_raw
     from mi_btf.env import set_variant
-    from mi_btf.imageio import srgb, write_png
     from mi_btf.interp import triangulate
     from mi_btf.packed import read_packed
     from mi_btf.raw import open_raw
@@ -103,6 +114,9 @@ def main():
         raw = open_raw(path)
         raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
         vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+        if a.crops_only:
+            write_crops(m, raw, vt, lt, hmap, a.res, a.spp)
+            continue
         single = one_height(raw, a.res)
         texels = a.res * a.res
         ys, xs = np.mgrid[0:a.res, 0:a.res]
@@ -138,10 +152,10 @@ def main():
         for k in VARIANTS:
             row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(pooled[k]), ref)
         rows.append(row)
-        img = crops(m, raw, vt, lt, hmap, a.res, a.spp)
-        img = np.repeat(np.repeat(img / max(float(np.percentile(img, 99)), 1e-6) * 0.8, 4, axis=0), 4, axis=1)
-        write_png(ROOT / "renders" / f"parallax_{m}.png", srgb(img))           # 4 × 4 pixels per texel
+        write_crops(m, raw, vt, lt, hmap, a.res, a.spp)
         del meta
+    if a.crops_only:
+        return
     cols = [("material", "material", "s"), ("band", "θ_view", "s"), ("pairs", "pairs", "d"),
             ("height", "height: mean", ".4f"), ("spread", "height: std", ".4f"),
             ("today_texel", "no height, per texel", ".1f"), ("single_texel", "one height, per texel", ".1f"),
@@ -157,7 +171,7 @@ def main():
             "(docs/format.md §3.9), bilinear (the BSDF's default), nearest texels and the bicubic (Catmull-Rom) "
             "filter (the BSDF's `filter=\"bicubic\"`); \"all\" pools the bands "
             "up to 75°:\n\n" + table(rows, cols)
-            + f"\n\nCrops at θ_view 70° (ground truth | no height | height map): {links}\n")
+            + f"\n\nCrops at θ_view 70° (ground truth | no height | height map | height map, bicubic): {links}\n")
     save("parallax", rows, text)
 
 
