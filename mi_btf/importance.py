@@ -41,7 +41,7 @@ from .interp import cosine_weights, lookup
 
 N_SIDE = 32        #: cells per side of the square grid (1024 cells of 6.1e-3 sr; 48 sampled no better)
 CLUSTERS = 16      #: K, texel clusters with their own tables (embossed: 16 lower the variance 2.5-4x below the tile mean's)
-COSINE_MIX = 0.1   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads; 0.2 measured no better)
+COSINE_MIX = 0.2   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   #: Rec. 709 weights of the sampling density
 FIT_TEXELS = 4096  #: texels the k-means is fitted on (a seeded random subset); every texel is then assigned
 ALIAS_ROWS = 128   #: (cluster, view) tables whose alias tables are built at once (bounded memory)
