@@ -154,9 +154,7 @@ def _make_class():
                 fname, rawname = None, fname              # a raw BTF folder given as filename
             if (fname is None) == (rawname is None):
                 raise ValueError("btf: give exactly one of 'filename' (packed .btfz) or 'raw' (raw BTF folder)")
-            self.filter = props.get("filter", "bilinear")
-            if self.filter not in drdecode.FILTERS:
-                raise ValueError(f"btf: filter must be 'bilinear', 'nearest' or 'bicubic', not {self.filter!r}")
+            self.filter = drdecode.check_filter(props.get("filter", "bilinear"), "btf: ")
             self.sampling = props.get("sampling", "data")
             if self.sampling not in ("data", "cosine"):
                 raise ValueError(f"btf: sampling must be 'data' or 'cosine', not {self.sampling!r}")

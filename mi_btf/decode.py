@@ -27,6 +27,15 @@ from .interp import cosine_weights, lookup
 FILTERS = ("bilinear", "nearest", "bicubic")      #: the spatial filters of every decoder but the shader's
 
 
+def check_filter(filter: str, what: str = "") -> str:
+    """`filter` itself if it is one of :data:`FILTERS`, else a ValueError that names them
+    (its message starts with `what`, e.g. ``"btf: "``)."""
+    if filter not in FILTERS:
+        names = ", ".join(map(repr, FILTERS[:-1])) + f" or {FILTERS[-1]!r}"
+        raise ValueError(f"{what}filter must be {names}, not {filter!r}")
+    return filter
+
+
 def catmull_rom(f) -> list:
     r"""The 4 weights of texels i − 1 … i + 2 at fraction f ∈ [0, 1) past texel i: the
     Catmull-Rom spline (Keys' cubic convolution with a = −½), which passes through every
@@ -53,8 +62,7 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
         c = np.floor(uv[:, 0] * width).astype(np.int64) % width
         r = np.floor(uv[:, 1] * height).astype(np.int64) % height
         return r[:, None], c[:, None], np.ones((len(uv), 1))
-    if filter not in FILTERS:
-        raise ValueError(f"filter must be 'bilinear', 'nearest' or 'bicubic', not {filter!r}")
+    check_filter(filter)
     x = uv[:, 0] * width - 0.5
     y = uv[:, 1] * height - 0.5
     x0, y0 = np.floor(x), np.floor(y)

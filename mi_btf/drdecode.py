@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .arrays import aligned
-from .decode import FILTERS, PARALLAX_STEPS, Z_FLOOR, catmull_rom
+from .decode import PARALLAX_STEPS, Z_FLOOR, catmull_rom, check_filter
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
@@ -153,8 +153,7 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
         c = _mod(mi.Int32(dr.floor(uv.x * width)), width)
         r = _mod(mi.Int32(dr.floor(uv.y * height)), height)
         return [mi.UInt32(r * width + c)], [mi.Float(1.0)]
-    if filter not in FILTERS:
-        raise ValueError(f"filter must be 'bilinear', 'nearest' or 'bicubic', not {filter!r}")
+    check_filter(filter)
     x = uv.x * width - 0.5
     y = uv.y * height - 0.5
     x0, y0 = dr.floor(x), dr.floor(y)

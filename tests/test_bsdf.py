@@ -75,6 +75,11 @@ def test_components_and_filter(mi, cloth_btfz):
         assert np.all(np.abs(mi_eval(bsdf, uv, wi, wo) - ref) <= 1e-5 * np.abs(ref) + 2e-7)
 
 
+def test_an_unknown_filter_is_refused_with_the_decoders_names(mi, cloth_btfz):
+    with pytest.raises(Exception, match="btf: filter must be 'bilinear', 'nearest' or 'bicubic', not 'cubic'"):
+        _scene_bsdf(mi, filename=str(cloth_btfz), filter="cubic")
+
+
 def test_below_horizon_and_back_faces_are_black(mi, cloth_btfz):
     bsdf = _scene_bsdf(mi, filename=str(cloth_btfz))
     uv, wi, wo = random_queries(50, seed=5)
