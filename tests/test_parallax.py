@@ -24,12 +24,18 @@ def lambert(light):
     return 0.5 / np.pi * np.maximum(np.asarray(light, np.float64)[:, 2], 0.0)
 
 
+def texel_centres(res: int):
+    """(x, y), each (res, res): the tile coordinates of the texel centres, (i + ½) / res."""
+    c = (np.arange(res) + 0.5) / res
+    y, x = np.meshgrid(c, c, indexing="ij")
+    return x, y
+
+
 def shifted_btf(h0: float) -> RawBTF:
     """The UBO2003-sampled analytic BTF of a flat pattern at height h0: view v shows
     pattern(p + h0 t(v)) at texel p, t(d) = (d_x, d_y) / d_z."""
     dirs = sampling.directions("ubo2003").astype(np.float64)
-    c = (np.arange(RES) + 0.5) / RES
-    y, x = np.meshgrid(c, c, indexing="ij")
+    x, y = texel_centres(RES)
     t = dirs[:, :2] / dirs[:, 2:]
     img = pattern(x[None] + h0 * t[:, 0, None, None], y[None] + h0 * t[:, 1, None, None])      # (V, H, W)
     vals = img[:, None, :, :, None] * lambert(dirs)[None, :, None, None, None] * np.array([1.0, 0.8, 0.6])
@@ -86,8 +92,7 @@ def relief_btf(res: int) -> RawBTF:
     """The UBO2003-sampled analytic BTF of the pattern on the relief: view v shows
     pattern(x) at texel p, with x the point of :func:`seen`."""
     dirs = sampling.directions("ubo2003").astype(np.float64)
-    c = (np.arange(res) + 0.5) / res
-    y, x = np.meshgrid(c, c, indexing="ij")
+    x, y = texel_centres(res)
     p = np.stack([x, y], -1)
     t = dirs[:, :2] / dirs[:, 2:]
     img = np.stack([pattern(*np.moveaxis(seen(p, t[v]), -1, 0)) for v in range(len(dirs))])
@@ -108,8 +113,7 @@ def test_a_varying_height_is_estimated_per_texel_and_decoded_at_the_point_seen()
     from mi_btf.interp import triangulate
     res = 64
     raw = relief_btf(res)
-    c = (np.arange(res) + 0.5) / res
-    y, x = np.meshgrid(c, c, indexing="ij")
+    x, y = texel_centres(res)
     truth = relief(x, y)
     imgs = np.asarray(raw.values[:, 0, :, :, 0], np.float64).reshape(len(raw.view_dirs), -1)
     hmap = estimate_height_map(imgs, raw.view_dirs, res, res)
@@ -131,22 +135,17 @@ def test_a_varying_height_is_estimated_per_texel_and_decoded_at_the_point_seen()
     assert with_map < 0.5 * at_uv, (with_map / peak, at_uv / peak)
 
 
-def test_compress_stores_the_map_of_a_varying_relief():
+def test_compress_stores_the_map_of_a_varying_relief(tmp_path):
     """Through the encoder (the images of the compressed factors): a relief of 0.05 ± 0.04
     at 32² is stored as a map, not one height (whose RMS error would be the relief's whole
     spread), within 0.3 of its spread (RMS; the 2-texel window, 1/16 of the tile here,
     flattens the relief's peaks a little)."""
-    import tempfile
-
     from compress import compress
     from mi_btf.packed import read_packed, write_packed
     res = 32
     tensors, meta = compress(relief_btf(res), components=4, progress=False, parallax=True)
-    c = (np.arange(res) + 0.5) / res
-    y, x = np.meshgrid(c, c, indexing="ij")
-    truth = relief(x, y)
-    with tempfile.TemporaryDirectory() as d:
-        h = read_packed(write_packed(Path(d) / "r.btfz", tensors, meta)).parallax_height.astype(np.float64)
+    truth = relief(*texel_centres(res))
+    h = read_packed(write_packed(tmp_path / "r.btfz", tensors, meta)).parallax_height.astype(np.float64)
     assert np.sqrt(np.mean((h - truth) ** 2)) < 0.3 * truth.std(), np.sqrt(np.mean((h - truth) ** 2))
 
 
@@ -324,8 +323,7 @@ def test_the_estimate_block_averages_large_tiles_to_the_same_height():
     views = alignment_views(dirs)
     assert 1 < len(views) < len(dirs) and int(np.argmax(dirs[:, 2])) in views
     res, h0 = 256, 0.05
-    c = (np.arange(res) + 0.5) / res
-    y, x = np.meshgrid(c, c, indexing="ij")
+    x, y = texel_centres(res)
     t = dirs[views, :2] / dirs[views, 2:]
     img = pattern(x[None] + h0 * t[:, 0, None, None], y[None] + h0 * t[:, 1, None, None]).reshape(len(views), -1)
     assert abs(estimate_height(img, dirs[views], res, res) - h0) < 1e-3
