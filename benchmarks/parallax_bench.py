@@ -34,8 +34,10 @@ from _common import ROOT, save, table  # noqa: E402
 from rate_bench import raw_of  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75), (75, 85))
-VARIANTS = ("today", "single", "height", "today_nearest", "height_nearest", "height_bicubic")
-FILTER_OF = {"nearest": "nearest", "bicubic": "bicubic"}     #: variant suffix -> filter (else bilinear)
+#: variant (the key of its columns) -> (height: none, the tile's single one or the map; filter)
+VARIANTS = {"today": ("none", "bilinear"), "single": ("single", "bilinear"), "height": ("map", "bilinear"),
+            "today_nearest": ("none", "nearest"), "height_nearest": ("map", "nearest"),
+            "height_bicubic": ("map", "bicubic")}
 
 
 def pairs_in(rng, lo, hi, n):
@@ -117,7 +119,7 @@ def main():
         if a.crops_only:
             write_crops(m, raw, vt, lt, hmap, a.res, a.spp)
             continue
-        single = one_height(raw, a.res)
+        heights = {"none": None, "single": one_height(raw, a.res), "map": hmap}
         texels = a.res * a.res
         ys, xs = np.mgrid[0:a.res, 0:a.res]
         uv = np.stack([(xs.ravel() + 0.5) / a.res, (ys.ravel() + 0.5) / a.res], 1)
@@ -130,10 +132,8 @@ def main():
             errs = {k: [] for k in VARIANTS}
             for i in range(a.pairs):
                 vq, lq = np.tile(view[i], (texels, 1)), np.tile(light[i], (texels, 1))
-                for k in VARIANTS:
-                    f = FILTER_OF.get(k.rsplit("_", 1)[-1], "bilinear")
-                    hm = hmap if k.startswith("height") else single if k == "single" else None
-                    errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, parallax_height=hm) - gt[i])
+                for k, (which, f) in VARIANTS.items():
+                    errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, parallax_height=heights[which]) - gt[i])
             row = {"material": m, "band": f"{lo}–{hi}°", "pairs": a.pairs, "height": float(hmap.mean()),
                    "spread": float(hmap.std())}
             for k in VARIANTS:
