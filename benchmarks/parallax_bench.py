@@ -8,9 +8,11 @@ light uniform in solid angle up to 75°), rendered as ground truth at the same s
 sampling seed. Each pair is decoded at every texel centre by the numpy reference
 (``mi_btf.decode.decode_raw``: the raw data, so only the interpolation is measured) with no
 height, with the tile's single height h* (what the writer stored before it estimated a map)
-and with the height map it stores now, with the bilinear filter (the BSDF's default) and
-with nearest texels (at texel centres bilinear reads one texel; with a shifted uv it blends
-two, which blurs), and the map with the bicubic filter (Catmull-Rom: sharper between texels).
+and with the height map it stores now, with the bilinear filter and with nearest texels (at
+texel centres bilinear reads one texel; with a shifted uv it blends two, which blurs), and the
+map with the bicubic filter (Catmull-Rom: sharper between texels). The "BSDF default" columns
+repeat the map's bilinear or bicubic figures, whichever the BSDF's ``filter="auto"`` reads for
+that map (``mi_btf.decode.choose_filter``: bicubic where it varies, docs/format.md §3.5).
 Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS ground truth);
 "all" pools the bands up to 75° with equal pairs each. The ground truth's own noise is in
 every figure (the raw and the ground truth are both rendered at --spp).
@@ -100,7 +102,7 @@ def main():
     ap.add_argument("--crops-only", action="store_true", help="only the crops in renders/ (no table)")
     a, _ = ap.parse_known_args()
     from compress import compress_file
-    from mi_btf.decode import decode_raw
+    from mi_btf.decode import AUTO, choose_filter, decode_raw
     from mi_btf.env import set_variant
     from mi_btf.interp import triangulate
     from mi_btf.packed import read_packed
@@ -152,12 +154,19 @@ def main():
         for k in VARIANTS:
             row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(pooled[k]), ref)
         rows.append(row)
+        default = choose_filter(AUTO, bool(np.ptp(hmap) > 0))
+        for r in rows[-len(BANDS) - 1:]:
+            r["default_filter"] = default
+            for part in ("texel", "mean"):
+                r[f"default_{part}"] = r[f"height_{part}" if default == "bilinear" else f"height_{default}_{part}"]
         write_crops(m, raw, vt, lt, hmap, a.res, a.spp)
         del meta
     if a.crops_only:
         return
     cols = [("material", "material", "s"), ("band", "θ_view", "s"), ("pairs", "pairs", "d"),
             ("height", "height: mean", ".4f"), ("spread", "height: std", ".4f"),
+            ("default_filter", "BSDF default", "s"), ("default_texel", "BSDF default, per texel", ".1f"),
+            ("default_mean", "BSDF default, tile mean", ".2f"),
             ("today_texel", "no height, per texel", ".1f"), ("single_texel", "one height, per texel", ".1f"),
             ("height_texel", "height map, per texel", ".1f"), ("height_bicubic_texel", "height map, bicubic", ".1f"),
             ("today_nearest_texel", "no height, nearest", ".1f"), ("height_nearest_texel", "height map, nearest", ".1f"),
@@ -168,8 +177,9 @@ def main():
             f"{a.pairs} random (view, light) pairs per θ_view band (lights up to 75°), evaluated at texel centres; "
             "relative RMSE in %, with no height, the tile's single height h* (what `mi-btf compress` stored "
             "before) and the height map it stores now "
-            "(docs/format.md §3.9), bilinear (the BSDF's default), nearest texels and the bicubic (Catmull-Rom) "
-            "filter (the BSDF's `filter=\"bicubic\"`); \"all\" pools the bands "
+            "(docs/format.md §3.9), bilinear, nearest texels and the bicubic (Catmull-Rom) filter; "
+            "\"BSDF default\": the filter the BSDF's `filter=\"auto\"` reads this map with (bicubic where the map "
+            "varies, docs/format.md §3.5) and its figures; \"all\" pools the bands "
             "up to 75°:\n\n" + table(rows, cols)
             + f"\n\nCrops at θ_view 70° (ground truth | no height | height map | height map, bicubic): {links}\n")
     save("parallax", rows, text)

@@ -7,7 +7,9 @@ r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
         <transform name="to_uv"><scale x="4" y="4"/></transform>
         <float name="scale" value="1"/>
         <integer name="components" value="8"/>           <!-- first k; default (-1) all -->
-        <string name="filter" value="bilinear"/>          <!-- or nearest, bicubic (Catmull-Rom) -->
+        <string name="filter" value="auto"/>              <!-- bicubic (Catmull-Rom) where the file's
+                                                              height map varies, else bilinear; or
+                                                              bilinear, nearest, bicubic -->
         <string name="sampling" value="data"/>            <!-- or cosine -->
         <string name="raw" value="cloth.raw"/>            <!-- instead of filename; a raw
                                                               folder given as filename works too -->
@@ -141,6 +143,7 @@ def _make_class():
     import mitsuba as mi
 
     from . import drdecode, importance
+    from .decode import AUTO, choose_filter
 
     class BTFBSDF(mi.BSDF):
         """Measured BTF, Hatka–Haindl interpolated, PCA-decoded in Dr.Jit."""
@@ -154,7 +157,7 @@ def _make_class():
                 fname, rawname = None, fname              # a raw BTF folder given as filename
             if (fname is None) == (rawname is None):
                 raise ValueError("btf: give exactly one of 'filename' (packed .btfz) or 'raw' (raw BTF folder)")
-            self.filter = drdecode.check_filter(props.get("filter", "bilinear"), "btf: ")
+            filt = props.get("filter", AUTO)
             self.sampling = props.get("sampling", "data")
             if self.sampling not in ("data", "cosine"):
                 raise ValueError(f"btf: sampling must be 'data' or 'cosine', not {self.sampling!r}")
@@ -185,6 +188,8 @@ def _make_class():
                 self.raw, (self._imp, gloss) = load_raw(
                     self.path, str(resolve(str(height_from))) if height_from else None)
                 self.components = None
+            par = self.raw.parallax if self.raw is not None else self._parallax
+            self.filter = choose_filter(filt, par is not None and not par.constant, "btf: ")
             self.scale = mi.Float(float(props.get("scale", 1.0)))
             self.to_uv = _uv_matrix(props.get("to_uv", mi.ScalarTransform4f()))
             self._set_uv(self.to_uv)

@@ -27,12 +27,26 @@ from .interp import cosine_weights, lookup
 FILTERS = ("bilinear", "nearest", "bicubic")      #: the spatial filters of every decoder but the shader's
 
 
-def check_filter(filter: str, what: str = "") -> str:
-    """`filter` itself if it is one of :data:`FILTERS`, else a ValueError that names them
-    (its message starts with `what`, e.g. ``"btf: "``)."""
-    if filter not in FILTERS:
-        names = ", ".join(map(repr, FILTERS[:-1])) + f" or {FILTERS[-1]!r}"
+def check_filter(filter: str, what: str = "", allowed=FILTERS) -> str:
+    """`filter` itself if it is one of `allowed` (:data:`FILTERS`), else a ValueError that
+    names them (its message starts with `what`, e.g. ``"btf: "``)."""
+    if filter not in allowed:
+        names = ", ".join(map(repr, allowed[:-1])) + f" or {allowed[-1]!r}"
         raise ValueError(f"{what}filter must be {names}, not {filter!r}")
+    return filter
+
+
+AUTO = "auto"      #: the BSDF's default filter: chosen by the file (:func:`choose_filter`)
+
+
+def choose_filter(filter: str, height_varies: bool, what: str = "") -> str:
+    """The spatial filter a reader that chooses for the user (the BSDF, its default
+    :data:`AUTO`) applies: 'bicubic' where the file's parallax height varies over the tile
+    (docs/format.md §3.5, §3.9: every view vertex is then read at its own shifted uv, between
+    texels, where bicubic blurs less), else 'bilinear'; any other name must be one of
+    :data:`FILTERS` (a ValueError that names them and :data:`AUTO`, starting with `what`)."""
+    if check_filter(filter, what, (AUTO,) + FILTERS) == AUTO:
+        return "bicubic" if height_varies else "bilinear"
     return filter
 
 

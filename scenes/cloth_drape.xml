@@ -4,7 +4,7 @@
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
     <default name="sampling" value="data"/>
-    <default name="filter" value="bilinear"/>  <!-- the btf spatial filter: or nearest, bicubic -->
+    <default name="filter" value="auto"/>  <!-- the btf spatial filter: auto (bicubic where the file's height map varies, else bilinear), bilinear, nearest, bicubic -->
     <default name="res" value="320"/>
     <!-- A raw BTF folder as $btf renders with the parallax height of this packed file. -->
     <default name="height_from" value=""/>

@@ -76,8 +76,35 @@ def test_components_and_filter(mi, cloth_btfz):
 
 
 def test_an_unknown_filter_is_refused_with_the_decoders_names(mi, cloth_btfz):
-    with pytest.raises(Exception, match="btf: filter must be 'bilinear', 'nearest' or 'bicubic', not 'cubic'"):
+    with pytest.raises(Exception, match="btf: filter must be 'auto', 'bilinear', 'nearest' or 'bicubic', not 'cubic'"):
         _scene_bsdf(mi, filename=str(cloth_btfz), filter="cubic")
+
+
+@pytest.mark.parametrize("fixture, varies", [("cloth_parallax", True), ("cloth_flat", False), ("cloth_btfz", False)])
+def test_the_default_filter_is_bicubic_where_the_height_map_varies(mi, request, fixture, varies):
+    """docs/format.md §3.5: without a `filter`, the BSDF decodes as the numpy reference with
+    'bicubic' where the file's height map varies, with 'bilinear' where it has none or one
+    height; and the two filters differ on these queries, so the choice is seen."""
+    path = request.getfixturevalue(fixture)
+    p = read_packed(path)
+    assert (p.parallax_height is not None and np.ptp(p.parallax_height) > 0) == varies
+    uv, wi, wo = _f32(*random_queries(300, seed=14))
+    bsdf = _scene_bsdf(mi, filename=str(path), precision="single")
+    want = "bicubic" if varies else "bilinear"
+    assert bsdf.filter == want
+    ref = {f: np.maximum(decode(p, uv, wi, wo, filter=f), 0) for f in ("bilinear", "bicubic")}
+    assert np.max(np.abs(ref["bicubic"] - ref["bilinear"])) > 100 * (1e-5 * np.max(ref["bilinear"]) + 2e-7)
+    got = mi_eval(bsdf, uv, wi, wo)
+    assert np.abs(got - ref[want]).max() <= 1e-5 * ref[want].max()        # as the Dr.Jit decoder's tests
+    explicit = _scene_bsdf(mi, filename=str(path), precision="single", filter="bilinear")
+    assert explicit.filter == "bilinear"
+
+
+def test_the_default_filter_of_a_raw_follows_its_height_from_file(mi, cloth_raw, cloth_parallax, cloth_btfz):
+    """A raw folder decoded with another file's height (`height_from`) chooses as that file."""
+    assert _scene_bsdf(mi, raw=str(cloth_raw), height_from=str(cloth_parallax)).filter == "bicubic"
+    assert _scene_bsdf(mi, raw=str(cloth_raw), height_from=str(cloth_btfz)).filter == "bilinear"
+    assert _scene_bsdf(mi, raw=str(cloth_raw)).filter == "bilinear"
 
 
 def test_below_horizon_and_back_faces_are_black(mi, cloth_btfz):

@@ -263,7 +263,8 @@ def test_cli_parallax_flag_and_the_server_sends_the_height(cloth_raw, tmp_path, 
 
 def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth_parallax, cloth_flat, variant):
     """`height_from` (raw mode, for `mi-btf compare`): eval equals the numpy reference's
-    decode_raw with that file's height, × cos θ handled as for every eval (value · scale);
+    decode_raw with that file's height (and, by default, the filter that file's varying map
+    chooses: bicubic, docs/format.md §3.5), × cos θ handled as for every eval (value · scale);
     the packed mode refuses it, as a file without a height does."""
     import mitsuba as mi
 
@@ -278,7 +279,7 @@ def test_bsdf_raw_mode_decodes_with_the_height_of_a_packed_file(cloth_raw, cloth
     bsdf = mi.load_dict({"type": "btf", "raw": str(cloth_raw), "height_from": str(cloth_parallax)})
     uv, wv, wl = (np.asarray(x, np.float32) for x in random_queries(300, seed=8))
     want = np.maximum(decode_raw(raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs), uv, wv, wl,
-                                 parallax_height=read_packed(cloth_parallax).parallax_height), 0)
+                                 filter="bicubic", parallax_height=read_packed(cloth_parallax).parallax_height), 0)
     got = mi_eval(bsdf, uv, wv, wl)
     assert np.abs(got - want).max() <= 1e-5 * want.max()
     plain = mi_eval(mi.load_dict({"type": "btf", "raw": str(cloth_raw)}), uv, wv, wl)
