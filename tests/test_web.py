@@ -41,14 +41,16 @@ def page(files):
 @pytest.mark.parametrize("which", ["8-bit", "16-bit", "parallax"])
 def test_shader_matches_numpy_and_mitsuba(page, files, variant, which):
     """Probe pass (flat quad, constant texture-frame directions, level-0 bilinear):
-    the shader equals the numpy reference within 2e-3 absolute, and Mitsuba's eval."""
+    the shader equals the numpy reference within 2e-3 absolute, and Mitsuba's eval with the
+    bilinear filter (which its default, docs/format.md §3.5, replaces by bicubic where the
+    height map varies, as in the "parallax" file)."""
     import mi_btf
     mi_btf.register()
     import mitsuba as mi
     cloth_btfz = files[which]
     page.evaluate(f"window.miBtf.loadWhole({cloth_btfz.stem!r})")
     p = read_packed(cloth_btfz)
-    bsdf = mi.load_dict({"type": "btf", "filename": str(cloth_btfz)})
+    bsdf = mi.load_dict({"type": "btf", "filename": str(cloth_btfz), "filter": "bilinear"})   # the shader's filter
     angles = [((0, 0), (0, 0)), ((30, 60), (45, 200)), ((37, 17), (52, 291)), ((68, 133), (20, 10)),
               ((80, 300), (10, 45)), ((20, 50), (85, 120)), ((45, 10), (88, 300))]  # measured, between,
     # and below 75° for the view and (apparent-BRDF blend, docs/format.md §3.5 step 5) for the light
