@@ -22,15 +22,13 @@ Usage: python benchmarks/angular_bench.py [--materials cloth,stone,embossed,leat
 """
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import save, table  # noqa: E402
-from parallax_bench import pairs_in, rel  # noqa: E402
-from rate_bench import raw_of  # noqa: E402
+from parallax_bench import default_filter, material_data, pairs_in, rel, texel_centres  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75))
 MODES = ("both", "view_measured", "light_measured")
@@ -49,27 +47,16 @@ def main():
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--pairs", type=int, default=60, help="random (view, light) pairs per θ_view band")
     a, _ = ap.parse_known_args()
-    from compress import compress_file
-    from mi_btf.decode import AUTO, choose_filter, decode_raw
+    from mi_btf.decode import decode_raw
     from mi_btf.env import set_variant
-    from mi_btf.interp import triangulate
-    from mi_btf.packed import read_packed
-    from mi_btf.raw import open_raw
     from mi_btf.synth.render import render_pairs
     set_variant()
     rows = []
     for m in a.materials.split(","):
-        path = raw_of(m, a.res, a.spp)
-        with tempfile.TemporaryDirectory() as d:
-            compress_file(path, Path(d) / "p.btfz", parallax=True, progress=False)
-            hmap = np.array(read_packed(Path(d) / "p.btfz").parallax_height)
-        filt = choose_filter(AUTO, bool(np.ptp(hmap) > 0))
-        raw = open_raw(path)
-        raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
-        vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+        raw, vt, lt, hmap = material_data(m, a.res, a.spp)
+        filt = default_filter(hmap)
         texels = a.res * a.res
-        ys, xs = np.mgrid[0:a.res, 0:a.res]
-        uv = np.stack([(xs.ravel() + 0.5) / a.res, (ys.ravel() + 0.5) / a.res], 1)
+        uv = texel_centres(a.res)
         rng = np.random.default_rng(5)
         pooled = {k: ([], []) for k in MODES}
         for lo, hi in BANDS:

@@ -19,15 +19,13 @@ Usage: python benchmarks/halfway_probe.py [--materials embossed,cloth] [--pairs 
 """
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import save, table  # noqa: E402
-from parallax_bench import pairs_in, rel  # noqa: E402
-from rate_bench import raw_of  # noqa: E402
+from parallax_bench import material_data, pairs_in, rel, texel_centres  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75))
 
@@ -64,27 +62,17 @@ def main():
     ap.add_argument("--pairs", type=int, default=10, help="random (view, light) pairs per θ_view band")
     ap.add_argument("--mix", default="0,0.5,1", help="warp shares μ (0: the format's blend)")
     a = ap.parse_args()
-    from compress import compress_file
     from mi_btf.decode import raw_fetch
     from mi_btf.env import set_variant
-    from mi_btf.interp import triangulate
-    from mi_btf.packed import read_packed
-    from mi_btf.raw import open_raw
     from mi_btf.synth.render import render_pairs
     set_variant()
     mixes = [float(x) for x in a.mix.split(",")]
     rows = []
     for m in a.materials.split(","):
-        path = raw_of(m, 64, 64)
-        with tempfile.TemporaryDirectory() as d:
-            compress_file(path, Path(d) / "p.btfz", parallax=True, progress=False)
-            hmap = np.array(read_packed(Path(d) / "p.btfz").parallax_height, np.float64)
-        raw = open_raw(path)
-        raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
-        vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+        raw, vt, lt, hmap = material_data(m, 64, 64)
+        hmap = hmap.astype(np.float64)
         fetch = raw_fetch(raw)
-        ys, xs = np.mgrid[0:64, 0:64]
-        uv = np.stack([(xs.ravel() + 0.5) / 64, (ys.ravel() + 0.5) / 64], 1)
+        uv = texel_centres(64)
         rng = np.random.default_rng(5)
         errs, refs = {k: [] for k in mixes}, []
         for lo, hi in BANDS:

@@ -66,6 +66,34 @@ def one_height(raw, res: int) -> np.ndarray:
     return np.full((res, res), estimate_height(img, d[views], res, res), np.float32)
 
 
+def texel_centres(res: int) -> np.ndarray:
+    """(res², 2) uv of every texel centre, row-major."""
+    ys, xs = np.mgrid[0:res, 0:res]
+    return np.stack([(xs.ravel() + 0.5) / res, (ys.ravel() + 0.5) / res], 1)
+
+
+def material_data(material: str, res: int, spp: int):
+    """The cached raw of `material` at res² and spp, in memory, its view and light
+    triangulations and the height map ``compress --parallax`` stores for it: (raw, vt, lt, hmap)."""
+    from compress import compress_file
+    from mi_btf.interp import triangulate
+    from mi_btf.packed import read_packed
+    from mi_btf.raw import open_raw
+    path = raw_of(material, res, spp)
+    with tempfile.TemporaryDirectory() as d:
+        compress_file(path, Path(d) / "p.btfz", parallax=True, progress=False)
+        hmap = np.array(read_packed(Path(d) / "p.btfz").parallax_height)
+    raw = open_raw(path)
+    raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
+    return raw, triangulate(raw.view_dirs), triangulate(raw.light_dirs), hmap
+
+
+def default_filter(hmap) -> str:
+    """The filter the BSDF's ``filter="auto"`` reads a file with height map `hmap` with."""
+    from mi_btf.decode import AUTO, choose_filter
+    return choose_filter(AUTO, bool(np.ptp(hmap) > 0))
+
+
 def crops(material, raw, vt, lt, hmap, res, spp):
     """(H, 4W + 3, 3) linear image: ground truth | no height | height map | height map, bicubic
     at θ_view 70°."""
@@ -75,8 +103,7 @@ def crops(material, raw, vt, lt, hmap, res, spp):
     view = np.array([[np.sin(tv) * np.cos(pv), np.sin(tv) * np.sin(pv), np.cos(tv)]])
     light = np.array([[np.sin(tl) * np.cos(pl), np.sin(tl) * np.sin(pl), np.cos(tl)]])
     gt = render_pairs(material, view, light, res=res, spp=spp, seed=3)[0]
-    ys, xs = np.mgrid[0:res, 0:res]
-    uv = np.stack([(xs.ravel() + 0.5) / res, (ys.ravel() + 0.5) / res], 1)
+    uv = texel_centres(res)
     vq, lq = np.tile(view, (len(uv), 1)), np.tile(light, (len(uv), 1))
     a = decode_raw(raw, vt, lt, uv, vq, lq).reshape(res, res, 3)
     b = decode_raw(raw, vt, lt, uv, vq, lq, parallax_height=hmap).reshape(res, res, 3)
@@ -101,30 +128,19 @@ def main():
     ap.add_argument("--pairs", type=int, default=60, help="random (view, light) pairs per θ_view band")
     ap.add_argument("--crops-only", action="store_true", help="only the crops in renders/ (no table)")
     a, _ = ap.parse_known_args()
-    from compress import compress_file
-    from mi_btf.decode import AUTO, choose_filter, decode_raw
+    from mi_btf.decode import decode_raw
     from mi_btf.env import set_variant
-    from mi_btf.interp import triangulate
-    from mi_btf.packed import read_packed
-    from mi_btf.raw import open_raw
     from mi_btf.synth.render import render_pairs
     set_variant()
     rows = []
     for m in a.materials.split(","):
-        path = raw_of(m, a.res, a.spp)
-        with tempfile.TemporaryDirectory() as d:
-            meta = compress_file(path, Path(d) / "p.btfz", parallax=True, progress=False)
-            hmap = np.array(read_packed(Path(d) / "p.btfz").parallax_height)
-        raw = open_raw(path)
-        raw = type(raw)(np.asarray(raw.array()), raw.view_dirs, raw.light_dirs, raw.meta, raw.path)   # in memory
-        vt, lt = triangulate(raw.view_dirs), triangulate(raw.light_dirs)
+        raw, vt, lt, hmap = material_data(m, a.res, a.spp)
         if a.crops_only:
             write_crops(m, raw, vt, lt, hmap, a.res, a.spp)
             continue
         heights = {"none": None, "single": one_height(raw, a.res), "map": hmap}
         texels = a.res * a.res
-        ys, xs = np.mgrid[0:a.res, 0:a.res]
-        uv = np.stack([(xs.ravel() + 0.5) / a.res, (ys.ravel() + 0.5) / a.res], 1)
+        uv = texel_centres(a.res)
         rng = np.random.default_rng(5)
         pooled = {k: [] for k in VARIANTS}
         pooled_ref = []
@@ -154,13 +170,12 @@ def main():
         for k in VARIANTS:
             row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(pooled[k]), ref)
         rows.append(row)
-        default = choose_filter(AUTO, bool(np.ptp(hmap) > 0))
+        default = default_filter(hmap)
         for r in rows[-len(BANDS) - 1:]:
             r["default_filter"] = default
             for part in ("texel", "mean"):
                 r[f"default_{part}"] = r[f"height_{part}" if default == "bilinear" else f"height_{default}_{part}"]
         write_crops(m, raw, vt, lt, hmap, a.res, a.spp)
-        del meta
     if a.crops_only:
         return
     cols = [("material", "material", "s"), ("band", "θ_view", "s"), ("pairs", "pairs", "d"),
