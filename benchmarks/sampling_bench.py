@@ -4,7 +4,9 @@ scenes/preview_sphere.xml (sphere, environment map and a directional sun), the s
 the sun's former share of the emitter samples (16 of 17) and with Mitsuba's uniform
 emitter choice, with the sky alone and with the sun alone, and scenes/studio.xml (sphere
 under a softbox area light and a dim environment map), with the glossy sample materials
-(embossed, leather; every sample material in the first two scenes), path tracer depth 3,
+(embossed, leather; every sample material in the first two scenes), and the sun + sky
+scene and the studio with Mitsuba's ``multijitter`` pixel sampler (stratified samples,
+which the data-driven map keeps stratified), path tracer depth 3,
 llvm or cuda; and the studio with the direct integrator on BSDF samples alone (no light
 sampling), which shows the sampler by itself, as for glossy indirect reflections. The path
 tracer samples one emitter per vertex; with sun and sky that choice is noise of its own,
@@ -42,7 +44,11 @@ SCENES = [("sun + sky", SPHERE, False, None, "preview_sphere", {}, EVERY),
            GLOSSY),
           ("sky only", SPHERE, False, "DirectionalEmitter", "preview_sphere_sky", {}, GLOSSY),
           ("sun only", SPHERE, False, "EnvironmentMapEmitter", "preview_sphere_sun", {}, GLOSSY),
+          ("sun + sky, multijitter pixel sampler", SPHERE, False, None, "preview_sphere_mj",
+           {"sampler": "multijitter"}, EVERY),
           ("softbox + sky", STUDIO, False, None, "studio", {}, GLOSSY),
+          ("softbox + sky, multijitter pixel sampler", STUDIO, False, None, "studio_mj", {"sampler": "multijitter"},
+           GLOSSY),
           ("softbox + sky, BSDF samples only", STUDIO, True, None, "studio_bsdf_only", {}, GLOSSY)]
 
 
@@ -68,6 +74,28 @@ def _rebuilt(scene, bsdf_only: bool = False, drop: str | None = None):
     d.update({f"emitter_{i}": e for i, e in enumerate(scene.emitters())
               if not any(e is x for x in attached) and not (drop and str(e).startswith(drop + "["))})
     return mi.load_dict(d)
+
+
+def _exact_spp(scene, spp: int) -> int:
+    """The largest sample count ≤ spp that the scene's pixel sampler renders as given
+    (``multijitter`` rounds 32 up to 35 = 5 × 7, keeps 30 = 5 × 6; ``independent`` keeps any)."""
+    sampler = scene.sensors()[0].sampler()
+    for n in range(spp, 0, -1):
+        sampler.set_sample_count(n)
+        if sampler.sample_count() == n:
+            return n
+    return 1
+
+
+def _bracket(scene, spp: float) -> tuple[int, int]:
+    """The sample counts the scene's pixel sampler keeps just below and above spp (equal
+    where it keeps spp itself)."""
+    lo = _exact_spp(scene, max(1, int(spp)))
+    if lo == spp:
+        return lo, lo
+    sampler, hi = scene.sensors()[0].sampler(), int(spp) + 1
+    sampler.set_sample_count(hi)
+    return lo, sampler.sample_count()
 
 
 def _timed(scenes: dict, spp: int, rounds: int = 7) -> dict:
@@ -113,19 +141,29 @@ def main():
         assert drop is None or len(scenes["data"].emitters()) == 1, "an emitter type to leave out that is not there"
         ref = sum(_render(scenes["data"], 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
         rel = lambda img: float(np.sqrt(np.mean((img - ref) ** 2)) / np.sqrt(np.mean(ref ** 2)))
-        per_spp = {s: t / a.spp for s, t in _timed(scenes, a.spp).items()}
-        spp_eq = {"cosine": a.spp, "data": max(1, int(round(a.spp * per_spp["cosine"] / per_spp["data"])))}
+        spp = _exact_spp(scenes["cosine"], a.spp)
+        per_spp = {s: t / spp for s, t in _timed(scenes, spp).items()}
+        # the data sampler's count that costs what the cosine sampler's does: an integer for
+        # the independent sampler; between two kept counts of a stratified one, whose RMSEs
+        # are then interpolated in log-log (RMSE ∝ spp^-β locally)
+        spp_eq = {"cosine": float(spp), "data": spp * per_spp["cosine"] / per_spp["data"]}
+        if _exact_spp(scenes["data"], max(1, round(spp_eq["data"]))) == round(spp_eq["data"]):
+            spp_eq["data"] = float(max(1, round(spp_eq["data"])))
         shown = {}
         for s in ("cosine", "data"):
-            eq_imgs = [_render(scenes[s], a.spp, i) for i in range(a.seeds)]
+            eq_imgs = [_render(scenes[s], spp, i) for i in range(a.seeds)]
             eq_spp = [rel(i) for i in eq_imgs]
-            imgs = [_render(scenes[s], spp_eq[s], 100 + i) for i in range(a.seeds)]
-            shown[s] = imgs[0]
-            rows.append({"scene": label, "material": material, "sampling": s, "spp_equal": a.spp,
+            lo, hi = _bracket(scenes[s], spp_eq[s])
+            imgs = {n: [_render(scenes[s], n, 100 + i) for i in range(a.seeds)] for n in sorted({lo, hi})}
+            err = {n: statistics.mean(rel(i) for i in v) for n, v in imgs.items()}
+            shown[s] = imgs[lo][0]
+            t = 0.0 if lo == hi else (np.log(spp_eq[s]) - np.log(lo)) / (np.log(hi) - np.log(lo))
+            rows.append({"scene": label, "material": material, "sampling": s, "spp_equal": spp,
                          "rmse_equal_spp": statistics.mean(eq_spp), "spp_time": spp_eq[s],
+                         "spp_rendered": sorted(err),
                          "mse_equal_spp": statistics.mean(float(np.mean((i - ref) ** 2)) for i in eq_imgs),
                          "ms_per_spp": per_spp[s] * 1e3,
-                         "rmse_equal_time": statistics.mean(rel(i) for i in imgs)})
+                         "rmse_equal_time": float(np.exp((1 - t) * np.log(err[lo]) + t * np.log(err[hi])))})
         cos_row, data_row = rows[-2], rows[-1]
         for r in (cos_row, data_row):
             r["ratio_spp"] = r["rmse_equal_spp"] / cos_row["rmse_equal_spp"]
@@ -143,12 +181,17 @@ def main():
         for r in rows:
             if r["material"] == m and r["scene"] == uniform:
                 r["selection_share"] = share
+    mj = [r["spp_equal"] for r in rows if "multijitter" in r["scene"]]
     text = (f"scenes/preview_sphere.xml (environment map + directional sun; also with a uniform emitter "
             f"choice, with the sky alone and with the sun alone) and scenes/studio.xml (softbox area "
             f"light + dim environment map) at {a.res}², texture tiles {a.tiles}, path tracer depth 3, sample files "
             f"{a.material_res}²; relative RMSE against a {a.ref_spp}-spp reference, mean of {a.seeds} renders; "
             "equal time: the data-driven sampler at the spp that costs what the cosine sampler's "
-            f"{a.spp} spp cost (median of 7 warm timings, interleaved). The path tracer samples one "
+            f"{a.spp} spp cost (median of 7 warm timings, interleaved). "
+            + (f"The `multijitter` pixel sampler (`-D sampler=multijitter`) keeps only some counts ({mj[0]} "
+               f"of {a.spp}: the cosine rows' count; the data rows' RMSE at equal time is interpolated in "
+               "log-log between the two kept counts around their equal-time spp). " if mj else "")
+            + "The path tracer samples one "
             "emitter per vertex; the scene gives the sun 256 of 257 emitter samples (`sun_weight`; 16 of 17 "
             "before), as the sky is also reached by BSDF samples. With Mitsuba's uniform choice "
             + (("(`-D sun_weight=1`), the choice itself "
@@ -156,8 +199,9 @@ def main():
                 "scene's minus the sun's and the sky's alone), which no BSDF sampler reaches.") if split else
                "(`-D sun_weight=1`): not in this partial run.") + "\n\n"
             + table(rows, [("scene", "scene", "s"), ("material", "material", "s"), ("sampling", "sampling", "s"),
-                           ("rmse_equal_spp", f"RMSE at {a.spp} spp", ".4f"), ("ratio_spp", "/ cosine", ".2f"),
-                           ("ms_per_spp", "ms per spp", ".1f"), ("spp_time", "spp at equal time", "d"),
+                           ("spp_equal", "spp", "d"), ("rmse_equal_spp", "RMSE at equal spp", ".4f"),
+                           ("ratio_spp", "/ cosine", ".2f"),
+                           ("ms_per_spp", "ms per spp", ".1f"), ("spp_time", "spp at equal time", ".1f"),
                            ("rmse_equal_time", "RMSE at equal time", ".4f"), ("ratio_time", "/ cosine", ".2f")])
             + "\n\nRenders at equal time (cosine | data-driven | reference): "
             + ", ".join(f"[{n}](renders/{n})" for n in

@@ -18,9 +18,13 @@ value at measured pair (v, l) and :math:`w'_b` the light weights of
 
 A query at texture coordinate uv takes the cluster κ(uv) of its nearest texel; its view
 ω_v has Hatka–Haindl vertices :math:`v_a` with weights :math:`w_a`. Sampling picks the
-cosine lobe with probability α, else vertex a with probability :math:`w_a`, then a cell of
-:math:`T_{κ v_a}` by the alias method (:func:`alias_tables`), then a uniform point in the
-cell. The density is exact for every ω:
+cosine lobe with probability α, else vertex a with probability :math:`w_a`, then inverts
+the table's piecewise-constant distribution on the square (:func:`inverse_cdfs`): a row
+from the marginal CDF of the rows at u_y, a column from that row's conditional CDF at u_x,
+the remainders placing the point across the cell. The map u ↦ point is monotone in each
+coordinate, so stratified or low-discrepancy sample points (Mitsuba's ``multijitter``,
+``stratified``, ``ldsampler``) stay stratified over the lobe, as they do through the cosine
+warp. The density is exact for every ω:
 
 .. math::  p(\omega) = α \frac{\cos θ}{π} + (1 - α) \sum_a w_a \frac{P_{κ v_a}(c(\omega))}{Δω},
            \qquad P_{κv}(c) = T_{κv}(c) / \textstyle\sum_{c'} T_{κv}(c').
@@ -44,7 +48,6 @@ CLUSTERS = 16      #: K, texel clusters with their own tables (embossed: 16 lowe
 COSINE_MIX = 0.2   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   #: Rec. 709 weights of the sampling density
 FIT_TEXELS = 4096  #: texels the k-means is fitted on (a seeded random subset); every texel is then assigned
-ALIAS_ROWS = 128   #: (cluster, view) tables whose alias tables are built at once (bounded memory)
 
 
 def feature_views(view_dirs) -> list[int]:
@@ -189,39 +192,43 @@ class Tables:
         return self.pmf.shape
 
 
-def alias_tables(pmf) -> tuple[np.ndarray, np.ndarray]:
-    """Walker–Vose alias tables of each row of pmf (R, M): (prob (R, M) float64, alias
-    (R, M) int32). Cell i is kept with probability prob[i], else alias[i] is taken; all
-    zero rows give prob 1. Vectorised over the rows: step t pairs each row's t-th small
-    cell (q = M · pmf < 1, in index order, or the large cell the last step left below 1)
-    with its current large cell."""
+def inverse_cdfs(pmf) -> np.ndarray:
+    """Inclusive CDFs of the tables pmf (T, n, n) (row = square y), (T, n + n · n) float64:
+    per table the marginal CDF over its n rows, then each row's conditional CDF over its n
+    columns. A row (or a table) of zero mass gets a uniform CDF; sampling never selects a row
+    of zero mass, as its marginal step is empty."""
     pmf = np.asarray(pmf, np.float64)
-    rows, m = pmf.shape
-    prob = np.ones((rows, m))
-    alias = np.tile(np.arange(m, dtype=np.int32), (rows, 1))
-    tot = pmf.sum(axis=1)
-    q = np.where((tot > 0)[:, None], pmf * (m / np.where(tot > 0, tot, 1.0))[:, None], 1.0)
-    small = q < 1.0
-    order_s = np.argsort(~small, axis=1, kind="stable").astype(np.int32)   # the small cells first, in index order
-    order_l = np.argsort(small, axis=1, kind="stable").astype(np.int32)    # the large cells first
-    n_small, n_large = small.sum(axis=1), m - small.sum(axis=1)
-    r = np.arange(rows)
-    si, li = np.zeros(rows, np.int64), np.zeros(rows, np.int64)
-    pending = np.full(rows, -1, np.int64)                        # a large cell fallen below 1
-    for _ in range(m):
-        act = ((pending >= 0) | (si < n_small)) & (li < n_large)
-        if not act.any():
-            break
-        s = np.where(pending >= 0, pending, order_s[r, np.minimum(si, m - 1)])[act]
-        g = order_l[r, np.minimum(li, m - 1)][act]
-        ra = r[act]
-        prob[ra, s], alias[ra, s] = q[ra, s], g
-        q[ra, g] -= 1.0 - q[ra, s]
-        si[ra] += pending[ra] < 0
-        fell = q[ra, g] < 1.0
-        pending[ra] = np.where(fell, g, -1)
-        li[ra] += fell
-    return prob, alias
+    t, n, _ = pmf.shape
+
+    def cdf(x):
+        c = np.cumsum(x, axis=-1)
+        tot = c[..., -1:]
+        return np.where(tot > 0, c / np.where(tot > 0, tot, 1.0), (np.arange(n) + 1.0) / n)
+    return np.concatenate([cdf(pmf.sum(axis=2)), cdf(pmf).reshape(t, n * n)], axis=1)
+
+
+def _invert(cdf, u) -> tuple[np.ndarray, np.ndarray]:
+    """(index, remainder in [0, 1)) of u in the inclusive CDFs cdf (N, n): the first index
+    whose CDF reaches u, and where u lies within that index's step."""
+    n = cdf.shape[1]
+    i = np.minimum((cdf < u[:, None]).sum(axis=1), n - 1)
+    r = np.arange(len(u))
+    lo = np.where(i > 0, cdf[r, np.maximum(i - 1, 0)], 0.0)
+    return i, np.clip((u - lo) / np.maximum(cdf[r, i] - lo, 1e-20), 0.0, 1.0 - 1e-7)
+
+
+def reference_square_sample(cdfs, table, u) -> np.ndarray:
+    """(N, 2) numpy reference of the point of the unit square that :func:`sample` draws
+    from table indices table (N,) of cdfs (:func:`inverse_cdfs`) at uniform u (N, 2)
+    (x, y; u ≥ 1e-7 as :func:`sample` clamps it)."""
+    cdfs = np.asarray(cdfs, np.float64)
+    n = int(round(np.sqrt(cdfs.shape[1] + 0.25) - 0.5))
+    table = np.asarray(table, np.int64)
+    u = np.maximum(np.asarray(u, np.float64).reshape(-1, 2), 1e-7)
+    row, fy = _invert(cdfs[table, :n], u[:, 1])
+    cond = cdfs[table, n:].reshape(-1, n, n)[np.arange(len(table)), row]
+    col, fx = _invert(cond, u[:, 0])
+    return np.stack([(col + fx) / n, (row + fy) / n], axis=1)
 
 
 def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Tables:
@@ -281,12 +288,12 @@ def reference_pdf(tables: Tables, uv, view_idx, view_w, wo, mix: float = COSINE_
 
 @dataclass
 class Device:
-    """:class:`Tables` on the device: pmf Float (K·V·n·n,); alias Float (K·V·n·n·2,), per
-    cell its keep probability and (as UInt32 bits) its alias, one 2-wide packet; labels
-    UInt32 (H·W,), the cluster of each texel."""
+    """:class:`Tables` on the device: pmf Float (K·V·n·n,); cdf Float (K·V·(n + n·n),), the
+    inclusive CDFs of :func:`inverse_cdfs` per table; labels UInt32 (H·W,), the cluster of
+    each texel."""
 
     pmf: object
-    alias: object
+    cdf: object
     labels: object
     n: int
     views: int
@@ -299,16 +306,11 @@ class Device:
         import mitsuba as mi
         from .arrays import aligned
         k_count, v_count, n, _ = t.shape
-        flat = t.pmf.reshape(k_count * v_count, -1)
-        pair = aligned(np.empty(flat.shape + (2,), np.float32))
-        for b in range(0, len(flat), ALIAS_ROWS):              # a block of rows at a time: bounded memory
-            prob, alias = alias_tables(flat[b:b + ALIAS_ROWS])
-            pair[b:b + ALIAS_ROWS, :, 0] = prob
-            pair[b:b + ALIAS_ROWS, :, 1] = alias.astype(np.uint32).view(np.float32)
+        pmf = t.pmf.reshape(k_count * v_count, n, n)
         f = lambda a: mi.Float(aligned(a, np.float32).ravel())
         h, w = t.labels.shape
-        return Device(f(flat), f(pair), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count, h, w,
-                      float(mix))
+        return Device(f(pmf), f(inverse_cdfs(pmf)), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count,
+                      h, w, float(mix))
 
 
 def label(dev: Device, uv, active=True):
@@ -320,15 +322,25 @@ def label(dev: Device, uv, active=True):
     return dr.gather(mi.UInt32, dev.labels, idx[0], active)
 
 
+def _invert_device(cdf, base, n: int, u, active):
+    """(UInt32 index, Float remainder) of u in the n-entry inclusive CDF at cdf[base:]:
+    :func:`_invert` by binary search (log2 n + 1 gathers, then the step's two ends)."""
+    import drjit as dr
+    import mitsuba as mi
+    i = dr.binary_search(0, n - 1, lambda j: dr.gather(mi.Float, cdf, base + j, active) < u)
+    lo = dr.gather(mi.Float, cdf, base + i - 1, active & (i > 0))      # 0 below the first step
+    hi = dr.gather(mi.Float, cdf, base + i, active)
+    return i, dr.clip((u - lo) / dr.maximum(hi - lo, 1e-20), 0.0, 1.0 - 1e-7)
+
+
 def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
     """Vector3f light direction (texture frame) for view vertices vi (3 UInt32) with
     weights wv (3 Float) and clusters kappa (3 UInt32: each vertex's texel's), from uniform
     u1 (Float) and u2 (Point2f): the cosine lobe for u1 < α, else the vertex that
-    (u1 − α) / (1 − α) picks by weight, a cell of its cluster's table by the alias method on
-    u2.x (whose remainder places the point across the cell) and u2.y (down the cell)."""
+    (u1 − α) / (1 − α) picks by weight, and in its cluster's table a row by u2.y and a
+    column by u2.x (:func:`reference_square_sample`)."""
     import drjit as dr
     import mitsuba as mi
-    from .drdecode import _gather_packet
     cos_dir = mi.warp.square_to_cosine_hemisphere(u2)
     a = (u1 - dev.mix) / (1.0 - dev.mix)
     first, second = a < wv[0], a < wv[0] + wv[1]
@@ -336,17 +348,10 @@ def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
     k = dr.select(first, kappa[0], dr.select(second, kappa[1], kappa[2]))
     use_data = active & (u1 >= dev.mix)
     n = dev.n
-    m = n * n
-    x = u2.x * m
-    i = mi.UInt32(dr.minimum(dr.floor(x), m - 1))
-    frac = dr.clip(x - mi.Float(i), 0.0, 1.0)
-    prob, alias = _gather_packet(dev.alias, (k * dev.views + v) * m + i, 2, use_data)
-    keep = frac < prob
-    cell = dr.select(keep, i, dr.reinterpret_array(mi.UInt32, alias))
-    ux = dr.select(keep, frac / dr.maximum(prob, 1e-20), (frac - prob) / dr.maximum(1.0 - prob, 1e-20))
-    ux = dr.clip(ux, 0.0, 1.0 - 1e-7)
-    row, col = cell // n, cell % n
-    sq = mi.Point2f((mi.Float(col) + ux) / n, (mi.Float(row) + u2.y) / n)
+    base = (k * dev.views + v) * (n + n * n)
+    row, fy = _invert_device(dev.cdf, base, n, dr.maximum(u2.y, 1e-7), use_data)
+    col, fx = _invert_device(dev.cdf, base + n + row * n, n, dr.maximum(u2.x, 1e-7), use_data)
+    sq = mi.Point2f((mi.Float(col) + fx) / n, (mi.Float(row) + fy) / n)
     data_dir = mi.warp.square_to_uniform_hemisphere(sq)
     return dr.select(use_data, data_dir, cos_dir)
 

@@ -3,6 +3,9 @@
 <scene version="3.0.0">
     <default name="btf" value="materials/cloth.btfz"/>
     <default name="spp" value="64"/>
+    <!-- the pixel sampler: independent, or multijitter / stratified / ldsampler (stratified
+         sample points, which the data-driven sampling keeps stratified: less noise) -->
+    <default name="sampler" value="independent"/>
     <default name="sampling" value="data"/>
     <default name="filter" value="auto"/>  <!-- the btf spatial filter: auto (bicubic where the file's height map varies, else bilinear), bilinear, nearest, bicubic -->
     <default name="res" value="320"/>
@@ -20,7 +23,7 @@
     <sensor type="perspective">
         <float name="fov" value="34"/>
         <transform name="to_world"><lookat origin="2.3, -3.1, 1.7" target="0, 0, -0.25" up="0, 0, 1"/></transform>
-        <sampler type="independent"><integer name="sample_count" value="$spp"/></sampler>
+        <sampler type="$sampler"><integer name="sample_count" value="$spp"/></sampler>
         <film type="hdrfilm">
             <integer name="width" value="$res"/><integer name="height" value="$res"/>
             <rfilter type="gaussian"/>

@@ -142,20 +142,94 @@ def test_cosine_sampling_option(samples):
         _bsdf({"filename": btfz, "sampling": "ggx"})
 
 
-def test_alias_tables_reproduce_the_pmf():
-    """Keeping cell i with prob[i] and else taking alias[i] draws each cell with exactly
-    its pmf (summed over the cells that alias to it); an all-zero view stays all-kept."""
+def test_inverse_cdfs_map_each_cells_share_of_the_square_onto_it():
+    """The u of the centre of each cell's step (the middle of its row's marginal step, the
+    middle of its column's conditional step) lands at that cell's centre, so each cell with
+    mass gets a rectangle of u of area pmf; random u never reach a cell without mass; the
+    point's y grows with u_y and, for a fixed u_y, its x with u_x (stratified u stay
+    stratified); an all-zero table samples uniformly."""
     rng = np.random.default_rng(8)
-    pmf = rng.random((3, 50)) ** 4
-    pmf[1, 10:] = 0
+    n = 6
+    pmf = rng.random((3, n, n)) ** 4
+    pmf[1, 2:4] = 0                                  # two rows without mass
+    pmf[1, :, 5] = 0                                 # and a column
     pmf[2] = 0
-    pmf[:2] /= pmf[:2].sum(axis=1, keepdims=True)
-    prob, alias = importance.alias_tables(pmf)
-    for v in range(2):
-        got = prob[v].copy()
-        np.add.at(got, alias[v], 1 - prob[v])
-        assert np.allclose(got / pmf.shape[1], pmf[v], atol=1e-12)
-    assert np.all(prob[2] == 1)
+    pmf[:2] /= pmf[:2].sum(axis=(1, 2), keepdims=True)
+    cdf = importance.inverse_cdfs(pmf)
+    for t in range(2):
+        marg = np.concatenate([[0.0], cdf[t, :n]])
+        for r in range(n):
+            cond = np.concatenate([[0.0], cdf[t, n + r * n:n + (r + 1) * n]])
+            for c in range(n):
+                if pmf[t, r, c] == 0:
+                    continue
+                assert np.isclose((marg[r + 1] - marg[r]) * (cond[c + 1] - cond[c]), pmf[t, r, c], rtol=1e-9)
+                u = [[0.5 * (cond[c] + cond[c + 1]), 0.5 * (marg[r] + marg[r + 1])]]
+                assert np.allclose(importance.reference_square_sample(cdf, [t], u), [[(c + 0.5) / n, (r + 0.5) / n]])
+    u = rng.random((20000, 2))
+    for t in range(3):
+        pt = importance.reference_square_sample(cdf, np.full(len(u), t), u)
+        cells = np.floor(pt * n).astype(int)
+        if t < 2:
+            assert np.all(pmf[t][cells[:, 1], cells[:, 0]] > 0)
+        else:
+            assert abs(np.mean(pt[:, 0]) - 0.5) < 0.01 and abs(np.mean(pt[:, 1]) - 0.5) < 0.01
+        order = np.argsort(u[:, 1])
+        assert np.all(np.diff(pt[order, 1]) >= 0)
+    grid = np.linspace(0.0, 1.0, 501)
+    for uy in (0.1, 0.5, 0.93):
+        pt = importance.reference_square_sample(cdf, np.zeros(len(grid), int), np.stack([grid, np.full_like(grid, uy)], 1))
+        assert np.all(np.diff(pt[:, 0]) >= 0) and np.ptp(pt[:, 1]) < 1.0 / n
+
+
+def test_device_sampling_matches_the_reference_map(samples):
+    """importance.sample (Dr.Jit) draws the direction of reference_square_sample's point
+    under Mitsuba's concentric map, on a file's tables, for random clusters, views and u."""
+    import mitsuba as mi
+    from mi_btf.packed import read_packed
+    p = read_packed(samples["embossed"][1])
+    tables = importance.build_tables(*importance.cluster_means_packed(p), p.light_tri, p.light_dirs)
+    dev = importance.Device.from_tables(tables)
+    k_count, v_count = tables.shape[:2]
+    rng = np.random.default_rng(9)
+    n = 5000
+    kappa, view = rng.integers(0, k_count, n), rng.integers(0, v_count, n)
+    u = rng.random((n, 2)).astype(np.float32)
+    one = [mi.UInt32(kappa), mi.UInt32(kappa), mi.UInt32(kappa)]
+    vi = [mi.UInt32(view), mi.UInt32(view), mi.UInt32(view)]
+    wv = [mi.Float(np.ones(n, np.float32)), mi.Float(np.zeros(n, np.float32)), mi.Float(np.zeros(n, np.float32))]
+    got = importance.sample(dev, one, vi, wv, mi.Float(np.full(n, 0.9, np.float32)), mi.Point2f(*u.T))
+    cdf32 = importance.inverse_cdfs(tables.pmf.reshape(k_count * v_count, tables.shape[2], -1)).astype(np.float32)
+    ref = importance._square_to_hemisphere(importance.reference_square_sample(cdf32, kappa * v_count + view, u))
+    assert np.abs(np.asarray(got.numpy()).T - ref).max() < 2e-4
+
+
+def test_stratified_samples_stay_stratified_through_the_data_sampler(samples):
+    """Directional albedo ∫ eval dω of the embossed sample at a measured view, estimated
+    from 16 × 16 jittered (stratified) u2 per estimate: its variance over repeated
+    estimates is under half of that from independent u2 (0.26 here), as through the cosine
+    warp: the sampler's map keeps the strata apart. The alias method used before shuffled
+    the cells and gave 1.1."""
+    import mitsuba as mi
+    from mi_btf.packed import read_packed
+    bsdf = _bsdf({"filename": str(samples["embossed"][1])})
+    p = read_packed(samples["embossed"][1])
+    ctx = mi.BSDFContext()
+    side, reps = 16, 200
+    m = side * side
+    rng = np.random.default_rng(10)
+    wi = np.tile(p.view_dirs[np.argmin(np.abs(np.degrees(np.arccos(p.view_dirs[:, 2])) - 45))], (m * reps, 1))
+    uv = np.tile([[0.31, 0.62]], (m * reps, 1))
+    si = local_si(wi, uv)
+    cells = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)
+    jitter = (np.tile(cells, (reps, 1)) + rng.random((m * reps, 2))) / side
+    u1 = mi.Float(np.full(m * reps, 0.9, np.float32))        # the data lobe for every sample
+    var = {}
+    for name, u2 in (("stratified", jitter), ("independent", rng.random((m * reps, 2)))):
+        bs, w = bsdf.sample(ctx, si, u1, mi.Point2f(*u2.T.astype(np.float32)))
+        lum = np.asarray(w.numpy()).T @ importance.LUMINANCE
+        var[name] = lum.reshape(reps, m).mean(axis=1).var()
+    assert var["stratified"] < 0.5 * var["independent"], var
 
 
 def test_clusters_follow_the_texels(tmp_path, variant):
