@@ -48,6 +48,7 @@ CLUSTERS = 16      #: K, texel clusters with their own tables (embossed: 16 lowe
 COSINE_MIX = 0.2   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   #: Rec. 709 weights of the sampling density
 FIT_TEXELS = 4096  #: texels the k-means is fitted on (a seeded random subset); every texel is then assigned
+CDF_ROWS = 128     #: (cluster, view) tables whose CDFs are formed at once (bounded memory)
 
 
 def feature_views(view_dirs) -> list[int]:
@@ -307,10 +308,12 @@ class Device:
         from .arrays import aligned
         k_count, v_count, n, _ = t.shape
         pmf = t.pmf.reshape(k_count * v_count, n, n)
+        cdf = aligned(np.empty((len(pmf), n + n * n), np.float32))
+        for b in range(0, len(pmf), CDF_ROWS):                 # a block of tables at a time: bounded memory
+            cdf[b:b + CDF_ROWS] = inverse_cdfs(pmf[b:b + CDF_ROWS])
         f = lambda a: mi.Float(aligned(a, np.float32).ravel())
         h, w = t.labels.shape
-        return Device(f(pmf), f(inverse_cdfs(pmf)), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count,
-                      h, w, float(mix))
+        return Device(f(pmf), f(cdf), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count, h, w, float(mix))
 
 
 def label(dev: Device, uv, active=True):
@@ -324,7 +327,7 @@ def label(dev: Device, uv, active=True):
 
 def _invert_device(cdf, base, n: int, u, active):
     """(UInt32 index, Float remainder) of u in the n-entry inclusive CDF at cdf[base:]:
-    :func:`_invert` by binary search (log2 n + 1 gathers, then the step's two ends)."""
+    :func:`_invert` by binary search (log2 n gathers, then the step's two ends)."""
     import drjit as dr
     import mitsuba as mi
     i = dr.binary_search(0, n - 1, lambda j: dr.gather(mi.Float, cdf, base + j, active) < u)
