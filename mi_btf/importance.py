@@ -227,8 +227,7 @@ def reference_square_sample(cdfs, table, u) -> np.ndarray:
     table = np.asarray(table, np.int64)
     u = np.maximum(np.asarray(u, np.float64).reshape(-1, 2), 1e-7)
     row, fy = _invert(cdfs[table, :n], u[:, 1])
-    cond = cdfs[table, n:].reshape(-1, n, n)[np.arange(len(table)), row]
-    col, fx = _invert(cond, u[:, 0])
+    col, fx = _invert(cdfs[table[:, None], n + row[:, None] * n + np.arange(n)], u[:, 0])   # the chosen row's CDF
     return np.stack([(col + fx) / n, (row + fy) / n], axis=1)
 
 
