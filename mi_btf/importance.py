@@ -343,7 +343,6 @@ def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
     column by u2.x (:func:`reference_square_sample`)."""
     import drjit as dr
     import mitsuba as mi
-    cos_dir = mi.warp.square_to_cosine_hemisphere(u2)
     a = (u1 - dev.mix) / (1.0 - dev.mix)
     first, second = a < wv[0], a < wv[0] + wv[1]
     v = dr.select(first, vi[0], dr.select(second, vi[1], vi[2]))
@@ -353,9 +352,13 @@ def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
     base = (k * dev.views + v) * (n + n * n)
     row, fy = _invert_device(dev.cdf, base, n, dr.maximum(u2.y, 1e-7), use_data)
     col, fx = _invert_device(dev.cdf, base + n + row * n, n, dr.maximum(u2.x, 1e-7), use_data)
-    sq = mi.Point2f((mi.Float(col) + fx) / n, (mi.Float(row) + fy) / n)
-    data_dir = mi.warp.square_to_uniform_hemisphere(sq)
-    return dr.select(use_data, data_dir, cos_dir)
+    sq = dr.select(use_data, mi.Point2f((mi.Float(col) + fx) / n, (mi.Float(row) + fy) / n), u2)
+    # both warps are the concentric disk map p(sq) lifted: the uniform hemisphere's to
+    # (p √(2 − |p|²), 1 − |p|²), the cosine lobe's to (p, √(1 − |p|²)); one map serves both
+    p = mi.warp.square_to_uniform_disk_concentric(sq)
+    r2 = dr.squared_norm(p)
+    s = dr.select(use_data, dr.safe_sqrt(2.0 - r2), 1.0)
+    return mi.Vector3f(p.x * s, p.y * s, dr.select(use_data, 1.0 - r2, dr.safe_sqrt(1.0 - r2)))
 
 
 def pdf(dev: Device, kappa, vi, wv, wo, active=True):

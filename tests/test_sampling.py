@@ -184,7 +184,8 @@ def test_inverse_cdfs_map_each_cells_share_of_the_square_onto_it():
 
 def test_device_sampling_matches_the_reference_map(samples):
     """importance.sample (Dr.Jit) draws the direction of reference_square_sample's point
-    under Mitsuba's concentric map, on a file's tables, for random clusters, views and u."""
+    under Mitsuba's concentric map, on a file's tables, for random clusters, views and u,
+    and for u1 < α Mitsuba's cosine warp of u2."""
     import mitsuba as mi
     from mi_btf.packed import read_packed
     p = read_packed(samples["embossed"][1])
@@ -202,6 +203,10 @@ def test_device_sampling_matches_the_reference_map(samples):
     cdf32 = importance.inverse_cdfs(tables.pmf.reshape(k_count * v_count, tables.shape[2], -1)).astype(np.float32)
     ref = importance._square_to_hemisphere(importance.reference_square_sample(cdf32, kappa * v_count + view, u))
     assert np.abs(np.asarray(got.numpy()).T - ref).max() < 2e-4
+    # u1 < α: the cosine lobe, Mitsuba's warp of u2 (the two warps share one disk map)
+    got = importance.sample(dev, one, vi, wv, mi.Float(np.full(n, 0.1, np.float32)), mi.Point2f(*u.T))
+    ref = np.asarray(mi.warp.square_to_cosine_hemisphere(mi.Point2f(*u.T)).numpy()).T
+    assert np.abs(np.asarray(got.numpy()).T - ref).max() < 1e-6
 
 
 def test_stratified_samples_stay_stratified_through_the_data_sampler(samples):
