@@ -257,15 +257,16 @@ def _make_class():
             tab = self.raw.view if self.raw is not None else self._view_tab
             uv = self._uv(si)
             look = drdecode.lookup(tab, wv, up)
-            kappa = None
-            if self.sampling != "cosine":         # each view vertex's cluster where the decode reads it
+            # each view vertex's cluster where the decode reads it
+            cluster_of = None if self.sampling == "cosine" else (lambda x: importance.label(self._imp, x, up))
+            kappa = layers = None
+            if self.raw is None and self._packets is not None:    # read once for every decode of si
+                layers, kappa = drdecode.vertex_layers(self._data(), self._packets, uv, wv, look[0],
+                                                       self.components, self.filter, up, cluster_of)
+            elif cluster_of is not None:
                 par = self.raw.parallax if self.raw is not None else self._parallax
                 uv_of = drdecode.vertex_uv(par, uv, wv, up)
-                kappa = [importance.label(self._imp, uv_of(v), up) for v in look[0]]
-            layers = None
-            if self.raw is None and self._packets is not None:    # read once for every decode of si
-                layers = drdecode.vertex_layers(self._data(), self._packets, uv, wv, look[0], self.components,
-                                                self.filter, up)
+                kappa = [cluster_of(uv_of(v)) for v in look[0]]
             view = (wv, look, up, uv, kappa, flip, layers)
             if ids is not None:
                 self._memo = [(ids, key, view)] + self._memo[:MEMO - 1]

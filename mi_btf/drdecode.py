@@ -384,24 +384,30 @@ def _gather_packet(arr, index, width: int, active):
 
 
 def vertex_layers(data: Packed, packets: Packets, uv, wv, vi, components: int | None = None,
-                  filter: str = "bilinear", active=True):
+                  filter: str = "bilinear", active=True, cluster_of=None):
     """The spatially filtered layers :math:`\\tilde L_k(s(v_a), x_a)` of the three view
     vertices vi (3 × UInt32) at uv (Point2f) seen from wv: 3 lists of k1 Floats, read as
     whole packets, the vertices as a symbolic loop. They depend on the interaction
     alone, so that the decodes of one interaction (emitter sample and BSDF sample) share
     them: 3 % less render time on scenes/preview_sphere.xml (64² cloth, CPU time, six
-    interleaved pairs of processes) than reading them in each decode."""
+    interleaved pairs of processes) than reading them in each decode.
+    ``cluster_of``: a function of a fetch uv (Point2f -> UInt32, e.g. the texel cluster of
+    :func:`mi_btf.importance.label`) evaluated at each vertex's x_a in the same loop.
+    Returns (layers, the 3 values of cluster_of or None)."""
     import drjit as dr
     import mitsuba as mi
 
     c, _, h, w, _, _ = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    taps_of = vertex_taps(data.parallax, uv, wv, filter, active)
-    fixed = taps_of(None, h, w) if data.parallax is None else None      # without a height: one uv for all
+    uv_of = vertex_uv(data.parallax, uv, wv, active)
+    fixed = data.parallax is None                     # without a height: one uv for all vertices
+    taps0 = texel_taps(uv, h, w, filter) if fixed else None
+    k0 = cluster_of(uv) if fixed and cluster_of is not None else None
 
-    def body(a, vs, out):
+    def body(a, vs, out, ks):
         v = vs[0]
-        taps, twts = fixed if fixed is not None else taps_of(v, h, w)
+        x = uv if fixed else uv_of(v)
+        taps, twts = taps0 if fixed else texel_taps(x, h, w, filter)
         sub = dr.gather(mi.UInt32, data.subset, v, active)
         lay = [mi.Float(0.0)] * k1
         for start, n, arr in packets.L:
@@ -409,13 +415,19 @@ def vertex_layers(data: Packed, packets: Packets, uv, wv, vi, components: int | 
                 break
             for t, tw in zip(taps, twts):
                 vals = _gather_packet(arr, sub * (h * w) + t, n, active)
-                for k, x in enumerate(vals[:k1 - start]):
-                    lay[start + k] = lay[start + k] + tw * x
-        return a + 1, vs[1:] + vs[:1], out[1:] + [lay]        # rotated: after 3 steps, in vertex order
+                for k, x_k in enumerate(vals[:k1 - start]):
+                    lay[start + k] = lay[start + k] + tw * x_k
+        if cluster_of is not None and not fixed:
+            ks = ks[1:] + [cluster_of(x)]
+        return a + 1, vs[1:] + vs[:1], out[1:] + [lay], ks   # rotated: after 3 steps, in vertex order
 
-    _, _, out = dr.while_loop((mi.UInt32(0), list(vi), [[mi.Float(0.0)] * k1 for _ in range(3)]),
-                              lambda a, vs, out: a < 3, body, labels=("vertex", "vertices", "layers"))
-    return out
+    ks = [mi.UInt32(0) for _ in range(3)] if cluster_of is not None and not fixed else []
+    _, _, out, ks = dr.while_loop((mi.UInt32(0), list(vi), [[mi.Float(0.0)] * k1 for _ in range(3)], ks),
+                                  lambda a, vs, out, ks: a < 3, body,
+                                  labels=("vertex", "vertices", "layers", "clusters"))
+    if cluster_of is None:
+        return out, None
+    return out, ([k0] * 3 if fixed else list(ks))
 
 
 def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int | None = None,
@@ -433,7 +445,7 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
     vi, wvt = view if view is not None else lookup(data.view, wv, up)
     li, wlt = light_lookup(data.light, wl, active)
     if layers is None:
-        layers = vertex_layers(data, packets, uv, wv, vi, components, filter, up)
+        layers, _ = vertex_layers(data, packets, uv, wv, vi, components, filter, up)
     pr = -(-k1 * 3 // PACKET)                  # R packets that hold the first k1 components
 
     def body(a, vs, ws, lays, out):          # vertex a is vs[0], ws[0], lays[0]; the lists rotate
