@@ -284,8 +284,8 @@ def _make_class():
             """(value, density or None) of light direction wo at the interaction of `view`,
             computed in a symbolic conditional on the lanes with a value (active, view and
             wo above the surface): the LLVM back end skips each packet of lanes that has none
-            (a pixel whose sun sample lies below its surface point's horizon), which saves 5 %
-            of ``scenes/preview_sphere.xml``'s render time."""
+            (a pixel whose sun sample lies below its surface point's horizon): about 5 % of
+            ``scenes/preview_sphere.xml``'s render time (docs/format.md §4)."""
             wv, look, up, uv, _, flip, layers = view
             wo = self._mirrored(wo, flip) if self.twosided else wo
             wl = self._texture_frame(wo)
