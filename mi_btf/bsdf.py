@@ -286,10 +286,8 @@ def _make_class():
             wo above the surface): the LLVM back end skips each packet of lanes that has none
             (a pixel whose sun sample lies below its surface point's horizon): about 5 % of
             ``scenes/preview_sphere.xml``'s render time (docs/format.md §4)."""
-            wv, look, up, uv, _, flip, layers = view
-            wo = self._mirrored(wo, flip) if self.twosided else wo
-            wl = self._texture_frame(wo)
-            ok = active & up & (wo.z > 0)
+            wv, look, up, uv, _, _, layers = view
+            wl, ok = self._light_query(wo, active, view)
 
             def body(wl, ok):
                 if self.raw is not None:
@@ -310,6 +308,14 @@ def _make_class():
                              rv_labels=("value", "pdf")[:1 + with_pdf], label="btf_value")
             return (out[0], out[1]) if with_pdf else (out[0], None)
 
+        def _light_query(self, wo, active, view):
+            """(texture-frame light direction, lanes with a value) of wo: mirrored to the front
+            for a back-side query of a two-sided BSDF; a value needs `active`, the view and wo
+            above the surface."""
+            up, flip = view[2], view[5]
+            wo = self._mirrored(wo, flip) if self.twosided else wo
+            return self._texture_frame(wo), active & up & (wo.z > 0)
+
         def _density(self, wl, ok, view):
             """The sampling density of texture-frame light directions wl on the lanes `ok`
             (the others: 0)."""
@@ -323,8 +329,7 @@ def _make_class():
 
         def pdf(self, ctx, si, wo, active=True):
             view = self._view(si)
-            wo = self._mirrored(wo, view[5]) if self.twosided else wo
-            return self._density(self._texture_frame(wo), active & view[2] & (wo.z > 0), view)
+            return self._density(*self._light_query(wo, active, view), view)
 
         def eval_pdf(self, ctx, si, wo, active=True):
             return self._value_pdf(wo, active, self._view(si))
