@@ -31,6 +31,7 @@ from .decode import PARALLAX_STEPS, Z_FLOOR, catmull_rom, check_filter
 from .interp import WALK_STEPS, refine_grid
 
 DEVICE_GRID = 256      # start-grid cells per side on the device (256 KB per triangulation)
+RECORD = 32            # floats per triangle record on the device (Tables.rec)
 
 
 def _mod(i, n: int):
@@ -43,13 +44,15 @@ def _mod(i, n: int):
 @dataclass
 class Tables:
     """One triangulation on the device: the tables of ``docs/format.md`` with one
-    16-float record per triangle (so that a walk step is two packet loads) and the
-    start grid refined to :data:`DEVICE_GRID` cells (:func:`~mi_btf.interp.refine_grid`)."""
+    32-float record per triangle (so that a walk step is two packet loads within one cache
+    line, and the vertices with their 1 / cos θ one more) and the start grid refined to
+    :data:`DEVICE_GRID` cells (:func:`~mi_btf.interp.refine_grid`)."""
 
-    rec: object        # Float (T·16,): planes (3 edges × xyz), adj (3, Int32 bits), index (3, UInt32 bits), 0
+    #: Float (T·32,): planes (3 edges × xyz), adj (3, Int32 bits), 0 × 4, index (3, UInt32
+    #: bits), 1 / cos θ of the three vertices (:func:`~mi_btf.interp.cosine_weights`), 0 × 10
+    rec: object
     grid: object       # UInt32 (G·G,)
     grid_size: int
-    rcp_z: object      # Float (N,): 1 / cos θ of each measured direction (cosine_weights)
 
     @staticmethod
     def from_numpy(tri, dirs) -> "Tables":
@@ -57,13 +60,14 @@ class Tables:
         import mitsuba as mi
         tri = refine_grid(tri, DEVICE_GRID)
         t = len(tri.index)
-        rec = np.zeros((t, 16), np.float32)
+        index = np.asarray(tri.index, np.int64).reshape(t, 3)
+        rec = np.zeros((t, RECORD), np.float32)
         rec[:, :9] = np.asarray(tri.planes, np.float32).reshape(t, 9)
         rec[:, 9:12] = np.asarray(tri.adj, np.int32).reshape(t, 3).view(np.float32)
-        rec[:, 12:15] = np.asarray(tri.index, np.uint32).reshape(t, 3).view(np.float32)
-        rcp_z = (1.0 / np.asarray(dirs, np.float64)[:, 2]).astype(np.float32)
+        rec[:, 16:19] = index.astype(np.uint32).view(np.float32)
+        rec[:, 19:22] = (1.0 / np.asarray(dirs, np.float64)[:, 2])[index]
         return Tables(mi.Float(aligned(rec.ravel())), mi.UInt32(aligned(tri.grid, np.uint32).ravel()),
-                      int(tri.grid.shape[0]), mi.Float(aligned(rcp_z)))
+                      int(tri.grid.shape[0]))
 
 
 def to_hemisphere(d):
@@ -79,7 +83,7 @@ def _triangle(tab: Tables, t, d, active):
     """Edge-plane distances (3 Floats) of d in triangle t and its neighbours (3 Int32)."""
     import drjit as dr
     import mitsuba as mi
-    r = _gather_packet(tab.rec, t * 2, 8, active) + _gather_packet(tab.rec, t * 4 + 2, 4, active)
+    r = _gather_packet(tab.rec, t * 4, 8, active) + _gather_packet(tab.rec, t * 8 + 2, 4, active)
     dots = [r[3 * e] * d.x + r[3 * e + 1] * d.y + r[3 * e + 2] * d.z for e in range(3)]
     return dots, [dr.reinterpret_array(mi.Int32, r[9 + e]) for e in range(3)]
 
@@ -121,6 +125,17 @@ def locate(tab: Tables, d, active=True):
 def lookup(tab: Tables, d, active=True):
     """Measured indices (3 × UInt32) and Hatka–Haindl weights (3 × Float) of
     directions d (Vector3f, local/texture frame; below-horizon ones are clamped)."""
+    return _lookup(tab, d, active, cosine=False)
+
+
+def light_lookup(tab: Tables, d, active=True):
+    """:func:`lookup` with the weights of :func:`mi_btf.interp.cosine_weights`:
+    w'_b = w_b cos θ_d / cos θ_b, so that the apparent BRDF is blended (1 / cos θ_b is read
+    with the vertices, from the triangle's record)."""
+    return _lookup(tab, d, active, cosine=True)
+
+
+def _lookup(tab: Tables, d, active, cosine: bool):
     import drjit as dr
     import mitsuba as mi
 
@@ -130,17 +145,12 @@ def lookup(tab: Tables, d, active=True):
         dots, _ = _triangle(tab, t, d, active)
     s = [dr.abs(x) for x in dots]
     total = dr.maximum(s[0] + s[1] + s[2], 1e-30)
-    idx = [dr.reinterpret_array(mi.UInt32, x) for x in _gather_packet(tab.rec, t * 4 + 3, 4, active)[:3]]
-    return idx, [x / total for x in s]
-
-
-def light_lookup(tab: Tables, d, active=True):
-    """:func:`lookup` with the weights of :func:`mi_btf.interp.cosine_weights`:
-    w'_b = w_b cos θ_d / cos θ_b, so that the apparent BRDF is blended."""
-    import drjit as dr
-    idx, w = lookup(tab, d, active)
-    z = to_hemisphere(d).z
-    return idx, [wb * z * dr.gather(type(z), tab.rcp_z, ib, active) for ib, wb in zip(idx, w)]
+    if not cosine:
+        vert = _gather_packet(tab.rec, t * 8 + 4, 4, active)
+        return [dr.reinterpret_array(mi.UInt32, x) for x in vert[:3]], [x / total for x in s]
+    vert = _gather_packet(tab.rec, t * 4 + 2, 8, active)       # the vertices and their 1 / cos θ
+    z = d.z / total
+    return [dr.reinterpret_array(mi.UInt32, x) for x in vert[:3]], [x * z * r for x, r in zip(s, vert[3:6])]
 
 
 def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
@@ -178,13 +188,14 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
 class Parallax:
     """A file's parallax height on the device (docs/format.md §3.9): the (H, W) height map
     (Float (H·W,), tile widths) and t(v) of every measured view (Float (V·2,)); `constant`:
-    every texel has the same height (then the fixed-point steps are skipped: they change
-    nothing)."""
+    every texel has the same height, `h0` (an opaque Float): then the decoders take it without
+    reading the map, and the fixed-point steps are skipped (they change nothing)."""
 
     height: object
     t: object
     shape: tuple
     constant: bool = False
+    h0: object = None
 
     @staticmethod
     def from_numpy(hmap, view_dirs) -> "Parallax | None":
@@ -195,8 +206,10 @@ class Parallax:
         h, w = np.shape(hmap)
         t = parallax_t(view_dirs, h, w)
         hmap = aligned(hmap, np.float32)
-        return Parallax(mi.Float(hmap.ravel()), mi.Float(aligned(t, np.float32).ravel()), (h, w),
-                        bool(np.all(hmap == hmap.flat[0])))
+        import drjit as dr
+        constant = bool(np.all(hmap == hmap.flat[0]))
+        return Parallax(mi.Float(hmap.ravel()), mi.Float(aligned(t, np.float32).ravel()), (h, w), constant,
+                        dr.opaque(mi.Float, float(hmap.flat[0])) if constant else None)
 
 
 def vertex_uv(par: "Parallax | None", uv, wv, active=True):
@@ -214,7 +227,7 @@ def vertex_uv(par: "Parallax | None", uv, wv, active=True):
     def height_at(p):
         idx, wts = texel_taps(p, ph, pw)
         return sum(tw * dr.gather(mi.Float, par.height, i, active) for i, tw in zip(idx, wts))
-    hq = height_at(uv)
+    hq = mi.Float(par.h0) if par.constant else height_at(uv)    # one height: no reads of the map
     d = to_hemisphere(wv)
     z = dr.maximum(d.z, Z_FLOOR)
     tq = (d.x / z, d.y * (pw / ph) / z)
@@ -344,12 +357,16 @@ class Packets:
 
     L: list of (start, width, array): the layer values start .. start+width-1 of every
     texel, texel-major, as Float16 (or Float, as the L tensor) (S·H·W·width,);
-    R: Float16 (V·Lt·pr·PACKET,), each pair's (C+1)·3 weights padded to pr packets.
+    R: Float16 (V·Lt·pr·PACKET,), each pair's weights of components r0 .. C (3 each)
+    padded to pr packets; r0 = 1 where every R[0] is 1 (the format's mean row, §3.2: then
+    the mean layer is added as it is, and a pair's C·3 = 24 weights at C = 8 fill 3 packets
+    instead of 4), else 0 (R changed through ``mi.traverse``).
     """
 
     L: list
     R: object
     pr: int
+    r0: int = 0
 
 
 def packets_of(data: Packed) -> Packets:
@@ -359,10 +376,12 @@ def packets_of(data: Packed) -> Packets:
     lay = np.asarray(data.L.numpy()).reshape(s * h * w, c + 1)
     arr = mod.Float16 if lay.dtype == np.float16 else mod.Float
     pieces = [(k, n, arr(aligned(lay[:, k:k + n]).ravel())) for k, n in _chunks(c + 1)]
-    pr = -(-(c + 1) * 3 // PACKET)
+    rv = np.asarray(data.R.numpy(), np.float16).reshape(v * lt, c + 1, 3)
+    r0 = int(bool(np.all(rv[:, 0] == 1)))
+    pr = max(1, -(-(c + 1 - r0) * 3 // PACKET))
     r = np.zeros((v * lt, pr * PACKET), np.float16)
-    r[:, :(c + 1) * 3] = np.asarray(data.R.numpy(), np.float16).reshape(v * lt, (c + 1) * 3)
-    return Packets(pieces, mod.Float16(aligned(r).ravel()), pr)
+    r[:, :(c + 1 - r0) * 3] = rv[:, r0:].reshape(v * lt, -1)
+    return Packets(pieces, mod.Float16(aligned(r).ravel()), pr, r0)
 
 
 def _jit_module():
@@ -446,7 +465,8 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
     li, wlt = light_lookup(data.light, wl, active)
     if layers is None:
         layers, _ = vertex_layers(data, packets, uv, wv, vi, components, filter, up)
-    pr = -(-k1 * 3 // PACKET)                  # R packets that hold the first k1 components
+    r0 = packets.r0
+    pr = -(-(k1 - r0) * 3 // PACKET)           # R packets that hold components r0 .. k1 - 1
 
     def body(a, vs, ws, lays, out):          # vertex a is vs[0], ws[0], lays[0]; the lists rotate
         v, wa, lay = vs[0], ws[0], lays[0]
@@ -455,9 +475,10 @@ def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int |
             r = []
             for q in range(pr):
                 r += _gather_packet(packets.R, pair + q, PACKET, active)
-            acc = mi.Color3f(0.0)
-            for k in range(k1):
-                acc += lay[k] * mi.Color3f(r[3 * k], r[3 * k + 1], r[3 * k + 2])
+            acc = mi.Color3f(lay[0]) if r0 else mi.Color3f(0.0)      # R[0] = 1: the mean layer as it is
+            for k in range(r0, k1):
+                j = 3 * (k - r0)
+                acc += lay[k] * mi.Color3f(r[j], r[j + 1], r[j + 2])
             out = out + (wa * wlt[b]) * acc
         return a + 1, vs[1:] + vs[:1], ws[1:] + ws[:1], lays[1:] + lays[:1], out
 

@@ -290,7 +290,8 @@ def reference_pdf(tables: Tables, uv, view_idx, view_w, wo, mix: float = COSINE_
 class Device:
     """:class:`Tables` on the device: pmf Float (K·V·n·n,); cdf Float (K·V·(n + n·n),), the
     inclusive CDFs of :func:`inverse_cdfs` per table; labels UInt32 (H·W,), the cluster of
-    each texel."""
+    each texel; top Float (K·V·(n + 1)·n/8,), :func:`cdf_tops` of cdf (None where
+    :func:`_packet_search` is false)."""
 
     pmf: object
     cdf: object
@@ -300,6 +301,7 @@ class Device:
     height: int
     width: int
     mix: float = COSINE_MIX
+    top: object = None
 
     @staticmethod
     def from_tables(t: Tables, mix: float = COSINE_MIX) -> "Device":
@@ -312,7 +314,9 @@ class Device:
             cdf[b:b + CDF_ROWS] = inverse_cdfs(pmf[b:b + CDF_ROWS])
         f = lambda a: mi.Float(aligned(a, np.float32).ravel())
         h, w = t.labels.shape
-        return Device(f(pmf), f(cdf), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count, h, w, float(mix))
+        top = f(cdf_tops(cdf, n)) if _packet_search(n) else None
+        return Device(f(pmf), f(cdf), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count, h, w, float(mix),
+                      top)
 
 
 def label(dev: Device, uv, active=True):
@@ -324,14 +328,52 @@ def label(dev: Device, uv, active=True):
     return dr.gather(mi.UInt32, dev.labels, idx[0], active)
 
 
-def _invert_device(cdf, base, n: int, u, active):
-    """(UInt32 index, Float remainder) of u in the n-entry inclusive CDF at cdf[base:]:
-    :func:`_invert` by binary search (log2 n gathers, then the step's two ends)."""
+def _packet_search(n: int) -> bool:
+    """Whether n-entry CDFs are inverted from packets (:func:`_invert_device`): n a multiple
+    of the packet width with n / width one too (8, 16, 32, 64)."""
+    from .drdecode import PACKET
+    return n % PACKET == 0 and (n // PACKET) in (1, 2, 4, 8)
+
+
+def cdf_tops(cdf, n: int) -> np.ndarray:
+    """(M · n/8,) float32 of the n-entry CDFs cdf (M · n,): the last entry of every packet
+    of 8 entries, the first level of :func:`_invert_device`."""
+    from .drdecode import PACKET
+    return np.ascontiguousarray(np.asarray(cdf, np.float32).reshape(-1, PACKET)[:, -1])
+
+
+def _invert_device(dev, j, u, active):
+    """(UInt32 index, Float remainder) of u in the j-th n-entry inclusive CDF of dev.cdf
+    (UInt32 j; it starts at entry j·n): :func:`_invert`, i = #{k < n − 1: c_k < u},
+    lo = c_{i−1} (0 for i = 0), hi = c_i. The CDF is non-decreasing, so from packets
+    (:func:`_packet_search`) of 8 entries: the packet q = #{p < n/8 − 1: c_{8p+7} < u} from
+    the packets' last entries (dev.top), then in it i = 8q + #{m < 7: c_{8q+m} < u},
+    lo = max({c_{8q−1}} ∪ {c_{8q+m} < u}), hi = min({c_{8q+7}} ∪ {c_{8q+m} ≥ u}): two
+    packet loads; else by binary search (log2 n gathers, then the step's two ends)."""
     import drjit as dr
     import mitsuba as mi
-    i = dr.binary_search(0, n - 1, lambda j: dr.gather(mi.Float, cdf, base + j, active) < u)
-    lo = dr.gather(mi.Float, cdf, base + i - 1, active & (i > 0))      # 0 below the first step
-    hi = dr.gather(mi.Float, cdf, base + i, active)
+    from .drdecode import PACKET, _gather_packet
+    n = dev.n
+    if _packet_search(n):
+        m = n // PACKET
+        tops = _gather_packet(dev.top, j, m, active)
+        q, lo = mi.UInt32(0), mi.Float(0.0)
+        for t in tops[:m - 1]:
+            below = t < u
+            q += dr.select(below, 1, 0)
+            lo = dr.maximum(lo, dr.select(below, t, 0.0))
+        c = _gather_packet(dev.cdf, j * m + q, PACKET, active)
+        i, hi = q * PACKET, c[PACKET - 1]
+        for ck in c[:PACKET - 1]:
+            below = ck < u
+            i += dr.select(below, 1, 0)
+            lo = dr.maximum(lo, dr.select(below, ck, 0.0))
+            hi = dr.minimum(hi, dr.select(below, hi, ck))
+    else:
+        base = j * n
+        i = dr.binary_search(0, n - 1, lambda k: dr.gather(mi.Float, dev.cdf, base + k, active) < u)
+        lo = dr.gather(mi.Float, dev.cdf, base + i - 1, active & (i > 0))      # 0 below the first step
+        hi = dr.gather(mi.Float, dev.cdf, base + i, active)
     return i, dr.clip((u - lo) / dr.maximum(hi - lo, 1e-20), 0.0, 1.0 - 1e-7)
 
 
@@ -349,9 +391,9 @@ def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
     k = dr.select(first, kappa[0], dr.select(second, kappa[1], kappa[2]))
     use_data = active & (u1 >= dev.mix)
     n = dev.n
-    base = (k * dev.views + v) * (n + n * n)
-    row, fy = _invert_device(dev.cdf, base, n, dr.maximum(u2.y, 1e-7), use_data)
-    col, fx = _invert_device(dev.cdf, base + n + row * n, n, dr.maximum(u2.x, 1e-7), use_data)
+    j = (k * dev.views + v) * (n + 1)            # the table's marginal CDF; row r's is j + 1 + r
+    row, fy = _invert_device(dev, j, dr.maximum(u2.y, 1e-7), use_data)
+    col, fx = _invert_device(dev, j + 1 + row, dr.maximum(u2.x, 1e-7), use_data)
     sq = dr.select(use_data, mi.Point2f((mi.Float(col) + fx) / n, (mi.Float(row) + fy) / n), u2)
     # both warps are the concentric disk map p(sq) lifted: the uniform hemisphere's to
     # (p √(2 − |p|²), 1 − |p|²), the cosine lobe's to (p, √(1 − |p|²)); one map serves both

@@ -57,6 +57,26 @@ def test_device_decoders_at_their_defaults_match_numpy(dd, request, file, which)
     close(host(got), ref.decode(as_on_device(p, half=True), uv, wv, wl))
 
 
+@pytest.mark.parametrize("components", [None, 3, 0])
+def test_packets_with_a_mean_row_other_than_one_match_numpy(dd, cloth_parallax, components):
+    """The packet copy leaves R[0] out where it is 1 (the format's mean row) and keeps it
+    where it is not (R changed through mi.traverse): both decode what numpy decodes."""
+    import mitsuba as mi
+    p = read_packed(cloth_parallax)
+    data = dd.packed_to_device(p)
+    r = np.asarray(data.R.numpy()).copy()                                 # (V, Lt, C+1, 3) float16
+    assert np.all(r[:, :, 0] == 1) and dd.packets_of(data).r0 == 1
+    r[:, :, 0] *= np.random.default_rng(3).uniform(0.5, 1.5, r.shape[:2] + (3,)).astype(np.float16)
+    moved = dataclasses.replace(data, R=dd._jit_module().TensorXf16(r))
+    packets = dd.packets_of(moved)
+    assert packets.r0 == 0
+    (uv, wv, wl), *args = queries(mi, 400, seed=13)
+    on_device = as_on_device(p, half=True)
+    on_device.R = r.astype(np.float32).transpose(2, 0, 1, 3)
+    want = ref.decode(on_device, uv, wv, wl, components=components)
+    close(host(dd.decode_packets(moved, packets, *args, components=components)), want)
+
+
 @pytest.mark.parametrize("which", ["decode", "decode_packets"])
 @pytest.mark.parametrize("components, filter", [(3, "bilinear"), (0, "nearest"), (None, "nearest"), (None, "bicubic"),
                                                 (2, "bicubic")])

@@ -182,6 +182,35 @@ def test_inverse_cdfs_map_each_cells_share_of_the_square_onto_it():
         assert np.all(np.diff(pt[:, 0]) >= 0) and np.ptp(pt[:, 1]) < 1.0 / n
 
 
+@pytest.mark.parametrize("n", [6, 8, 12, 32, 64])
+def test_device_inversion_matches_numpy(variant, n):
+    """importance._invert_device gives numpy's _invert: the same index and remainder for
+    every CDF of tables with empty rows and columns (flat CDF steps) and u at, between
+    and just below the steps, from packets (n = 8, 32, 64: the packets' last entries, then
+    one packet) and by binary search (n = 6, 12)."""
+    from types import SimpleNamespace
+
+    import mitsuba as mi
+    rng = np.random.default_rng(21)
+    pmf = rng.random((3, n, n)) ** 4
+    pmf[1, 1:3] = 0
+    pmf[1, :, n // 2:] = 0
+    pmf /= pmf.sum(axis=(1, 2), keepdims=True)
+    cdf = importance.inverse_cdfs(pmf).astype(np.float32).ravel()
+    m = len(cdf) // n                                        # CDFs: a marginal and n rows per table
+    assert importance._packet_search(n) == (n in (8, 32, 64))
+    dev = SimpleNamespace(n=n, cdf=mi.Float(cdf),
+                          top=mi.Float(importance.cdf_tops(cdf, n)) if importance._packet_search(n) else None)
+    j = np.repeat(np.arange(m), 40)
+    steps = cdf.reshape(m, n)[j, rng.integers(0, n, len(j))]
+    u = np.concatenate([rng.random(len(j)), steps, np.nextafter(steps, 0), np.full(len(j), 1 - 1e-7)]).astype(np.float32)
+    j = np.tile(j, 4)
+    i, rem = importance._invert_device(dev, mi.UInt32(j), mi.Float(u), mi.Bool(True))
+    want_i, want_rem = importance._invert(cdf.reshape(m, n)[j].astype(np.float64), u.astype(np.float64))
+    assert np.array_equal(np.asarray(i.numpy()), want_i)
+    assert np.abs(np.asarray(rem.numpy()) - want_rem).max() < 1e-4
+
+
 def test_device_sampling_matches_the_reference_map(samples):
     """importance.sample (Dr.Jit) draws the direction of reference_square_sample's point
     under Mitsuba's concentric map, on a file's tables, for random clusters, views and u,
