@@ -60,6 +60,38 @@ _th.Thread(target=_sample, daemon=True).start()
 """
 
 
+def principled_scene(scene_path, btf) -> Path:
+    """A copy of the scene file scene_path (in a new temporary folder; the scene's own folder
+    is put first on Mitsuba's file resolver) with its btf BSDF replaced by Mitsuba's
+    principled BSDF (roughness 0.6) whose base colour is a bitmap of the packed file btf's
+    head-on colour (π × the value at view 0, light 0, clipped to [0, 1]), with the same uv
+    transform, and inside ``twosided`` where the btf BSDF is two-sided. A variant must be set."""
+    import re
+    import tempfile
+
+    import mitsuba as mi
+    import numpy as np
+    from mi_btf.decode import decode_image
+    from mi_btf.imageio import write_exr
+    from mi_btf.packed import read_packed
+    scene_path = Path(scene_path)
+    tmp = Path(tempfile.mkdtemp())
+    albedo = np.clip(decode_image(read_packed(btf), 0, 0) * np.pi, 0, 1).astype(np.float32)
+    write_exr(tmp / "albedo.exr", albedo)
+    text = scene_path.read_text()
+    block = re.search(r'<bsdf type="btf">(.*?)</bsdf>', text, re.S)
+    to_uv = re.search(r'<transform name="to_uv">.*?</transform>', block.group(1), re.S)
+    tex = ('<texture type="bitmap" name="base_color"><string name="filename" value="%s"/>'
+           '<boolean name="raw" value="true"/>%s</texture>' % (tmp / "albedo.exr", to_uv.group(0) if to_uv else ""))
+    principled = '<bsdf type="principled">' + tex + '<float name="roughness" value="0.6"/></bsdf>'
+    if re.search(r'<boolean name="twosided" value="true"/>', block.group(1)):
+        principled = '<bsdf type="twosided">' + principled + '</bsdf>'     # what principled needs for both sides
+    text = text[:block.start()] + principled + text[block.end():]
+    (tmp / scene_path.name).write_text(text)
+    mi.file_resolver().prepend(str(scene_path.parent))
+    return tmp / scene_path.name
+
+
 def run_measured(code: str, cold_kernels: bool = False, sample: bool = False) -> dict:
     """Run Python `code` in a fresh interpreter, so its memory peak is its own. The code
     may call ``_peak()`` (its own peak resident MB so far) and ``_mem()`` and must print one JSON object as its

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, run_measured, sample_btfz, sample_raw, save, table  # noqa: E402
 
 CODE = """
-import json, re, statistics, tempfile, time
+import json, statistics, time
 from pathlib import Path
 import numpy as np
 from mi_btf.env import set_variant
@@ -40,26 +40,9 @@ mi_btf.register()
 kind, btf, spp, res, scene_path = {kind!r}, {btf!r}, {spp}, {res}, Path({scene!r})
 params = dict(btf=btf, res=str(res), spp=str(spp), filter="bicubic" if kind == "btf, bicubic" else "bilinear")
 if kind == "principled":
-    # the same XML with the btf BSDF replaced by principled + the BTF's head-on colour
-    from mi_btf.decode import decode_image
-    from mi_btf.imageio import write_exr
-    from mi_btf.packed import read_packed
-    tmp = Path(tempfile.mkdtemp())
-    albedo = np.clip(decode_image(read_packed(btf), 0, 0) * np.pi, 0, 1).astype(np.float32)
-    write_exr(tmp / "albedo.exr", albedo)
-    text = scene_path.read_text()
-    block = re.search(r'<bsdf type="btf">(.*?)</bsdf>', text, re.S)
-    to_uv = re.search(r'<transform name="to_uv">.*?</transform>', block.group(1), re.S)
-    tex = ('<texture type="bitmap" name="base_color"><string name="filename" value="%s"/>'
-           '<boolean name="raw" value="true"/>%s</texture>' % (tmp / "albedo.exr", to_uv.group(0) if to_uv else ""))
-    principled = '<bsdf type="principled">' + tex + '<float name="roughness" value="0.6"/></bsdf>'
-    if re.search(r'<boolean name="twosided" value="true"/>', block.group(1)):
-        principled = '<bsdf type="twosided">' + principled + '</bsdf>'     # what principled needs for both sides
-    text = text[:block.start()] + principled + text[block.end():]
-    (tmp / scene_path.name).write_text(text)
-    mi.file_resolver().prepend(str(scene_path.parent))
+    from benchmarks._common import principled_scene
+    scene_path = principled_scene(scene_path, btf)
     del params["btf"], params["filter"]
-    scene_path = tmp / scene_path.name
 scene = mi.load_file(str(scene_path), parallel=False, **params)
 dr.set_flag(dr.JitFlag.KernelHistory, True)
 t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=0); dr.eval(img); dr.sync_thread()

@@ -1,0 +1,110 @@
+"""Rendering cost of the btf BSDF against principled + bitmap, paired within each process.
+
+The cases of render_bench.py (scenes/preview_sphere.xml and scenes/cloth_drape.xml, the 64²
+cloth and the 256² tiled file), with the principled stand-in of
+``_common.principled_scene``. Each of ``--repeat`` fresh interpreters (empty kernel caches)
+loads both scenes, renders each once (tracing and compilation; the btf scene's largest
+kernel's operation count and hash are recorded), then renders them in turn for ``--rounds``
+rounds (btf first in even rounds, principled first in odd ones). Its ratio is the median of
+the rounds' btf / principled times: both renders of a round run within about a second, so
+machine load that drifts over minutes (other tenants of a shared host) cancels, where
+render_bench.py, one BSDF per interpreter, compares interpreters minutes apart. Reported per
+case: the median and range of the interpreters' ratios (the issue's goal: median ≤ 1.3,
+slowest ≤ 1.5), the medians of their btf and principled times, and the distinct kernels.
+
+Usage: python benchmarks/paired_bench.py [--spp 32] [--res 256] [--repeat 10] [--rounds 8] [--update-readme]
+       python benchmarks/paired_bench.py --scene "preview sphere" --file 64² --repeat 3 --name paired_probe
+"""
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, run_measured, sample_btfz, save, table  # noqa: E402
+from render_bench import tiled_btfz  # noqa: E402
+
+CODE = """
+import json, statistics, time
+from pathlib import Path
+from mi_btf.env import set_variant
+v = set_variant()
+import drjit as dr, mitsuba as mi
+import mi_btf
+from benchmarks._common import principled_scene
+mi_btf.register()
+btf, spp, res, rounds, scene_path = {btf!r}, {spp}, {res}, {rounds}, Path({scene!r})
+params = dict(res=str(res), spp=str(spp))
+dr.set_flag(dr.JitFlag.KernelHistory, True)
+
+def render(scene, seed):
+    t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=seed); dr.eval(img); dr.sync_thread()
+    return time.perf_counter() - t
+
+scenes = {{"btf": mi.load_file(str(scene_path), parallel=False, btf=btf, filter="bilinear", **params)}}
+render(scenes["btf"], 0)
+big = max((k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT), key=lambda k: k["operation_count"])
+scenes["principled"] = mi.load_file(str(principled_scene(scene_path, btf)), parallel=False, **params)
+render(scenes["principled"], 0)
+times = {{"btf": [], "principled": []}}
+for r in range(rounds):
+    for k in (("btf", "principled") if r % 2 == 0 else ("principled", "btf")):
+        times[k].append(render(scenes[k], r + 1))
+ratios = [b / p for b, p in zip(times["btf"], times["principled"])]
+print(json.dumps({{"ratio": statistics.median(ratios), "btf_s": statistics.median(times["btf"]),
+                   "principled_s": statistics.median(times["principled"]), "ops": big["operation_count"],
+                   "hash": str(big["hash"]), "variant": v}}))
+"""
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spp", type=int, default=32, help="samples per pixel")
+    ap.add_argument("--res", type=int, default=256, help="image side in pixels")
+    ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case")
+    ap.add_argument("--rounds", type=int, default=8, help="paired renders per interpreter")
+    ap.add_argument("--scene", choices=("preview sphere", "cloth drape"), action="append",
+                    help="only this scene (repeatable; default both)")
+    ap.add_argument("--file", choices=("64²", "256² (tiled)"), action="append",
+                    help="only this file (repeatable; default both)")
+    ap.add_argument("--name", default="paired",
+                    help="results/NAME.{json,md} (default paired; a partial run should name its own)")
+    ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
+    a = ap.parse_args()
+    b64 = sample_btfz("cloth", 64)
+    files = {"64²": tiled_btfz(b64, 1), "256² (tiled)": tiled_btfz(b64, 4)}
+    scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
+    cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
+    runs = {c: [] for c in cases}
+    for rep in range(a.repeat):
+        for case in cases:
+            r = run_measured(CODE.format(btf=str(files[case[1]]), spp=a.spp, res=a.res, rounds=a.rounds,
+                                         scene=str(scenes[case[0]])), cold_kernels=True)
+            runs[case].append(r)
+            print(f"  {case[0]}, {case[1]} #{rep + 1}: btf / principled {r['ratio']:.3f} "
+                  f"({r['btf_s']:.3f} / {r['principled_s']:.3f} s), {r['ops']} ops", file=sys.stderr)
+    rows = []
+    for case in cases:
+        rs = runs[case]
+        q = np.array([r["ratio"] for r in rs])
+        rows.append({"scene": case[0], "file": case[1], "processes": len(rs), "ratio": float(np.median(q)),
+                     "range": f"{q.min():.2f}–{q.max():.2f}", "slowest": float(q.max()),
+                     "btf_s": float(np.median([r["btf_s"] for r in rs])),
+                     "principled_s": float(np.median([r["principled_s"] for r in rs])),
+                     "kernels": len({(r["ops"], r["hash"]) for r in rs}),
+                     "ops": "/".join(sorted({str(r["ops"]) for r in rs})), "variant": rs[0]["variant"]})
+    text = (f"{a.res}², {a.spp} spp, {rows[0]['variant']}; each row: {a.repeat} fresh interpreters with empty "
+            f"kernel caches, each rendering the btf and the principled scene in turn for {a.rounds} rounds; "
+            "ratio = median over the interpreters of each one's median btf / principled time of a round "
+            "(range and slowest: over the interpreters); render times: medians over the interpreters of "
+            "their medians; kernels = distinct (operation count, hash) of the btf scene's largest kernel.\n\n"
+            + table(rows, [("scene", "scene", "s"), ("file", "file", "s"), ("processes", "processes", "d"),
+                           ("ratio", "btf / principled", ".2f"), ("range", "range", "s"),
+                           ("btf_s", "btf (s)", ".3f"), ("principled_s", "principled (s)", ".3f"),
+                           ("kernels", "kernels", "d"), ("ops", "operations", "s")]))
+    save(a.name, rows, text)
+
+
+if __name__ == "__main__":
+    main()
