@@ -1,5 +1,6 @@
 """Which side of the angular interpolation limits a material at the measured 81 x 81
-directions: the view side, the light side or both (issue #11's grazing-view goal).
+directions (or UBO2014's 151 x 151, ``--sampling ubo2014``): the view side, the light side
+or both (issue #11's grazing-view goal).
 
 For every material: the raw BTF at --res² and --spp (cached under out/bench/, shared with
 rate_bench.py and parallax_bench.py) and the height map ``compress --parallax`` stores, and per
@@ -18,7 +19,8 @@ correction of the other side can reach.
 Results: benchmarks/results/angular.{json,md} (and README.md with --update-readme).
 
 Usage: python benchmarks/angular_bench.py [--materials cloth,stone,embossed,leather] [--res 64] [--spp 64]
-       [--pairs 60] [--update-readme]
+       [--pairs 60] [--sampling ubo2003] [--name angular] [--update-readme]
+       python benchmarks/angular_bench.py --materials embossed,leather --sampling ubo2014 --name angular2014
 """
 import argparse
 import sys
@@ -46,6 +48,9 @@ def main():
     ap.add_argument("--res", type=int, default=64)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--pairs", type=int, default=60, help="random (view, light) pairs per θ_view band")
+    ap.add_argument("--sampling", choices=("ubo2003", "ubo2014"), default="ubo2003",
+                    help="measured directions of the raws (ubo2003: 81 x 81, ubo2014: 151 x 151)")
+    ap.add_argument("--name", default="angular", help="results/NAME.{json,md} (default angular)")
     a, _ = ap.parse_known_args()
     from mi_btf.decode import decode_raw
     from mi_btf.env import set_variant
@@ -53,7 +58,7 @@ def main():
     set_variant()
     rows = []
     for m in a.materials.split(","):
-        raw, vt, lt, hmap = material_data(m, a.res, a.spp)
+        raw, vt, lt, hmap = material_data(m, a.res, a.spp, a.sampling)
         filt = default_filter(hmap)
         texels = a.res * a.res
         uv = texel_centres(a.res)
@@ -85,12 +90,13 @@ def main():
             ("light_measured_texel", "view interpolated (light measured), per texel", ".1f"),
             ("both_mean", "both, tile mean", ".2f"), ("view_measured_mean", "light interpolated, tile mean", ".2f"),
             ("light_measured_mean", "view interpolated, tile mean", ".2f")]
-    text = (f"Angular interpolation of the raw BTF against the microgeometry ground truth, {a.res}² texels at "
-            f"{a.spp} spp, {a.pairs} random (view, light) pairs per θ_view band (lights up to 75°), each also with "
+    dirs = {"ubo2003": "81 × 81", "ubo2014": "151 × 151"}[a.sampling]
+    text = (f"Angular interpolation of the raw BTF ({dirs} directions) against the microgeometry ground truth, "
+            f"{a.res}² texels at {a.spp} spp, {a.pairs} random (view, light) pairs per θ_view band (lights up to 75°), each also with "
             "the view moved to the nearest measured view and with the light moved to the nearest measured light; "
             "decoded at texel centres with the stored height map and the BSDF's default filter; relative RMSE in %:"
             "\n\n" + table(rows, cols) + "\n")
-    save("angular", rows, text)
+    save(a.name, rows, text)
 
 
 if __name__ == "__main__":

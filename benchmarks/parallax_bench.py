@@ -72,14 +72,15 @@ def texel_centres(res: int) -> np.ndarray:
     return np.stack([(xs.ravel() + 0.5) / res, (ys.ravel() + 0.5) / res], 1)
 
 
-def material_data(material: str, res: int, spp: int):
-    """The cached raw of `material` at res² and spp, in memory, its view and light
-    triangulations and the height map ``compress --parallax`` stores for it: (raw, vt, lt, hmap)."""
+def material_data(material: str, res: int, spp: int, sampling: str = "ubo2003"):
+    """The cached raw of `material` at res², spp and the directions of `sampling`, in memory,
+    its view and light triangulations and the height map ``compress --parallax`` stores for
+    it: (raw, vt, lt, hmap)."""
     from compress import compress_file
     from mi_btf.interp import triangulate
     from mi_btf.packed import read_packed
     from mi_btf.raw import open_raw
-    path = raw_of(material, res, spp)
+    path = raw_of(material, res, spp, sampling=sampling)
     with tempfile.TemporaryDirectory() as d:
         compress_file(path, Path(d) / "p.btfz", parallax=True, progress=False)
         hmap = np.array(read_packed(Path(d) / "p.btfz").parallax_height)

@@ -29,13 +29,16 @@ SEED = dict(subset_size=3, components=8, method="exact", quant="seed", version=1
 SCALES = (0.25, 0.5, 1.0, 2.0)
 
 
-def raw_of(material, res, spp, seed=0) -> Path:
-    path = CACHE / f"{material}{res}_{spp}spp{'' if seed == 0 else f'_s{seed}'}.raw"
+def raw_of(material, res, spp, seed=0, sampling="ubo2003") -> Path:
+    """The raw of sample `material` at res², spp, sampling seed and direction set, synthesised
+    once and cached under out/bench/."""
+    path = CACHE / (f"{material}{res}_{spp}spp{'' if seed == 0 else f'_s{seed}'}"
+                    f"{'' if sampling == 'ubo2003' else '_' + sampling}.raw")
     if not (path / "btf.json").is_file():
         from mi_btf.env import set_variant
         from mi_btf.synth.render import synth_raw
         set_variant()
-        synth_raw(material, path, res=res, spp=spp, seed=seed, progress=True)
+        synth_raw(material, path, res=res, spp=spp, seed=seed, sampling_name=sampling, progress=True)
     return path
 
 

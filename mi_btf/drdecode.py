@@ -199,6 +199,7 @@ class Parallax:
 
     @staticmethod
     def from_numpy(hmap, view_dirs) -> "Parallax | None":
+        import drjit as dr
         import mitsuba as mi
         from .decode import parallax_t
         if hmap is None:
@@ -206,7 +207,6 @@ class Parallax:
         h, w = np.shape(hmap)
         t = parallax_t(view_dirs, h, w)
         hmap = aligned(hmap, np.float32)
-        import drjit as dr
         constant = bool(np.all(hmap == hmap.flat[0]))
         return Parallax(mi.Float(hmap.ravel()), mi.Float(aligned(t, np.float32).ravel()), (h, w), constant,
                         dr.opaque(mi.Float, float(hmap.flat[0])) if constant else None)
