@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, sample_btfz, save, table  # noqa: E402
-from render_bench import tiled_btfz  # noqa: E402
+from _common import run_measured, sample_btfz, save, table  # noqa: E402
+from render_bench import SCENES, case_arguments, tiled_btfz  # noqa: E402
 
 CODE = """
 import json, statistics, time
@@ -60,21 +60,13 @@ print(json.dumps({{"ratio": statistics.median(ratios), "btf_s": statistics.media
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--spp", type=int, default=32, help="samples per pixel")
-    ap.add_argument("--res", type=int, default=256, help="image side in pixels")
+    case_arguments(ap, "paired")
     ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case")
     ap.add_argument("--rounds", type=int, default=8, help="paired renders per interpreter")
-    ap.add_argument("--scene", choices=("preview sphere", "cloth drape"), action="append",
-                    help="only this scene (repeatable; default both)")
-    ap.add_argument("--file", choices=("64²", "256² (tiled)"), action="append",
-                    help="only this file (repeatable; default both)")
-    ap.add_argument("--name", default="paired",
-                    help="results/NAME.{json,md} (default paired; a partial run should name its own)")
-    ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
     a = ap.parse_args()
     b64 = sample_btfz("cloth", 64)
     files = {"64²": tiled_btfz(b64, 1), "256² (tiled)": tiled_btfz(b64, 4)}
-    scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
+    scenes = SCENES
     cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
     runs = {c: [] for c in cases}
     for rep in range(a.repeat):

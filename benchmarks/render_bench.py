@@ -89,23 +89,30 @@ def tiled_btfz(btf: Path, times: int, parallax: bool = True) -> Path:
     return write_packed(out, coded, meta)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+SCENES = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
+FILES = ("64²", "256² (tiled)")     #: the 64² cloth and its layers tiled 4 × 4 (tiled_btfz)
+
+
+def case_arguments(ap, name: str):
+    """The options that choose the cases and the output, shared with paired_bench.py."""
     ap.add_argument("--spp", type=int, default=32, help="samples per pixel")
     ap.add_argument("--res", type=int, default=256, help="image side in pixels")
-    ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case and BSDF, interleaved")
-    ap.add_argument("--scene", choices=("preview sphere", "cloth drape"), action="append",
-                    help="only this scene (repeatable; default both)")
-    ap.add_argument("--file", choices=("64²", "256² (tiled)"), action="append",
-                    help="only this file (repeatable; default both)")
-    ap.add_argument("--name", default="render",
-                    help="results/NAME.{json,md} (default render; a partial run should name its own)")
+    ap.add_argument("--scene", choices=tuple(SCENES), action="append", help="only this scene (repeatable; default both)")
+    ap.add_argument("--file", choices=FILES, action="append", help="only this file (repeatable; default both)")
+    ap.add_argument("--name", default=name,
+                    help=f"results/NAME.{{json,md}} (default {name}; a partial run should name its own)")
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    case_arguments(ap, "render")
+    ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case and BSDF, interleaved")
     a = ap.parse_args()
     b64 = sample_btfz("cloth", 64)
     files = {"64²": (tiled_btfz(b64, 1), tiled_btfz(b64, 1, parallax=False)),
              "256² (tiled)": (tiled_btfz(b64, 4), tiled_btfz(b64, 4, parallax=False))}
-    scenes = {"preview sphere": ROOT / "scenes" / "preview_sphere.xml", "cloth drape": ROOT / "scenes" / "cloth_drape.xml"}
+    scenes = SCENES
     raw = sample_raw("cloth", 64)                       # what b64 was compressed from
     kinds_of = lambda f: ("principled", "btf", "btf, no height") + (("btf, raw folder", "btf, bicubic") if f == "64²" else ())
     cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
