@@ -27,7 +27,8 @@ towards the camera and ``wo`` towards the light, so
 evaluated in the texture frame (the local frame rotated so that x follows
 the texture u axis after ``to_uv``). Sampling draws light directions from tables of
 the measured data (:mod:`mi_btf.importance`: per cluster of similar texels and measured
-view, the cluster-mean value on 32 × 32 equal-solid-angle cells, mixed with a cosine lobe),
+view, the cluster-mean value on 32 × 32 equal-solid-angle cells, mixed with a cosine lobe;
+one table, the tile mean, where the clusters would not pay for their reads),
 with the exact mixture density and ``weight = eval / pdf``; the flags say glossy when the
 tile-mean tables peak well above a cosine.
 The tables come from the file: after ``L`` or ``R`` are changed through ``mi.traverse``
@@ -67,9 +68,10 @@ MEMO = 4
 
 def _sampling(clusters, light_tri, light_dirs):
     """(importance.Device, glossiness) of the sampling tables of a file from its texel
-    clusters (labels, cluster means)."""
+    clusters (labels, cluster means), or from its tile mean where the clusters do not pay
+    for their render time (:func:`~mi_btf.importance.sampling_tables`)."""
     from . import importance
-    t = importance.build_tables(*clusters, light_tri, light_dirs)
+    t = importance.sampling_tables(*clusters, light_tri, light_dirs)
     return importance.Device.from_tables(t), importance.glossiness(importance.tile_mean(*clusters), light_tri,
                                                                    light_dirs)
 
@@ -257,13 +259,16 @@ def _make_class():
             tab = self.raw.view if self.raw is not None else self._view_tab
             uv = self._uv(si)
             look = drdecode.lookup(tab, wv, up)
-            # each view vertex's cluster where the decode reads it
-            cluster_of = None if self.sampling == "cosine" else (lambda x: importance.label(self._imp, x, up))
-            kappa = layers = None
+            # each view vertex's cluster where the decode reads it (one table: cluster 0, no reads)
+            clustered = self.sampling == "data" and self._imp.clusters > 1
+            cluster_of = (lambda x: importance.label(self._imp, x, up)) if clustered else None
+            kappa = [mi.UInt32(0)] * 3 if self.sampling == "data" else None
+            layers = None
             if self.raw is None and self._packets is not None:    # read once for every decode of si
-                layers, kappa = drdecode.vertex_layers(self._data(), self._packets, uv, wv, look[0],
-                                                       self.components, self.filter, up, cluster_of)
-            elif cluster_of is not None:
+                layers, ks = drdecode.vertex_layers(self._data(), self._packets, uv, wv, look[0],
+                                                    self.components, self.filter, up, cluster_of)
+                kappa = ks if clustered else kappa
+            elif clustered:
                 par = self.raw.parallax if self.raw is not None else self._parallax
                 uv_of = drdecode.vertex_uv(par, uv, wv, up)
                 kappa = [cluster_of(uv_of(v)) for v in look[0]]

@@ -4,7 +4,9 @@ The texels are grouped into K clusters of similar light response (:func:`cluster
 k-means over each texel's normalised light distribution at a few measured views), and for
 every cluster κ and measured view v a piecewise-constant distribution over the hemisphere
 of light directions follows the *cluster-mean* decoded value (which already holds
-cos θ_light, so it is the shape of f · cos θ_o that a path tracer wants):
+cos θ_light, so it is the shape of f · cos θ_o that a path tracer wants; where the clusters
+would not lower the sampling weight's second moment by more than they cost in render time,
+one cluster, the tile mean, :func:`sampling_tables`):
 
 .. math::  T_{κv}(c) = \max\big(0, \bar A_κ(v, \omega_c)\big), \qquad
            \bar A_κ(v, \omega) = \sum_b w'_b(\omega)\, \bar A_{κ, v, l_b},
@@ -245,6 +247,44 @@ def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Table
     return Tables(t / t.sum(axis=(2, 3), keepdims=True), np.asarray(labels, np.int64))
 
 
+#: render time of data-driven sampling with texel clusters over that with one table (the tile
+#: mean): the label reads and the tables' memory (in-process A/B, scenes/preview_sphere.xml)
+CLUSTER_COST = 1.05
+
+
+def weight_moment(pmf, table, mix: float = COSINE_MIX) -> np.ndarray:
+    r"""Second moment of the sampling weight, :math:`E_q[(P/q)^2] = \sum_c P_c^2 / q_c`, of the
+    cell distributions pmf (..., n, n) sampled by the mixture
+    :math:`q = α\,c + (1 − α)\,Q` of the cosine lobe's cells (:math:`c_c ∝ \cos θ_c`, the cell
+    centre's) and the tables Q (broadcastable to pmf): 1 where q = P, more the worse q fits.
+    Returns pmf's leading shape."""
+    n = np.shape(pmf)[-1]
+    cos = cell_centres(n)[:, 2].reshape(n, n)
+    q = mix * cos / cos.sum() + (1.0 - mix) * np.asarray(table, np.float64)
+    return (np.asarray(pmf, np.float64) ** 2 / q).sum(axis=(-2, -1))
+
+
+def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MIX,
+                    cost: float = CLUSTER_COST) -> Tables:
+    r"""The tables a BSDF samples with: :func:`build_tables` of the texel clusters (labels
+    (H, W), means (K, V, Lt)) where they pay for their render time, else of one cluster, the
+    tile mean (zero labels). A sampler's efficiency is 1 / (error² × time); the error² of
+    sampling a cluster's distribution :math:`P_{κv}` goes with the weight's second moment
+    (:func:`weight_moment`), so the clusters are kept where, averaged over the views and
+    weighted by cluster size, :math:`\overline{M}(P, \text{tile mean}) > \text{cost} ·
+    \overline{M}(P, P)`. The sample files (32²): embossed 1.29 and cloth 1.057 (kept), stone
+    1.017 and leather 1.015 (one table)."""
+    labels = np.asarray(labels, np.int64)
+    means = np.asarray(means, np.float64)
+    own = build_tables(labels, means, light_tri, light_dirs)
+    if len(means) == 1:
+        return own
+    one = build_tables(np.zeros_like(labels), tile_mean(labels, means)[None], light_tri, light_dirs)
+    size = np.bincount(labels.ravel(), minlength=len(means)) / labels.size
+    score = lambda table: float((size[:, None] * weight_moment(own.pmf, table, mix)).sum(axis=0).mean())
+    return own if score(one.pmf) > cost * score(own.pmf) else one
+
+
 def glossiness(tile_means, light_tri, light_dirs) -> float:
     """Largest cell probability of any view's tile-mean table (tile_means (V, Lt)) over that
     of a cosine lobe's largest cell (1 for a Lambertian, ≫ 1 for a peaked lobe)."""
@@ -302,6 +342,7 @@ class Device:
     width: int
     mix: float = COSINE_MIX
     top: object = None
+    clusters: int = 1
 
     @staticmethod
     def from_tables(t: Tables, mix: float = COSINE_MIX) -> "Device":
@@ -316,7 +357,7 @@ class Device:
         h, w = t.labels.shape
         top = f(cdf_tops(cdf, n)) if _packet_search(n) else None
         return Device(f(pmf), f(cdf), mi.UInt32(aligned(t.labels, np.uint32).ravel()), n, v_count, h, w, float(mix),
-                      top)
+                      top, k_count)
 
 
 def label(dev: Device, uv, active=True):

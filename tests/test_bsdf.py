@@ -236,7 +236,7 @@ def test_weight_is_eval_over_pdf(mi, cloth_btfz):
     from mi_btf import importance
     from mi_btf.interp import lookup
     p = read_packed(cloth_btfz)
-    tables = importance.build_tables(*importance.cluster_means_packed(p), p.light_tri, p.light_dirs)
+    tables = importance.sampling_tables(*importance.cluster_means_packed(p), p.light_tri, p.light_dirs)
     vi, vw = lookup(p.view_tri, wi)
     assert p.parallax_height is not None        # each vertex's cluster at its shifted uv
     uv_of = parallax_uv(p.parallax_height, p.view_dirs, uv, wi)

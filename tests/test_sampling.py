@@ -68,7 +68,7 @@ def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
             p = read_packed(btfz)
             vt, lt, ldirs, cl = p.view_tri, p.light_tri, p.light_dirs, importance.cluster_means_packed(p)
             bsdf = _bsdf({"filename": str(btfz)})
-        tables = importance.build_tables(*cl, lt, ldirs)
+        tables = importance.sampling_tables(*cl, lt, ldirs)
         uv, wi, wo = random_queries(n, seed=5)
         si = local_si(wi, uv)
         vi, vw = lookup(vt, wi)
@@ -301,3 +301,97 @@ def test_clusters_follow_the_texels(tmp_path, variant):
         wo = np.asarray(bs.wo.numpy()).T
         near = ((wo @ lobes.T) > np.cos(0.3)).mean(axis=0)                      # share within 17° of each lobe
         assert near[c] > 4 * near[1 - c], (c, near)
+
+
+def test_weight_moment_is_the_mean_squared_weight(variant):
+    """weight_moment: Σ P² / q against the mean of (P / q)² over cells drawn from the mixture
+    q = α c + (1 − α) Q (Monte Carlo, 4 standard errors), 1 for q = P and above 1 otherwise."""
+    rng = np.random.default_rng(21)
+    n = 8
+    P = rng.random((n, n)) ** 4
+    P /= P.sum()
+    Q = rng.random((n, n)) + 0.1
+    Q /= Q.sum()
+    cos = importance.cell_centres(n)[:, 2]
+    q = 0.2 * cos / cos.sum() + 0.8 * Q.ravel()
+    cells = rng.choice(n * n, 400_000, p=q)
+    w2 = (P.ravel()[cells] / q[cells]) ** 2
+    got = float(importance.weight_moment(P, Q, 0.2))
+    assert abs(got - w2.mean()) < 4 * w2.std() / np.sqrt(len(w2)), (got, w2.mean())
+    assert np.isclose(importance.weight_moment(P, P, 0.0), 1.0, rtol=1e-12)
+    assert got > 1.0
+    both = importance.weight_moment(np.stack([P, Q]), Q, 0.2)                  # a leading shape
+    assert both.shape == (2,) and np.isclose(both[0], got)
+
+
+def _kinds(d, same: bool):
+    """(labels (8, 8), means (2, V, Lt)) of two texel kinds (every third column the second):
+    lobes towards φ = 0 and φ = 180° at 40°, or both towards φ = 0 (`same`)."""
+    lobes = np.array([[np.sin(0.7), 0.0, np.cos(0.7)], [-np.sin(0.7), 0.0, np.cos(0.7)]])
+    if same:
+        lobes[1] = lobes[0]
+    peak = np.exp(-((d[:, None, :] - lobes[None]) ** 2).sum(-1) / 0.05)        # (Lt, 2)
+    per_kind = ((0.05 + peak) * np.maximum(d[:, 2:], 0) * 0.3).T                # (2, Lt)
+    labels = np.tile((np.arange(8) % 3 == 0).astype(np.int64), (8, 1))
+    return labels, np.broadcast_to(per_kind[:, None, :], (2, len(d), len(d))).copy()
+
+
+def test_sampling_tables_keep_clusters_only_where_they_pay(variant):
+    """sampling_tables: clusters of opposite lobes keep their own tables; clusters of one
+    lobe shape become one table, of the size-weighted tile mean; at the boundary the choice
+    flips with the cost, at the ratio of the size-weighted mean weight moments under the
+    tile-mean table and under the own tables."""
+    from mi_btf.sampling import directions
+    d = directions("ubo2003")
+    lt = triangulate(d)
+    labels, means = _kinds(d, same=False)
+    own = importance.build_tables(labels, means, lt, d)
+    got = importance.sampling_tables(labels, means, lt, d)
+    assert np.array_equal(got.labels, labels) and np.array_equal(got.pmf, own.pmf)
+    s_labels, s_means = _kinds(d, same=True)
+    s_means[1] *= 2.0                                    # the same shape, another brightness
+    share = (s_labels == 1).mean()
+    got = importance.sampling_tables(s_labels, s_means, lt, d)
+    tile = importance.build_tables(np.zeros((1, 1)), ((1 - share) * s_means[0] + share * s_means[1])[None], lt, d)
+    assert got.shape[0] == 1 and not got.labels.any() and got.labels.shape == s_labels.shape
+    assert np.allclose(got.pmf, tile.pmf, rtol=1e-12)
+    one = importance.build_tables(np.zeros((1, 1)), ((1 - share) * means[0] + share * means[1])[None], lt, d)
+    size = np.array([1 - share, share])
+    ratio = ((size[:, None] * importance.weight_moment(own.pmf, one.pmf)).sum(0).mean()
+             / (size[:, None] * importance.weight_moment(own.pmf, own.pmf)).sum(0).mean())
+    assert ratio > 1.2
+    assert importance.sampling_tables(labels, means, lt, d, cost=0.99 * ratio).shape[0] == 2
+    assert importance.sampling_tables(labels, means, lt, d, cost=1.01 * ratio).shape[0] == 1
+
+
+@pytest.mark.parametrize("same", [False, True])
+def test_one_table_reads_no_texel_clusters(tmp_path, variant, monkeypatch, same):
+    """A BTF whose texels share one lobe samples from one table and reads no texel
+    cluster; one with two kinds of lobe reads each vertex's; both keep pdf == bs.pdf and
+    weight = eval / pdf."""
+    import mitsuba as mi
+    from mi_btf.raw import write_raw
+    from mi_btf.sampling import directions
+    d = directions("ubo2003")
+    labels, means = _kinds(d, same)
+    vals = np.broadcast_to(means[labels][:, :, 0].transpose(2, 0, 1)[None, ..., None] / importance.LUMINANCE.sum(),
+                           (len(d), len(d), 8, 8, 3)).astype(np.float32)
+    path = write_raw(tmp_path / "kinds.raw", vals, d, d)
+    reads = []
+    label = importance.label
+    monkeypatch.setattr(importance, "label", lambda *a, **k: (reads.append(1), label(*a, **k))[1])
+    bsdf = _bsdf({"raw": str(path)})
+    n = 2000
+    rng = np.random.default_rng(13)
+    uv, wi, _ = random_queries(n, seed=8)
+    si = local_si(wi, uv)
+    ctx = mi.BSDFContext()
+    bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
+                        mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+    val, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
+    assert (bsdf._imp.clusters > 1) == (not same)
+    assert bool(reads) == (not same)
+    w, val, pdf, spdf = (np.asarray(x.numpy()) for x in (w, val, pdf, bs.pdf))
+    ok = spdf > 0
+    assert ok.mean() > 0.5 and np.allclose(pdf, spdf, rtol=1e-6)
+    assert np.allclose(w[:, ok], val[:, ok] / pdf[ok], rtol=1e-5, atol=0)
