@@ -28,13 +28,13 @@ from conftest import local_si  # noqa: E402
 THETAS = (0, 30, 60, 75)
 
 
-def rel_variance(bsdf, uv, theta_deg: float, n: int, seed: int) -> float:
+def rel_variance(bsdf, uv, theta_deg: float, n: int, seed: int, phi_deg: float = 0.0) -> float:
     """Var[w] / E[w]² of the luminance of n sample weights of `bsdf` at texture coordinate
-    uv (2,) for the view at θ = theta_deg, φ = 0 (local frame = texture frame)."""
+    uv (2,) for the view at θ = theta_deg, φ = phi_deg (local frame = texture frame)."""
     import mitsuba as mi
     rng = np.random.default_rng(seed)
-    t = np.radians(theta_deg)
-    si = local_si(np.tile([np.sin(t), 0.0, np.cos(t)], (n, 1)), np.tile(uv, (n, 1)))
+    t, f = np.radians(theta_deg), np.radians(phi_deg)
+    si = local_si(np.tile([np.sin(t) * np.cos(f), np.sin(t) * np.sin(f), np.cos(t)], (n, 1)), np.tile(uv, (n, 1)))
     u = rng.random((3, n)).astype(np.float32)
     _, w = bsdf.sample(mi.BSDFContext(), si, mi.Float(u[0]), mi.Point2f(u[1], u[2]))
     y = np.asarray(mi.luminance(w).numpy(), np.float64)
@@ -47,6 +47,8 @@ def main():
     ap.add_argument("--texels", type=int, default=16, help="random texels per material and view")
     ap.add_argument("--samples", type=int, default=65536, help="samples per texel and view")
     ap.add_argument("--material-res", type=int, default=32, help="texels per side of the sample files")
+    ap.add_argument("--phi", default="0,45", help="view azimuths φ_v in degrees (the texel clusters are "
+                    "fitted on views at φ = 0, mi_btf.importance.feature_views)")
     a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
     import mitsuba as mi
     from mi_btf.env import set_variant
@@ -59,21 +61,26 @@ def main():
         bsdfs = {s: mi.load_dict({"type": "btf", "filename": str(btf), "sampling": s}) for s in ("cosine", "data")}
         texels = np.random.default_rng(7).integers(0, a.material_res, (a.texels, 2))
         uvs = (texels + 0.5) / a.material_res
-        row = {"material": m, "glossiness": bsdfs["data"].glossiness}
-        for th in THETAS:
-            for s, b in bsdfs.items():
-                row[f"{s}_{th}"] = statistics.median(rel_variance(b, uv, th, a.samples, 100 * i + th)
-                                                     for i, uv in enumerate(uvs))
-            row[f"ratio_{th}"] = row[f"data_{th}"] / row[f"cosine_{th}"]
-        rows.append(row)
-        print(f"  {m}: " + ", ".join(f"{th}° {row[f'cosine_{th}']:.3f} -> {row[f'data_{th}']:.3f}"
-                                     for th in THETAS), file=sys.stderr)
-    cols = [("material", "material", "s"), ("glossiness", "peak / cosine peak", ".1f")]
+        for phi in (float(x) for x in a.phi.split(",")):
+            row = {"material": m, "phi": phi, "glossiness": bsdfs["data"].glossiness,
+                   "tables": bsdfs["data"]._imp.clusters}
+            for th in THETAS:
+                for s, b in bsdfs.items():
+                    row[f"{s}_{th}"] = statistics.median(rel_variance(b, uv, th, a.samples, 100 * i + th, phi)
+                                                         for i, uv in enumerate(uvs))
+                row[f"ratio_{th}"] = row[f"data_{th}"] / row[f"cosine_{th}"]
+            rows.append(row)
+            print(f"  {m}, φ {phi:g}°: " + ", ".join(f"{th}° {row[f'cosine_{th}']:.3f} -> {row[f'data_{th}']:.3f}"
+                                                     for th in THETAS), file=sys.stderr)
+    cols = [("material", "material", "s"), ("phi", "φ_v (°)", ".0f"), ("tables", "clusters", "d"),
+            ("glossiness", "peak / cosine peak", ".1f")]
     for th in THETAS:
         cols += [(f"cosine_{th}", f"cosine {th}°", ".3f"), (f"data_{th}", f"data {th}°", ".3f")]
     text = (f"Relative variance Var[w] / E[w]² of the sample weight w = f cos θ_o / p (luminance) at one "
-            f"texel and view θ_v (φ_v = 0), median over {a.texels} random texels of {a.samples} samples each, "
+            f"texel and view (θ_v, φ_v), median over {a.texels} random texels of {a.samples} samples each, "
             f"{a.material_res}² sample files; 0 is a density exactly proportional to f cos θ_o. "
+            "\"clusters\": the texel clusters of the data sampler's tables (1: the tile mean alone, "
+            "mi_btf.importance.sampling_tables); they are fitted on views at φ = 0. "
             "\"peak / cosine peak\": the largest cell of the tile-mean tables over a cosine lobe's "
             "(the BSDF flags it glossy above 3):\n\n" + table(rows, cols))
     save("weight_variance", rows, text)

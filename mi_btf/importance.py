@@ -5,7 +5,7 @@ k-means over each texel's normalised light distribution at a few measured views)
 every cluster κ and measured view v a piecewise-constant distribution over the hemisphere
 of light directions follows the *cluster-mean* decoded value (which already holds
 cos θ_light, so it is the shape of f · cos θ_o that a path tracer wants; where the clusters
-would not lower the sampling weight's second moment by more than they cost in render time,
+would not lower the sampling weight's variance by more than they cost in render time,
 one cluster, the tile mean, :func:`sampling_tables`):
 
 .. math::  T_{κv}(c) = \max\big(0, \bar A_κ(v, \omega_c)\big), \qquad
@@ -268,12 +268,13 @@ def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MI
                     cost: float = CLUSTER_COST) -> Tables:
     r"""The tables a BSDF samples with: :func:`build_tables` of the texel clusters (labels
     (H, W), means (K, V, Lt)) where they pay for their render time, else of one cluster, the
-    tile mean (zero labels). A sampler's efficiency is 1 / (error² × time); the error² of
-    sampling a cluster's distribution :math:`P_{κv}` goes with the weight's second moment
-    (:func:`weight_moment`), so the clusters are kept where, averaged over the views and
-    weighted by cluster size, :math:`\overline{M}(P, \text{tile mean}) > \text{cost} ·
-    \overline{M}(P, P)`. The sample files (32²): embossed 1.29 and cloth 1.057 (kept), stone
-    1.017 and leather 1.015 (one table)."""
+    tile mean (zero labels). A sampler's efficiency is 1 / (variance × time), and the
+    relative variance of the weight of sampling a cluster's distribution :math:`P_{κv}` by a
+    table Q is :math:`M(P, Q) − 1` (:func:`weight_moment`), so the clusters are kept where,
+    averaged over the views and weighted by cluster size,
+    :math:`\overline{M}(P, \text{tile mean}) − 1 > \text{cost} · (\overline{M}(P, P) − 1)`:
+    the sample files: 2.5 (leather), 3.1 (stone), 12.5 (cloth), 12.7 (embossed), all kept; one
+    table where the clusters share one shape (their ratio 1)."""
     labels = np.asarray(labels, np.int64)
     means = np.asarray(means, np.float64)
     own = build_tables(labels, means, light_tri, light_dirs)
@@ -282,7 +283,7 @@ def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MI
     one = build_tables(np.zeros_like(labels), tile_mean(labels, means)[None], light_tri, light_dirs)
     size = np.bincount(labels.ravel(), minlength=len(means)) / labels.size
     score = lambda table: float((size[:, None] * weight_moment(own.pmf, table, mix)).sum(axis=0).mean())
-    return own if score(one.pmf) > cost * score(own.pmf) else one
+    return own if score(one.pmf) - 1.0 > cost * (score(own.pmf) - 1.0) else one
 
 
 def glossiness(tile_means, light_tri, light_dirs) -> float:
