@@ -33,6 +33,19 @@ def _bsdf(params):
     return mi.load_dict({"type": "btf", **params})
 
 
+def _sampled(bsdf, n: int, seed: int, query_seed: int):
+    """(si, ctx, bs, weight) of bsdf.sample() at n random_queries(query_seed) with uniform
+    sample1, sample2 from seed."""
+    import mitsuba as mi
+    rng = np.random.default_rng(seed)
+    uv, wi, _ = random_queries(n, seed=query_seed)
+    si = local_si(wi, uv)
+    ctx = mi.BSDFContext()
+    bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
+                        mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+    return si, ctx, bs, w
+
+
 @pytest.mark.parametrize("theta", [0.0, 30.0, 60.0, 75.0])
 def test_chi2_every_sample_material(samples, theta):
     """mitsuba.chi2: the histogram of sample() matches pdf() for each material."""
@@ -124,16 +137,9 @@ def test_data_sampling_lowers_variance_on_a_glossy_material(samples):
 def test_cosine_sampling_option(samples):
     """sampling = "cosine" (the comparison baseline): pdf = cos θ / π, weight = eval / pdf;
     anything else is refused with the property named."""
-    import mitsuba as mi
     btfz = str(samples["embossed"][1])
     bsdf = _bsdf({"filename": btfz, "sampling": "cosine"})
-    n = 1000
-    rng = np.random.default_rng(6)
-    uv, wi, _ = random_queries(n, seed=7)
-    si = local_si(wi, uv)
-    ctx = mi.BSDFContext()
-    bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
-                        mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+    si, ctx, bs, w = _sampled(bsdf, 1000, 6, 7)
     wo = np.asarray(bs.wo.numpy()).T
     assert np.allclose(np.asarray(bs.pdf.numpy()), wo[:, 2] / np.pi, rtol=1e-5)
     val = np.asarray(bsdf.eval(ctx, si, bs.wo).numpy())
@@ -369,7 +375,6 @@ def test_one_table_reads_no_texel_clusters(tmp_path, variant, monkeypatch, same)
     """A BTF whose texels share one lobe samples from one table and reads no texel
     cluster; one with two kinds of lobe reads each vertex's; both keep pdf == bs.pdf and
     weight = eval / pdf."""
-    import mitsuba as mi
     from mi_btf.raw import write_raw
     from mi_btf.sampling import directions
     d = directions("ubo2003")
@@ -381,13 +386,7 @@ def test_one_table_reads_no_texel_clusters(tmp_path, variant, monkeypatch, same)
     label = importance.label
     monkeypatch.setattr(importance, "label", lambda *a, **k: (reads.append(1), label(*a, **k))[1])
     bsdf = _bsdf({"raw": str(path)})
-    n = 2000
-    rng = np.random.default_rng(13)
-    uv, wi, _ = random_queries(n, seed=8)
-    si = local_si(wi, uv)
-    ctx = mi.BSDFContext()
-    bs, w = bsdf.sample(ctx, si, mi.Float(rng.random(n).astype(np.float32)),
-                        mi.Point2f(*rng.random((2, n)).astype(np.float32)))
+    si, ctx, bs, w = _sampled(bsdf, 2000, 13, 8)
     val, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
     assert (bsdf._imp.clusters > 1) == (not same)
     assert bool(reads) == (not same)
