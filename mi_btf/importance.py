@@ -248,7 +248,8 @@ def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Table
 
 
 #: render time of data-driven sampling with texel clusters over that with one table (the tile
-#: mean): the label reads and the tables' memory (in-process A/B, scenes/preview_sphere.xml)
+#: mean): the label reads and the tables' memory; 1.02–1.15 measured (in-process A/B runs,
+#: preview sphere and cloth drape, cloth and leather files), 1.05 assumed
 CLUSTER_COST = 1.05
 
 
@@ -332,7 +333,7 @@ class Device:
     """:class:`Tables` on the device: pmf Float (K·V·n·n,); cdf Float (K·V·(n + n·n),), the
     inclusive CDFs of :func:`inverse_cdfs` per table; labels UInt32 (H·W,), the cluster of
     each texel; top Float (K·V·(n + 1)·n/8,), :func:`cdf_tops` of cdf (None where
-    :func:`_packet_search` is false)."""
+    :func:`_packet_search` is false); clusters K (1: one table, whose labels are not read)."""
 
     pmf: object
     cdf: object
