@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import run_measured, sample_btfz, save, table  # noqa: E402
-from render_bench import SCENES, case_arguments, tiled_btfz  # noqa: E402
+from render_bench import SCENES, case_arguments, chosen_cases, kernel_columns, tiled_btfz  # noqa: E402
 
 CODE = """
 import json, statistics, time
@@ -66,13 +66,12 @@ def main():
     a = ap.parse_args()
     b64 = sample_btfz("cloth", 64)
     files = {"64²": tiled_btfz(b64, 1), "256² (tiled)": tiled_btfz(b64, 4)}
-    scenes = SCENES
-    cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
+    cases = chosen_cases(a, files)
     runs = {c: [] for c in cases}
     for rep in range(a.repeat):
         for case in cases:
             r = run_measured(CODE.format(btf=str(files[case[1]]), spp=a.spp, res=a.res, rounds=a.rounds,
-                                         scene=str(scenes[case[0]])), cold_kernels=True)
+                                         scene=str(SCENES[case[0]])), cold_kernels=True)
             runs[case].append(r)
             print(f"  {case[0]}, {case[1]} #{rep + 1}: btf / principled {r['ratio']:.3f} "
                   f"({r['btf_s']:.3f} / {r['principled_s']:.3f} s), {r['ops']} ops", file=sys.stderr)
@@ -84,8 +83,7 @@ def main():
                      "range": f"{q.min():.2f}–{q.max():.2f}", "slowest": float(q.max()),
                      "btf_s": float(np.median([r["btf_s"] for r in rs])),
                      "principled_s": float(np.median([r["principled_s"] for r in rs])),
-                     "kernels": len({(r["ops"], r["hash"]) for r in rs}),
-                     "ops": "/".join(sorted({str(r["ops"]) for r in rs})), "variant": rs[0]["variant"]})
+                     **kernel_columns(rs), "variant": rs[0]["variant"]})
     text = (f"{a.res}², {a.spp} spp, {rows[0]['variant']}; each row: {a.repeat} fresh interpreters with empty "
             f"kernel caches, each rendering the btf and the principled scene in turn for {a.rounds} rounds; "
             "ratio = median over the interpreters of each one's median btf / principled time of a round "

@@ -104,6 +104,18 @@ def case_arguments(ap, name: str):
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
 
 
+def chosen_cases(a, files) -> list[tuple[str, str]]:
+    """The (scene, file) cases, scenes × files, that the options of :func:`case_arguments`
+    (parsed: a) choose."""
+    return [(s, f) for s in SCENES for f in files if s in (a.scene or SCENES) and f in (a.file or files)]
+
+
+def kernel_columns(rs) -> dict:
+    """The kernel columns of the runs rs of one case: kernels, the distinct (operation count,
+    hash) of the largest kernel; ops, their operation counts."""
+    return {"kernels": len({(r["ops"], r["hash"]) for r in rs}), "ops": "/".join(sorted({str(r["ops"]) for r in rs}))}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     case_arguments(ap, "render")
@@ -112,17 +124,16 @@ def main():
     b64 = sample_btfz("cloth", 64)
     files = {"64²": (tiled_btfz(b64, 1), tiled_btfz(b64, 1, parallax=False)),
              "256² (tiled)": (tiled_btfz(b64, 4), tiled_btfz(b64, 4, parallax=False))}
-    scenes = SCENES
     raw = sample_raw("cloth", 64)                       # what b64 was compressed from
     kinds_of = lambda f: ("principled", "btf", "btf, no height") + (("btf, raw folder", "btf, bicubic") if f == "64²" else ())
-    cases = [(s, f) for s in scenes for f in files if s in (a.scene or scenes) and f in (a.file or files)]
+    cases = chosen_cases(a, files)
     runs = {(c, k): [] for c in cases for k in kinds_of(c[1])}
     for rep in range(a.repeat):
         for case in cases:
             for kind in kinds_of(case[1]):
                 btf = raw if kind == "btf, raw folder" else files[case[1]][kind == "btf, no height"]
                 r = run_measured(CODE.format(kind=kind, btf=str(btf), spp=a.spp, res=a.res,
-                                             scene=str(scenes[case[0]])), cold_kernels=True)
+                                             scene=str(SCENES[case[0]])), cold_kernels=True)
                 runs[case, kind].append(r)
                 print(f"  {case[0]}, {case[1]}, {kind} #{rep + 1}: warm {r['warm_s']:.3f} s, "
                       f"{r['ops']} ops", file=sys.stderr)
@@ -139,8 +150,7 @@ def main():
                          "ratio_slowest_both": float(w.max()) / base_max,
                          "first_s": float(np.median([r["first_s"] for r in rs])),
                          "compile_s": float(np.median([r["compile_s"] for r in rs])),
-                         "kernels": len({(r["ops"], r["hash"]) for r in rs}),
-                         "ops": "/".join(sorted({str(r["ops"]) for r in rs})),
+                         **kernel_columns(rs),
                          "peak_rss_mb": float(np.median([r["peak_rss_mb"] for r in rs])),
                          "variant": rs[0]["variant"]})
     text = (f"{a.res}², {a.spp} spp, {rows[0]['variant']}; each row: {a.repeat} fresh interpreters with empty "

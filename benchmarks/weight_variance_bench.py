@@ -7,8 +7,8 @@ whose density is exactly proportional to f · cos θ_o. What a render adds beyon
 the lighting (an environment map's variation within the lobe, the choice between emitters,
 delta lights that only light samples reach) and from the pixel footprint, which no BSDF
 sampler reaches. Per sample material (32² files, as in sampling_bench.py), per view θ_v
-at each azimuth of --phi (0: the views the texel clusters are fitted on): the median over --texels random texels of n = --samples samples each, cosine
-against data-driven sampling. Results: benchmarks/results/weight_variance.{json,md}.
+at each azimuth of --phi (0: the views the texel clusters are fitted on): the median over
+--texels random texels of n = --samples samples each, cosine against data-driven sampling. Results: benchmarks/results/weight_variance.{json,md}.
 
 Usage: python benchmarks/weight_variance_bench.py [--materials cloth,stone,embossed,leather]
        [--texels 16] [--samples 65536] [--phi 0,45] [--update-readme]
