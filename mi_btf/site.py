@@ -23,7 +23,7 @@ from .atomic import atomic_path
 
 WEB = Path(__file__).resolve().parent / "web"
 #: the modules of mi_btf/web the site uses
-MODULES = ["BTFMaterial.js", "BTFLoader.js", "packed.js", "wavelet.js", "glsl.js", "btf_decode.glsl",
+MODULES = ["BTFMaterial.js", "BTFLoader.js", "packed.js", "check.js", "wavelet.js", "glsl.js", "btf_decode.glsl",
            "btf_material.vert.glsl", "btf_material.frag.glsl", "btf_sky.frag.glsl"]
 #: files of the three npm package the site imports (GLTFLoader's own imports included)
 THREE_FILES = ["build/three.module.js", "build/three.core.js", "examples/jsm/controls/OrbitControls.js",

@@ -7,8 +7,11 @@ import io
 import json
 import re
 import resource
+import shutil
 import struct
+import subprocess
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,8 +61,8 @@ def _join(header, body, text=None):
     return struct.pack("<Q", len(head)) + head + body
 
 
-def _packed_variant(edit=None, meta_edit=None, text_edit=None, body_edit=None):
-    hdr, body = _split(fuzzing.corpus("packed"))
+def _packed_variant(edit=None, meta_edit=None, text_edit=None, body_edit=None, reader="packed"):
+    hdr, body = _split(fuzzing.corpus(reader))
     meta = json.loads(hdr["__metadata__"]["mi_btf"])
     if meta_edit:
         meta_edit(meta)
@@ -149,6 +152,83 @@ PACKED_CASES["error_report.bytes without R"] = (_packed_variant(
     meta_edit=lambda m: m["error_report"]["bytes"].pop("R")), r"'error_report.bytes.R' is missing")
 
 
+
+def _restream(reader, name, edit):
+    """The version-2 corpus file of `reader` with tensor `name`'s stream inflated, edited by
+    edit(bytes) -> bytes and deflated again, the header following."""
+    import zlib
+    hdr, body = _split(fuzzing.corpus(reader))
+    meta = json.loads(hdr["__metadata__"]["mi_btf"])
+    b, e = hdr[name]["data_offsets"]
+    coded = zlib.compress(edit(zlib.decompress(body[b:e])))
+    grow = len(coded) - (e - b)
+    for ent in (v for k, v in hdr.items() if k != "__metadata__" and v["data_offsets"][0] > b):
+        ent["data_offsets"] = [o + grow for o in ent["data_offsets"]]
+    hdr[name].update(shape=[len(coded)], data_offsets=[b, b + len(coded)])
+    meta["coding"]["chunks"][name] = [len(coded)]
+    hdr["__metadata__"]["mi_btf"] = json.dumps(meta)
+    return _join(hdr, body[:b] + coded + body[e:])
+
+
+def _values(name, edit, reader="packed"):
+    """The corpus file of `reader` with tensor `name`'s values edited in place by edit(array)
+    (version 2: through :func:`_restream`)."""
+    hdr, body = _split(fuzzing.corpus(reader))
+    if json.loads(hdr["__metadata__"]["mi_btf"])["version"] < 2:
+        b, e = hdr[name]["data_offsets"]
+        dt = {"F32": np.float32, "F16": np.float16, "I32": np.int32, "U8": np.uint8, "U16": np.uint16}[hdr[name]["dtype"]]
+        a = np.frombuffer(body, dt, count=(e - b) // np.dtype(dt).itemsize, offset=b).copy()
+        edit(a)
+        return _join(hdr, body[:b] + a.tobytes() + body[e:])
+    ref = getattr(packed.read_packed(fuzzing.CORPUS / fuzzing.READERS[reader]), name)
+
+    def values(raw):
+        a = np.array(packed.unshuffle(raw, ref.dtype)).reshape(ref.shape)
+        edit(a)
+        return packed.shuffle(a)
+    return _restream(reader, name, values)
+
+
+def _put(index, value):
+    def edit(a):
+        a.reshape(-1)[index] = value
+    return edit
+
+
+#: values the tables must not hold (docs/format.md §3.4: what a reader rejects)
+for what, name, edit, pattern in (
+        ("views onto one subset", "view_subset", _put(slice(None), 0), r"'view_subset' must map views onto all of 0..1"),
+        ("a view direction of length 2", "view_dirs", lambda a: a.__imul__(2), "'view_dirs' must hold unit vectors"),
+        ("a light below the horizon", "light_dirs", _put(2, -1.0), "'light_dirs' must hold unit vectors"),
+        ("a negative layer scale", "L_range", _put(1, -1.0), "'L_range' has a negative scale"),
+        ("a NaN layer offset", "L_range", _put(0, np.nan), "'L_range' has non-finite values"),
+        ("an infinite weight", "R", _put(0, np.inf), "'R' has non-finite values"),
+        ("a NaN triangle plane", "view_planes", _put(0, np.nan), "'view_planes' has non-finite values"),
+        ("a vertex beyond the directions", "view_index", _put(0, 1000), "'view_index' refers to directions outside"),
+        ("a neighbour below -1", "light_adj", _put(0, -2), "'light_adj' refers to triangles outside"),
+        ("a neighbour beyond the triangles", "view_adj", _put(0, 1000), "'view_adj' refers to triangles outside"),
+        ("a grid cell beyond the triangles", "view_grid", _put(0, 1000), "'view_grid' refers to triangles outside")):
+    PACKED_CASES[f"version 1: {what}"] = (_values(name, edit), "tensor " + pattern)
+_BODY = len(_split(fuzzing.corpus("packed"))[1])
+PACKED_CASES["version 1: a tensor the format does not name"] = (_packed_variant(
+    edit=lambda h: h.update(extra={"dtype": "U8", "shape": [8], "data_offsets": [_BODY, _BODY + 8]}),
+    body_edit=lambda b: b + bytes(8)), r"unknown tensors \['extra'\]")
+PACKED_CASES["metadata nested 40 deep"] = (_packed_variant(meta_edit=_set("source", {"a": json.loads("[" * 39 + "]" * 39)})),
+                                           "metadata 'mi_btf' nests deeper than 32 levels")
+PACKED_CASES["version 2: a stream 4 bytes short"] = (_restream("packed2", "view_subset", lambda raw: raw[:-4]),
+                                                     "tensor 'view_subset' stream 0 inflates to other than")
+PACKED_CASES["metadata with a lone surrogate"] = (_packed_variant(text_edit=lambda t: t.replace(
+    '\\"source\\": ', '\\"source\\ud800\\": 0, \\"source\\": ', 1)), "metadata 'mi_btf' is not UTF-8")
+PACKED_CASES["version 2: 65536 subsets of 32768² texels"] = (_packed_variant(
+    meta_edit=lambda m: m.update(views=65536, subsets=65536, height=32768, width=32768), reader="packed2"),
+    "tensor 'L_range' stream 0: .* bytes cannot inflate to the")
+PACKED_CASES["__metadata__ without mi_btf"] = (_packed_variant(edit=lambda h: h.update(__metadata__={"x": "y"})),
+                                               "no '__metadata__.mi_btf' entry")
+PACKED_CASES["version 2: a weight beyond float16"] = (_values("R_range", _put(0, 1e6), "packed2"),
+                                                       "tensor 'R_range' gives weights beyond float16")
+PACKED_CASES["version 2: views onto one subset"] = (_values("view_subset", _put(slice(None), 0), "packed2"),
+                                                     r"tensor 'view_subset' must map views onto all of 0..1")
+
 @pytest.mark.parametrize("case", sorted(PACKED_CASES))
 def test_packed_regressions(case, tmp_path):
     data, pattern = PACKED_CASES[case]
@@ -179,6 +259,54 @@ def test_exact_prefix_has_null_psnr(tmp_path, low_rank_raw):
     meta = packed.read_packed(out).meta
     assert all(r["psnr_db"] is None or np.isfinite(r["psnr_db"]) for r in meta["error_report"]["prefix"])
     assert "dB" in format_report(meta["error_report"]) or "exact" in format_report(meta["error_report"])
+
+
+# --- the browser's reader -------------------------------------------------------------------
+
+NODE = shutil.which("node")
+READ_PACKED_JS = Path(__file__).resolve().parent / "js" / "read_packed.mjs"
+#: JSON gives JavaScript no integer type: the browser's reader reads 8.0 as 8 (mi_btf/web/check.js)
+INTEGRAL_FLOAT = re.compile(r"metadata field '[\w.\[\]]+' is -?\d+\.0\b")
+WEB_EXAMPLES = 400          #: mutated files per packed corpus file
+
+
+@pytest.mark.skipif(NODE is None, reason="needs Node (./run.sh installs it)")
+def test_web_reader_answers_as_the_python_reader(tmp_path):
+    """mi_btf/web's reader (check.js through packed.js's parsePacked, under Node) refuses every
+    mutated packed file and every regression above that the Python reader refuses, with one
+    BTFFormatError naming the file and the field the Python reader names, and reads every file
+    the Python reader reads to the same layers (their count and the sum of their values). The
+    one difference: a metadata integer written as 8.0, which the Python reader refuses."""
+    cases = {f"{r}_{seed}.btfz": fuzzing.mutate(r, seed) for r in ("packed", "packed2", "packed2w")
+             for seed in range(WEB_EXAMPLES)}
+    cases.update({f"{r}_corpus.btfz": fuzzing.corpus(r) for r in ("packed", "packed2", "packed2w")})
+    cases.update({f"regression_{i}.btfz": PACKED_CASES[c][0] for i, c in enumerate(sorted(PACKED_CASES))})
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+    (tmp_path / "list.json").write_text(json.dumps([str(tmp_path / n) for n in cases]))
+    run = subprocess.run([NODE, str(READ_PACKED_JS), str(tmp_path / "list.json")], capture_output=True,
+                         text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    web = json.loads(run.stdout)
+    seen = {"accepted": 0, "refused": 0, "integral float": 0}
+    for name in cases:
+        path, js = tmp_path / name, web[str(tmp_path / name)]
+        try:
+            p = packed.read_packed(path)
+        except FormatError as e:
+            if INTEGRAL_FLOAT.search(str(e)):              # read as an integer: accepted or refused later
+                assert js["outcome"] in ("accepted", "BTFFormatError"), (name, str(e), js)
+                seen["integral float"] += 1
+                continue
+            field = re.search(r"'[^']*'", str(e).split(": ", 1)[1])      # the field the Python reader names
+            assert js["outcome"] == "BTFFormatError" and js["message"].startswith(f"{name}: ") and (
+                field is None or field.group(0) in js["message"]), (name, str(e), js)
+            seen["refused"] += 1
+        else:
+            assert js["outcome"] == "accepted", (name, js)
+            assert (js["layers"], js["sum"]) == (p.L.shape[0], int(p.L.astype(np.int64).sum())), name
+            seen["accepted"] += 1
+    assert seen["accepted"] >= 50 and seen["refused"] >= 1000 and seen["integral float"] <= 20, seen
 
 
 # --- DFMF regressions -----------------------------------------------------------------------

@@ -387,6 +387,27 @@ def test_drag_and_drop_of_a_material_and_a_model(served):
     pg.close()
 
 
+def test_a_dropped_file_the_format_refuses_names_itself_and_the_field(served, site):
+    """A dropped .btfz whose metadata the format refuses ('bits' 7) gets one error naming the
+    file and the field (check.js, docs/format.md §3.7); the material and its title stay."""
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough")
+    data = (site / "materials" / "lambert.btfz").read_bytes()
+    assert data.count(b'\\"bits\\": 16') == 1
+    (site / "materials" / "bits7.btfz").write_bytes(data.replace(b'\\"bits\\": 16', b'\\"bits\\": 7 '))
+    pg = _open(browser, url, "?material=cloth16")
+    pg.evaluate("window.before = { material: window.miBtf.material, title: window.miBtf.state.title }")
+    pg.evaluate(DROP % ["materials/bits7.btfz"])
+    pg.wait_for_function("window.miBtf.state.error", timeout=30000)
+    error = pg.evaluate("window.miBtf.state.error")
+    assert error.startswith("bits7.btfz: metadata field 'bits' is 7, expected the integer 8 or 16"), error
+    assert pg.evaluate("window.miBtf.material === window.before.material")
+    assert pg.evaluate("window.miBtf.state.title === window.before.title && document.title.startsWith(window.before.title)")
+    assert not pg.errors, pg.errors
+    pg.close()
+
+
 def test_site_viewer_is_bundled(site):
     """With npm's esbuild installed (package.json devDependencies), index.html loads one
     minified bundle instead of 2.4 MB of modules; the modules stay for pages of one's own."""
@@ -698,7 +719,7 @@ def test_browser_wavelet_layers_equal_numpy(served):
                            coding: { wavelet: [0, c.levels] } };
             const got = [];
             for (const s of c.streams) {
-                try { const [l] = await v2Component(meta, 1, b64(s), new Uint8Array(r), new Float32Array(6));
+                try { const [l] = await v2Component(meta, 1, b64(s), new Uint8Array(r), new Float32Array(12));
                       got.push([l.constructor.name, Array.from(l)]); }
                 catch (err) { got.push(String(err.message)); }
             }

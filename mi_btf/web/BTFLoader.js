@@ -1,4 +1,4 @@
-// loadBTF(url, { onProgress }): a packed BTF (.btfz, docs/format.md) over plain HTTP, as three.js
+// loadBTF(url, { onProgress, onStatus, signal, name }): a packed BTF (.btfz, docs/format.md) over plain HTTP, as three.js
 // textures that fill in component by component (docs/streaming.md, "HTTP").
 //
 // Where the host answers Range requests, the loader asks for the header, then the tables,
@@ -10,6 +10,9 @@
 // A request that fails (a drop, a stall ended by the network, a 5xx) is retried with
 // exponential backoff and resumes at the piece it was fetching; pieces are kept in the Cache
 // API, so a reload takes what it already has from there ('status' events tell each state).
+//
+// A file the format refuses (docs/format.md §3.7: check.js) rejects with one BTFFormatError
+// naming the file (options.name, else the URL) and the field, and is not retried.
 //
 // Resolves, once the tables and component 0 are in, to a BTF (a three.js EventDispatcher):
 //   btf.textures        the uniforms BTFMaterial binds (L, range, R, subset, tables, LrcpZ)
@@ -23,6 +26,7 @@
 
 import * as THREE from "three";
 import { loadGLSL } from "./glsl.js";
+import { checkR16, checkTables, readHeader } from "./check.js";
 import { parallaxTables, v2Component, v2Layout, v2Tables } from "./packed.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
@@ -195,25 +199,27 @@ function layout(meta, entries, start) {
              ranges: Object.fromEntries(tables.map((n) => [n, [span(n)]])) };
 }
 
-// The tables from the file's bytes: at(a, b) -> bytes a..b of the file (absolute offsets).
-async function decodeTables(meta, entries, lay, at) {
-    if (meta.version >= 2) return v2Tables(meta, (name) => at(...lay.ranges[name][0]));
-    return tablesOf(entries, lay.tables, (name) => at(...lay.ranges[name][0]));
+// The tables from the file's bytes: at(a, b) -> bytes a..b of the file (absolute offsets),
+// checked (check.js; errors name `file`).
+async function decodeTables(meta, entries, lay, at, file) {
+    if (meta.version >= 2) return v2Tables(meta, (name) => at(...lay.ranges[name][0]), file);
+    const t = tablesOf(entries, lay.tables, (name) => at(...lay.ranges[name][0]));
+    checkTables(file, meta, t);
+    return t;
 }
 
-// Component k from the bytes of L[k] and R[k] (coded in version 2).
-async function decodeComponent(meta, entries, k, lk, rk, tables) {
-    if (meta.version >= 2) return v2Component(meta, k, lk, rk, tables.R_range);
-    return [typed(entries.L.dtype, lk), typed(entries.R.dtype, rk)];
+// Component k from the bytes of L[k] and R[k] (coded in version 2), checked.
+async function decodeComponent(meta, entries, k, lk, rk, tables, file) {
+    if (meta.version >= 2) return v2Component(meta, k, lk, rk, tables.R_range, file);
+    const r = typed(entries.R.dtype, rk);
+    checkR16(file, r);
+    return [typed(entries.L.dtype, lk), r];
 }
 
-function parseHeader(bytes) {
-    const n = Number(new DataView(bytes.buffer, bytes.byteOffset, 8).getBigUint64(0, true));
-    if (bytes.byteLength < 8 + n) return null;
-    const header = JSON.parse(new TextDecoder().decode(bytes.subarray(8, 8 + n)));
-    const meta = JSON.parse(header.__metadata__.mi_btf);
-    delete header.__metadata__;
-    return { meta, entries: header, start: 8 + n };
+// The checked header (check.js) of a file of `total` bytes (null: unknown) from its first
+// bytes, or null while they hold less than the whole header.
+function parseHeader(bytes, total, file) {
+    return readHeader(bytes, total || null, file);
 }
 
 function tablesOf(entries, names, get) {
@@ -307,11 +313,11 @@ class PieceCache {
 
 // Range transport: header, tables, then R[k] and L[k] for every k (two requests at a time),
 // each piece from the cache when it is there, else fetched (and retried) and cached.
-async function viaRange(url, first, total, btfReady, signal) {
+async function viaRange(url, first, total, btfReady, signal, file = url) {
     let buf = new Uint8Array(await first.arrayBuffer());
     const firstBytes = buf.byteLength;
     const cache = await PieceCache.open(url, first, total);
-    let head = parseHeader(buf);
+    let head = parseHeader(buf, total, file);
     let extra = 0;
     if (!head) {                                    // a header longer than the first answer
         const n = Number(new DataView(buf.buffer, 0, 8).getBigUint64(0, true));
@@ -319,7 +325,7 @@ async function viaRange(url, first, total, btfReady, signal) {
             const r = await fetchOk(url, { headers: { Range: `bytes=0-${8 + n - 1}` }, signal });
             return new Uint8Array(await r.arrayBuffer());
         }, () => null, signal);
-        head = parseHeader(buf);
+        head = parseHeader(buf, total, file);
         extra = buf.byteLength;
     }
     const btf = await btfReady(head, total);
@@ -349,13 +355,13 @@ async function viaRange(url, first, total, btfReady, signal) {
         return got;
     };
     const tb = await piece(lay.lo, lay.hi);
-    const tables = await decodeTables(head.meta, head.entries, lay, (a, b) => tb.subarray(a - lay.lo, b - lay.lo));
+    const tables = await decodeTables(head.meta, head.entries, lay, (a, b) => tb.subarray(a - lay.lo, b - lay.lo), file);
     btf.setTables(tables);
     btf.progress();
     for (let k = 0; k < lay.C1; ++k) {
         const [[ra, rb], [la, lb]] = [lay.R(k), lay.L(k)];
         const [rk, lk] = await Promise.all([piece(ra, rb), piece(la, lb)]);
-        btf.setComponent(k, ...(await decodeComponent(head.meta, head.entries, k, lk, rk, tables)));
+        btf.setComponent(k, ...(await decodeComponent(head.meta, head.entries, k, lk, rk, tables, file)));
         btf.progress();
     }
     return btf;
@@ -364,7 +370,7 @@ async function viaRange(url, first, total, btfReady, signal) {
 // Streaming GET: the body in file order; each piece handed over once complete. After a drop
 // the GET starts again (a host without Range cannot resume mid-file); components already
 // handed over are skipped, not uploaded twice.
-async function viaStream(url, response, total, btfReady, signal) {
+async function viaStream(url, response, total, btfReady, signal, file = url) {
     let btf = null, head = null, lay = null, tablesDone = false, next = 0, tables = null;
     const once = async (resp) => {
         const reader = resp.body.getReader();
@@ -382,7 +388,7 @@ async function viaStream(url, response, total, btfReady, signal) {
                 if (btf) btf.wire += value.byteLength;
             }
             if (!head && n >= 8) {
-                head = parseHeader(buf.subarray(0, n));
+                head = parseHeader(buf.subarray(0, n), total, file);
                 if (head) {
                     btf = await btfReady(head, total);
                     btf.wire = n;
@@ -392,14 +398,14 @@ async function viaStream(url, response, total, btfReady, signal) {
             if (btf) {
                 btf.received = Math.max(btf.received, n);
                 if (!tablesDone && n >= lay.hi) {
-                    tables = await decodeTables(head.meta, head.entries, lay, (a, b) => buf.subarray(a, b));
+                    tables = await decodeTables(head.meta, head.entries, lay, (a, b) => buf.subarray(a, b), file);
                     btf.setTables(tables);
                     tablesDone = true;
                 }
                 while (tablesDone && next < lay.C1 && n >= Math.max(lay.R(next)[1], lay.L(next)[1])) {
                     const [la, lb] = lay.L(next), [ra, rb] = lay.R(next);
                     btf.setComponent(next, ...(await decodeComponent(head.meta, head.entries, next, buf.subarray(la, lb),
-                                                                     buf.subarray(ra, rb), tables)));
+                                                                     buf.subarray(ra, rb), tables, file)));
                     next++;
                 }
                 btf.progress();
@@ -470,7 +476,7 @@ async function viaWebSocket(url, material, btfReady, signal) {
                     btf.received += data.byteLength - 8;   // the file's bytes: each piece once
                     const names = Object.keys(header.tensors).filter((n) => n !== "L" && n !== "R");
                     const at = (e) => data.subarray(8 + e.offset, 8 + e.offset + e.bytes);
-                    tables = header.meta.version >= 2 ? await v2Tables(header.meta, (name) => at(header.tensors[name]))
+                    tables = header.meta.version >= 2 ? await v2Tables(header.meta, (name) => at(header.tensors[name]), url)
                                                       : tablesOf(header.tensors, names, (_, e) => at(e));
                     btf.setTables(tables);
                     tablesDone = true;
@@ -478,7 +484,7 @@ async function viaWebSocket(url, material, btfReady, signal) {
                     btf.received += data.byteLength - 8;
                     const lb = header.L_bytes[k];
                     btf.setComponent(k, ...(await decodeComponent(header.meta, header.tensors, k, data.subarray(8, 8 + lb),
-                                                                  data.subarray(8 + lb), tables)));
+                                                                  data.subarray(8 + lb), tables, url)));
                     next++;
                 }
                 btf.progress();
@@ -492,8 +498,9 @@ async function viaWebSocket(url, material, btfReady, signal) {
     return btf;
 }
 
-export async function loadBTF(url, { onProgress = null, onStatus = null, signal = null, material = null } = {}) {
+export async function loadBTF(url, { onProgress = null, onStatus = null, signal = null, material = null, name = null } = {}) {
     url = new URL(url, location.href).href;
+    const file = name || url;           // what a format error names
     const shaderBase = new URL(".", import.meta.url).href;
     const shaders = Promise.all(SHADERS.map((s) => loadGLSL(shaderBase + s)));
     let resolveFirst, rejectFirst;
@@ -522,8 +529,8 @@ export async function loadBTF(url, { onProgress = null, onStatus = null, signal 
         const size = r.status === 206 ? Number((r.headers.get("Content-Range") || "").split("/")[1])
                                       : Number(r.headers.get("Content-Length"));
         transport = r.status === 206 ? "range" : "stream";
-        btf = r.status === 206 ? await viaRange(url, r, size, btfReady, signal)
-                               : await viaStream(url, r, size, btfReady, signal);
+        btf = r.status === 206 ? await viaRange(url, r, size, btfReady, signal, file)
+                               : await viaStream(url, r, size, btfReady, signal, file);
         btf.dispatchEvent({ type: "done" });
         return btf;
     })();

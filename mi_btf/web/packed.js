@@ -6,6 +6,7 @@
 // float32 (uploaded into a half-float texture, as the other decoders round it).
 
 // safetensors dtype names (F16 stays as raw bits, uploaded as HALF_FLOAT)
+import { BTFFormatError, checkR, checkR16, checkTables, readHeader } from "./check.js";
 import { inverseLayer } from "./wavelet.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, U32: Uint32Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
@@ -18,22 +19,28 @@ function typed(dtype, buffer, offset, bytes) {
 }
 
 // One zlib stream (RFC 1950) -> its `expected` bytes; a stream that inflates to more (read
-// chunk by chunk, so a hostile file cannot make it allocate more) or fewer is an error.
-export async function inflate(bytes, expected) {
-    const reader = new Blob([bytes]).stream().pipeThrough(new DecompressionStream("deflate")).getReader();
+// chunk by chunk, so a hostile file cannot make it allocate more) or fewer, or does not
+// inflate, is a BTFFormatError of `file` naming `what` (the tensor and stream).
+export async function inflate(bytes, expected, file = "packed file", what = "a stream") {
     const out = new Uint8Array(expected);
     let n = 0;
-    for (;;) {
-        const { done, value } = await reader.read();
-        if (done) break;
-        if (n + value.byteLength > expected) {
-            reader.cancel();
-            throw new Error(`a stream inflates to more than the ${expected} bytes of its tensor`);
+    try {
+        const reader = new Blob([bytes]).stream().pipeThrough(new DecompressionStream("deflate")).getReader();
+        for (;;) {
+            const { done, value } = await reader.read();
+            if (done) break;
+            if (n + value.byteLength > expected) {
+                reader.cancel().catch(() => {});
+                throw new BTFFormatError(file, `${what} inflates to more than the ${expected} bytes of its tensor`);
+            }
+            out.set(value, n);
+            n += value.byteLength;
         }
-        out.set(value, n);
-        n += value.byteLength;
+    } catch (e) {
+        if (e instanceof BTFFormatError) throw e;
+        throw new BTFFormatError(file, `${what} does not inflate (${e.message})`);
     }
-    if (n !== expected) throw new Error(`a stream inflates to ${n} bytes, its tensor has ${expected}`);
+    if (n !== expected) throw new BTFFormatError(file, `${what} inflates to ${n} bytes, its tensor has ${expected}`);
     return out;
 }
 
@@ -77,49 +84,53 @@ export function v2Layout(meta, entries, start) {
              L: (k) => ranges.layers[2 * k], R: (k) => ranges.layers[2 * k + 1], C1: meta.components + 1 };
 }
 
-// Version 2 tables from their streams: get(name) -> the coded bytes.
-export async function v2Tables(meta, get) {
+// Version 2 tables from their streams: get(name) -> the coded bytes; checked (check.js).
+export async function v2Tables(meta, get, file = "packed file") {
     const out = {};
     await Promise.all(Object.entries(v2Tensors(meta)).map(async ([name, [dtype, shape]]) => {
-        out[name] = unshuffle(await inflate(get(name), shape.reduce((a, b) => a * b, 1) * SIZE[dtype]), dtype);
+        const bytes = shape.reduce((a, b) => a * b, 1) * SIZE[dtype];
+        out[name] = unshuffle(await inflate(get(name), bytes, file, `tensor '${name}' stream 0`), dtype);
         out[name].shape = shape;
     }));
+    checkTables(file, meta, out);
     return out;
 }
 
 // Version 2 component k from its two streams: [L[k] (S·H·W, the file's dtype; stored plain or,
 // where coding.wavelet[k] > 0, as zigzagged 5/3 coefficients one size wider), R[k] (V·Lt·3
 // float32: R = offset + scale · q / 255 with R_range[k, v], docs/format.md §3.8)].
-export async function v2Component(meta, k, lBytes, rBytes, rRange) {
+export async function v2Component(meta, k, lBytes, rBytes, rRange, file = "packed file") {
     const V = meta.views, per = meta.lights * 3, r = new Float32Array(V * per);
     const levels = (meta.coding.wavelet || [])[k] || 0, plain = meta.bits === 8 ? "U8" : "U16";
     const stored = levels ? (meta.bits === 8 ? "U16" : "U32") : plain;
     const texels = meta.subsets * meta.height * meta.width;
-    const [lq, rq] = await Promise.all([inflate(lBytes, texels * SIZE[stored]), inflate(rBytes, V * per)]);
+    const [lq, rq] = await Promise.all([inflate(lBytes, texels * SIZE[stored], file, `tensor 'layers' stream ${2 * k}`),
+                                        inflate(rBytes, V * per, file, `tensor 'layers' stream ${2 * k + 1}`)]);
     for (let v = 0; v < V; ++v) {
         const off = rRange[2 * (k * V + v)], scale = rRange[2 * (k * V + v) + 1];
         for (let i = 0; i < per; ++i) r[v * per + i] = Math.fround(off + Math.fround(scale * Math.fround(rq[v * per + i] / 255)));
     }
+    checkR(file, r);
     const l = unshuffle(lq, stored);
-    return [levels ? inverseLayer(l, meta.subsets, meta.height, meta.width, levels, meta.bits, TYPES[plain]) : l, r];
+    if (!levels) return [l, r];
+    try {
+        return [inverseLayer(l, meta.subsets, meta.height, meta.width, levels, meta.bits, TYPES[plain]), r];
+    } catch (e) {
+        throw new BTFFormatError(file, `layer ${k}: ${e.message}`);
+    }
 }
 
-// Parse a whole .btfz (safetensors) file: the same layout the stream sends in pieces.
-// Resolves to { meta, tensors, layers: [[L[k], R[k]], ...], Ldtype }.
-export async function parsePacked(buffer) {
-    const view = new DataView(buffer);
-    const n = Number(view.getBigUint64(0, true));
-    if (n > buffer.byteLength - 8) throw new Error("truncated packed file");
-    const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, 8, n)));
-    const meta = JSON.parse(header.__metadata__.mi_btf);
-    delete header.__metadata__;
-    const start = 8 + n;
+// Parse and check a whole .btfz (safetensors) file (check.js; `file` names it in errors): the
+// same layout the stream sends in pieces. Resolves to { meta, tensors, layers: [[L[k], R[k]], ...], Ldtype }.
+export async function parsePacked(buffer, file = "packed file") {
+    const head = readHeader(new Uint8Array(buffer), buffer.byteLength, file);
+    const { meta, entries: header, start } = head;
     if (meta.version >= 2) {
         const lay = v2Layout(meta, header, start);
         const bytes = ([a, b]) => new Uint8Array(buffer, a, b - a);
-        const tensors = await v2Tables(meta, (name) => bytes(lay.ranges[name][0]));
+        const tensors = await v2Tables(meta, (name) => bytes(lay.ranges[name][0]), file);
         const layers = await Promise.all(Array.from({ length: lay.C1 }, (_, k) =>
-            v2Component(meta, k, bytes(lay.L(k)), bytes(lay.R(k)), tensors.R_range)));
+            v2Component(meta, k, bytes(lay.L(k)), bytes(lay.R(k)), tensors.R_range, file)));
         return { meta, tensors, layers, Ldtype: meta.bits === 8 ? "U8" : "U16" };
     }
     const tensors = {};
@@ -130,6 +141,8 @@ export async function parsePacked(buffer) {
         arr.shape = t.shape;
         if (name === "L") L = arr; else tensors[name] = arr;
     }
+    checkTables(file, meta, tensors);
+    checkR16(file, tensors.R);
     const c1 = L.shape[0], per = L.length / c1, R = tensors.R, rper = R.length / c1;
     const layers = [];
     for (let k = 0; k < c1; k++) layers.push([L.subarray(k * per, (k + 1) * per), R.subarray(k * rper, (k + 1) * rper)]);

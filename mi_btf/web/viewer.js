@@ -102,7 +102,7 @@ async function startStream(name, from = 0, to = null) {
 
 async function loadWhole(name) {
     const buf = await (await fetch(`/btf/${encodeURIComponent(name)}`)).arrayBuffer();
-    const p = await parsePacked(buf);
+    const p = await parsePacked(buf, name);
     renderer.setTables(p.meta, p.tensors, p.Ldtype);
     p.layers.forEach(([l, r], k) => renderer.setLayer(k, l, r));
     state.components = renderer.components;

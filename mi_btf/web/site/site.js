@@ -107,18 +107,24 @@ async function showModel(url, buffer = null) {
     scene.add(object);
 }
 
+function showTitle(title) {
+    state.title = title;
+    $("title").textContent = title;
+    document.title = `${title} · mi-btf`;
+}
+
 async function open(entry, model = params.get("model")) {
+    const before = { ...state };                     // what a file that fails to load leaves on screen
     Object.assign(state, { received: 0, total: 0, firstFrameBytes: null, done: false, components: 0, error: null,
                            firstFrameMs: null, fullMs: null });
-    state.title = entry.title;
-    $("title").textContent = entry.title;
-    document.title = `${entry.title} · mi-btf`;
+    showTitle(entry.title);
     const sync = (b) => Object.assign(state, { wire: b.wire, fromCache: b.fromCache,
                                                reconnects: pageRetries + b.reconnects });
     const url = entry.blob ? entry.file
         : entry.ws ? new URL(entry.ws, location.href).href.replace(/^http/, "ws") : `materials/${entry.file}`;
-    btf = await loadBTF(url, {
+    const loaded = loadBTF(url, {
         material: entry.name,
+        name: entry.blob ? entry.name : undefined,       // a dropped file's errors name it, not its blob: URL
         onProgress: (e) => {
             Object.assign(state, { received: e.received, total: e.total, components: e.components });
             sync(e.target);
@@ -126,11 +132,15 @@ async function open(entry, model = params.get("model")) {
         },
         onStatus: (e) => { Object.assign(state, { connection: e.state, attempt: e.attempt }); sync(e.target); status(); },
     });
-    if (entry.blob) {                                // a dropped file: its title from its metadata
-        state.title = btf.title;
-        $("title").textContent = btf.title;
-        document.title = `${btf.title} · mi-btf`;
+    try {
+        btf = await loaded;
+    } catch (e) {                                    // the material, its title and its state stay
+        const { frames, ...kept } = before;
+        Object.assign(state, kept);
+        showTitle(before.title);
+        throw e;
     }
+    if (entry.blob) showTitle(btf.title);             // a dropped file: its title from its metadata
     state.transport = btf.transport;
     state.firstFrameBytes = btf.firstFrameBytes;
     material = new BTFMaterial({ btf, tiling: entry.tiling || [4, 4] });
@@ -233,7 +243,7 @@ window.addEventListener("drop", async (e) => {
             } else if (/\.btfz$/i.test(file.name)) {
                 await open({ name: file.name, file: URL.createObjectURL(file), title: file.name, blob: true }, object);
             }
-        } catch (err) { state.error = `${file.name}: ${err.message || err}`; status(); }
+        } catch (err) { state.error = err.file ? err.message : `${file.name}: ${err.message || err}`; status(); }
     }
 });
 
