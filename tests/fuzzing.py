@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import json
 import random
+import re
 import shutil
 import struct
 import tempfile
@@ -268,3 +269,26 @@ def run_case(reader: str, data: bytes, workdir: Path) -> tuple[str, str]:
 
 def workdir() -> Path:
     return Path(tempfile.mkdtemp(prefix="mi-btf-fuzz-"))
+
+
+# --- the browser's reader -------------------------------------------------------------------
+
+#: JSON gives JavaScript no integer type: the browser's reader reads a metadata integer written
+#: as 8.0 as 8 (mi_btf/web/check.js), which the Python reader refuses
+INTEGRAL_FLOAT = re.compile(r"metadata field '[\w.\[\]]+' is -?\d+\.0\b")
+
+
+def web_agrees(name: str, python_error: str | None, web: dict) -> bool:
+    """Whether the browser reader's answer `web` for file `name` (an entry of
+    tests/js/read_packed.mjs's output) agrees with the Python reader's (`python_error`: its
+    FormatError message, None where it read the file): both read it, or the browser refuses
+    it with one BTFFormatError that starts with `name` and names the field the Python message
+    names (its first '…'-quoted name, a JSON parser's parenthesized detail left out). Where
+    the Python reader refuses an integer written as 8.0, either answer agrees."""
+    if python_error is None:
+        return web["outcome"] == "accepted"
+    if INTEGRAL_FLOAT.search(python_error):
+        return web["outcome"] in ("accepted", "BTFFormatError")
+    field = re.search(r"'[^']*'", re.sub(r" \(.*\)$", "", python_error.split(": ", 1)[1]))
+    return (web["outcome"] == "BTFFormatError" and web["message"].startswith(f"{name}: ")
+            and (field is None or field.group(0) in web["message"]))

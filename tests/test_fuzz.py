@@ -153,14 +153,14 @@ PACKED_CASES["error_report.bytes without R"] = (_packed_variant(
 
 
 
-def _restream(reader, name, edit):
+def _restream(reader, name, edit, tail=b""):
     """The version-2 corpus file of `reader` with tensor `name`'s stream inflated, edited by
-    edit(bytes) -> bytes and deflated again, the header following."""
+    edit(bytes) -> bytes and deflated again (followed by the bytes `tail`), the header following."""
     import zlib
     hdr, body = _split(fuzzing.corpus(reader))
     meta = json.loads(hdr["__metadata__"]["mi_btf"])
     b, e = hdr[name]["data_offsets"]
-    coded = zlib.compress(edit(zlib.decompress(body[b:e])))
+    coded = zlib.compress(edit(zlib.decompress(body[b:e]))) + tail
     grow = len(coded) - (e - b)
     for ent in (v for k, v in hdr.items() if k != "__metadata__" and v["data_offsets"][0] > b):
         ent["data_offsets"] = [o + grow for o in ent["data_offsets"]]
@@ -217,6 +217,9 @@ PACKED_CASES["metadata nested 40 deep"] = (_packed_variant(meta_edit=_set("sourc
                                            "metadata 'mi_btf' nests deeper than 32 levels")
 PACKED_CASES["version 2: a stream 4 bytes short"] = (_restream("packed2", "view_subset", lambda raw: raw[:-4]),
                                                      "tensor 'view_subset' stream 0 inflates to other than")
+PACKED_CASES["version 2: a stream followed by 3 bytes"] = (_restream("packed2", "view_dirs", bytes, tail=b"abc"),
+                                                           "tensor 'view_dirs' stream 0 inflates to other than .* "
+                                                           r"\(or holds bytes after its end\)")
 PACKED_CASES["metadata with a lone surrogate"] = (_packed_variant(text_edit=lambda t: t.replace(
     '\\"source\\": ', '\\"source\\ud800\\": 0, \\"source\\": ', 1)), "metadata 'mi_btf' is not UTF-8")
 PACKED_CASES["version 2: 65536 subsets of 32768² texels"] = (_packed_variant(
@@ -265,8 +268,6 @@ def test_exact_prefix_has_null_psnr(tmp_path, low_rank_raw):
 
 NODE = shutil.which("node")
 READ_PACKED_JS = Path(__file__).resolve().parent / "js" / "read_packed.mjs"
-#: JSON gives JavaScript no integer type: the browser's reader reads 8.0 as 8 (mi_btf/web/check.js)
-INTEGRAL_FLOAT = re.compile(r"metadata field '[\w.\[\]]+' is -?\d+\.0\b")
 WEB_EXAMPLES = 400          #: mutated files per packed corpus file
 
 
@@ -293,19 +294,13 @@ def test_web_reader_answers_as_the_python_reader(tmp_path):
         path, js = tmp_path / name, web[str(tmp_path / name)]
         try:
             p = packed.read_packed(path)
+            error = None
         except FormatError as e:
-            if INTEGRAL_FLOAT.search(str(e)):              # read as an integer: accepted or refused later
-                assert js["outcome"] in ("accepted", "BTFFormatError"), (name, str(e), js)
-                seen["integral float"] += 1
-                continue
-            field = re.search(r"'[^']*'", str(e).split(": ", 1)[1])      # the field the Python reader names
-            assert js["outcome"] == "BTFFormatError" and js["message"].startswith(f"{name}: ") and (
-                field is None or field.group(0) in js["message"]), (name, str(e), js)
-            seen["refused"] += 1
-        else:
-            assert js["outcome"] == "accepted", (name, js)
+            error = str(e)
+        assert fuzzing.web_agrees(name, error, js), (name, error, js)
+        if error is None:
             assert (js["layers"], js["sum"]) == (p.L.shape[0], int(p.L.astype(np.int64).sum())), name
-            seen["accepted"] += 1
+        seen["accepted" if error is None else "integral float" if fuzzing.INTEGRAL_FLOAT.search(error) else "refused"] += 1
     assert seen["accepted"] >= 50 and seen["refused"] >= 1000 and seen["integral float"] <= 20, seen
 
 

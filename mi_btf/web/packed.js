@@ -6,10 +6,11 @@
 // float32 (uploaded into a half-float texture, as the other decoders round it).
 
 // safetensors dtype names (F16 stays as raw bits, uploaded as HALF_FLOAT)
-import { BTFFormatError, checkR, checkR16, checkTables, readHeader } from "./check.js";
+import { BTFFormatError, V2_ORDER, checkR, checkR16, checkTables, readHeader } from "./check.js";
 import { inverseLayer } from "./wavelet.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, U32: Uint32Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
+const has = (o, k) => Object.prototype.hasOwnProperty.call(o, k);
 const SIZE = { U8: 1, U16: 2, U32: 4, I32: 4, F16: 2, F32: 4 };
 
 function typed(dtype, buffer, offset, bytes) {
@@ -41,7 +42,31 @@ export async function inflate(bytes, expected, file = "packed file", what = "a s
         throw new BTFFormatError(file, `${what} does not inflate (${e.message})`);
     }
     if (n !== expected) throw new BTFFormatError(file, `${what} inflates to ${n} bytes, its tensor has ${expected}`);
+    // RFC 1950 ends a stream with the Adler-32 of its bytes; a stream followed by other bytes
+    // (which some DecompressionStreams pass over) does not end with it
+    const b = bytes.byteLength, tail = b >= 4 ? ((bytes[b - 4] << 24) | (bytes[b - 3] << 16) | (bytes[b - 2] << 8) | bytes[b - 1]) >>> 0 : -1;
+    if (tail !== adler32(out)) throw new BTFFormatError(file, `${what} holds bytes after its end`);
     return out;
+}
+
+// Adler-32 (RFC 1950) of bytes.
+function adler32(bytes) {
+    let a = 1, b = 0;
+    for (let i = 0; i < bytes.length;) {
+        for (const end = Math.min(bytes.length, i + 5552); i < end; ++i) { a += bytes[i]; b += a; }
+        a %= 65521;
+        b %= 65521;
+    }
+    return ((b << 16) | a) >>> 0;
+}
+
+// Await every promise; reject with the first rejection in their order (not the first in time),
+// so that a file with several faults is named by the one a sequential reader meets first.
+export async function inOrder(promises) {
+    const done = await Promise.allSettled(promises);
+    const bad = done.find((d) => d.status === "rejected");
+    if (bad) throw bad.reason;
+    return done.map((d) => d.value);
 }
 
 // Byte planes (every value's byte 0, then byte 1, ...) -> a typed array of dtype.
@@ -86,8 +111,9 @@ export function v2Layout(meta, entries, start) {
 
 // Version 2 tables from their streams: get(name) -> the coded bytes; checked (check.js).
 export async function v2Tables(meta, get, file = "packed file") {
-    const out = {};
-    await Promise.all(Object.entries(v2Tensors(meta)).map(async ([name, [dtype, shape]]) => {
+    const out = {}, tensors = v2Tensors(meta);
+    await inOrder(V2_ORDER.filter((name) => has(tensors, name)).map(async (name) => {   // the file's order
+        const [dtype, shape] = tensors[name];
         const bytes = shape.reduce((a, b) => a * b, 1) * SIZE[dtype];
         out[name] = unshuffle(await inflate(get(name), bytes, file, `tensor '${name}' stream 0`), dtype);
         out[name].shape = shape;
@@ -104,8 +130,8 @@ export async function v2Component(meta, k, lBytes, rBytes, rRange, file = "packe
     const levels = (meta.coding.wavelet || [])[k] || 0, plain = meta.bits === 8 ? "U8" : "U16";
     const stored = levels ? (meta.bits === 8 ? "U16" : "U32") : plain;
     const texels = meta.subsets * meta.height * meta.width;
-    const [lq, rq] = await Promise.all([inflate(lBytes, texels * SIZE[stored], file, `tensor 'layers' stream ${2 * k}`),
-                                        inflate(rBytes, V * per, file, `tensor 'layers' stream ${2 * k + 1}`)]);
+    const [lq, rq] = await inOrder([inflate(lBytes, texels * SIZE[stored], file, `tensor 'layers' stream ${2 * k}`),
+                                    inflate(rBytes, V * per, file, `tensor 'layers' stream ${2 * k + 1}`)]);
     for (let v = 0; v < V; ++v) {
         const off = rRange[2 * (k * V + v)], scale = rRange[2 * (k * V + v) + 1];
         for (let i = 0; i < per; ++i) r[v * per + i] = Math.fround(off + Math.fround(scale * Math.fround(rq[v * per + i] / 255)));
@@ -129,7 +155,7 @@ export async function parsePacked(buffer, file = "packed file") {
         const lay = v2Layout(meta, header, start);
         const bytes = ([a, b]) => new Uint8Array(buffer, a, b - a);
         const tensors = await v2Tables(meta, (name) => bytes(lay.ranges[name][0]), file);
-        const layers = await Promise.all(Array.from({ length: lay.C1 }, (_, k) =>
+        const layers = await inOrder(Array.from({ length: lay.C1 }, (_, k) =>
             v2Component(meta, k, bytes(lay.L(k)), bytes(lay.R(k)), tensors.R_range, file)));
         return { meta, tensors, layers, Ldtype: meta.bits === 8 ? "U8" : "U16" };
     }
