@@ -273,21 +273,23 @@ def workdir() -> Path:
 
 # --- the browser's reader -------------------------------------------------------------------
 
-#: JSON gives JavaScript no integer type: the browser's reader reads a metadata integer written
-#: as 8.0 as 8 (mi_btf/web/check.js), which the Python reader refuses
+#: JSON gives JavaScript no integer type: where JSON.parse does not show a number's source text
+#: (Node 20), the browser's reader reads a metadata integer written as 8.0 as 8, which the
+#: Python reader refuses (mi_btf/web/check.js)
 INTEGRAL_FLOAT = re.compile(r"metadata field '[\w.\[\]]+' is -?\d+\.0\b")
 
 
-def web_agrees(name: str, python_error: str | None, web: dict) -> bool:
+def web_agrees(name: str, python_error: str | None, web: dict, exact_integers: bool = False) -> bool:
     """Whether the browser reader's answer `web` for file `name` (an entry of
     tests/js/read_packed.mjs's output) agrees with the Python reader's (`python_error`: its
     FormatError message, None where it read the file): both read it, or the browser refuses
     it with one BTFFormatError that starts with `name` and names the field the Python message
     names (its first '…'-quoted name, a JSON parser's parenthesized detail left out). Where
-    the Python reader refuses an integer written as 8.0, either answer agrees."""
+    the Python reader refuses an integer written as 8.0, either answer agrees, unless
+    `exact_integers` (a JavaScript that shows JSON.parse a number's source text: browsers)."""
     if python_error is None:
         return web["outcome"] == "accepted"
-    if INTEGRAL_FLOAT.search(python_error):
+    if INTEGRAL_FLOAT.search(python_error) and not exact_integers:
         return web["outcome"] in ("accepted", "BTFFormatError")
     field = re.search(r"'[^']*'", re.sub(r" \(.*\)$", "", python_error.split(": ", 1)[1]))
     return (web["outcome"] == "BTFFormatError" and web["message"].startswith(f"{name}: ")

@@ -277,7 +277,8 @@ def test_web_reader_answers_as_the_python_reader(tmp_path):
     mutated packed file and every regression above that the Python reader refuses, with one
     BTFFormatError naming the file and the field the Python reader names, and reads every file
     the Python reader reads to the same layers (their count and the sum of their values). The
-    one difference: a metadata integer written as 8.0, which the Python reader refuses."""
+    one difference, under Node: a metadata integer written as 8.0, which the Python reader
+    refuses (in Chromium there is none: tests/test_site.py)."""
     cases = {f"{r}_{seed}.btfz": fuzzing.mutate(r, seed) for r in ("packed", "packed2", "packed2w")
              for seed in range(WEB_EXAMPLES)}
     cases.update({f"{r}_corpus.btfz": fuzzing.corpus(r) for r in ("packed", "packed2", "packed2w")})

@@ -408,6 +408,61 @@ def test_a_dropped_file_the_format_refuses_names_itself_and_the_field(served, si
     pg.close()
 
 
+def test_browser_reader_answers_as_the_python_reader(served, tmp_path):
+    """In Chromium, where JSON.parse shows a number's source text, the browser's reader
+    (check.js through parsePacked) answers every packed regression of tests/test_fuzz.py and
+    every mutated file whose metadata holds an integer written as 8.0 (seeds 0..399) as the
+    Python reader does: refused naming the same field, or read to the same layers; the 8.0
+    integers refused too (docs/format.md §3.7)."""
+    import base64
+
+    import fuzzing
+    from mi_btf.raw import FormatError
+    from test_fuzz import PACKED_CASES
+    kind, url, browser = served
+    if kind != "range":
+        pytest.skip("one host is enough")
+    cases = {f"regression_{i}.btfz": PACKED_CASES[c][0] for i, c in enumerate(sorted(PACKED_CASES))}
+    errors, integral = {}, 0
+    for r in ("packed", "packed2", "packed2w"):
+        for seed in range(400):
+            (tmp_path / "x.btfz").write_bytes(data := fuzzing.mutate(r, seed))
+            try:
+                read_packed(tmp_path / "x.btfz")
+            except FormatError as e:
+                if fuzzing.INTEGRAL_FLOAT.search(str(e)):
+                    cases[f"{r}_{seed}.btfz"] = data
+                    integral += 1
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+        try:
+            p = read_packed(tmp_path / name)
+            errors[name] = None, (p.L.shape[0], int(p.L.astype(np.int64).sum()))
+        except FormatError as e:
+            errors[name] = str(e), None
+    pg = _open(browser, url)
+    web = pg.evaluate("""async (files) => {
+        const { parsePacked } = await import("./packed.js");
+        const out = {};
+        for (const [name, b64] of Object.entries(files)) {
+            const bytes = Uint8Array.from(atob(b64), (ch) => ch.charCodeAt(0));
+            try {
+                const p = await parsePacked(bytes.buffer, name);
+                let sum = 0;
+                for (const [l] of p.layers) for (let i = 0; i < l.length; ++i) sum += l[i];
+                out[name] = { outcome: "accepted", layers: p.layers.length, sum };
+            } catch (e) { out[name] = { outcome: e.constructor.name, message: String(e.message) }; }
+        }
+        return out;
+    }""", {n: base64.b64encode(d).decode() for n, d in cases.items()})
+    pg.close()
+    assert integral >= 5
+    for name, (error, layers) in errors.items():
+        assert fuzzing.web_agrees(name, error, web[name], exact_integers=True), (name, error, web[name])
+        if error is None:
+            assert (web[name]["layers"], web[name]["sum"]) == layers, name
+
+
 def test_site_viewer_is_bundled(site):
     """With npm's esbuild installed (package.json devDependencies), index.html loads one
     minified bundle instead of 2.4 MB of modules; the modules stay for pages of one's own."""

@@ -4,8 +4,9 @@
 // against the file, and the tables' values once they are decoded. A bad file gets one
 // BTFFormatError naming the file and the field.
 //
-// One difference from the Python reader: JSON gives JavaScript no integer type, so a
-// number written as 8.0 reads as the integer 8 here (the Python reader refuses it).
+// JSON gives JavaScript no integer type. Where JSON.parse shows a number's source text
+// (browsers since 2023), a number written as 8.0 is not an integer here either, as in the
+// Python reader; elsewhere (Node 20) it reads as the integer 8.
 
 export class BTFFormatError extends Error {
     constructor(file, what) {
@@ -30,15 +31,20 @@ export const V2_ORDER = ["L_range", "R_range", "view_subset", "view_dirs", "ligh
 const V2_OPTIONAL = ["parallax_height"];
 
 const fail = (file, what) => { throw new BTFFormatError(file, what); };
+// An integral number written with a fraction or an exponent (8.0, 1e3): a number, not an integer.
+class WrittenAsFloat {
+    constructor(value, source) { this.value = value; this.source = source; }
+    valueOf() { return this.value; }
+}
 const isInt = (v) => typeof v === "number" && Number.isInteger(v);
-const isNum = (v) => typeof v === "number";
-const isObj = (v) => typeof v === "object" && v !== null && !Array.isArray(v);
+const isNum = (v) => typeof v === "number" || v instanceof WrittenAsFloat;
+const isObj = (v) => typeof v === "object" && v !== null && !Array.isArray(v) && !(v instanceof WrittenAsFloat);
 const has = (o, k) => Object.prototype.hasOwnProperty.call(o, k);
 const prod = (shape) => shape.reduce((a, b) => a * b, 1);
 
 // A value as the Python reader's messages show it (strings in single quotes), cut at 60 characters.
 export function short(v) {
-    const text = v === undefined ? "missing" : typeof v === "string" ? `'${v}'`
+    const text = v === undefined ? "missing" : typeof v === "string" ? `'${v}'` : v instanceof WrittenAsFloat ? v.source
         : JSON.stringify(v).replace(/"((?:[^"\\]|\\.)*)"/g, "'$1'").replace(/,/g, ", ");
     return text.length <= 60 ? text : text.slice(0, 57) + "...";
 }
@@ -66,9 +72,11 @@ export function parseJSON(text, file, what) {
     if (LONE_SURROGATE.test(text)) fail(file, `${what} is not UTF-8 (a lone surrogate)`);
     if (jsonDepth(text) > MAX_JSON_DEPTH) fail(file, `${what} nests deeper than ${MAX_JSON_DEPTH} levels`);
     try {
-        return JSON.parse(text, (k, v) => {
-            if (typeof v === "number" && !Number.isFinite(v)) throw new SyntaxError("a number overflows float64");
-            return v;
+        return JSON.parse(text, (k, v, context) => {
+            if (typeof v !== "number") return v;
+            if (!Number.isFinite(v)) throw new SyntaxError("a number overflows float64");
+            const src = context?.source;
+            return typeof src === "string" && /[.eE]/.test(src) && Number.isInteger(v) ? new WrittenAsFloat(v, src) : v;
         });
     } catch (e) {
         fail(file, `${what} is not valid JSON (${e.message})`);
@@ -241,7 +249,15 @@ export function readHeader(bytes, size, file) {
     if (size !== null && end !== data) fail(file, `${data - end} bytes after the last tensor`);
     checkMeta(file, meta);
     checkTensors(file, meta, header);
-    return { meta, entries: header, start };
+    return { meta: plain(meta), entries: header, start };
+}
+
+// `v` with every WrittenAsFloat (a valid number field) as its number.
+function plain(v) {
+    if (v instanceof WrittenAsFloat) return v.value;
+    if (Array.isArray(v)) return v.map(plain);
+    if (isObj(v)) return Object.fromEntries(Object.entries(v).map(([k, x]) => [k, plain(x)]));
+    return v;
 }
 
 // The tensors the metadata calls for, as [dtype, shape] (version 2: their logical form).
