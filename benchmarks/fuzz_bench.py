@@ -96,8 +96,6 @@ def browser_row(reader: str, cases: int) -> dict:
     import tempfile
     sys.path.insert(0, str(ROOT / "tests"))
     import fuzzing
-    from mi_btf.raw import FormatError
-    from mi_btf.packed import read_packed
     counts = {o: 0 for o in OUTCOMES}
     differs, examples, slowest, peak, seconds = {"one_only": 0, "other_field": 0}, [], (0.0, None), 0.0, 0.0
     for lo in range(0, cases, BATCH):
@@ -122,11 +120,7 @@ def browser_row(reader: str, cases: int) -> dict:
                 counts[outcome] += 1
                 if js["ms"] / 1e3 > slowest[0]:
                     slowest = (js["ms"] / 1e3, seed)
-                try:
-                    read_packed(path)
-                    error = None
-                except FormatError as e:
-                    error = str(e)
+                error = fuzzing.python_answer(path)[0]
                 if not fuzzing.web_agrees(path.name, error, js):
                     one = (error is None) != (js["outcome"] == "accepted")      # read by one reader only
                     differs["one_only" if one else "other_field"] += 1

@@ -279,6 +279,18 @@ def workdir() -> Path:
 INTEGRAL_FLOAT = re.compile(r"metadata field '[\w.\[\]]+' is -?\d+\.0\b")
 
 
+def python_answer(path) -> tuple[str | None, tuple[int, int] | None]:
+    """The Python reader's answer on packed file `path`, in the terms of tests/js/read_packed.mjs:
+    (its FormatError message, None) or (None, (layer count, sum of the layers' values))."""
+    from mi_btf.packed import read_packed
+    from mi_btf.raw import FormatError
+    try:
+        p = read_packed(path)
+    except FormatError as e:
+        return str(e), None
+    return None, (p.L.shape[0], int(p.L.astype("int64").sum()))
+
+
 def web_agrees(name: str, python_error: str | None, web: dict, exact_integers: bool = False) -> bool:
     """Whether the browser reader's answer `web` for file `name` (an entry of
     tests/js/read_packed.mjs's output) agrees with the Python reader's (`python_error`: its

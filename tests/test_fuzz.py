@@ -292,15 +292,11 @@ def test_web_reader_answers_as_the_python_reader(tmp_path):
     web = json.loads(run.stdout)
     seen = {"accepted": 0, "refused": 0, "integral float": 0}
     for name in cases:
-        path, js = tmp_path / name, web[str(tmp_path / name)]
-        try:
-            p = packed.read_packed(path)
-            error = None
-        except FormatError as e:
-            error = str(e)
+        js = web[str(tmp_path / name)]
+        error, layers = fuzzing.python_answer(tmp_path / name)
         assert fuzzing.web_agrees(name, error, js), (name, error, js)
         if error is None:
-            assert (js["layers"], js["sum"]) == (p.L.shape[0], int(p.L.astype(np.int64).sum())), name
+            assert (js["layers"], js["sum"]) == layers, name
         seen["accepted" if error is None else "integral float" if fuzzing.INTEGRAL_FLOAT.search(error) else "refused"] += 1
     assert seen["accepted"] >= 50 and seen["refused"] >= 1000 and seen["integral float"] <= 20, seen
 

@@ -417,29 +417,22 @@ def test_browser_reader_answers_as_the_python_reader(served, tmp_path):
     import base64
 
     import fuzzing
-    from mi_btf.raw import FormatError
     from test_fuzz import PACKED_CASES
     kind, url, browser = served
     if kind != "range":
         pytest.skip("one host is enough")
     cases = {f"regression_{i}.btfz": PACKED_CASES[c][0] for i, c in enumerate(sorted(PACKED_CASES))}
-    errors, integral = {}, 0
+    integral = 0
     for r in ("packed", "packed2", "packed2w"):
         for seed in range(400):
             (tmp_path / "x.btfz").write_bytes(data := fuzzing.mutate(r, seed))
-            try:
-                read_packed(tmp_path / "x.btfz")
-            except FormatError as e:
-                if fuzzing.INTEGRAL_FLOAT.search(str(e)):
-                    cases[f"{r}_{seed}.btfz"] = data
-                    integral += 1
+            if fuzzing.INTEGRAL_FLOAT.search(fuzzing.python_answer(tmp_path / "x.btfz")[0] or ""):
+                cases[f"{r}_{seed}.btfz"] = data
+                integral += 1
+    answers = {}
     for name, data in cases.items():
         (tmp_path / name).write_bytes(data)
-        try:
-            p = read_packed(tmp_path / name)
-            errors[name] = None, (p.L.shape[0], int(p.L.astype(np.int64).sum()))
-        except FormatError as e:
-            errors[name] = str(e), None
+        answers[name] = fuzzing.python_answer(tmp_path / name)
     pg = _open(browser, url)
     web = pg.evaluate("""async (files) => {
         const { parsePacked } = await import("./packed.js");
@@ -457,7 +450,7 @@ def test_browser_reader_answers_as_the_python_reader(served, tmp_path):
     }""", {n: base64.b64encode(d).decode() for n, d in cases.items()})
     pg.close()
     assert integral >= 5
-    for name, (error, layers) in errors.items():
+    for name, (error, layers) in answers.items():
         assert fuzzing.web_agrees(name, error, web[name], exact_integers=True), (name, error, web[name])
         if error is None:
             assert (web[name]["layers"], web[name]["sum"]) == layers, name
