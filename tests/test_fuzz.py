@@ -195,7 +195,7 @@ def _put(index, value):
     return edit
 
 
-#: values the tables must not hold (docs/format.md §3.4: what a reader rejects)
+#: values the tables must not hold (docs/format.md §3.7)
 for what, name, edit, pattern in (
         ("views onto one subset", "view_subset", _put(slice(None), 0), r"'view_subset' must map views onto all of 0..1"),
         ("a view direction of length 2", "view_dirs", lambda a: a.__imul__(2), "'view_dirs' must hold unit vectors"),
@@ -231,6 +231,7 @@ PACKED_CASES["version 2: a weight beyond float16"] = (_values("R_range", _put(0,
                                                        "tensor 'R_range' gives weights beyond float16")
 PACKED_CASES["version 2: views onto one subset"] = (_values("view_subset", _put(slice(None), 0), "packed2"),
                                                      r"tensor 'view_subset' must map views onto all of 0..1")
+
 
 @pytest.mark.parametrize("case", sorted(PACKED_CASES))
 def test_packed_regressions(case, tmp_path):

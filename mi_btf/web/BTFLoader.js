@@ -1,5 +1,6 @@
-// loadBTF(url, { onProgress, onStatus, signal, name }): a packed BTF (.btfz, docs/format.md) over plain HTTP, as three.js
-// textures that fill in component by component (docs/streaming.md, "HTTP").
+// loadBTF(url, { onProgress, onStatus, signal, name }): a packed BTF (.btfz, docs/format.md)
+// over plain HTTP, as three.js textures that fill in component by component
+// (docs/streaming.md, "HTTP").
 //
 // Where the host answers Range requests, the loader asks for the header, then the tables,
 // then for each component k the slices R[k] and L[k] (each contiguous in the component-major
