@@ -154,20 +154,17 @@ PACKED_CASES["error_report.bytes without R"] = (_packed_variant(
 
 
 def _restream(reader, name, edit, tail=b""):
-    """The version-2 corpus file of `reader` with tensor `name`'s stream inflated, edited by
-    edit(bytes) -> bytes and deflated again (followed by the bytes `tail`), the header following."""
+    """The version-2 corpus file of `reader` with the one stream of tensor `name` inflated,
+    edited by edit(bytes) -> bytes and deflated again (followed by the bytes `tail`), the
+    header written as the writer writes it (``packed.v2_header``)."""
     import zlib
     hdr, body = _split(fuzzing.corpus(reader))
     meta = json.loads(hdr["__metadata__"]["mi_btf"])
-    b, e = hdr[name]["data_offsets"]
-    coded = zlib.compress(edit(zlib.decompress(body[b:e]))) + tail
-    grow = len(coded) - (e - b)
-    for ent in (v for k, v in hdr.items() if k != "__metadata__" and v["data_offsets"][0] > b):
-        ent["data_offsets"] = [o + grow for o in ent["data_offsets"]]
-    hdr[name].update(shape=[len(coded)], data_offsets=[b, b + len(coded)])
-    meta["coding"]["chunks"][name] = [len(coded)]
-    hdr["__metadata__"]["mi_btf"] = json.dumps(meta)
-    return _join(hdr, body[:b] + coded + body[e:])
+    coded = {k: body[slice(*hdr[k]["data_offsets"])] for k in packed.v2_names(meta["coding"]["chunks"])}
+    coded[name] = zlib.compress(edit(zlib.decompress(coded[name]))) + tail
+    meta["coding"]["chunks"][name] = [len(coded[name])]
+    text = packed.v2_header(coded, meta)
+    return struct.pack("<Q", len(text)) + text + b"".join(coded.values())
 
 
 def _values(name, edit, reader="packed"):
@@ -176,8 +173,7 @@ def _values(name, edit, reader="packed"):
     hdr, body = _split(fuzzing.corpus(reader))
     if json.loads(hdr["__metadata__"]["mi_btf"])["version"] < 2:
         b, e = hdr[name]["data_offsets"]
-        dt = {"F32": np.float32, "F16": np.float16, "I32": np.int32, "U8": np.uint8, "U16": np.uint16}[hdr[name]["dtype"]]
-        a = np.frombuffer(body, dt, count=(e - b) // np.dtype(dt).itemsize, offset=b).copy()
+        a = np.frombuffer(body[b:e], packed._ST_DTYPES[hdr[name]["dtype"]]).copy()
         edit(a)
         return _join(hdr, body[:b] + a.tobytes() + body[e:])
     ref = getattr(packed.read_packed(fuzzing.CORPUS / fuzzing.READERS[reader]), name)

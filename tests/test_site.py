@@ -422,17 +422,18 @@ def test_browser_reader_answers_as_the_python_reader(served, tmp_path):
     if kind != "range":
         pytest.skip("one host is enough")
     cases = {f"regression_{i}.btfz": PACKED_CASES[c][0] for i, c in enumerate(sorted(PACKED_CASES))}
-    integral = 0
-    for r in ("packed", "packed2", "packed2w"):
-        for seed in range(400):
-            (tmp_path / "x.btfz").write_bytes(data := fuzzing.mutate(r, seed))
-            if fuzzing.INTEGRAL_FLOAT.search(fuzzing.python_answer(tmp_path / "x.btfz")[0] or ""):
-                cases[f"{r}_{seed}.btfz"] = data
-                integral += 1
     answers = {}
     for name, data in cases.items():
         (tmp_path / name).write_bytes(data)
         answers[name] = fuzzing.python_answer(tmp_path / name)
+    integral = 0
+    for r in ("packed", "packed2", "packed2w"):
+        for seed in range(400):
+            (tmp_path / "x.btfz").write_bytes(data := fuzzing.mutate(r, seed))
+            answer = fuzzing.python_answer(tmp_path / "x.btfz")
+            if fuzzing.INTEGRAL_FLOAT.search(answer[0] or ""):
+                cases[f"{r}_{seed}.btfz"], answers[f"{r}_{seed}.btfz"] = data, answer
+                integral += 1
     pg = _open(browser, url)
     web = pg.evaluate("""async (files) => {
         const { parsePacked } = await import("./packed.js");

@@ -260,8 +260,10 @@ function plain(v) {
     return v;
 }
 
-// The tensors the metadata calls for, as [dtype, shape] (version 2: their logical form).
-function expected(file, meta, header) {
+// The tensors the metadata calls for, as [dtype, shape] (version 2: their logical form,
+// parallax_height whether or not the file has it; version 1: the tables' sizes from the
+// header's entries, refused in `file`'s name where they are missing or out of range).
+export function expected(file, meta, header = {}) {
     const { height: h, width: w, views: v, lights: lt, components: c, subsets: s } = meta;
     const ldt = meta.bits === 8 ? "U8" : "U16";
     const t = { L: [ldt, [c + 1, s, h, w]], L_range: ["F32", [c + 1, s, 2]], R: ["F16", [c + 1, v, lt, 3]],
@@ -319,7 +321,7 @@ function checkTensors(file, meta, header) {
 
 // Version 2: the inflated bytes of every stream, name -> [bytes, ...] (layers: L[0], R[0], L[1], ...).
 export function streamBytes(meta) {
-    const e = expected(null, meta, {}), out = {};
+    const e = expected(null, meta), out = {};
     for (const [k, [dt, shape]] of Object.entries(e)) if (k !== "L" && k !== "R") out[k] = [prod(shape) * SIZE[dt]];
     const [dt, [c1, ...lshape]] = e.L, levels = meta.coding.wavelet || new Array(c1).fill(0);
     const wide = dt === "U8" ? 2 : 4;

@@ -6,7 +6,7 @@
 // float32 (uploaded into a half-float texture, as the other decoders round it).
 
 // safetensors dtype names (F16 stays as raw bits, uploaded as HALF_FLOAT)
-import { BTFFormatError, V2_ORDER, checkR, checkR16, checkTables, readHeader } from "./check.js";
+import { BTFFormatError, V2_ORDER, checkR, checkR16, checkTables, expected, readHeader } from "./check.js";
 import { inverseLayer } from "./wavelet.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, U32: Uint32Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
@@ -77,21 +77,11 @@ export function unshuffle(planes, dtype) {
     return new TYPES[dtype](out.buffer);
 }
 
-// Version 2: logical dtype and shape of every tensor but the layers, from the metadata.
+// Version 2: logical dtype and shape of every tensor but the layers, from the metadata
+// (check.js's table of them, parallax_height where the file lists it: format.md 3.9).
 export function v2Tensors(meta) {
-    const C1 = meta.components + 1, S = meta.subsets, V = meta.views, Lt = meta.lights, f = meta.preview_factor;
-    const G = meta.interpolation.grid_size, ld = meta.bits === 8 ? "U8" : "U16";
-    const t = {
-        L_range: ["F32", [C1, S, 2]], R_range: ["F32", [C1, V, 2]], view_subset: ["I32", [V]],
-        view_dirs: ["F32", [V, 3]], light_dirs: ["F32", [Lt, 3]],
-        preview: [ld, [S, Math.ceil(meta.height / f), Math.ceil(meta.width / f)]],
-    };
-    if (meta.coding.chunks.parallax_height) t.parallax_height = ["F32", [meta.height, meta.width]];   // optional (format.md 3.9)
-    for (const pre of ["view", "light"]) {
-        const T = meta.triangles[pre];
-        Object.assign(t, { [`${pre}_planes`]: ["F32", [T, 3, 3]], [`${pre}_index`]: ["I32", [T, 3]],
-                           [`${pre}_adj`]: ["I32", [T, 3]], [`${pre}_grid`]: ["I32", [G, G]] });
-    }
+    const { L, R, ...t } = expected(null, meta);
+    if (!meta.coding.chunks.parallax_height) delete t.parallax_height;
     return t;
 }
 
