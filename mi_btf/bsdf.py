@@ -77,10 +77,9 @@ def _sampling(clusters, light_tri, light_dirs):
 
 
 def load_packed(path, precision="auto"):
-    """Device data of a packed file, its render-time packet copy (carrying the texel
-    clusters where the tables have several) and its sampling tables, read once per file
-    and variant: (:class:`~mi_btf.drdecode.Packed`, :class:`~mi_btf.drdecode.Packets`,
-    (:class:`~mi_btf.importance.Device`, glossiness))."""
+    """Device data of a packed file, its render-time packet copy and its sampling tables,
+    read once per file and variant: (:class:`~mi_btf.drdecode.Packed`,
+    :class:`~mi_btf.drdecode.Packets`, (:class:`~mi_btf.importance.Device`, glossiness))."""
     from .drdecode import packed_to_device, packets_of
     from .importance import cluster_means_packed
     from .packed import read_packed
@@ -88,15 +87,8 @@ def load_packed(path, precision="auto"):
     if key not in _CACHE:
         p = read_packed(path)
         data = packed_to_device(p, precision)
-        imp = _sampling(cluster_means_packed(p), p.light_tri, p.light_dirs)
-        _CACHE[key] = (data, packets_of(data, _labels(imp[0])), imp)
+        _CACHE[key] = (data, packets_of(data), _sampling(cluster_means_packed(p), p.light_tri, p.light_dirs))
     return _CACHE[key]
-
-
-def _labels(imp):
-    """(H, W) texel clusters of sampling tables (importance.Device) for the L packets to
-    carry, or None where there is one table (whose cluster 0 is not read)."""
-    return np.asarray(imp.labels.numpy()).reshape(imp.height, imp.width) if imp.clusters > 1 else None
 
 
 def load_raw(path, height_from=None):
@@ -269,16 +261,17 @@ def _make_class():
             look = drdecode.lookup(tab, wv, up)
             # each view vertex's cluster where the decode reads it (one table: cluster 0, no reads)
             clustered = self.sampling == "data" and self._imp.clusters > 1
+            cluster_of = (lambda x: importance.label(self._imp, x, up)) if clustered else None
             kappa = [mi.UInt32(0)] * 3 if self.sampling == "data" else None
             layers = None
             if self.raw is None and self._packets is not None:    # read once for every decode of si
                 layers, ks = drdecode.vertex_layers(self._data(), self._packets, uv, wv, look[0],
-                                                    self.components, self.filter, up, clustered)
+                                                    self.components, self.filter, up, cluster_of)
                 kappa = ks if clustered else kappa
             elif clustered:
                 par = self.raw.parallax if self.raw is not None else self._parallax
                 uv_of = drdecode.vertex_uv(par, uv, wv, up)
-                kappa = [importance.label(self._imp, uv_of(v), up) for v in look[0]]
+                kappa = [cluster_of(uv_of(v)) for v in look[0]]
             view = (wv, look, up, uv, kappa, flip, layers)
             if ids is not None:
                 self._memo = [(ids, key, view)] + self._memo[:MEMO - 1]
@@ -384,7 +377,7 @@ def _make_class():
                 if dr.grad_enabled(self.L) or dr.grad_enabled(self.R):
                     self._packets = None
                 elif "L" in keys or "R" in keys or self._packets is None:
-                    self._packets = drdecode.packets_of(self._data(), _labels(self._imp))
+                    self._packets = drdecode.packets_of(self._data())
 
         def to_string(self):
             src = f"raw={self.path!r}" if self.raw is not None else f"filename={self.path!r}, components={self.components}"

@@ -153,19 +153,16 @@ def _lookup(tab: Tables, d, active, cosine: bool):
     return [dr.reinterpret_array(mi.UInt32, x) for x in vert[:3]], [x * z * r for x, r in zip(s, vert[3:6])]
 
 
-def texel_taps(uv, height: int, width: int, filter: str = "bilinear", nearest: bool = False):
+def texel_taps(uv, height: int, width: int, filter: str = "bilinear"):
     """Flat texel indices (row·W + col, UInt32) and weights (Float) of the spatial
-    filter at uv (Point2f); wraps with period 1, texel centres at (i + ½) / W.
-    ``nearest``: also pick(values) -> the value of the tap that is the texel nearest uv
-    (the ``nearest`` filter's, row ⌊uv.y·H⌋, column ⌊uv.x·W⌋), from one value per tap."""
+    filter at uv (Point2f); wraps with period 1, texel centres at (i + ½) / W."""
     import drjit as dr
     import mitsuba as mi
 
     if filter == "nearest":
         c = _mod(mi.Int32(dr.floor(uv.x * width)), width)
         r = _mod(mi.Int32(dr.floor(uv.y * height)), height)
-        out = [mi.UInt32(r * width + c)], [mi.Float(1.0)]
-        return (*out, lambda v: v[0]) if nearest else out
+        return [mi.UInt32(r * width + c)], [mi.Float(1.0)]
     check_filter(filter)
     x = uv.x * width - 0.5
     y = uv.y * height - 0.5
@@ -175,21 +172,16 @@ def texel_taps(uv, height: int, width: int, filter: str = "bilinear", nearest: b
     x0 = x0 - dr.floor(x0 / width) * width
     y0 = y0 - dr.floor(y0 / height) * height
     c0, r0 = _mod(mi.Int32(x0), width), _mod(mi.Int32(y0), height)
-    # the nearest texel is (r0 + [fy ≥ ½], c0 + [fx ≥ ½]): uv·W = x0 + fx + ½
-    right, down = fx >= 0.5, fy >= 0.5
     if filter == "bicubic":                  # mi_btf.decode.catmull_rom, 4 × 4 texels row-major
         wx, wy = catmull_rom(fx), catmull_rom(fy)
         cols = [_mod(c0 + i, width) for i in range(-1, 3)]
         rows = [_mod(r0 + j, height) * width for j in range(-1, 3)]
-        out = ([mi.UInt32(r + c) for r in rows for c in cols],
-               [wr * wc for wr in wy for wc in wx])
-        pick = lambda v: dr.select(down, dr.select(right, v[10], v[9]), dr.select(right, v[6], v[5]))
-    else:
-        c1, r1 = _mod(c0 + 1, width), _mod(r0 + 1, height)
-        out = ([mi.UInt32(r * width + c) for r, c in ((r0, c0), (r0, c1), (r1, c0), (r1, c1))],
-               [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy])
-        pick = lambda v: dr.select(down, dr.select(right, v[3], v[2]), dr.select(right, v[1], v[0]))
-    return (*out, pick) if nearest else out
+        return ([mi.UInt32(r + c) for r in rows for c in cols],
+                [wr * wc for wr in wy for wc in wx])
+    c1, r1 = _mod(c0 + 1, width), _mod(r0 + 1, height)
+    idx = [mi.UInt32(r * width + c) for r, c in ((r0, c0), (r0, c1), (r1, c0), (r1, c1))]
+    wts = [(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]
+    return idx, wts
 
 
 @dataclass
@@ -368,43 +360,28 @@ class Packets:
     R: Float16 (V·Lt·pr·PACKET,), each pair's weights of components r0 .. C (3 each)
     padded to pr packets; r0 = 1 where every R[0] is 1 (the format's mean row, §3.2: then
     the mean layer is added as it is, and a pair's C·3 = 24 weights at C = 8 fill 3 packets
-    instead of 4), else 0 (R changed through ``mi.traverse``);
-    label: where each texel's values in L hold one more, its sampling cluster
-    (:mod:`mi_btf.importance`; an integer below 2048, exact in float16), that value's
-    position C + 1, else −1: :func:`vertex_layers` then takes a vertex's cluster from the
-    packet it reads anyway (C = 8: a piece of 2 values instead of 1) instead of a gather
-    of its own.
+    instead of 4), else 0 (R changed through ``mi.traverse``).
     """
 
     L: list
     R: object
     pr: int
     r0: int = 0
-    label: int = -1
 
 
-def packets_of(data: Packed, labels=None) -> Packets:
-    """Lay the L and R tensors of `data` out for packet gathers (host round trip);
-    labels: None, or the (H, W) texel clusters that the L packets carry (:class:`Packets`)."""
+def packets_of(data: Packed) -> Packets:
+    """Lay the L and R tensors of `data` out for packet gathers (host round trip)."""
     mod = _jit_module()
     c, s, h, w, v, lt = data.shape
     lay = np.asarray(data.L.numpy()).reshape(s * h * w, c + 1)
-    label = -1
-    if labels is not None:
-        labels = np.asarray(labels)
-        if labels.shape != (h, w) or labels.min() < 0 or labels.max() >= 2048:
-            raise ValueError(f"packets_of: labels of shape {labels.shape} in [{labels.min()}, {labels.max()}]; "
-                             f"({h}, {w}) integers in [0, 2048) wanted")
-        lay = np.concatenate([lay, np.tile(labels.reshape(-1), s)[:, None].astype(lay.dtype)], axis=1)
-        label = c + 1
     arr = mod.Float16 if lay.dtype == np.float16 else mod.Float
-    pieces = [(k, n, arr(aligned(lay[:, k:k + n]).ravel())) for k, n in _chunks(lay.shape[1])]
+    pieces = [(k, n, arr(aligned(lay[:, k:k + n]).ravel())) for k, n in _chunks(c + 1)]
     rv = np.asarray(data.R.numpy(), np.float16).reshape(v * lt, c + 1, 3)
     r0 = int(bool(np.all(rv[:, 0] == 1)))
     pr = max(1, -(-(c + 1 - r0) * 3 // PACKET))
     r = np.zeros((v * lt, pr * PACKET), np.float16)
     r[:, :(c + 1 - r0) * 3] = rv[:, r0:].reshape(v * lt, -1)
-    return Packets(pieces, mod.Float16(aligned(r).ravel()), pr, r0, label)
+    return Packets(pieces, mod.Float16(aligned(r).ravel()), pr, r0)
 
 
 def _jit_module():
@@ -426,53 +403,50 @@ def _gather_packet(arr, index, width: int, active):
 
 
 def vertex_layers(data: Packed, packets: Packets, uv, wv, vi, components: int | None = None,
-                  filter: str = "bilinear", active=True, clusters: bool = False):
-    """The spatially filtered layers :math:`\tilde L_k(s(v_a), x_a)` of the three view
+                  filter: str = "bilinear", active=True, cluster_of=None):
+    """The spatially filtered layers :math:`\\tilde L_k(s(v_a), x_a)` of the three view
     vertices vi (3 × UInt32) at uv (Point2f) seen from wv: 3 lists of k1 Floats, read as
     whole packets, the vertices as a symbolic loop. They depend on the interaction
     alone, so that the decodes of one interaction (emitter sample and BSDF sample) share
     them: 3 % less render time on scenes/preview_sphere.xml (64² cloth, CPU time, six
     interleaved pairs of processes) than reading them in each decode.
-    ``clusters``: also each vertex's texel cluster, that of the texel nearest x_a
-    (:func:`mi_btf.importance.texel_label`), from the L packets that carry it
-    (:class:`Packets` ``label``).
-    Returns (layers, the 3 clusters (UInt32) or None)."""
+    ``cluster_of``: a function of a fetch uv (Point2f -> UInt32, e.g. the texel cluster of
+    :func:`mi_btf.importance.label`) evaluated at each vertex's x_a in the same loop.
+    Returns (layers, the 3 values of cluster_of or None)."""
     import drjit as dr
     import mitsuba as mi
 
     c, _, h, w, _, _ = data.shape
     k1 = (c if components is None else min(int(components), c)) + 1
-    lab = packets.label
-    if clusters and lab < 0:
-        raise ValueError("vertex_layers: these packets carry no texel clusters")
     uv_of = vertex_uv(data.parallax, uv, wv, active)
     fixed = data.parallax is None                     # without a height: one uv for all vertices
-    taps0 = texel_taps(uv, h, w, filter, nearest=True) if fixed else None
+    taps0 = texel_taps(uv, h, w, filter) if fixed else None
+    k0 = cluster_of(uv) if fixed and cluster_of is not None else None
 
     def body(a, vs, out, ks):
         v = vs[0]
-        taps, twts, pick = taps0 if fixed else texel_taps(uv_of(v), h, w, filter, nearest=True)
+        x = uv if fixed else uv_of(v)
+        taps, twts = taps0 if fixed else texel_taps(x, h, w, filter)
         sub = dr.gather(mi.UInt32, data.subset, v, active)
         lay = [mi.Float(0.0)] * k1
-        per_tap = []
         for start, n, arr in packets.L:
-            if start >= k1 and not (clusters and start <= lab < start + n):
-                continue
+            if start >= k1:
+                break
             for t, tw in zip(taps, twts):
                 vals = _gather_packet(arr, sub * (h * w) + t, n, active)
-                for k, x_k in enumerate(vals[:max(0, k1 - start)]):
+                for k, x_k in enumerate(vals[:k1 - start]):
                     lay[start + k] = lay[start + k] + tw * x_k
-                if clusters and start <= lab < start + n:
-                    per_tap.append(vals[lab - start])
-        if clusters:
-            ks = ks[1:] + [mi.UInt32(pick(per_tap))]
+        if cluster_of is not None and not fixed:
+            ks = ks[1:] + [cluster_of(x)]
         return a + 1, vs[1:] + vs[:1], out[1:] + [lay], ks   # rotated: after 3 steps, in vertex order
 
-    ks = [mi.UInt32(0) for _ in range(3)] if clusters else []
+    ks = [mi.UInt32(0) for _ in range(3)] if cluster_of is not None and not fixed else []
     _, _, out, ks = dr.while_loop((mi.UInt32(0), list(vi), [[mi.Float(0.0)] * k1 for _ in range(3)], ks),
                                   lambda a, vs, out, ks: a < 3, body,
                                   labels=("vertex", "vertices", "layers", "clusters"))
-    return out, (list(ks) if clusters else None)
+    if cluster_of is None:
+        return out, None
+    return out, ([k0] * 3 if fixed else list(ks))
 
 
 def decode_packets(data: Packed, packets: Packets, uv, wv, wl, components: int | None = None,

@@ -9,7 +9,6 @@ import pytest
 
 from conftest import random_queries
 from mi_btf import decode as ref
-from mi_btf.decode import parallax_uv
 from mi_btf.interp import WALK_STEPS, _walk, locate
 from mi_btf.packed import read_packed
 
@@ -98,38 +97,6 @@ def test_device_decoders_options_match_numpy(dd, request, file, which, component
     got = host(run(uvd, wvd, wld, components=components, filter=filter, active=mi.Bool(mask)))
     assert np.all(got[~mask] == 0)
     close(got[mask], want[mask])
-
-
-@pytest.mark.parametrize("filter", ["bilinear", "nearest", "bicubic"])
-@pytest.mark.parametrize("file", ["cloth_flat", "cloth_parallax"])
-def test_the_l_packets_carry_each_view_vertex_texel_cluster(dd, request, file, filter):
-    """vertex_layers' clusters, read from the L packets (Packets.label), are those of the
-    texel nearest each view vertex's fetch point, as the numpy reference finds it
-    (importance.texel_label at decode.parallax_uv), and the layers are those of packets
-    without clusters; labels float16 cannot hold exactly are refused."""
-    import mitsuba as mi
-    from mi_btf.importance import texel_label
-    from mi_btf.interp import lookup
-    p = read_packed(request.getfixturevalue(file))
-    data = dd.packed_to_device(p)
-    _, _, h, w, _, _ = data.shape
-    labels = np.random.default_rng(4).integers(0, 16, (h, w))
-    (uv, wv, _), uv_d, wv_d, _ = queries(mi, 2000, seed=12)
-    vi_d, _ = dd.lookup(data.view, wv_d)
-    plain, none = dd.vertex_layers(data, dd.packets_of(data), uv_d, wv_d, vi_d, filter=filter)
-    layers, ks = dd.vertex_layers(data, dd.packets_of(data, labels), uv_d, wv_d, vi_d, filter=filter, clusters=True)
-    assert none is None and len(ks) == 3
-    assert all(np.array_equal(x.numpy(), y.numpy()) for a, b in zip(layers, plain) for x, y in zip(a, b))
-    vi, _ = lookup(p.view_tri, wv)
-    at = (lambda v: uv) if p.parallax_height is None else parallax_uv(p.parallax_height, p.view_dirs, uv, wv)
-    for a in range(3):
-        want = texel_label(SimpleNamespace(labels=labels), at(vi[:, a]))
-        # float32 against float64 fetch points: only a point within rounding of a texel edge may differ
-        assert (np.asarray(ks[a].numpy()) != want).mean() < 0.005, (a, (np.asarray(ks[a].numpy()) != want).mean())
-    with pytest.raises(ValueError, match="2048"):
-        dd.packets_of(data, np.full((h, w), 2048))
-    with pytest.raises(ValueError, match="no texel clusters"):
-        dd.vertex_layers(data, dd.packets_of(data), uv_d, wv_d, vi_d, clusters=True)
 
 
 @pytest.mark.parametrize("parallax", [False, True])
