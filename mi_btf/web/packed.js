@@ -6,11 +6,10 @@
 // float32 (uploaded into a half-float texture, as the other decoders round it).
 
 // safetensors dtype names (F16 stays as raw bits, uploaded as HALF_FLOAT)
-import { BTFFormatError, V2_ORDER, checkR, checkR16, checkTables, expected, readHeader } from "./check.js";
+import { BTFFormatError, checkR, checkR16, checkTables, expected, readHeader, v2Names } from "./check.js";
 import { inverseLayer } from "./wavelet.js";
 
 const TYPES = { U8: Uint8Array, U16: Uint16Array, U32: Uint32Array, I32: Int32Array, F16: Uint16Array, F32: Float32Array };
-const has = (o, k) => Object.prototype.hasOwnProperty.call(o, k);
 const SIZE = { U8: 1, U16: 2, U32: 4, I32: 4, F16: 2, F32: 4 };
 
 function typed(dtype, buffer, offset, bytes) {
@@ -78,11 +77,11 @@ export function unshuffle(planes, dtype) {
 }
 
 // Version 2: logical dtype and shape of every tensor but the layers, from the metadata
-// (check.js's table of them, parallax_height where the file lists it: format.md 3.9).
+// (check.js's table of them), in the file's order; parallax_height where the file lists it
+// (format.md 3.9).
 export function v2Tensors(meta) {
-    const { L, R, ...t } = expected(null, meta);
-    if (!meta.coding.chunks.parallax_height) delete t.parallax_height;
-    return t;
+    const t = expected(null, meta);
+    return Object.fromEntries(v2Names(meta.coding.chunks).filter((k) => k !== "layers").map((k) => [k, t[k]]));
 }
 
 // Version 2 byte ranges relative to `start` (the byte after the header): every table's
@@ -102,8 +101,7 @@ export function v2Layout(meta, entries, start) {
 // Version 2 tables from their streams: get(name) -> the coded bytes; checked (check.js).
 export async function v2Tables(meta, get, file = "packed file") {
     const out = {}, tensors = v2Tensors(meta);
-    await inOrder(V2_ORDER.filter((name) => has(tensors, name)).map(async (name) => {   // the file's order
-        const [dtype, shape] = tensors[name];
+    await inOrder(Object.entries(tensors).map(async ([name, [dtype, shape]]) => {
         const bytes = shape.reduce((a, b) => a * b, 1) * SIZE[dtype];
         out[name] = unshuffle(await inflate(get(name), bytes, file, `tensor '${name}' stream 0`), dtype);
         out[name].shape = shape;
