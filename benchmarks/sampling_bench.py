@@ -15,11 +15,11 @@ uniform choice, that scene's minus the sun's and the sky's alone. The reference 
 4 096-spp render (data-driven sampling; both samplers are unbiased). Relative RMSE
 ||img − ref|| / ||ref|| is the mean over ``--seeds`` renders. Equal time: the cosine
 sampler at ``--spp`` and the data-driven one at the spp that takes as long, from the
-median of seven warm timings each, in rounds that alternate the two. Writes
+median of the ratios of ROUNDS (15) rounds of warm renders that alternate the two. Writes
 benchmarks/results/sampling.{json,md} and the equal-time renders side by side in
 renders/sampling_SCENE_MATERIAL.png.
 
-Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 3] [--update-readme]
+Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 8] [--update-readme]
        python benchmarks/sampling_bench.py --scene preview_sphere --material leather --name sampling_probe
 """
 import argparse
@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, sample_btfz, save, table  # noqa: E402
 
 SPHERE, STUDIO = ROOT / "scenes" / "preview_sphere.xml", ROOT / "scenes" / "studio.xml"
+ROUNDS = 15       #: warm timings per sampler for the equal-time spp
 GLOSSY = ("embossed", "leather")
 EVERY = ("cloth", "stone") + GLOSSY
 #: (label, scene file, BSDF samples only, emitter class left out, name of the renders, scene parameters, materials)
@@ -98,9 +99,10 @@ def _bracket(scene, spp: float) -> tuple[int, int]:
     return lo, sampler.sample_count()
 
 
-def _timed(scenes: dict, spp: int, rounds: int = 7) -> dict:
-    """Median seconds of a warm render of each scene, after one that traces and compiles,
-    in `rounds` rounds that alternate the order, so that drifting machine load hits all alike."""
+def _timed(scenes: dict, spp: int, rounds: int = ROUNDS) -> dict:
+    """Seconds of `rounds` warm renders of each scene (lists, round by round), after one
+    that traces and compiles, in rounds that alternate the order, so that drifting machine
+    load hits the renders of one round alike."""
     for sc in scenes.values():
         _render(sc, spp, 999)
     times = {k: [] for k in scenes}
@@ -109,7 +111,7 @@ def _timed(scenes: dict, spp: int, rounds: int = 7) -> dict:
             t = time.perf_counter()
             _render(scenes[k], spp, 1000 + r)
             times[k].append(time.perf_counter() - t)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return times
 
 
 def main():
@@ -117,7 +119,8 @@ def main():
     ap.add_argument("--res", type=int, default=128, help="image side in pixels")
     ap.add_argument("--spp", type=int, default=32, help="spp of the cosine sampler at equal time")
     ap.add_argument("--ref-spp", type=int, default=4096, help="spp of the reference")
-    ap.add_argument("--seeds", type=int, default=3, help="renders averaged per RMSE")
+    ap.add_argument("--seeds", type=int, default=8, help="renders averaged per RMSE (with 3, two sets of seeds gave the leather's cosine RMSE "
+                    "at 32 spp as 0.0320 and 0.0311)")
     ap.add_argument("--tiles", type=int, default=1, help="texture tiles across the sphere (few: the sampler, not the pixel footprint, dominates the noise)")
     ap.add_argument("--material-res", type=int, default=32, help="texels per side of the sample files")
     ap.add_argument("--scene", action="append", choices=[sc[4] for sc in SCENES],
@@ -142,11 +145,15 @@ def main():
         ref = sum(_render(scenes["data"], 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
         rel = lambda img: float(np.sqrt(np.mean((img - ref) ** 2)) / np.sqrt(np.mean(ref ** 2)))
         spp = _exact_spp(scenes["cosine"], a.spp)
-        per_spp = {s: t / spp for s, t in _timed(scenes, spp).items()}
+        times = _timed(scenes, spp)
+        per_spp = {s: statistics.median(t) / spp for s, t in times.items()}
+        # the data sampler's cost per sample over the cosine sampler's: the median of the
+        # rounds' ratios (two renders seconds apart), which drift over minutes does not move
+        cost = statistics.median(d / c for d, c in zip(times["data"], times["cosine"]))
         # the data sampler's count that costs what the cosine sampler's does: an integer for
         # the independent sampler; between two kept counts of a stratified one, whose RMSEs
         # are then interpolated in log-log (RMSE ∝ spp^-β locally)
-        spp_eq = {"cosine": float(spp), "data": spp * per_spp["cosine"] / per_spp["data"]}
+        spp_eq = {"cosine": float(spp), "data": spp / cost}
         if _exact_spp(scenes["data"], max(1, round(spp_eq["data"]))) == round(spp_eq["data"]):
             spp_eq["data"] = float(max(1, round(spp_eq["data"])))
         shown = {}
@@ -162,7 +169,7 @@ def main():
                          "rmse_equal_spp": statistics.mean(eq_spp), "spp_time": spp_eq[s],
                          "spp_rendered": sorted(err),
                          "mse_equal_spp": statistics.mean(float(np.mean((i - ref) ** 2)) for i in eq_imgs),
-                         "ms_per_spp": per_spp[s] * 1e3,
+                         "ms_per_spp": per_spp[s] * 1e3, "cost": cost if s == "data" else 1.0,
                          "rmse_equal_time": float(np.exp((1 - t) * np.log(err[lo]) + t * np.log(err[hi])))})
         cos_row, data_row = rows[-2], rows[-1]
         for r in (cos_row, data_row):
@@ -187,7 +194,8 @@ def main():
             f"light + dim environment map) at {a.res}², texture tiles {a.tiles}, path tracer depth 3, sample files "
             f"{a.material_res}²; relative RMSE against a {a.ref_spp}-spp reference, mean of {a.seeds} renders; "
             "equal time: the data-driven sampler at the spp that costs what the cosine sampler's "
-            f"{a.spp} spp cost (median of 7 warm timings, interleaved). "
+            f"{a.spp} spp cost; cost = its time per sample over the cosine sampler's, the median of the "
+            f"ratios of {ROUNDS} rounds of warm renders that alternate the two (ms per spp: the medians). "
             + (f"The `multijitter` pixel sampler (`-D sampler=multijitter`) keeps only some counts ({mj[0]} "
                f"of {a.spp}: the cosine rows' count; the data rows' RMSE at equal time is interpolated in "
                "log-log between the two kept counts around their equal-time spp). " if mj else "")
@@ -201,7 +209,8 @@ def main():
             + table(rows, [("scene", "scene", "s"), ("material", "material", "s"), ("sampling", "sampling", "s"),
                            ("spp_equal", "spp", "d"), ("rmse_equal_spp", "RMSE at equal spp", ".4f"),
                            ("ratio_spp", "/ cosine", ".2f"),
-                           ("ms_per_spp", "ms per spp", ".1f"), ("spp_time", "spp at equal time", ".1f"),
+                           ("ms_per_spp", "ms per spp", ".1f"), ("cost", "cost", ".3f"),
+                           ("spp_time", "spp at equal time", ".1f"),
                            ("rmse_equal_time", "RMSE at equal time", ".4f"), ("ratio_time", "/ cosine", ".2f")])
             + "\n\nRenders at equal time (cosine | data-driven | reference): "
             + ", ".join(f"[{n}](renders/{n})" for n in

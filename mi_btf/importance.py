@@ -47,7 +47,7 @@ from .interp import cosine_weights, lookup
 
 N_SIDE = 32        #: cells per side of the square grid (1024 cells of 6.1e-3 sr; 48 sampled no better)
 CLUSTERS = 16      #: K, texel clusters with their own tables (embossed: 16 lower the variance 2.5-4x below the tile mean's)
-COSINE_MIX = 0.2   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads)
+COSINE_MIX = 0.1   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads; 0.2 before, docs/format.md §4)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   #: Rec. 709 weights of the sampling density
 FIT_TEXELS = 4096  #: texels the k-means is fitted on (a seeded random subset); every texel is then assigned
 CDF_ROWS = 128     #: (cluster, view) tables whose CDFs are formed at once (bounded memory)
@@ -274,8 +274,9 @@ def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MI
     table Q is :math:`M(P, Q) − 1` (:func:`weight_moment`), so the clusters are kept where,
     averaged over the views and weighted by cluster size,
     :math:`\overline{M}(P, \text{tile mean}) − 1 > \text{cost} · (\overline{M}(P, P) − 1)`:
-    the sample files: 2.5 (leather), 3.1 (stone), 12.5 (cloth), 12.7 (embossed), all kept; one
-    table where the clusters share one shape (their ratio 1)."""
+    the sample files: 6.9 (leather), 9.1 (stone), 40 (cloth), 42 (embossed) at α = 0.1, all kept
+    (2.5, 3.1, 12.5, 12.7 at α = 0.2: the own tables' M − 1 is what α leaves, so the score
+    grows as α falls); one table where the clusters share one shape (their ratio 1)."""
     labels = np.asarray(labels, np.int64)
     means = np.asarray(means, np.float64)
     own = build_tables(labels, means, light_tri, light_dirs)

@@ -239,7 +239,7 @@ def test_device_sampling_matches_the_reference_map(samples):
     ref = importance._square_to_hemisphere(importance.reference_square_sample(cdf32, kappa * v_count + view, u))
     assert np.abs(np.asarray(got.numpy()).T - ref).max() < 2e-4
     # u1 < α: the cosine lobe, Mitsuba's warp of u2 (the two warps share one disk map)
-    got = importance.sample(dev, one, vi, wv, mi.Float(np.full(n, 0.1, np.float32)), mi.Point2f(*u.T))
+    got = importance.sample(dev, one, vi, wv, mi.Float(np.full(n, 0.5 * dev.mix, np.float32)), mi.Point2f(*u.T))
     ref = np.asarray(mi.warp.square_to_cosine_hemisphere(mi.Point2f(*u.T)).numpy()).T
     assert np.abs(np.asarray(got.numpy()).T - ref).max() < 1e-6
 
