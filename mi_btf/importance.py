@@ -249,7 +249,8 @@ def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Table
 
 #: render time of data-driven sampling with texel clusters over that with one table (the tile
 #: mean): the label reads and the tables' memory; 1.02–1.15 measured (in-process A/B runs,
-#: preview sphere and cloth drape, cloth and leather files), 1.05 assumed
+#: preview sphere and cloth drape, cloth and leather files; 1.031 for the leather at
+#: sampling_bench's 128², 2026-12-25), 1.05 assumed
 CLUSTER_COST = 1.05
 
 
@@ -269,14 +270,16 @@ def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MI
                     cost: float = CLUSTER_COST) -> Tables:
     r"""The tables a BSDF samples with: :func:`build_tables` of the texel clusters (labels
     (H, W), means (K, V, Lt)) where they pay for their render time, else of one cluster, the
-    tile mean (zero labels). A sampler's efficiency is 1 / (variance × time), and the
-    relative variance of the weight of sampling a cluster's distribution :math:`P_{κv}` by a
-    table Q is :math:`M(P, Q) − 1` (:func:`weight_moment`), so the clusters are kept where,
-    averaged over the views and weighted by cluster size,
-    :math:`\overline{M}(P, \text{tile mean}) − 1 > \text{cost} · (\overline{M}(P, P) − 1)`:
-    the sample files: 6.9 (leather), 9.1 (stone), 40 (cloth), 42 (embossed) at α = 0.1, all kept
-    (2.5, 3.1, 12.5, 12.7 at α = 0.2: the own tables' M − 1 is what α leaves, so the score
-    grows as α falls); one table where the clusters share one shape (their ratio 1)."""
+    tile mean (zero labels). A sampler's efficiency is 1 / (variance × time). The clusters are
+    kept where the second moment of the weight (:func:`weight_moment`) of sampling each
+    cluster's distribution :math:`P_{κv}` by the tile-mean table, averaged over the views and
+    weighted by cluster size, exceeds `cost` times the same with each cluster sampled by its
+    own table: :math:`\overline{M}(P, \text{tile mean}) > \text{cost} · \overline{M}(P, P)`.
+    That ratio is what a render's variance showed (docs/format.md §4): the sample files score
+    1.015 (leather) and 1.018 (stone), one table, and 1.060 (cloth) and 1.295 (embossed), kept;
+    with one table instead of the clusters their renders' variance at equal spp grew 1.005,
+    1.024, 1.063 and 1.325× (sun and sky, α = 0.2). (The relative variance M − 1 is not: 6.9–42 here, as M(P, P) − 1
+    is what α leaves.) One table where the clusters share one shape (their ratio 1)."""
     labels = np.asarray(labels, np.int64)
     means = np.asarray(means, np.float64)
     own = build_tables(labels, means, light_tri, light_dirs)
@@ -285,7 +288,7 @@ def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MI
     one = build_tables(np.zeros_like(labels), tile_mean(labels, means)[None], light_tri, light_dirs)
     size = np.bincount(labels.ravel(), minlength=len(means)) / labels.size
     score = lambda table: float((size[:, None] * weight_moment(own.pmf, table, mix)).sum(axis=0).mean())
-    return own if score(one.pmf) - 1.0 > cost * (score(own.pmf) - 1.0) else one
+    return own if score(one.pmf) > cost * score(own.pmf) else one
 
 
 def glossiness(tile_means, light_tri, light_dirs) -> float:

@@ -345,7 +345,7 @@ def _kinds(d, same: bool):
 def test_sampling_tables_keep_clusters_only_where_they_pay(variant):
     """sampling_tables: clusters of opposite lobes keep their own tables; clusters of one
     lobe shape become one table, of the size-weighted tile mean; at the boundary the choice
-    flips with the cost, at the ratio of the size-weighted mean weight variances (moment − 1)
+    flips with the cost, at the ratio of the size-weighted mean second moments of the weight
     under the tile-mean table and under the own tables."""
     from mi_btf.sampling import directions
     d = directions("ubo2003")
@@ -363,9 +363,9 @@ def test_sampling_tables_keep_clusters_only_where_they_pay(variant):
     assert np.allclose(got.pmf, tile.pmf, rtol=1e-12)
     one = importance.build_tables(np.zeros((1, 1)), ((1 - share) * means[0] + share * means[1])[None], lt, d)
     size = np.array([1 - share, share])
-    ratio = (((size[:, None] * importance.weight_moment(own.pmf, one.pmf)).sum(0).mean() - 1)
-             / ((size[:, None] * importance.weight_moment(own.pmf, own.pmf)).sum(0).mean() - 1))
-    assert ratio > 2
+    ratio = ((size[:, None] * importance.weight_moment(own.pmf, one.pmf)).sum(0).mean()
+             / (size[:, None] * importance.weight_moment(own.pmf, own.pmf)).sum(0).mean())
+    assert ratio > 1.2 > importance.CLUSTER_COST
     assert importance.sampling_tables(labels, means, lt, d, cost=0.99 * ratio).shape[0] == 2
     assert importance.sampling_tables(labels, means, lt, d, cost=1.01 * ratio).shape[0] == 1
 
