@@ -119,8 +119,9 @@ def main():
     ap.add_argument("--res", type=int, default=128, help="image side in pixels")
     ap.add_argument("--spp", type=int, default=32, help="spp of the cosine sampler at equal time")
     ap.add_argument("--ref-spp", type=int, default=4096, help="spp of the reference")
-    ap.add_argument("--seeds", type=int, default=8, help="renders averaged per RMSE (with 3, two sets of seeds gave the leather's cosine RMSE "
-                    "at 32 spp as 0.0320 and 0.0311)")
+    ap.add_argument("--seeds", type=int, default=8,
+                    help="renders averaged per RMSE (with 3, two sets of seeds gave the leather's cosine "
+                         "RMSE at 32 spp as 0.0320 and 0.0311)")
     ap.add_argument("--tiles", type=int, default=1, help="texture tiles across the sphere (few: the sampler, not the pixel footprint, dominates the noise)")
     ap.add_argument("--material-res", type=int, default=32, help="texels per side of the sample files")
     ap.add_argument("--scene", action="append", choices=[sc[4] for sc in SCENES],

@@ -47,7 +47,9 @@ from .interp import cosine_weights, lookup
 
 N_SIDE = 32        #: cells per side of the square grid (1024 cells of 6.1e-3 sr; 48 sampled no better)
 CLUSTERS = 16      #: K, texel clusters with their own tables (embossed: 16 lower the variance 2.5-4x below the tile mean's)
-COSINE_MIX = 0.1   #: α, the share of cosine-weighted samples (robustness where the cluster mean misleads; 0.2 before, docs/format.md §4)
+#: α, the share of cosine-weighted samples (robustness where the cluster mean misleads; 0.2
+#: before the stop of 2026-12-25, docs/format.md §4 "The cosine share")
+COSINE_MIX = 0.1
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])   #: Rec. 709 weights of the sampling density
 FIT_TEXELS = 4096  #: texels the k-means is fitted on (a seeded random subset); every texel is then assigned
 CDF_ROWS = 128     #: (cluster, view) tables whose CDFs are formed at once (bounded memory)
@@ -250,7 +252,7 @@ def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Table
 #: render time of data-driven sampling with texel clusters over that with one table (the tile
 #: mean): the label reads and the tables' memory; 1.02–1.15 measured (in-process A/B runs,
 #: preview sphere and cloth drape, cloth and leather files; 1.031 for the leather at
-#: sampling_bench's 128², 2026-12-25), 1.05 assumed
+#: sampling_bench's 128² in one in-process run of 40 rounds, 2026-12-25), 1.05 assumed
 CLUSTER_COST = 1.05
 
 
@@ -278,8 +280,9 @@ def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MI
     That ratio is what a render's variance showed (docs/format.md §4): the sample files score
     1.015 (leather) and 1.018 (stone), one table, and 1.060 (cloth) and 1.295 (embossed), kept;
     with one table instead of the clusters their renders' variance at equal spp grew 1.005,
-    1.024, 1.063 and 1.325× (sun and sky, α = 0.2). (The relative variance M − 1 is not: 6.9–42 here, as M(P, P) − 1
-    is what α leaves.) One table where the clusters share one shape (their ratio 1)."""
+    1.024, 1.063 and 1.325× (sun and sky, α = 0.2). (The relative variance M − 1 is not:
+    6.9–42 here, as M(P, P) − 1 is what α leaves.) One table where the clusters share one
+    shape (their ratio 1)."""
     labels = np.asarray(labels, np.int64)
     means = np.asarray(means, np.float64)
     own = build_tables(labels, means, light_tri, light_dirs)
