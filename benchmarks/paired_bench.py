@@ -3,14 +3,20 @@
 The cases of render_bench.py (scenes/preview_sphere.xml and scenes/cloth_drape.xml, the 64²
 cloth and the 256² tiled file), with the principled stand-in of
 ``_common.principled_scene``. Each of ``--repeat`` fresh interpreters (empty kernel caches)
-loads both scenes, renders each once (tracing and compilation; the btf scene's largest
-kernel's operation count and hash are recorded), then renders them in turn for ``--rounds``
-rounds (btf first in even rounds, principled first in odd ones). Its ratio is the median of
-the rounds' btf / principled times: both renders of a round run within about a second, so
-machine load that drifts over minutes (other tenants of a shared host) cancels, where
-render_bench.py, one BSDF per interpreter, compares interpreters minutes apart. Reported per
-case: the median and range of the interpreters' ratios (the issue's goal: median ≤ 1.3,
-slowest ≤ 1.5), the medians of their btf and principled times, and the distinct kernels.
+renders the two scenes in turn for ``--rounds`` rounds (btf first in even rounds, principled
+first in odd ones). In each round a scene is loaded, rendered once (traced; compiled in the
+first round, then found in the kernel cache), rendered again and timed (a warm render, as in
+render_bench.py), and released before the other is loaded: Mitsuba's BSDF call traces every
+BSDF alive in the process, so with both scenes loaded each scene's kernel would hold both
+BSDFs and dispatch between them (5 530 operations instead of 4 696 and 3 025 on the preview
+sphere), and neither would be the kernel a user's render runs. The btf kernel's operation
+count and hash are recorded in every round (one value per process where the kernel repeats).
+Its ratio is the median of the rounds' btf / principled times: both renders of a round run
+within seconds, so machine load that drifts over minutes (other tenants of a shared host)
+cancels, where render_bench.py, one BSDF per interpreter, compares interpreters minutes
+apart. Reported per case: the median and range of the interpreters' ratios (the issue's
+goal: median ≤ 1.3, slowest ≤ 1.5), the medians of their btf and principled times, and the
+distinct kernels.
 
 Usage: python benchmarks/paired_bench.py [--spp 32] [--res 256] [--repeat 10] [--rounds 8] [--update-readme]
        python benchmarks/paired_bench.py --scene "preview sphere" --file 64² --repeat 3 --name paired_probe
@@ -26,7 +32,7 @@ from _common import run_measured, sample_btfz, save, table  # noqa: E402
 from render_bench import SCENES, case_arguments, chosen_cases, kernel_columns, tiled_btfz  # noqa: E402
 
 CODE = """
-import json, statistics, time
+import gc, json, statistics, time
 from pathlib import Path
 from mi_btf.env import set_variant
 v = set_variant()
@@ -36,25 +42,39 @@ from benchmarks._common import principled_scene
 mi_btf.register()
 btf, spp, res, rounds, scene_path = {btf!r}, {spp}, {res}, {rounds}, Path({scene!r})
 params = dict(res=str(res), spp=str(spp))
+paths = {{"btf": scene_path, "principled": principled_scene(scene_path, btf)}}
 dr.set_flag(dr.JitFlag.KernelHistory, True)
 
 def render(scene, seed):
     t = time.perf_counter(); img = mi.render(scene, spp=spp, seed=seed); dr.eval(img); dr.sync_thread()
     return time.perf_counter() - t
 
-scenes = {{"btf": mi.load_file(str(scene_path), parallel=False, btf=btf, filter="bilinear", **params)}}
-render(scenes["btf"], 0)
-big = max((k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT), key=lambda k: k["operation_count"])
-scenes["principled"] = mi.load_file(str(principled_scene(scene_path, btf)), parallel=False, **params)
-render(scenes["principled"], 0)
-times = {{"btf": [], "principled": []}}
+def timed(kind, seed):
+    # the only scene alive while it renders: a symbolic call traces every registered BSDF, so
+    # with both scenes loaded each kernel would hold both BSDFs and dispatch between them
+    extra = dict(btf=btf, filter="bilinear") if kind == "btf" else {{}}
+    scene = mi.load_file(str(paths[kind]), parallel=False, **params, **extra)
+    render(scene, seed)                             # traced, and compiled or found in the kernel cache
+    dr.kernel_history()
+    t = render(scene, seed)                         # warm, as a user's next render of the scene
+    big = max((k for k in dr.kernel_history() if k["type"] == dr.KernelType.JIT),
+              key=lambda k: k["operation_count"])
+    del scene
+    gc.collect()
+    return t, (big["operation_count"], str(big["hash"]))
+
+times, kernels = {{"btf": [], "principled": []}}, set()
 for r in range(rounds):
     for k in (("btf", "principled") if r % 2 == 0 else ("principled", "btf")):
-        times[k].append(render(scenes[k], r + 1))
+        t, kern = timed(k, r + 1)
+        times[k].append(t)
+        if k == "btf":
+            kernels.add(kern)
 ratios = [b / p for b, p in zip(times["btf"], times["principled"])]
+(ops, h), = kernels if len(kernels) == 1 else [(-1, "/".join(sorted(h for _, h in kernels)))]
 print(json.dumps({{"ratio": statistics.median(ratios), "btf_s": statistics.median(times["btf"]),
-                   "principled_s": statistics.median(times["principled"]), "ops": big["operation_count"],
-                   "hash": str(big["hash"]), "variant": v}}))
+                   "principled_s": statistics.median(times["principled"]), "ops": ops,
+                   "hash": h, "kernels_in_process": len(kernels), "variant": v}}))
 """
 
 
@@ -85,7 +105,8 @@ def main():
                      "principled_s": float(np.median([r["principled_s"] for r in rs])),
                      **kernel_columns(rs), "variant": rs[0]["variant"]})
     text = (f"{a.res}², {a.spp} spp, {rows[0]['variant']}; each row: {a.repeat} fresh interpreters with empty "
-            f"kernel caches, each rendering the btf and the principled scene in turn for {a.rounds} rounds; "
+            f"kernel caches, each rendering the btf and the principled scene in turn for {a.rounds} rounds, one "
+            "scene loaded at a time (a warm render of each, timed, after one untimed); "
             "ratio = median over the interpreters of each one's median btf / principled time of a round "
             "(range and slowest: over the interpreters); render times: medians over the interpreters of "
             "their medians; kernels = distinct (operation count, hash) of the btf scene's largest kernel.\n\n"

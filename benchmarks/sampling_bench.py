@@ -15,7 +15,8 @@ uniform choice, that scene's minus the sun's and the sky's alone. The reference 
 4 096-spp render (data-driven sampling; both samplers are unbiased). Relative RMSE
 ||img − ref|| / ||ref|| is the mean over ``--seeds`` renders. Equal time: the cosine
 sampler at ``--spp`` and the data-driven one at the spp that takes as long, from the
-median of the ratios of ROUNDS (15) rounds of warm renders that alternate the two. Writes
+median of the ratios of ROUNDS (15) rounds of warm renders that alternate the two, one
+scene loaded at a time (a process's kernels hold every BSDF alive in it). Writes
 benchmarks/results/sampling.{json,md} and the equal-time renders side by side in
 renders/sampling_SCENE_MATERIAL.png.
 
@@ -23,6 +24,7 @@ Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 8] [-
        python benchmarks/sampling_bench.py --scene preview_sphere --material leather --name sampling_probe
 """
 import argparse
+import gc
 import statistics
 import sys
 import time
@@ -99,18 +101,24 @@ def _bracket(scene, spp: float) -> tuple[int, int]:
     return lo, sampler.sample_count()
 
 
-def _timed(scenes: dict, spp: int, rounds: int = ROUNDS) -> dict:
-    """Seconds of `rounds` warm renders of each scene (lists, round by round), after one
-    that traces and compiles, in rounds that alternate the order, so that drifting machine
-    load hits the renders of one round alike."""
-    for sc in scenes.values():
-        _render(sc, spp, 999)
-    times = {k: [] for k in scenes}
+def _timed(makers: dict, spp: int, rounds: int = ROUNDS) -> dict:
+    """Seconds of `rounds` warm renders of the scene each of `makers` builds (lists, round by
+    round), in rounds that alternate the order, so that drifting machine load hits the
+    renders of one round alike. Each round builds the scene, renders it once (traced; compiled
+    in the first round, then found in the kernel cache), times a second render and releases
+    the scene before the next is built: Mitsuba's BSDF call traces every BSDF alive in the
+    process, so with both samplers' scenes alive each kernel would hold both BSDFs and
+    dispatch between them, and neither would be the kernel a user's render runs."""
+    times = {k: [] for k in makers}
     for r in range(rounds):
-        for k in (list(scenes) if r % 2 == 0 else list(scenes)[::-1]):
+        for k in (list(makers) if r % 2 == 0 else list(makers)[::-1]):
+            scene = makers[k]()
+            _render(scene, spp, 999)
             t = time.perf_counter()
-            _render(scenes[k], spp, 1000 + r)
+            _render(scene, spp, 1000 + r)
             times[k].append(time.perf_counter() - t)
+            del scene
+            gc.collect()
     return times
 
 
@@ -139,14 +147,19 @@ def main():
               if (a.scene is None or sc[4] in a.scene) and (a.material is None or m in a.material)]
     for (label, path, only, drop, tag, params, _), material in chosen:
         btf = sample_btfz(material, a.material_res)
-        scenes = {s: load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles, **params) for s in ("cosine", "data")}
-        if only or drop:
-            scenes = {s: _rebuilt(sc, only, drop) for s, sc in scenes.items()}
-        assert drop is None or len(scenes["data"].emitters()) == 1, "an emitter type to leave out that is not there"
-        ref = sum(_render(scenes["data"], 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
+
+        def make(s, path=path, params=params, only=only, drop=drop, btf=btf):
+            sc = load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles, **params)
+            return _rebuilt(sc, only, drop) if only or drop else sc
+        makers = {s: (lambda s=s: make(s)) for s in ("cosine", "data")}
+        scene = makers["data"]()                   # one scene alive at a time (_timed)
+        assert drop is None or len(scene.emitters()) == 1, "an emitter type to leave out that is not there"
+        ref = sum(_render(scene, 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
         rel = lambda img: float(np.sqrt(np.mean((img - ref) ** 2)) / np.sqrt(np.mean(ref ** 2)))
-        spp = _exact_spp(scenes["cosine"], a.spp)
-        times = _timed(scenes, spp)
+        spp = _exact_spp(scene, a.spp)             # the same pixel sampler in both scenes
+        del scene
+        gc.collect()
+        times = _timed(makers, spp)
         per_spp = {s: statistics.median(t) / spp for s, t in times.items()}
         # the data sampler's cost per sample over the cosine sampler's: the median of the
         # rounds' ratios (two renders seconds apart), which drift over minutes does not move
@@ -155,14 +168,17 @@ def main():
         # the independent sampler; between two kept counts of a stratified one, whose RMSEs
         # are then interpolated in log-log (RMSE ∝ spp^-β locally)
         spp_eq = {"cosine": float(spp), "data": spp / cost}
-        if _exact_spp(scenes["data"], max(1, round(spp_eq["data"]))) == round(spp_eq["data"]):
-            spp_eq["data"] = float(max(1, round(spp_eq["data"])))
         shown = {}
         for s in ("cosine", "data"):
-            eq_imgs = [_render(scenes[s], spp, i) for i in range(a.seeds)]
+            scene = makers[s]()
+            if s == "data" and _exact_spp(scene, max(1, round(spp_eq["data"]))) == round(spp_eq["data"]):
+                spp_eq["data"] = float(max(1, round(spp_eq["data"])))
+            eq_imgs = [_render(scene, spp, i) for i in range(a.seeds)]
             eq_spp = [rel(i) for i in eq_imgs]
-            lo, hi = _bracket(scenes[s], spp_eq[s])
-            imgs = {n: [_render(scenes[s], n, 100 + i) for i in range(a.seeds)] for n in sorted({lo, hi})}
+            lo, hi = _bracket(scene, spp_eq[s])
+            imgs = {n: [_render(scene, n, 100 + i) for i in range(a.seeds)] for n in sorted({lo, hi})}
+            del scene
+            gc.collect()
             err = {n: statistics.mean(rel(i) for i in v) for n, v in imgs.items()}
             shown[s] = imgs[lo][0]
             t = 0.0 if lo == hi else (np.log(spp_eq[s]) - np.log(lo)) / (np.log(hi) - np.log(lo))
@@ -196,7 +212,8 @@ def main():
             f"{a.material_res}²; relative RMSE against a {a.ref_spp}-spp reference, mean of {a.seeds} renders; "
             "equal time: the data-driven sampler at the spp that costs what the cosine sampler's "
             f"{a.spp} spp cost; cost = its time per sample over the cosine sampler's, the median of the "
-            f"ratios of {ROUNDS} rounds of warm renders that alternate the two (ms per spp: the medians). "
+            f"ratios of {ROUNDS} rounds of warm renders that alternate the two, one scene loaded at a time "
+            "(ms per spp: the medians). "
             + (f"The `multijitter` pixel sampler (`-D sampler=multijitter`) keeps only some counts ({mj[0]} "
                f"of {a.spp}: the cosine rows' count; the data rows' RMSE at equal time is interpolated in "
                "log-log between the two kept counts around their equal-time spp). " if mj else "")

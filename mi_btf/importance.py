@@ -250,9 +250,11 @@ def build_tables(labels, means, light_tri, light_dirs, n: int = N_SIDE) -> Table
 
 
 #: render time of data-driven sampling with texel clusters over that with one table (the tile
-#: mean): the label reads and the tables' memory; 1.02–1.15 measured (in-process A/B runs,
-#: preview sphere and cloth drape, cloth and leather files; 1.031 for the leather at
-#: sampling_bench's 128² in one in-process run of 40 rounds, 2026-12-25), 1.05 assumed
+#: mean): the label reads and the tables' memory; 1.02–1.15 measured (in-process A/B runs with
+#: every variant's scene loaded at once, whose kernels then hold every BSDF alive: preview
+#: sphere and cloth drape, cloth and leather files; 1.031 for the leather at sampling_bench's
+#: 128² in one run of 40 rounds), 1.017 (cloth) and 1.074 (leather) timed one scene at a time
+#: (one run of 11 rounds, noisy host; 2026-12-25); 1.05 assumed
 CLUSTER_COST = 1.05
 
 
