@@ -24,6 +24,7 @@ Usage: python benchmarks/sampling_bench.py [--res 128] [--spp 32] [--seeds 8] [-
        python benchmarks/sampling_bench.py --scene preview_sphere --material leather --name sampling_probe
 """
 import argparse
+import functools
 import gc
 import statistics
 import sys
@@ -148,10 +149,10 @@ def main():
     for (label, path, only, drop, tag, params, _), material in chosen:
         btf = sample_btfz(material, a.material_res)
 
-        def make(s, path=path, params=params, only=only, drop=drop, btf=btf):
+        def make(s):
             sc = load_scene(path, btf=btf, res=a.res, sampling=s, tiles=a.tiles, **params)
             return _rebuilt(sc, only, drop) if only or drop else sc
-        makers = {s: (lambda s=s: make(s)) for s in ("cosine", "data")}
+        makers = {s: functools.partial(make, s) for s in ("cosine", "data")}
         scene = makers["data"]()                   # one scene alive at a time (_timed)
         assert drop is None or len(scene.emitters()) == 1, "an emitter type to leave out that is not there"
         ref = sum(_render(scene, 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)
