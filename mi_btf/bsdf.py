@@ -10,7 +10,9 @@ r"""The ``btf`` BSDF: a packed (or raw) BTF as a Mitsuba 3 material.
         <string name="filter" value="auto"/>              <!-- bicubic (Catmull-Rom) where the file's
                                                               height map varies, else bilinear; or
                                                               bilinear, nearest, bicubic -->
-        <string name="sampling" value="data"/>            <!-- or cosine -->
+        <string name="sampling" value="auto"/>            <!-- data (from the measured values)
+                                                              where that pays for its cost, else
+                                                              cosine; or data, cosine -->
         <string name="raw" value="cloth.raw"/>            <!-- instead of filename; a raw
                                                               folder given as filename works too -->
         <string name="height_from" value="cloth.btfz"/>   <!-- raw only: decode with the parallax
@@ -30,7 +32,11 @@ the measured data (:mod:`mi_btf.importance`: per cluster of similar texels and m
 view, the cluster-mean value on 32 × 32 equal-solid-angle cells, mixed with a cosine lobe;
 one table, the tile mean, where the clusters would not pay for their reads),
 with the exact mixture density and ``weight = eval / pdf``; the flags say glossy when the
-tile-mean tables peak well above a cosine.
+tile-mean tables peak well above a cosine. ``sampling="auto"`` (the default) samples the
+data where the tables lower the second moment of a sample's weight more than their cost
+per sample (``importance.DATA_COST``) and the cosine lobe elsewhere: of the sample files,
+the cloth (gain 1.09, :attr:`sampling_gain`) samples the cosine lobe, the stone, leather and
+embossed sample the data.
 The tables come from the file: after ``L`` or ``R`` are changed through ``mi.traverse``
 sampling stays exact (pdf and samples agree), only less well matched.
 """
@@ -67,19 +73,20 @@ MEMO = 4
 
 
 def _sampling(clusters, light_tri, light_dirs):
-    """(importance.Device, glossiness) of the sampling tables of a file from its texel
+    """(importance.Device, glossiness, gain) of the sampling tables of a file from its texel
     clusters (labels, cluster means), or from its tile mean where the clusters do not pay
-    for their render time (:func:`~mi_btf.importance.sampling_tables`)."""
+    for their render time (:func:`~mi_btf.importance.sampling_tables`, which gives their
+    gain over cosine sampling)."""
     from . import importance
     t = importance.sampling_tables(*clusters, light_tri, light_dirs)
-    return importance.Device.from_tables(t), importance.glossiness(importance.tile_mean(*clusters), light_tri,
-                                                                   light_dirs)
+    gloss = importance.glossiness(importance.tile_mean(*clusters), light_tri, light_dirs)
+    return importance.Device.from_tables(t), gloss, t.gain
 
 
 def load_packed(path, precision="auto"):
     """Device data of a packed file, its render-time packet copy and its sampling tables,
     read once per file and variant: (:class:`~mi_btf.drdecode.Packed`,
-    :class:`~mi_btf.drdecode.Packets`, (:class:`~mi_btf.importance.Device`, glossiness))."""
+    :class:`~mi_btf.drdecode.Packets`, (:class:`~mi_btf.importance.Device`, glossiness, gain))."""
     from .drdecode import packed_to_device, packets_of
     from .importance import cluster_means_packed
     from .packed import read_packed
@@ -93,7 +100,7 @@ def load_packed(path, precision="auto"):
 
 def load_raw(path, height_from=None):
     """Device data of a raw BTF folder (float32) with its triangulations, and its
-    sampling tables: (:class:`~mi_btf.drdecode.Raw`, (Device, glossiness)). height_from: a
+    sampling tables: (:class:`~mi_btf.drdecode.Raw`, (Device, glossiness, gain)). height_from: a
     packed file whose parallax height (docs/format.md §3.9) the raw is decoded with."""
     from .drdecode import raw_to_device
     from .importance import cluster_means_raw
@@ -160,9 +167,9 @@ def _make_class():
             if (fname is None) == (rawname is None):
                 raise ValueError("btf: give exactly one of 'filename' (packed .btfz) or 'raw' (raw BTF folder)")
             filt = props.get("filter", AUTO)
-            self.sampling = props.get("sampling", "data")
-            if self.sampling not in ("data", "cosine"):
-                raise ValueError(f"btf: sampling must be 'data' or 'cosine', not {self.sampling!r}")
+            self.sampling = props.get("sampling", "auto")
+            if self.sampling not in ("auto", "data", "cosine"):
+                raise ValueError(f"btf: sampling must be 'auto', 'data' or 'cosine', not {self.sampling!r}")
             self.precision = props.get("precision", "auto")
             self.twosided = bool(props.get("twosided", False))
             requested = props.get("components", -1)       # raw mode: always all the data
@@ -173,7 +180,7 @@ def _make_class():
                 self.path = str(resolve(str(fname)))
                 if not os.path.isfile(self.path):
                     raise FileNotFoundError(f"btf: packed file {fname!r} not found (resolved to {self.path})")
-                data, self._packets, (self._imp, gloss) = load_packed(self.path, self.precision)
+                data, self._packets, (self._imp, gloss, gain) = load_packed(self.path, self.precision)
                 self.raw = None
                 # own wrappers of the cached tensors: enabling gradients on one BSDF's L or R
                 # must not attach those of every other BSDF that uses the same file
@@ -187,7 +194,7 @@ def _make_class():
                 self.components = int(k)
             else:
                 self.path = str(resolve(str(rawname)))
-                self.raw, (self._imp, gloss) = load_raw(
+                self.raw, (self._imp, gloss, gain) = load_raw(
                     self.path, str(resolve(str(height_from))) if height_from else None)
                 self.components = None
             par = self.raw.parallax if self.raw is not None else self._parallax
@@ -196,6 +203,11 @@ def _make_class():
             self.to_uv = _uv_matrix(props.get("to_uv", mi.ScalarTransform4f()))
             self._set_uv(self.to_uv)
             self.glossiness = gloss
+            #: what data-driven sampling gains over cosine sampling (importance.sampling_tables);
+            #: "auto" samples the data where that pays for its render time
+            self.sampling_gain = gain
+            if self.sampling == "auto":
+                self.sampling = "data" if gain > importance.DATA_COST else "cosine"
             self._lobe = mi.BSDFFlags.GlossyReflection if gloss > GLOSSY_PEAK else mi.BSDFFlags.DiffuseReflection
             flags = self._lobe | mi.BSDFFlags.FrontSide | mi.BSDFFlags.SpatiallyVarying
             if self.twosided:

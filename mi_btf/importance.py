@@ -39,6 +39,7 @@ The mapping is Mitsuba's own in both the numpy and the Dr.Jit code (a variant mu
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -187,10 +188,13 @@ def cell_of(d, n: int = N_SIDE) -> np.ndarray:
 class Tables:
     """Sampling tables (numpy): pmf (K, V, n, n) float64 cell probabilities per cluster
     and view, row = square y, column = square x, each (cluster, view) summing to 1;
-    labels (H, W) int64, the cluster of each texel."""
+    labels (H, W) int64, the cluster of each texel; gain, what sampling by them gains over
+    the cosine lobe (:func:`sampling_tables`)."""
 
     pmf: np.ndarray
     labels: np.ndarray
+    #: what sampling by them gains over the cosine lobe (:func:`sampling_tables`; NaN: not known)
+    gain: float = float("nan")
 
     @property
     def shape(self):
@@ -284,16 +288,31 @@ def sampling_tables(labels, means, light_tri, light_dirs, mix: float = COSINE_MI
     with one table instead of the clusters their renders' variance at equal spp grew 1.005,
     1.024, 1.063 and 1.325× (sun and sky, α = 0.2). (The relative variance M − 1 is not:
     6.9–42 here, as M(P, P) − 1 is what α leaves.) One table where the clusters share one
-    shape (their ratio 1)."""
+    shape (their ratio 1).
+
+    The tables' ``gain`` is the same measure of cosine sampling over them,
+    :math:`\overline{M}(P, \text{cosine}) / \overline{M}(P, \text{tables})`: the factor by which
+    data-driven sampling lowers the second moment of a sample's weight, 1 for a Lambertian
+    (P is the cosine lobe). It pays where it exceeds its render time per sample over cosine
+    sampling's (:data:`DATA_COST`; the BSDF's ``sampling="auto"``). The 32² sample files:
+    cloth 1.09, stone 1.15, leather 2.30, embossed 4.94."""
     labels = np.asarray(labels, np.int64)
     means = np.asarray(means, np.float64)
     own = build_tables(labels, means, light_tri, light_dirs)
-    if len(means) == 1:
-        return own
-    one = build_tables(np.zeros_like(labels), tile_mean(labels, means)[None], light_tri, light_dirs)
     size = np.bincount(labels.ravel(), minlength=len(means)) / labels.size
-    score = lambda table: float((size[:, None] * weight_moment(own.pmf, table, mix)).sum(axis=0).mean())
-    return own if score(one.pmf) > cost * score(own.pmf) else one
+    score = lambda table, m=mix: float((size[:, None] * weight_moment(own.pmf, table, m)).sum(axis=0).mean())
+    chosen = own
+    if len(means) > 1:
+        one = build_tables(np.zeros_like(labels), tile_mean(labels, means)[None], light_tri, light_dirs)
+        chosen = own if score(one.pmf) > cost * score(own.pmf) else one
+    return dataclasses.replace(chosen, gain=score(own.pmf, 1.0) / score(chosen.pmf))   # mix 1: the cosine lobe alone
+
+
+#: data-driven sampling's render time per sample over cosine sampling's: 1.12, the median of
+#: the rows of benchmarks/sampling_bench.py (5.8–16.4 %), timed one scene at a time
+#: (2026-12-25). The BSDF's ``sampling="auto"`` samples the data where the tables' ``gain``
+#: (:func:`sampling_tables`) exceeds it.
+DATA_COST = 1.12
 
 
 def glossiness(tile_means, light_tri, light_dirs) -> float:

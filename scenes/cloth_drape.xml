@@ -6,7 +6,9 @@
     <!-- the pixel sampler: independent, or multijitter / stratified / ldsampler (stratified
          sample points, which the data-driven sampling keeps stratified: less noise) -->
     <default name="sampler" value="independent"/>
-    <default name="sampling" value="data"/>
+    <!-- the btf BSDF's light sampling: auto (from the measured data where that pays for
+         its cost per sample, else the cosine lobe), data or cosine -->
+    <default name="sampling" value="auto"/>
     <default name="filter" value="auto"/>  <!-- the btf spatial filter: auto (bicubic where the file's height map varies, else bilinear), bilinear, nearest, bicubic -->
     <default name="res" value="320"/>
     <!-- A raw BTF folder as $btf renders with the parallax height of this packed file. -->

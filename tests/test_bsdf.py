@@ -210,7 +210,7 @@ def test_chi2_sampling(mi, cloth_btfz, theta):
     from mitsuba.chi2 import BSDFAdapter, ChiSquareTest, SphericalDomain
     t = np.radians(theta)
     wi = [float(np.sin(t) * np.cos(0.3)), float(np.sin(t) * np.sin(0.3)), float(np.cos(t))]
-    sample, pdf = BSDFAdapter("btf", {"type": "btf", "filename": str(cloth_btfz)}, wi=wi, uv=[0.3, 0.6])
+    sample, pdf = BSDFAdapter("btf", {"type": "btf", "filename": str(cloth_btfz), "sampling": "data"}, wi=wi, uv=[0.3, 0.6])
     chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf, sample_dim=3,
                          sample_count=200_000, res=32)
     assert chi2.run(), chi2.messages
@@ -218,7 +218,7 @@ def test_chi2_sampling(mi, cloth_btfz, theta):
 
 def test_weight_is_eval_over_pdf(mi, cloth_btfz):
     import drjit as dr
-    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz))
+    bsdf = _scene_bsdf(mi, filename=str(cloth_btfz), sampling="data")
     n = 1000
     uv, wi, _ = random_queries(n, seed=9)
     rng = np.random.default_rng(10)
@@ -252,7 +252,7 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
     loop, whose arrays a memo would keep alive) are each looked up."""
     import drjit as dr
     from mi_btf import drdecode
-    bsdf, fresh = (_scene_bsdf(mi, filename=str(cloth_btfz)) for _ in range(2))
+    bsdf, fresh = (_scene_bsdf(mi, filename=str(cloth_btfz), sampling="data") for _ in range(2))
     walks = []                                  # True: a walk over the view triangulation
     lookup = drdecode.lookup
     monkeypatch.setattr(drdecode, "lookup", lambda tab, d, active=True: (
@@ -299,9 +299,9 @@ def test_one_view_lookup_per_interaction(mi, cloth_btfz, monkeypatch):
 def test_twosided_option_equals_the_twosided_wrapper(mi, cloth_btfz):
     """<boolean name="twosided" value="true"/> gives what Mitsuba's twosided BSDF around
     the one-sided btf gives (eval, pdf, sample) for queries from both sides, and flags both sides."""
-    own = _scene_bsdf(mi, filename=str(cloth_btfz), twosided=True)
+    own = _scene_bsdf(mi, filename=str(cloth_btfz), twosided=True, sampling="data")
     scene = mi.load_dict({"type": "scene", "plane": {"type": "rectangle", "bsdf": {
-        "type": "twosided", "inner": {"type": "btf", "filename": str(cloth_btfz)}}}})
+        "type": "twosided", "inner": {"type": "btf", "filename": str(cloth_btfz), "sampling": "data"}}}})
     wrapped = scene.shapes()[0].bsdf()
     n = 1000
     uv, wi, wo = random_queries(n, seed=14)

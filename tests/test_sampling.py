@@ -55,7 +55,7 @@ def test_chi2_every_sample_material(samples, theta):
     t = np.radians(theta)
     wi = [float(np.sin(t) * np.cos(0.7)), float(np.sin(t) * np.sin(0.7)), float(np.cos(t))]
     for name, (_, btfz) in samples.items():
-        sample, pdf = BSDFAdapter("btf", {"type": "btf", "filename": str(btfz)}, wi=wi, uv=[0.3, 0.6])
+        sample, pdf = BSDFAdapter("btf", {"type": "btf", "filename": str(btfz), "sampling": "data"}, wi=wi, uv=[0.3, 0.6])
         # ires 16: the density is piecewise constant, so its bin integrals need a fine quadrature
         chi2 = ChiSquareTest(domain=SphericalDomain(), sample_func=sample, pdf_func=pdf, sample_dim=3,
                              sample_count=200_000, res=32, ires=16)
@@ -76,11 +76,11 @@ def test_density_matches_reference_and_weight_is_eval_over_pdf(samples, mode):
             raw = open_raw(raw_path)
             vt, lt, ldirs, cl = (triangulate(raw.view_dirs), triangulate(raw.light_dirs), raw.light_dirs,
                                  importance.cluster_means_raw(raw))
-            bsdf = _bsdf({"raw": str(raw_path)})
+            bsdf = _bsdf({"raw": str(raw_path), "sampling": "data"})
         else:
             p = read_packed(btfz)
             vt, lt, ldirs, cl = p.view_tri, p.light_tri, p.light_dirs, importance.cluster_means_packed(p)
-            bsdf = _bsdf({"filename": str(btfz)})
+            bsdf = _bsdf({"filename": str(btfz), "sampling": "data"})
         tables = importance.sampling_tables(*cl, lt, ldirs)
         uv, wi, wo = random_queries(n, seed=5)
         si = local_si(wi, uv)
@@ -118,7 +118,7 @@ def test_data_sampling_lowers_variance_on_a_glossy_material(samples):
     estimator's variance with data-driven samples is under half of cosine sampling's,
     and both estimate the same mean."""
     import mitsuba as mi
-    bsdf = _bsdf({"filename": str(samples["embossed"][1])})
+    bsdf = _bsdf({"filename": str(samples["embossed"][1]), "sampling": "data"})
     ctx = mi.BSDFContext()
     n = 200_000
     rng = np.random.default_rng(4)
@@ -144,7 +144,7 @@ def test_cosine_sampling_option(samples):
     assert np.allclose(np.asarray(bs.pdf.numpy()), wo[:, 2] / np.pi, rtol=1e-5)
     val = np.asarray(bsdf.eval(ctx, si, bs.wo).numpy())
     assert np.allclose(np.asarray(w.numpy()), val / (wo[:, 2] / np.pi), rtol=1e-4)
-    with pytest.raises(Exception, match="sampling must be 'data' or 'cosine'"):
+    with pytest.raises(Exception, match="sampling must be 'auto', 'data' or 'cosine'"):
         _bsdf({"filename": btfz, "sampling": "ggx"})
 
 
@@ -296,7 +296,7 @@ def test_clusters_follow_the_texels(tmp_path, variant):
         lum = np.broadcast_to(per_kind[None, :, c] * importance.LUMINANCE.sum(), (len(d), len(d)))
         own = importance.build_tables(np.zeros((1, 1)), lum[None], lt, d)
         assert np.allclose(tables.pmf[labels[0, c]], own.pmf[0], rtol=1e-5, atol=1e-12)
-    bsdf = _bsdf({"raw": str(tmp_path / "two.raw")})
+    bsdf = _bsdf({"raw": str(tmp_path / "two.raw"), "sampling": "data"})
     n = 4000
     rng = np.random.default_rng(11)
     for c in (0, 1):
@@ -385,7 +385,7 @@ def test_one_table_reads_no_texel_clusters(tmp_path, variant, monkeypatch, same)
     reads = []
     label = importance.label
     monkeypatch.setattr(importance, "label", lambda *a, **k: (reads.append(1), label(*a, **k))[1])
-    bsdf = _bsdf({"raw": str(path)})
+    bsdf = _bsdf({"raw": str(path), "sampling": "data"})
     si, ctx, bs, w = _sampled(bsdf, 2000, 13, 8)
     val, pdf = bsdf.eval_pdf(ctx, si, bs.wo)
     assert (bsdf._imp.clusters > 1) == (not same)
@@ -394,3 +394,61 @@ def test_one_table_reads_no_texel_clusters(tmp_path, variant, monkeypatch, same)
     ok = spdf > 0
     assert ok.mean() > 0.5 and np.allclose(pdf, spdf, rtol=1e-6)
     assert np.allclose(w[:, ok], val[:, ok] / pdf[ok], rtol=1e-5, atol=0)
+
+
+def _lambert_means(d, rho: float = 0.5):
+    """(labels (4, 4), means (1, V, Lt)) of a Lambertian: ρ / π · cos θ_l at every view."""
+    lam = rho / np.pi * np.maximum(d[:, 2], 0.0)
+    return np.zeros((4, 4), np.int64), np.broadcast_to(lam[None, None, :], (1, len(d), len(d))).copy()
+
+
+def test_gain_over_cosine_sampling(variant):
+    """The tables' gain is M(P, cosine) / M(P, tables), the size-weighted, view-averaged
+    second moments Σ_c P_c² / q_c of the clusters' distributions (formed here from the
+    tables themselves): 1 for a Lambertian, whose tables are the cosine lobe, and above the
+    data sampler's cost for two kinds of peaked lobe."""
+    from mi_btf.sampling import directions
+    d = directions("ubo2003")
+    lt = triangulate(d)
+    lam = importance.sampling_tables(*_lambert_means(d), lt, d)
+    assert abs(lam.gain - 1.0) < 1e-9
+    labels, means = _kinds(d, same=False)
+    own = importance.build_tables(labels, means, lt, d)
+    got = importance.sampling_tables(labels, means, lt, d)
+    n = own.shape[2]
+    cos = importance.cell_centres(n)[:, 2].reshape(n, n)
+    cos = cos / cos.sum()
+    size = np.array([(labels == 0).mean(), (labels == 1).mean()])
+    moment = lambda q: float((size[:, None] * (own.pmf ** 2 / q).sum(axis=(2, 3))).sum(axis=0).mean())
+    a = importance.COSINE_MIX
+    ref = moment(cos) / moment(a * cos + (1 - a) * got.pmf)
+    assert got.gain == pytest.approx(ref, rel=1e-12)
+    assert ref > 2 * importance.DATA_COST
+
+
+def test_auto_sampling_follows_the_gain(tmp_path, variant):
+    """sampling="auto" (the default) samples the cosine lobe for a Lambertian BTF (gain 1)
+    and the data for one of peaked lobes, whose pdf then is the data sampler's; "data" and
+    "cosine" stay as given; another value is refused, naming the choices."""
+    import mitsuba as mi
+    from mi_btf.raw import write_raw
+    from mi_btf.sampling import directions
+    d = directions("ubo2003")
+    raws = {}
+    for kind, (labels, means) in (("lambert", _lambert_means(d)), ("kinds", _kinds(d, same=False))):
+        vals = np.broadcast_to(means[labels][:, :, 0].transpose(2, 0, 1)[None, ..., None] / importance.LUMINANCE.sum(),
+                               (len(d), len(d), *labels.shape, 3)).astype(np.float32)
+        raws[kind] = str(write_raw(tmp_path / f"{kind}.raw", vals, d, d))
+    lam, kinds = _bsdf({"raw": raws["lambert"]}), _bsdf({"raw": raws["kinds"]})
+    assert lam.sampling == "cosine" and lam.sampling_gain == pytest.approx(1.0, abs=1e-6)
+    assert kinds.sampling == "data" and kinds.sampling_gain > importance.DATA_COST
+    assert _bsdf({"raw": raws["lambert"], "sampling": "data"}).sampling == "data"
+    assert _bsdf({"raw": raws["kinds"], "sampling": "cosine"}).sampling == "cosine"
+    si, ctx, bs, _ = _sampled(kinds, 2000, 3, 4)
+    cosine_pdf = np.asarray(mi.warp.square_to_cosine_hemisphere_pdf(bs.wo).numpy())
+    ok = np.asarray(bs.pdf.numpy()) > 0
+    assert np.abs(np.asarray(bs.pdf.numpy())[ok] / cosine_pdf[ok] - 1).max() > 0.5   # not the cosine lobe's
+    si, ctx, bs, _ = _sampled(lam, 2000, 3, 4)
+    assert np.allclose(bs.pdf.numpy(), mi.warp.square_to_cosine_hemisphere_pdf(bs.wo).numpy(), rtol=1e-6)
+    with pytest.raises(RuntimeError, match="'auto', 'data' or 'cosine', not 'tables'"):
+        _bsdf({"raw": raws["lambert"], "sampling": "tables"})
