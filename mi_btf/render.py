@@ -104,13 +104,26 @@ def ground_truth_scene(scene, material: str, tiles: int, mesh_res: int = 128, ca
     return mi.load_dict(d)
 
 
+def _sampling_of(scene, scene_path) -> dict:
+    """``{"sampling": s}``: the light sampling the scene's btf BSDF chose (``"auto"`` resolved,
+    the first btf BSDF's), where the scene file takes a ``$sampling`` parameter; else ``{}``."""
+    if "$sampling" not in Path(scene_path).read_text():
+        return {}
+    for shape in scene.shapes():
+        if hasattr(shape.bsdf(), "sampling_gain"):
+            return {"sampling": shape.bsdf().sampling}
+    return {}
+
+
 def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="renders/compare",
             spp: int = 64, gt_spp: int | None = None, tiles: int = 5, max_depth: int = 2, variant=None,
             progress=True, exposure: float = 0.0) -> dict:
     """Render `scene_path` (a card scene with parameters ``$btf``, ``$tiles`` and
     ``$max_depth``) with the packed file, the raw BTF and (for a sample material) its
     microgeometry at ``max_depth + 1``; write EXR/PNG renders, difference images and
-    ``metrics.json`` into `out_dir`; return the metrics."""
+    ``metrics.json`` into `out_dir`; return the metrics. Every render samples lights as the
+    compressed one chose to (``sampling="auto"`` may choose otherwise for the raw BTF, whose
+    tables differ a little), so that the same seeds give comparable noise."""
     from .packed import read_packed
     from .raw import open_raw
     has_height = read_packed(btf).parallax_height is not None     # fail early, with the file's own error
@@ -127,16 +140,20 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
     out_dir.mkdir(parents=True, exist_ok=True)
     renders, seconds = {}, {}
     runs = [("compressed", btf)] + ([("raw", raw)] if raw else [])
+    chosen = {}              # the compressed render's light sampling, for every other render of the card
     for name, src in runs:
         extra = {"height_from": Path(btf).resolve()} if name == "raw" and has_height else {}   # same interpolation
-        scene = load_scene(scene_path, variant, btf=Path(src).resolve(), tiles=tiles, max_depth=max_depth, **extra)
+        scene = load_scene(scene_path, variant, btf=Path(src).resolve(), tiles=tiles, max_depth=max_depth,
+                           **extra, **chosen)
+        if not chosen:
+            chosen = _sampling_of(scene, scene_path)
         t0 = time.perf_counter()
         renders[name] = render(scene, spp, progress=progress, desc=name)
         seconds[name] = time.perf_counter() - t0
     if material:
         t0 = time.perf_counter()
         deeper = load_scene(scene_path, variant, btf=Path(runs[0][1]).resolve(), tiles=tiles,
-                            max_depth=max_depth + 1)
+                            max_depth=max_depth + 1, **chosen)
         gt = ground_truth_scene(deeper, material, tiles)
         renders["ground_truth"] = render(gt, gt_spp or 4 * spp, progress=progress, desc="ground truth")
         seconds["ground_truth"] = time.perf_counter() - t0
@@ -144,8 +161,8 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
         save(img, out_dir / name, exposure)
     refs = [r for r in ("ground_truth", "raw") if r in renders]
     rel = lambda p: os.path.relpath(p) if p else None
-    result = {"scene": rel(scene_path), "btf": rel(btf), "raw": rel(raw),
-              "material": material, "spp": spp, "seconds": seconds, "metrics": {}}
+    result = {"scene": rel(scene_path), "btf": rel(btf), "raw": rel(raw), "material": material, "spp": spp,
+              "sampling": chosen.get("sampling"), "seconds": seconds, "metrics": {}}
     for ref in refs:
         for test in renders:
             if test == ref or (ref == "raw" and test == "ground_truth"):

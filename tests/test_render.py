@@ -159,3 +159,34 @@ def test_gradient_descent_through_a_render(variant, cloth_btfz):
         opt.step()
         params.update(opt)
     assert abs(float(params[key][0]) - 1.7) < 0.05
+
+
+def test_compare_renders_every_card_with_the_compressed_files_sampler(variant, cloth_raw, cloth_btfz, tmp_path,
+                                                                      monkeypatch):
+    """`sampling="auto"` chooses per source, and a raw folder's tables differ a little from its
+    packed file's: with the data sampler's cost set between the two gains, the file and the
+    raw folder alone choose differently, and compare still renders the raw with the
+    compressed file's choice (the same seeds then give comparable noise) and reports it."""
+    import mitsuba as mi
+    import mi_btf
+    from pathlib import Path
+    from mi_btf import importance, render
+    mi_btf.register()
+    gain = {k: mi.load_dict({"type": "btf", k: str(v)}).sampling_gain for k, v in
+            (("filename", cloth_btfz), ("raw", cloth_raw))}
+    assert gain["filename"] != gain["raw"]
+    monkeypatch.setattr(importance, "DATA_COST", (gain["filename"] + gain["raw"]) / 2)
+    alone = {k: mi.load_dict({"type": "btf", k: str(v)}).sampling for k, v in
+             (("filename", cloth_btfz), ("raw", cloth_raw))}
+    assert alone["filename"] != alone["raw"]
+    seen = []
+    load = render.load_scene
+
+    def spy(*a, **k):
+        scene = load(*a, **k)
+        seen.extend(s.bsdf().sampling for s in scene.shapes() if hasattr(s.bsdf(), "sampling_gain"))
+        return scene
+    monkeypatch.setattr(render, "load_scene", spy)
+    scene = Path(__file__).resolve().parent.parent / "scenes" / "sample_card.xml"
+    res = render.compare(scene, cloth_btfz, cloth_raw, None, tmp_path, spp=2, tiles=3, progress=False)
+    assert seen == [alone["filename"]] * 2 and res["sampling"] == alone["filename"]
