@@ -5,7 +5,7 @@ noise, docs/format.md §2) is compressed twice through the command line, as a us
 ``mi-btf compress RAW -o FILE`` (the default: the SNR target, docs/format.md §3.8) and
 ``mi-btf compress RAW -o FILE -C 8`` (the default before it); each file is then compared
 with ``mi-btf compare FILE --raw RAW --material M`` at its defaults (scenes/sample_card.xml,
-256², 64 spp, data-driven sampling; the microgeometry at 256 spp). Reported: the file's bytes
+256², 64 spp, the BSDF's `sampling="auto"`; the microgeometry at 256 spp). Reported: the file's bytes
 and SNR, the compress time, and the PSNR of each render against the raw's and the ground
 truth's. Results: benchmarks/results/compare.{json,md}; the renders side by side (the
 default file, the raw, their difference, per material) in renders/compare_defaults.png.
@@ -124,7 +124,7 @@ def main():
             ("raw_vs_gt", "raw vs ground truth (dB)", ".2f")]
     text = ("`mi-btf compress RAW -o FILE` (the default: `--snr 22 --weight views`) and with `-C 8` (the "
             "default before), then `mi-btf compare FILE --raw RAW --material M` at its defaults (card, 256², "
-            f"64 spp, data-driven sampling), {a.res}² raws at {a.spp} spp; PSNR of the card renders:\n\n"
+            f"64 spp, the BTF BSDF's `sampling=\"auto\"`), {a.res}² raws at {a.spp} spp; PSNR of the card renders:\n\n"
             f"{table(rows, cols)}\n\nRenders (default file, raw, difference): "
             f"[compare_defaults{suffix}.png](renders/compare_defaults{suffix}.png)")
     save(name, rows, text)
