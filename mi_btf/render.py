@@ -104,13 +104,13 @@ def ground_truth_scene(scene, material: str, tiles: int, mesh_res: int = 128, ca
     return mi.load_dict(d)
 
 
-def _sampling_of(scene, scene_path) -> dict:
-    """``{"sampling": s}``: the light sampling the scene's btf BSDF chose (``"auto"`` resolved,
-    the first btf BSDF's), where the scene file takes a ``$sampling`` parameter; else ``{}``."""
-    if "$sampling" not in Path(scene_path).read_text():
-        return {}
+def _sampling_of(scene) -> dict:
+    """``{"sampling": s}``: the light sampling the scene's first btf BSDF chose (``"auto"``
+    resolved); ``{}`` where the scene has none."""
+    from . import register
+    btf = register()
     for shape in scene.shapes():
-        if hasattr(shape.bsdf(), "sampling_gain"):
+        if isinstance(shape.bsdf(), btf):
             return {"sampling": shape.bsdf().sampling}
     return {}
 
@@ -127,9 +127,10 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
     from .packed import read_packed
     from .raw import open_raw
     has_height = read_packed(btf).parallax_height is not None     # fail early, with the file's own error
+    params = Path(scene_path).read_text()        # which $parameters the scene file takes
     if raw:
         open_raw(raw)
-        if has_height and "$height_from" not in Path(scene_path).read_text():
+        if has_height and "$height_from" not in params:
             raise ValueError(f"{scene_path}: {btf} has a parallax height; for the raw BTF to render with it "
                              "(the same interpolation), give the scene's btf BSDF "
                              '<string name="height_from" value="$height_from"/> (see scenes/sample_card.xml)')
@@ -145,8 +146,8 @@ def compare(scene_path, btf, raw=None, material: str | None = None, out_dir="ren
         extra = {"height_from": Path(btf).resolve()} if name == "raw" and has_height else {}   # same interpolation
         scene = load_scene(scene_path, variant, btf=Path(src).resolve(), tiles=tiles, max_depth=max_depth,
                            **extra, **chosen)
-        if not chosen:
-            chosen = _sampling_of(scene, scene_path)
+        if not chosen and "$sampling" in params:
+            chosen = _sampling_of(scene)
         t0 = time.perf_counter()
         renders[name] = render(scene, spp, progress=progress, desc=name)
         seconds[name] = time.perf_counter() - t0

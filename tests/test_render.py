@@ -184,7 +184,7 @@ def test_compare_renders_every_card_with_the_compressed_files_sampler(variant, c
 
     def spy(*a, **k):
         scene = load(*a, **k)
-        seen.extend(s.bsdf().sampling for s in scene.shapes() if hasattr(s.bsdf(), "sampling_gain"))
+        seen.extend(s.bsdf().sampling for s in scene.shapes() if isinstance(s.bsdf(), mi_btf.register()))
         return scene
     monkeypatch.setattr(render, "load_scene", spy)
     scene = Path(__file__).resolve().parent.parent / "scenes" / "sample_card.xml"
