@@ -72,3 +72,32 @@ print(json.dumps({{"ops": big["operation_count"], "hash": str(big["hash"])}}))
     assert out["kernels_in_process"] == 1
     assert (out["ops"], out["hash"]) == (alone["ops"], alone["hash"]), json.dumps([out, alone])
     assert out["btf_s"] > 0 and out["principled_s"] > 0
+
+
+def test_sampler_probe_alias_tables_sample_their_density(variant):
+    """sampler_probe's alias tables: the effective probabilities of the stored (truncated)
+    thresholds are those of the table within float precision, and the Dr.Jit pick over a fine
+    uniform grid of u lands in each entry with exactly its effective probability, the
+    remainders uniform within it."""
+    import drjit as dr
+    import mitsuba as mi
+    import numpy as np
+    import sampler_probe as sp
+    rng = np.random.default_rng(3)
+    pmf = rng.random((40, 32)) ** 6                        # peaked tables, as a glossy lobe's
+    pmf[:, rng.random(32) < 0.3] = 0.0                     # and cells of no mass
+    pmf[0] = 0.0                                           # a table of no mass: uniform
+    packed, eff = sp.alias_tables(pmf)
+    want = np.where(pmf.sum(1, keepdims=True) > 0, pmf / np.maximum(pmf.sum(1, keepdims=True), 1e-300), 1 / 32)
+    assert np.allclose(eff.sum(1), 1.0, atol=1e-12)
+    assert np.abs(eff - want).max() < 1e-6
+    assert np.all(eff[want == 0] == 0)                      # a cell of no mass is never chosen
+    m = 1 << 14                                            # u on a grid finer than the thresholds' steps
+    u = (np.arange(m) + 0.5) / m
+    table = mi.UInt32(np.ascontiguousarray(packed.ravel()))
+    t = np.repeat(np.arange(len(pmf)), m)
+    idx, rem = sp._alias_pick(table, mi.UInt32(t * 32), 32, mi.Float(np.tile(u, len(pmf)).astype(np.float32)), True)
+    idx, rem = np.asarray(idx.numpy()).reshape(len(pmf), m), np.asarray(rem.numpy()).reshape(len(pmf), m)
+    freq = np.stack([np.bincount(row, minlength=32) for row in idx]) / m
+    assert np.abs(freq - eff).max() < 2.0 / m * 32        # each of the 32 entries' slices: within a grid step
+    assert 0.0 <= rem.min() and rem.max() < 1.0 and abs(rem.mean() - 0.5) < 0.01
