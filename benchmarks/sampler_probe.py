@@ -110,23 +110,17 @@ def _alias_pick(table, base, n: int, u, active):
 
 def alias_sample(dev, table):
     """A replacement of :func:`mi_btf.importance.sample` that inverts by the alias `table`."""
+    from mi_btf.importance import choose_table, square_to_direction
+
     def sample(_, kappa, vi, wv, u1, u2, active=True):
         import drjit as dr
         import mitsuba as mi
-        a = (u1 - dev.mix) / (1.0 - dev.mix)
-        first, second = a < wv[0], a < wv[0] + wv[1]
-        v = dr.select(first, vi[0], dr.select(second, vi[1], vi[2]))
-        k = dr.select(first, kappa[0], dr.select(second, kappa[1], kappa[2]))
-        use = active & (u1 >= dev.mix)
+        v, k, use = choose_table(dev, kappa, vi, wv, u1, active)
         n = dev.n
         base = (k * dev.views + v) * ((n + 1) * n)
         row, fy = _alias_pick(table, base, n, u2.y, use)
         col, fx = _alias_pick(table, base + (row + 1) * n, n, u2.x, use)
-        sq = dr.select(use, mi.Point2f((mi.Float(col) + fx) / n, (mi.Float(row) + fy) / n), u2)
-        p = mi.warp.square_to_uniform_disk_concentric(sq)       # as importance.sample: one disk map, two lifts
-        r2 = dr.squared_norm(p)
-        s = dr.select(use, dr.safe_sqrt(2.0 - r2), 1.0)
-        return mi.Vector3f(p.x * s, p.y * s, dr.select(use, 1.0 - r2, dr.safe_sqrt(1.0 - r2)))
+        return square_to_direction(dr.select(use, mi.Point2f((mi.Float(col) + fx) / n, (mi.Float(row) + fy) / n), u2), use)
     return sample
 
 

@@ -456,22 +456,39 @@ def sample(dev: Device, kappa, vi, wv, u1, u2, active=True):
     column by u2.x (:func:`reference_square_sample`)."""
     import drjit as dr
     import mitsuba as mi
-    a = (u1 - dev.mix) / (1.0 - dev.mix)
-    first, second = a < wv[0], a < wv[0] + wv[1]
-    v = dr.select(first, vi[0], dr.select(second, vi[1], vi[2]))
-    k = dr.select(first, kappa[0], dr.select(second, kappa[1], kappa[2]))
-    use_data = active & (u1 >= dev.mix)
+    v, k, use_data = choose_table(dev, kappa, vi, wv, u1, active)
     n = dev.n
     j = (k * dev.views + v) * (n + 1)            # the table's marginal CDF; row r's is j + 1 + r
     row, fy = _invert_device(dev, j, dr.maximum(u2.y, 1e-7), use_data)
     col, fx = _invert_device(dev, j + 1 + row, dr.maximum(u2.x, 1e-7), use_data)
     sq = dr.select(use_data, mi.Point2f((mi.Float(col) + fx) / n, (mi.Float(row) + fy) / n), u2)
-    # both warps are the concentric disk map p(sq) lifted: the uniform hemisphere's to
-    # (p √(2 − |p|²), 1 − |p|²), the cosine lobe's to (p, √(1 − |p|²)); one map serves both
+    return square_to_direction(sq, use_data)
+
+
+def choose_table(dev: Device, kappa, vi, wv, u1, active=True):
+    """(view UInt32, cluster UInt32, Bool: the lanes that sample a table) that uniform u1
+    (Float) picks for view vertices vi with weights wv and clusters kappa (3 each): the
+    cosine lobe for u1 < α (no table), else the vertex that (u1 − α) / (1 − α) picks by
+    weight, with its cluster."""
+    import drjit as dr
+    a = (u1 - dev.mix) / (1.0 - dev.mix)
+    first, second = a < wv[0], a < wv[0] + wv[1]
+    v = dr.select(first, vi[0], dr.select(second, vi[1], vi[2]))
+    k = dr.select(first, kappa[0], dr.select(second, kappa[1], kappa[2]))
+    return v, k, active & (u1 >= dev.mix)
+
+
+def square_to_direction(sq, table):
+    """Vector3f (texture frame) of unit-square points sq (Point2f): the uniform hemisphere's
+    concentric map where `table` (a table's cells are laid out by it), else the cosine
+    lobe's. Both are the concentric disk map p(sq) lifted: the uniform hemisphere's to
+    (p √(2 − |p|²), 1 − |p|²), the cosine lobe's to (p, √(1 − |p|²)); one map serves both."""
+    import drjit as dr
+    import mitsuba as mi
     p = mi.warp.square_to_uniform_disk_concentric(sq)
     r2 = dr.squared_norm(p)
-    s = dr.select(use_data, dr.safe_sqrt(2.0 - r2), 1.0)
-    return mi.Vector3f(p.x * s, p.y * s, dr.select(use_data, 1.0 - r2, dr.safe_sqrt(1.0 - r2)))
+    s = dr.select(table, dr.safe_sqrt(2.0 - r2), 1.0)
+    return mi.Vector3f(p.x * s, p.y * s, dr.select(table, 1.0 - r2, dr.safe_sqrt(1.0 - r2)))
 
 
 def pdf(dev: Device, kappa, vi, wv, wo, active=True):
