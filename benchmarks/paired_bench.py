@@ -18,7 +18,7 @@ apart. Reported per case: the median and range of the interpreters' ratios (the 
 goal: median ≤ 1.3, slowest ≤ 1.5), the medians of their btf and principled times, and the
 distinct kernels; and the same ratios of the renders' process CPU time (all threads), which
 leaves out the time a shared host takes from this machine's CPUs (wall-time ratios include
-it: the reason their slowest interpreters scatter).
+it, and scatter more over the interpreters: benchmarks/results/paired_cpu.md).
 
 Usage: python benchmarks/paired_bench.py [--spp 32] [--res 256] [--repeat 10] [--rounds 8] [--update-readme]
        python benchmarks/paired_bench.py --scene "preview sphere" --file 64² --repeat 3 --name paired_probe

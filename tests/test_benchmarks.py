@@ -77,9 +77,8 @@ print(json.dumps({{"ops": big["operation_count"], "hash": str(big["hash"])}}))
 def test_sampler_probe_alias_tables_sample_their_density(variant):
     """sampler_probe's alias tables: the effective probabilities of the stored (truncated)
     thresholds are those of the table within float precision, and the Dr.Jit pick over a fine
-    uniform grid of u lands in each entry with exactly its effective probability, the
-    remainders uniform within it."""
-    import drjit as dr
+    uniform grid of u lands in each entry with its effective probability (within a grid step
+    per entry that gives it mass), the remainders uniform within it."""
     import mitsuba as mi
     import numpy as np
     import sampler_probe as sp
