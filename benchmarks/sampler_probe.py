@@ -12,7 +12,7 @@ sample files, these variants of the same kernel:
 - ``data, no inversion`` (timing only, not a valid estimator): the data sampler with its
   table inversion replaced by the cosine warp, the density still the tables';
 - ``data, no density`` (timing only): the table inversion kept, the density the cosine lobe's;
-- ``alias``: Walker's alias method (Vose; pairing the smallest and the largest remaining
+- ``alias``: Walker's alias method (built by pairing the smallest and the largest remaining
   entry) for the marginal and every conditional, one 32-bit gather per level (the threshold's
   float bits with the alias index in its 6 low mantissa bits), the density read from the
   alias tables' effective probabilities, so that it is exact; O(1), but not monotone in u, so
