@@ -39,17 +39,17 @@ sampler_probe_rerun: the costs move by a few per cent between runs on this host)
 Usage: python benchmarks/sampler_probe.py [--materials leather,embossed] [--rounds 21] [--name sampler_probe]
 """
 import argparse
+import functools
 import gc
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import save, sample_btfz, table  # noqa: E402
-from sampling_bench import SPHERE, _exact_spp, _render  # noqa: E402
+from sampling_bench import SPHERE, _exact_spp, _render, _timed  # noqa: E402
 
 ALIAS_BITS = 6                 #: low mantissa bits of a packed alias entry that hold the alias index
 
@@ -164,19 +164,9 @@ def main():
         def make(k, sampler="independent"):
             s, importance.sample, importance.pdf, dev.pmf = fns[k]
             return load_scene(SPHERE, btf=btf, res=a.res, sampling=s, tiles=1, sampler=sampler)
-        cpu, wall = {k: [] for k in fns}, {k: [] for k in fns}
-        order = list(fns)
-        for r in range(a.rounds):
-            for k in (order if r % 2 == 0 else order[::-1]):
-                scene = make(k)
-                _render(scene, a.time_spp, 999)
-                t0, w0 = time.process_time(), time.perf_counter()
-                _render(scene, a.time_spp, 1000 + r)
-                cpu[k].append(time.process_time() - t0)
-                wall[k].append(time.perf_counter() - w0)
-                del scene
-                gc.collect()
-            print(f"{material}: timed round {r + 1} of {a.rounds}", file=sys.stderr, flush=True)
+        print(f"{material}: timing {len(fns)} variants, {a.rounds} rounds", file=sys.stderr, flush=True)
+        cpu = {}
+        wall = _timed({k: functools.partial(make, k) for k in fns}, a.time_spp, a.rounds, cpu)
         ratio = lambda t, k: [x / c for x, c in zip(t[k], t["cosine"])]
         scene = make("data")
         ref = sum(_render(scene, 64, 10_000 + i) for i in range(a.ref_spp // 64)) / (a.ref_spp // 64)

@@ -102,22 +102,27 @@ def _bracket(scene, spp: float) -> tuple[int, int]:
     return lo, sampler.sample_count()
 
 
-def _timed(makers: dict, spp: int, rounds: int = ROUNDS) -> dict:
+def _timed(makers: dict, spp: int, rounds: int = ROUNDS, cpu: dict | None = None) -> dict:
     """Seconds of `rounds` warm renders of the scene each of `makers` builds (lists, round by
     round), in rounds that alternate the order, so that drifting machine load hits the
-    renders of one round alike. Each round builds the scene, renders it once (traced; compiled
+    renders of one round alike. `cpu`: a dict that also gets each render's process CPU
+    seconds (all threads), per maker. Each round builds the scene, renders it once (traced; compiled
     in the first round, then found in the kernel cache), times a second render and releases
     the scene before the next is built: Mitsuba's BSDF call traces every BSDF alive in the
     process, so with both samplers' scenes alive each kernel would hold both BSDFs and
     dispatch between them, and neither would be the kernel a user's render runs."""
     times = {k: [] for k in makers}
+    if cpu is not None:
+        cpu.update({k: [] for k in makers})
     for r in range(rounds):
         for k in (list(makers) if r % 2 == 0 else list(makers)[::-1]):
             scene = makers[k]()
             _render(scene, spp, 999)
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             _render(scene, spp, 1000 + r)
             times[k].append(time.perf_counter() - t)
+            if cpu is not None:
+                cpu[k].append(time.process_time() - c)
             del scene
             gc.collect()
     return times

@@ -43,6 +43,10 @@ def test_sampling_bench_times_one_scene_at_a_time(monkeypatch):
     timed = [(name, seed) for name, _, seed in seen if seed != 999]
     assert timed == [("cosine", 1000), ("data", 1000), ("data", 1001), ("cosine", 1001),
                      ("cosine", 1002), ("data", 1002)]
+    cpu = {}
+    wall = sb._timed({"cosine": maker("cosine"), "data": maker("data")}, 4, rounds=2, cpu=cpu)
+    assert {k: len(v) for k, v in cpu.items()} == {k: len(v) for k, v in wall.items()} == {"cosine": 2, "data": 2}
+    assert all(t >= 0 for v in cpu.values() for t in v)
 
 
 def test_paired_bench_times_the_kernel_of_a_scene_alone(cloth_btfz, variant):
