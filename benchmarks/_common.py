@@ -129,6 +129,16 @@ def relink(text: str, prefix: str) -> str:
     return re.sub(LINK, lambda m: m.group(1) + prefix + m.group(2), text)
 
 
+def parse_args(ap):
+    """The arguments of argparse parser `ap`, parsed strictly: an unknown or misspelt option
+    is an error, not ignored (a benchmark runs for minutes to hours). ``--update-readme``,
+    which :func:`save` reads, is added where `ap` does not define it."""
+    if not any("--update-readme" in act.option_strings for act in ap._actions):
+        ap.add_argument("--update-readme", action="store_true",
+                        help="also write the results table into README.md (where README.md has its place)")
+    return ap.parse_args()
+
+
 def save(name: str, rows: list[dict], text: str):
     """Write results/NAME.{json,md}; with ``--update-readme`` on the command line, also
     the table into README.md between ``<!-- results:NAME -->`` and ``<!-- /results -->``.

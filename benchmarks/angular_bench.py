@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import save, table  # noqa: E402
+from _common import parse_args, save, table  # noqa: E402
 from parallax_bench import default_filter, material_data, pairs_in, rel, texel_centres  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75))
@@ -51,7 +51,7 @@ def main():
     ap.add_argument("--sampling", choices=("ubo2003", "ubo2014"), default="ubo2003",
                     help="measured directions of the raws (ubo2003: 81 x 81, ubo2014: 151 x 151)")
     ap.add_argument("--name", default="angular", help="results/NAME.{json,md} (default angular)")
-    a, _ = ap.parse_known_args()
+    a = parse_args(ap)
     from mi_btf.decode import decode_raw
     from mi_btf.env import set_variant
     from mi_btf.synth.render import render_pairs

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, save, table  # noqa: E402
+from _common import ROOT, parse_args, save, table  # noqa: E402
 from rate_bench import raw_of  # noqa: E402
 
 FILES = {"default": [], "-C 8": ["-C", "8"]}
@@ -77,7 +77,7 @@ def main():
     ap.add_argument("--spp", type=int, default=64, help="samples per texel of the raws")
     ap.add_argument("--keep", action="store_true",
                     help="keep the earlier results of the materials not run now (rows and sheet rows)")
-    a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
+    a = parse_args(ap)
     from mi_btf.cli import main as cli
     from mi_btf.packed import read_packed
     from mi_btf.raw import open_raw

@@ -12,7 +12,7 @@ import numpy as np
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import run_measured, sample_raw, save, table  # noqa: E402
+from _common import parse_args, run_measured, sample_raw, save, table  # noqa: E402
 
 CONFIGS = [
     ("seed: subsets of 3, full SVD, x10 quantization", dict(subset_size=3, method="exact", quant="seed")),
@@ -50,7 +50,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--material", default="cloth")
     ap.add_argument("--res", type=int, default=64)
-    a, _ = ap.parse_known_args()
+    a = parse_args(ap)
     raw = sample_raw(a.material, a.res)
     raw_bytes = sum(p.stat().st_size for p in raw.iterdir())
     rows = []

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import save, table  # noqa: E402
+from _common import parse_args, save, table  # noqa: E402
 from rate_bench import db, raw_of  # noqa: E402
 from weighting_bench import RES, SPP, SCENES, renders  # noqa: E402
 
@@ -88,7 +88,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--materials", default="embossed,leather")
     ap.add_argument("--spp", type=int, default=64, help="samples per texel of the raws")
-    a, _ = ap.parse_known_args()
+    a = parse_args(ap)
     from compress import compress_file
     from mi_btf.env import set_variant
     from mi_btf.raw import open_raw, write_raw

@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, save, table  # noqa: E402
+from _common import ROOT, parse_args, run_measured, save, table  # noqa: E402
 
 CHILD = r'''
 import collections, json, resource, signal, sys, time
@@ -134,7 +134,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", type=int, default=10_000, help="cases per reader (default 10000)")
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
-    a = ap.parse_args()
+    a = parse_args(ap)
     rows = []
     for reader in ("packed", "packed2", "packed2w", "dfmf", "zip"):
         r = run_measured(CHILD.format(reader=reader, cases=a.cases))

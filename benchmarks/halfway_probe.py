@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import save, table  # noqa: E402
+from _common import parse_args, save, table  # noqa: E402
 from parallax_bench import material_data, pairs_in, rel, texel_centres  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75))
@@ -61,7 +61,7 @@ def main():
     ap.add_argument("--materials", default="embossed,cloth")
     ap.add_argument("--pairs", type=int, default=10, help="random (view, light) pairs per θ_view band")
     ap.add_argument("--mix", default="0,0.5,1", help="warp shares μ (0: the format's blend)")
-    a = ap.parse_args()
+    a = parse_args(ap)
     from mi_btf.decode import raw_fetch
     from mi_btf.env import set_variant
     from mi_btf.synth.render import render_pairs

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import CACHE, ROOT, save, table  # noqa: E402
+from _common import CACHE, ROOT, parse_args, save, table  # noqa: E402
 
 
 def value_blend(raw, vt, lt, uv, view, light):
@@ -48,7 +48,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--res", type=int, default=32, help="cloth texels per side")
     ap.add_argument("--spp", type=int, default=64, help="samples per texel of the cloth and its ground truth")
-    a = ap.parse_args()
+    a = parse_args(ap)
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

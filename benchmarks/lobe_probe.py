@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import save, table  # noqa: E402
+from _common import parse_args, save, table  # noqa: E402
 from parallax_bench import default_filter, material_data, pairs_in, rel, texel_centres  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75))
@@ -171,7 +171,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--materials", default="embossed,leather")
     ap.add_argument("--pairs", type=int, default=60, help="random (view, light) pairs per θ_view band")
-    a = ap.parse_args()
+    a = parse_args(ap)
     from mi_btf.decode import decode_raw, parallax_uv, texel_taps
     from mi_btf.env import set_variant
     from mi_btf.interp import lookup

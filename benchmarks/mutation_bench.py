@@ -45,7 +45,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, save, table  # noqa: E402
+from _common import ROOT, parse_args, save, table  # noqa: E402
 
 def _glob(folder: str) -> list[str]:
     return [str(p.relative_to(ROOT)) for p in sorted((ROOT / folder).glob("*.py")) if p.name != "__init__.py"]
@@ -274,7 +274,7 @@ def main():
                       help="one table of every module's latest seeded sample in benchmarks/results/ "
                            "(mutation_MODULE_seedN.json) -> mutation_summary.{json,md}")
     ap.add_argument("--tag", default="", help="suffix of the results' name (e.g. seed4)")
-    args = ap.parse_args()
+    args = parse_args(ap)
     if args.summary:
         return summary()
     equivalent = json.loads(EQUIVALENT.read_text()) if EQUIVALENT.is_file() else []

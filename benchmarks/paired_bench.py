@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import run_measured, sample_btfz, save, table  # noqa: E402
+from _common import parse_args, run_measured, sample_btfz, save, table  # noqa: E402
 from render_bench import SCENES, case_arguments, chosen_cases, kernel_columns, tiled_btfz  # noqa: E402
 
 CODE = """
@@ -88,7 +88,7 @@ def main():
     case_arguments(ap, "paired")
     ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case")
     ap.add_argument("--rounds", type=int, default=8, help="paired renders per interpreter")
-    a = ap.parse_args()
+    a = parse_args(ap)
     b64 = sample_btfz("cloth", 64)
     files = {"64²": tiled_btfz(b64, 1), "256² (tiled)": tiled_btfz(b64, 4)}
     cases = chosen_cases(a, files)

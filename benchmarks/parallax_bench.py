@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, save, table  # noqa: E402
+from _common import ROOT, parse_args, save, table  # noqa: E402
 from rate_bench import raw_of  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75), (75, 85))
@@ -128,7 +128,7 @@ def main():
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--pairs", type=int, default=60, help="random (view, light) pairs per θ_view band")
     ap.add_argument("--crops-only", action="store_true", help="only the crops in renders/ (no table)")
-    a, _ = ap.parse_known_args()
+    a = parse_args(ap)
     from mi_btf.decode import decode_raw
     from mi_btf.env import set_variant
     from mi_btf.synth.render import render_pairs

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import CACHE, save, table  # noqa: E402
+from _common import CACHE, parse_args, save, table  # noqa: E402
 
 BANDS = ((0, 45), (45, 60), (60, 75))
 
@@ -92,7 +92,7 @@ def main():
     ap.add_argument("--res", type=int, default=32)
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--pairs", type=int, default=120, help="random (view, light) pairs per θ_view band")
-    a, _ = ap.parse_known_args()
+    a = parse_args(ap)
     from mi_btf.decode import decode_raw
     from mi_btf.env import set_variant
     from mi_btf.interp import triangulate

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import CACHE, RESULTS, ROOT, save, table  # noqa: E402
+from _common import CACHE, RESULTS, ROOT, parse_args, save, table  # noqa: E402
 
 SEED = dict(subset_size=3, components=8, method="exact", quant="seed", version=1)
 SCALES = (0.25, 0.5, 1.0, 2.0)
@@ -74,7 +74,7 @@ def main():
     ap.add_argument("--deflate", choices=("best", "fast"), default="best", help="the version-2 files' stream coder (best: zopfli, fast: zlib)")
     ap.add_argument("--merge", action="store_true",
                     help="keep the rows and curves of the other materials from the last run at this size")
-    a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
+    a = parse_args(ap)
     from compress import compress_file
     from mi_btf.packed import read_packed
     from mi_btf.raw import open_raw

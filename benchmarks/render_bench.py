@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, sample_btfz, sample_raw, save, table  # noqa: E402
+from _common import ROOT, parse_args, run_measured, sample_btfz, sample_raw, save, table  # noqa: E402
 
 CODE = """
 import json, statistics, time
@@ -120,7 +120,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     case_arguments(ap, "render")
     ap.add_argument("--repeat", type=int, default=10, help="fresh interpreters per case and BSDF, interleaved")
-    a = ap.parse_args()
+    a = parse_args(ap)
     b64 = sample_btfz("cloth", 64)
     files = {"64²": (tiled_btfz(b64, 1), tiled_btfz(b64, 1, parallax=False)),
              "256² (tiled)": (tiled_btfz(b64, 4), tiled_btfz(b64, 4, parallax=False))}

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import save, sample_btfz, table  # noqa: E402
+from _common import parse_args, sample_btfz, save, table  # noqa: E402
 from sampling_bench import SPHERE, _exact_spp, _render, _timed  # noqa: E402
 
 ALIAS_BITS = 6                 #: low mantissa bits of a packed alias entry that hold the alias index
@@ -135,7 +135,7 @@ def main():
     ap.add_argument("--seeds", type=int, default=8)
     ap.add_argument("--material-res", type=int, default=32, help="texels per side of the sample files")
     ap.add_argument("--name", default="sampler_probe", help="results/NAME.{json,md} (a rerun should name its own)")
-    a = ap.parse_args()
+    a = parse_args(ap)
     import drjit as dr
     import mitsuba as mi
 

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, sample_btfz, save, table  # noqa: E402
+from _common import ROOT, parse_args, sample_btfz, save, table  # noqa: E402
 
 SPHERE, STUDIO = ROOT / "scenes" / "preview_sphere.xml", ROOT / "scenes" / "studio.xml"
 ROUNDS = 15       #: warm timings per sampler for the equal-time spp
@@ -144,7 +144,7 @@ def main():
     ap.add_argument("--name", default="sampling",
                     help="results/NAME.{json,md} (default sampling; a partial run should name its own)")
     ap.add_argument("--update-readme", action="store_true", help="also write the table into README.md")
-    a = ap.parse_args()
+    a = parse_args(ap)
     from mi_btf.imageio import srgb, write_png
     from mi_btf.render import load_scene
 

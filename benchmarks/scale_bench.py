@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, run_measured, save, table  # noqa: E402
+from _common import ROOT, parse_args, run_measured, save, table  # noqa: E402
 
 RANK, NOISE, C_ALL = 8, 0.01, 32
 
@@ -248,7 +248,7 @@ def main():
     ap.add_argument("--dir", default=str(ROOT / "out"), help="where the temporary files go (~50 GB)")
     ap.add_argument("--update-readme", action="store_true", help="also write the tables into README.md")
     ap.add_argument("--report-only", action="store_true", help="run nothing; write the tables from the last results")
-    a = ap.parse_args()
+    a = parse_args(ap)
     cases = [] if a.report_only else a.cases.split(",")
     Path(a.dir).mkdir(parents=True, exist_ok=True)
     results = {"stores": [], "workers": [], "dfmf": []}

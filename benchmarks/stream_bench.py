@@ -13,8 +13,9 @@ streaming GET) and over one with them (aiohttp static files), and the seed's sch
 PNG per component, fetched one after another). Reported: material bytes at the first
 preview, seconds to the first preview and to full quality from navigation (page and
 scripts included), and the bytes of the page itself.
-Usage: python benchmarks/stream_bench.py
+Usage: python benchmarks/stream_bench.py [--update-readme]
 """
+import argparse
 import asyncio
 import io
 import json
@@ -27,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from _common import ROOT, sample_raw, save, table  # noqa: E402
+from _common import ROOT, parse_args, sample_raw, save, table  # noqa: E402
 
 REPEAT = 5
 
@@ -290,6 +291,7 @@ SEED_BYTES = 1411954          #: the seed configuration's file size at 64² (the
 
 
 def main():
+    parse_args(argparse.ArgumentParser(description=__doc__.splitlines()[0]))     # --help, --update-readme
     from compress import compress_file
     from mi_btf.server import make_app
     btf = sample_raw("cloth", 64).with_name("cloth64_seedsize.btfz")

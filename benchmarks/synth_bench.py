@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import run_measured, save, table  # noqa: E402
+from _common import parse_args, run_measured, save, table  # noqa: E402
 
 CODE = """
 import json, os, tempfile, time
@@ -27,7 +27,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--material", default="cloth")
     ap.add_argument("--res", type=int, nargs="+", default=[32, 64, 128])
-    a, _ = ap.parse_known_args()
+    a = parse_args(ap)
     rows = []
     for res in a.res:
         r = run_measured(CODE.format(material=a.material, res=res))

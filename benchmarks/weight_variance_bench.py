@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from _common import sample_btfz, save, table  # noqa: E402
+from _common import parse_args, sample_btfz, save, table  # noqa: E402
 from conftest import local_si  # noqa: E402
 
 THETAS = (0, 30, 60, 75)
@@ -49,7 +49,7 @@ def main():
     ap.add_argument("--material-res", type=int, default=32, help="texels per side of the sample files")
     ap.add_argument("--phi", default="0,45", help="view azimuths φ_v in degrees (the texel clusters are "
                     "fitted on views at φ = 0, mi_btf.importance.feature_views)")
-    a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
+    a = parse_args(ap)
     import mitsuba as mi
     from mi_btf.env import set_variant
     set_variant()

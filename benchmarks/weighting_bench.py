@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, save, table  # noqa: E402
+from _common import ROOT, parse_args, save, table  # noqa: E402
 from rate_bench import raw_of  # noqa: E402
 
 SCENES = {"card": ("sample_card.xml", {"tiles": 5, "max_depth": 2}), "sphere": ("preview_sphere.xml", {})}
@@ -38,7 +38,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--materials", default="cloth,stone,embossed,leather")
     ap.add_argument("--spp", type=int, default=64, help="samples per texel of the raws")
-    a, _ = ap.parse_known_args()             # --update-readme: benchmarks/_common.save
+    a = parse_args(ap)
     from compress import compress_file
     from mi_btf.env import set_variant
     from mi_btf.imageio import metrics

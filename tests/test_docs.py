@@ -148,3 +148,64 @@ def test_benchmark_results_link_from_their_own_folder(tmp_path, monkeypatch):
     for doc in (tmp_path / "README.md", tmp_path / "benchmarks" / "results" / "t.md"):
         (target,) = _relative_links(doc)
         assert (doc.parent / target).resolve() == (tmp_path / "renders" / "x.png").resolve()
+
+
+#: run a benchmark script as ``python benchmarks/X.py ARGS`` would, up to its argument parsing:
+#: parse_args parses as usual, then the run stops with exit status 0 and a marker line
+PARSE_ONLY = """
+import argparse, runpy, sys
+parse = argparse.ArgumentParser.parse_args
+def parse_and_stop(self, *a, **k):
+    parse(self, *a, **k)
+    print("ARGUMENTS ACCEPTED")
+    raise SystemExit(0)
+argparse.ArgumentParser.parse_args = parse_and_stop
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+def benchmark_commands() -> list[list[str]]:
+    """The benchmark commands the docs give to run as written: every
+    ``.venv/bin/python benchmarks/X.py …`` of README.md and docs/*.md, and every concrete
+    ``python benchmarks/X.py …`` line (no ``[optional]`` parts) of a benchmark's docstring;
+    each as [script, arguments...]."""
+    import shlex
+    found = set()
+    for doc in (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))):
+        for m in re.finditer(r"\.venv/bin/python (benchmarks/\w+\.py[^`|)\n]*)", doc.read_text()):
+            found.add(m.group(1).split("#")[0].strip())
+    for script in sorted((ROOT / "benchmarks").glob("*.py")):
+        for m in re.finditer(r"^\s*(?:Usage: )?python (benchmarks/\w+\.py.*)$", script.read_text(), re.M):
+            if "[" not in m.group(1):
+                found.add(m.group(1).strip())
+    return [shlex.split(c) for c in sorted(found)]
+
+
+@pytest.mark.parametrize("command", benchmark_commands(), ids=" ".join)
+def test_every_benchmark_command_of_the_docs_is_accepted_as_written(command):
+    """Each benchmark command the docs print (from the repository root) names a script that
+    exists and options that script accepts: its argument parser takes the arguments as
+    written (the run stops there; the benchmarks themselves take minutes to hours)."""
+    assert (ROOT / command[0]).is_file(), command[0]
+    out = subprocess.run([sys.executable, "-c", PARSE_ONLY, *command], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and "ARGUMENTS ACCEPTED" in out.stdout, (command, out.stderr[-2000:])
+
+
+def test_the_docs_benchmark_commands_are_found():
+    """The extraction above sees the docs' commands, so that the test above cannot pass on none."""
+    commands = benchmark_commands()
+    assert len(commands) >= 15
+    assert {c[0] for c in commands} >= {"benchmarks/paired_bench.py", "benchmarks/sampling_bench.py",
+                                       "benchmarks/angular_bench.py"}
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (ROOT / "benchmarks").glob("*.py") if p.name != "_common.py"))
+def test_every_benchmark_refuses_an_unknown_option_before_it_runs(script):
+    """A misspelt option stops a benchmark at once with argparse's error naming it (exit
+    status 2), before any work: none ignores what it does not know and runs for an hour."""
+    out = subprocess.run([sys.executable, "-c", PARSE_ONLY, f"benchmarks/{script}", "--no-such-option"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 2 and "ARGUMENTS ACCEPTED" not in out.stdout, out.stderr[-2000:]
+    assert "unrecognized arguments: --no-such-option" in out.stderr
