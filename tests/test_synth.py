@@ -213,6 +213,85 @@ def test_periodic_trace_equals_a_trace_through_a_large_patch(variant, name):
     assert np.abs(dp[near]).max() < 2e-5
 
 
+def _rectified_rays(v, h, w, spp):
+    """The origins (Point3f, at TOP in the central tile) and direction (Vector3f) of
+    `_primary`'s rays for view v (the module docstring's rays, float32)."""
+    import mitsuba as mi
+    y, x = np.divmod(R.morton_order(h, w), w)
+    jit = R._stratified(h * w, spp, np.random.default_rng(0))
+    px, py = ((x[:, None] + jit[..., 0]) / w).ravel(), ((y[:, None] + jit[..., 1]) / h).ravel()
+    wv = mi.Vector3f(*(float(c) for c in v))
+    t = R.TOP / wv.z
+    return R._wrap(mi.Point3f(mi.Float(px) + wv.x * t, mi.Float(py) + wv.y * t, R.TOP)), wv
+
+
+def _direction(theta, phi):
+    t = np.radians(theta)
+    return np.array([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)])
+
+
+@pytest.mark.parametrize("name", ["cloth", "stone", "embossed"])
+def test_grazing_primary_and_shadow_rays_see_the_endless_surface(variant, name):
+    """Views and lights beyond the measured rings (views 80–88°, lights 85–89°, where a ray
+    crosses up to 13 tiles of the layer under TOP), against a plain trace through a 17 × 17
+    patch of the tile (wide enough for every ray below the samples' highest point):
+    `_primary` on the 3 × 3 patch hits every ray, at the same point modulo the tile (the
+    primary rays used to stop at the 3 × 3 patch's border: 23 % missed at 82°, all from 86°),
+    and the periodic shadow test agrees with a plain shadow ray through the large patch,
+    including where only a tile beyond the 3 × 3 patch casts the shadow."""
+    import mitsuba as mi
+
+    h = w = 24
+    spp = 4
+    scene = R.build_scene(name, 32).scene
+    big = mi.load_dict({"type": "scene", "tile": R.microgeometry_mesh(name, 32, copies=8)})
+    for tv, phv in ((80, 0.3), (84, 1.9), (86, 2.6), (88, 4.2)):
+        v = _direction(tv, phv)
+        org, wv = _rectified_rays(v, h, w, spp)
+        ref = big.ray_intersect(mi.Ray3f(org, -wv))
+        rp, rhit = _wrapped_hits(ref, ref.is_valid())
+        p, ok = _wrapped_hits(*R._primary(scene, v, h, w, spp, np.random.default_rng(0)))
+        assert ok.all() and rhit.mean() > 0.9999, (tv, int((~ok).sum()), float(rhit.mean()))
+        dp = rp - p
+        dp[:, :2] -= np.round(dp[:, :2])
+        assert (np.abs(dp).max(1) < 2e-5)[rhit].mean() > 0.9999, tv         # edge slips aside
+    # shadow rays towards grazing lights from the points a 45° view sees (low ones too)
+    org, wv = _rectified_rays(_direction(45, 1.0), h, w, spp)
+    ref = big.ray_intersect(mi.Ray3f(org, -wv))
+    rp, rhit = _wrapped_hits(ref, ref.is_valid())
+    n = np.asarray(ref.n.numpy()).reshape(3, -1).T
+    start = rp + n * R.EPS
+    start[:, :2] -= np.floor(start[:, :2])
+    o = mi.Point3f(*(mi.Float(start[:, k]) for k in range(3)))
+    shadowed = beyond = 0
+    for tl, phl in ((85, 4.0), (88.5, 1.0), (89, 1.0), (89, 3.0)):
+        ld = _direction(tl, phl)
+        lit = rhit & (n @ ld > 0)
+        dl = mi.Vector3f(*(float(c) for c in ld))
+        got = np.asarray(R._occluded_periodic(scene, o, dl, mi.Bool(lit), R.crossings(ld)).numpy())
+        ray = mi.Ray3f(mi.Ray3f(o, dl), (R.TOP - o.z) / dl.z)
+        want = np.asarray(big.ray_test(ray, mi.Bool(lit)).numpy()) & lit
+        assert (got == want)[lit].mean() > 0.9999, (tl, int((got != want)[lit].sum()))
+        assert not got[~lit].any()
+        shadowed += int(want.sum())
+        beyond += int((want & ~np.asarray(scene.ray_test(ray, mi.Bool(lit)).numpy())).sum())   # before: lit
+    assert shadowed > 1000, shadowed                              # the comparison saw shadows
+    if name == "stone":            # the tallest sample (0.13 tile widths): some cast from beyond 3 × 3
+        assert beyond > 0, beyond
+
+
+def test_lambert_is_analytic_at_grazing_views(variant, ubo):
+    """The flat Lambertian plane seen from beyond the measured rings (80–89.9°): every
+    texel equals its value seen head-on (a Lambertian's radiance does not depend on the
+    view), where the rays that left the 3 × 3 patch used to give 0 from 86° on."""
+    ss = R.build_scene("lambert")
+    head_on = R.render_view(ss, ubo[0], ubo[::9], res=8, spp=4)
+    for tv in (80, 85, 88, 89.9):
+        t = np.radians(tv)
+        img = R.render_view(ss, np.array([np.sin(t) * 0.6, np.sin(t) * 0.8, np.cos(t)]), ubo[::9], res=8, spp=4)
+        np.testing.assert_allclose(img, head_on, rtol=1e-5, atol=1e-7)
+
+
 def test_primary_rays_that_slip_through_an_edge_are_retried(variant, ubo):
     """About one rectified ray in a million passes between two triangles of the watertight
     mesh; `_primary` retries those a hair's breadth aside. Every ray then hits, each hit lies

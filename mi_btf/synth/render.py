@@ -13,7 +13,9 @@ the radiance under a directional light of unit irradiance at normal incidence
 interreflection: d_s is sampled from the BSDF at p with weight w_s = f cos / pdf
 and q_s is the next hit. Rays that leave the 3 × 3 tile patch are wrapped back
 into the central tile (the tile is periodic), so grazing rays see an endless
-surface. All lights of a view share one batch of primary rays; lanes are
+surface: the primary rays, the shadow rays and the bounce rays alike, each for as many
+tile crossings as its direction needs to cross the layer of height TOP (:func:`crossings`;
+a primary ray at θ_v = 88° crosses 6 tiles before it reaches z = 0). All lights of a view share one batch of primary rays; lanes are
 light-major over Morton-ordered texels, so each light's shadow rays are coherent.
 """
 from __future__ import annotations
@@ -31,6 +33,8 @@ TOP = MAX_HEIGHT + 0.01          #: height where primary rays start and shadow r
 EPS = 2e-5                       #: offset of secondary ray origins along the geometric normal
 MAX_LANES = 1 << 22              #: lanes per light batch (bounds memory at large resolutions)
 WRAP_STEPS = 6                   #: tile wraps for a grazing bounce ray before it counts as escaped
+MAX_CROSSINGS = 1024             #: tile crossings at most for a primary or shadow ray (θ ≤ 89.98°
+                                 #: crosses the whole layer; beyond, a ray's last crossings are cut)
 
 
 @dataclass
@@ -108,30 +112,67 @@ def _rgb(x) -> np.ndarray:
     return np.asarray(x.numpy(), np.float32).reshape(3, -1).T
 
 
-def _trace_periodic(scene, o, d, active):
+def crossings(d) -> int:
+    """Tile crossings that rays of directions d (..., 3) need to cross the layer
+    0 ≤ z ≤ TOP of the periodic surface: each step of :func:`_trace_periodic` moves a ray
+    0.999 tile widths along its larger horizontal axis, so a direction of slope
+    s = max(|d_x|, |d_y|) / |d_z| crosses the layer in ⌈TOP · s / 0.999⌉ steps; one more for
+    the origins that the edge nudges move (2 up to θ = 78° at any azimuth, 13 at 89°; at most
+    :data:`MAX_CROSSINGS`)."""
+    d = np.asarray(d, np.float64).reshape(-1, 3)
+    slope = np.max(np.abs(d[:, :2]), axis=1) / np.maximum(np.abs(d[:, 2]), 1e-12)
+    return int(min(MAX_CROSSINGS, max(1.0, np.ceil(TOP * slope.max() / 0.999)) + 1))
+
+
+def _segments(o, d):
+    """(wrapped origin, segment length, whether it ends at TOP) of the next step of a ray
+    (o, d) across the periodic surface: to the top of the layer or 0.999 tile widths along its
+    larger horizontal axis, whichever is nearer, so that a ray starting in the central tile
+    stays within the 3 × 3 patch."""
+    import drjit as dr
+    o = _wrap(o)
+    lat = dr.maximum(dr.maximum(dr.abs(d.x), dr.abs(d.y)), 1e-6)
+    t_side = 0.999 / lat
+    t_top = dr.select(d.z > 0, (TOP - o.z) / dr.maximum(d.z, 1e-6), dr.inf)
+    return o, dr.minimum(t_side, t_top), (d.z > 0) & (t_top <= t_side)
+
+
+def _occluded_periodic(scene, o, d, active, steps: int):
+    """Whether the shadow ray (o, d), d.z > 0, meets the periodic surface before it
+    leaves the layer through z = TOP, wrapping as :func:`_trace_periodic` does for at most
+    `steps` tile crossings (:func:`crossings`). Returns Bool."""
+    import drjit as dr
+    import mitsuba as mi
+    occluded = mi.Bool(False)
+    for _ in range(steps):
+        if not dr.any(active):
+            break
+        o, tmax, top = _segments(o, d)
+        occluded |= active & scene.ray_test(mi.Ray3f(mi.Ray3f(o, d), tmax), active)   # masked lanes may say True
+        active = active & ~occluded & ~top
+        o = o + d * tmax
+        dr.eval(occluded, active, o)
+    return occluded
+
+
+def _trace_periodic(scene, o, d, active, steps: int = WRAP_STEPS):
     """First hit of the ray (o, d) on the periodic surface, wrapping into the central
-    tile whenever the ray would leave the 3 × 3 patch. Returns (si, hit)."""
+    tile whenever the ray would leave the 3 × 3 patch, for at most `steps` tile
+    crossings. Returns (si, hit)."""
     import drjit as dr
     import mitsuba as mi
 
-    lat = dr.maximum(dr.maximum(dr.abs(d.x), dr.abs(d.y)), 1e-6)
-    up = d.z > 0
     hit = mi.Bool(False)
     si = dr.zeros(mi.SurfaceInteraction3f, dr.width(o))
-    for _ in range(WRAP_STEPS):
+    for _ in range(steps):
         if not dr.any(active & ~hit):
             break
-        o = _wrap(o)
-        t_side = 0.999 / lat
-        t_top = dr.select(up, (TOP - o.z) / dr.maximum(d.z, 1e-6), dr.inf)
-        tmax = dr.minimum(t_side, t_top)
-        ray = mi.Ray3f(mi.Ray3f(o, d), tmax)          # (o, d, x) would set the time, not maxt
-        s = scene.ray_intersect(ray, active & ~hit)
+        o, tmax, top = _segments(o, d)
+        s = scene.ray_intersect(mi.Ray3f(mi.Ray3f(o, d), tmax), active & ~hit)   # (o, d, x) would set the time
         new = active & ~hit & s.is_valid()
         si = dr.select(new, s, si)
         hit = hit | new
-        # continue from the side exit unless the ray left through the top
-        active = active & ~(up & (t_top <= t_side))
+        active = active & ~top                # continue from the side exit unless it left through the top
         o = o + d * tmax
         dr.eval(si, hit, o, active)
     return si, hit
@@ -169,16 +210,17 @@ def _primary(scene, view_dir, h: int, w: int, spp: int, rng):
     t = TOP / wv.z
     o = _wrap(mi.Point3f(mi.Float(px) + wv.x * t, mi.Float(py) + wv.y * t, TOP))
     d = -wv
-    si = scene.ray_intersect(mi.Ray3f(o, d))
+    steps = crossings(view_dir)                # a grazing ray crosses tiles before it reaches z = 0
+    si, hit = _trace_periodic(scene, o, d, mi.Bool(True), steps)
     for k in range(3):                        # about 1e-5 of rays slip through shared edges
-        miss = ~si.is_valid()
+        miss = ~hit
         if not dr.any(miss):
             break
         nudge = 1e-5 * (k + 1)
-        s2 = scene.ray_intersect(mi.Ray3f(o + mi.Vector3f(nudge, 0.7 * nudge, 0), d), miss)
-        si = dr.select(miss, s2, si)
-    dr.eval(si)
-    return si, si.is_valid()
+        s2, h2 = _trace_periodic(scene, o + mi.Vector3f(nudge, 0.7 * nudge, 0), d, miss, steps)
+        si, hit = dr.select(miss, s2, si), hit | h2
+    dr.eval(si, hit)
+    return si, hit
 
 
 def _direct_all_lights(scene, si, valid, lights, weight=None):
@@ -206,8 +248,7 @@ def _direct_all_lights(scene, si, valid, lights, weight=None):
                          dr.gather(mi.Float, mi.Float(lights[a:b, 2]), li))
         ok &= dr.dot(s.n, ld) > 0                 # geometric normal must face the light
         o = _wrap(s.p) + s.n * EPS
-        tmax = (TOP - o.z) / ld.z
-        ok &= ~scene.ray_test(mi.Ray3f(mi.Ray3f(o, ld), tmax), ok)
+        ok &= ~_occluded_periodic(scene, o, ld, ok, crossings(lights[a:b]))
         bsdf = s.bsdf()
         val = bsdf.eval(ctx, s, s.to_local(ld), ok)
         if weight is not None:
