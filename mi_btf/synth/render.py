@@ -13,10 +13,11 @@ the radiance under a directional light of unit irradiance at normal incidence
 interreflection: d_s is sampled from the BSDF at p with weight w_s = f cos / pdf
 and q_s is the next hit. Rays that leave the 3 × 3 tile patch are wrapped back
 into the central tile (the tile is periodic), so grazing rays see an endless
-surface: the primary rays, the shadow rays and the bounce rays alike, each for as many
-tile crossings as its direction needs to cross the layer of height TOP (:func:`crossings`;
-a primary ray at θ_v = 88° crosses 6 tiles before it reaches z = 0). All lights of a view share one batch of primary rays; lanes are
-light-major over Morton-ordered texels, so each light's shadow rays are coherent.
+surface: the primary rays, the shadow rays and the bounce rays alike, the first two for
+as many tile crossings as their direction needs to cross the layer under TOP
+(:func:`crossings`; a primary ray at θ_v = 88° crosses 6 tiles before it reaches z = 0).
+All lights of a view share one batch of primary rays; lanes are light-major over
+Morton-ordered texels, so each light's shadow rays are coherent.
 """
 from __future__ import annotations
 
