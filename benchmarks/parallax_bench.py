@@ -14,8 +14,11 @@ map with the bicubic filter (Catmull-Rom: sharper between texels). The "BSDF def
 repeat the map's bilinear or bicubic figures, whichever the BSDF's ``filter="auto"`` reads for
 that map (``mi_btf.decode.choose_filter``: bicubic where it varies, docs/format.md §3.5).
 Reported: relative RMSE in % per texel and of the tile mean (RMS error / RMS ground truth);
-"all" pools the bands up to 75° with equal pairs each. The ground truth's own noise is in
-every figure (the raw and the ground truth are both rendered at --spp).
+"all ≤ 75°" pools the bands up to 75° with equal pairs each, "all > 60°" the bands from 60°
+on (issue #11's grazing-view goal), the one beyond the last ring included, "all ≤ 85°" every
+band. The ground truth's own noise is in every figure (the raw and the ground truth are both
+rendered at --spp); its rays cross the periodic surface at any θ
+(mi_btf.synth.render.crossings).
 
 Results: benchmarks/results/parallax.{json,md} (and README.md with --update-readme); crops
 at θ_view 70° (ground truth | no height | height map | height map, bicubic) in
@@ -143,8 +146,12 @@ def main():
         texels = a.res * a.res
         uv = texel_centres(a.res)
         rng = np.random.default_rng(5)
-        pooled = {k: [] for k in VARIANTS}
+        pooled = {k: [] for k in VARIANTS}             # the bands up to 75° (the measured rings)
         pooled_ref = []
+        grazing = {k: [] for k in VARIANTS}            # the bands from 60° on, beyond the last ring too
+        grazing_ref = []
+        every = {k: [] for k in VARIANTS}              # every band, 0-85°
+        every_ref = []
         for lo, hi in BANDS:
             view, light = pairs_in(rng, lo, hi, a.pairs)
             gt = render_pairs(m, view, light, res=a.res, spp=a.spp, seed=3).astype(np.float64).reshape(a.pairs, -1, 3)
@@ -160,19 +167,28 @@ def main():
                 row[f"{k}_texel"], row[f"{k}_mean"] = rel(e, gt)
                 if hi <= 75:
                     pooled[k].append(e)
+                if lo >= 60:
+                    grazing[k].append(e)
+                every[k].append(e)
             if hi <= 75:
                 pooled_ref.append(gt)
+            if lo >= 60:
+                grazing_ref.append(gt)
+            every_ref.append(gt)
             rows.append(row)
             print(f"  {m} θ_view {lo}–{hi}°: " + ", ".join(f"{k} {row[k + '_texel']:.1f}/{row[k + '_mean']:.2f}"
                                                         for k in VARIANTS), file=sys.stderr, flush=True)
-        row = {"material": m, "band": "all ≤ 75°", "pairs": a.pairs * 3, "height": float(hmap.mean()),
-               "spread": float(hmap.std())}
-        ref = np.concatenate(pooled_ref)
-        for k in VARIANTS:
-            row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(pooled[k]), ref)
-        rows.append(row)
+        pools = (("all ≤ 75°", pooled, pooled_ref), ("all > 60°", grazing, grazing_ref),
+                 (f"all ≤ {BANDS[-1][1]}°", every, every_ref))
+        for band, errs, refs in pools:
+            row = {"material": m, "band": band, "pairs": a.pairs * len(refs), "height": float(hmap.mean()),
+                   "spread": float(hmap.std())}
+            ref = np.concatenate(refs)
+            for k in VARIANTS:
+                row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(errs[k]), ref)
+            rows.append(row)
         default = default_filter(hmap)
-        for r in rows[-len(BANDS) - 1:]:
+        for r in rows[-len(BANDS) - len(pools):]:
             r["default_filter"] = default
             for part in ("texel", "mean"):
                 r[f"default_{part}"] = r[f"height_{part}" if default == "bilinear" else f"height_{default}_{part}"]
@@ -195,8 +211,9 @@ def main():
             "before) and the height map it stores now "
             "(docs/format.md §3.9), bilinear, nearest texels and the bicubic (Catmull-Rom) filter; "
             "\"BSDF default\": the filter the BSDF's `filter=\"auto\"` reads this map with (bicubic where the map "
-            "varies, docs/format.md §3.5) and its figures; \"all\" pools the bands "
-            "up to 75°:\n\n" + table(rows, cols)
+            "varies, docs/format.md §3.5) and its figures; \"all ≤ 75°\" pools the bands "
+            "up to 75° (the measured rings), \"all > 60°\" those from 60° on (beyond the last ring too), "
+            f"\"all ≤ {BANDS[-1][1]}°\" every band:\n\n" + table(rows, cols)
             + f"\n\nCrops at θ_view 70° (ground truth | no height | height map | height map, bicubic): {links}\n")
     save("parallax", rows, text)
 
