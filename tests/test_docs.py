@@ -209,3 +209,34 @@ def test_every_benchmark_refuses_an_unknown_option_before_it_runs(script):
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 2 and "ARGUMENTS ACCEPTED" not in out.stdout, out.stderr[-2000:]
     assert "unrecognized arguments: --no-such-option" in out.stderr
+
+
+def cli_commands() -> list[list[str]]:
+    """The ``./run.sh mi-btf …`` commands of README.md and docs/*.md (code blocks and inline
+    code), comments cut, each as its argument list (``$PWD`` as the repository root)."""
+    import shlex
+    found = set()
+    for doc in (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))):
+        for m in re.finditer(r"\./run\.sh mi-btf ([^`|\n]*)", doc.read_text()):
+            cmd = m.group(1).split("  #")[0].split(" #")[0].strip()
+            if cmd and "…" not in cmd:
+                found.add(cmd.replace("$PWD", str(ROOT)))
+    return [shlex.split(c) for c in sorted(found)]
+
+
+@pytest.mark.parametrize("args", cli_commands(), ids=" ".join)
+def test_every_cli_command_of_the_docs_is_accepted_as_written(args, capsys):
+    """Each `./run.sh mi-btf …` the docs print parses with the CLI's own parser: the
+    subcommand exists and takes those options and values (the runs themselves are in
+    benchmarks/results/readme_transcript.txt and the CLI tests)."""
+    from mi_btf.cli import build_parser
+    try:
+        build_parser().parse_args(args)
+    except SystemExit as e:
+        pytest.fail(f"mi-btf {' '.join(args)}: exit {e.code}: {capsys.readouterr().err[-500:]}")
+
+
+def test_the_docs_cli_commands_are_found():
+    commands = cli_commands()
+    assert len(commands) >= 18 and {c[0] for c in commands} >= {"synth", "compress", "render", "compare", "serve",
+                                                                "site", "import", "export", "info", "generate"}
