@@ -118,7 +118,7 @@ def crossings(d) -> int:
     0 ≤ z ≤ TOP of the periodic surface: each step of :func:`_trace_periodic` moves a ray
     0.999 tile widths along its larger horizontal axis, so a direction of slope
     s = max(|d_x|, |d_y|) / |d_z| crosses the layer in ⌈TOP · s / 0.999⌉ steps; one more for
-    the origins that the edge nudges move (2 up to θ = 78° at any azimuth, 13 at 89°; at most
+    the origins that the edge nudges move (2 up to θ = 78° at any azimuth, 14 at 89°; at most
     :data:`MAX_CROSSINGS`)."""
     d = np.asarray(d, np.float64).reshape(-1, 3)
     slope = np.max(np.abs(d[:, :2]), axis=1) / np.maximum(np.abs(d[:, 2]), 1e-12)
