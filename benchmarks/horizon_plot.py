@@ -4,6 +4,9 @@ Sweeps θ_light from 0 to 89.99° at view (20°, 50°), light azimuth 33°, and 
 the Lambert sample against ρ/π · cos θ; the cloth's tile mean against its microgeometry
 ground truth (rendered at the same directions). "before" blends the stored values
 (the last ring's value held to the horizon); "after" is what the decoders do now.
+Then sweeps θ_view from 0 to 89.9° at light (30°, 33°), view azimuth 50°: beyond the last
+view ring the decoders hold the ring's value (a value holds no view cosine, docs/format.md
+§3.5), against the same references (the Lambert sample's does not depend on the view).
 Writes renders/horizon_sweep.png and benchmarks/results/horizon.{json,md}.
 
 Usage: python benchmarks/horizon_plot.py [--res 32] [--spp 64]
@@ -75,15 +78,33 @@ def main():
     lam_ref = LAMBERT_ALBEDO / np.pi * light[:, 2]
     gt = render_pairs("cloth", np.tile(view, (len(light), 1)), light, res=a.res, spp=a.spp).mean((1, 2, 3))
 
-    fig, axs = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, name, ref, lab in ((axs[0], "lambert", lam_ref, "ρ/π · cos θ (analytic)"),
-                               (axs[1], "cloth", gt, "microgeometry ground truth")):
+    # the view sweep: the decoded tile mean at light (30°, 33°) against the same references
+    theta_v = np.concatenate([np.arange(0, 60, 5.0), np.arange(60, 89, 1.0), [89, 89.5, 89.9]])
+    views = sampling.angles_to_dirs(theta_v, np.full_like(theta_v, 50.0)).astype(np.float64)
+    light_v = sampling.angles_to_dirs(np.array([30.0]), np.array([33.0])).astype(np.float64)
+    along_view = {k: np.array([tile_mean(r, *tri[k], v, light_v, False).mean() for v in views])
+                  for k, r in raws.items()}
+    lam_ref_v = np.full(len(views), LAMBERT_ALBEDO / np.pi * light_v[0, 2])
+    gt_v = render_pairs("cloth", views, np.tile(light_v, (len(views), 1)), res=a.res, spp=a.spp).mean((1, 2, 3))
+
+    fig, axs = plt.subplots(2, 2, figsize=(11, 8))
+    for ax, name, ref, lab in ((axs[0, 0], "lambert", lam_ref, "ρ/π · cos θ (analytic)"),
+                               (axs[0, 1], "cloth", gt, "microgeometry ground truth")):
         ax.plot(theta, ref, "k-", lw=2, label=lab)
         ax.plot(theta, curves[name]["before"], "r--", label="before: values blended")
         ax.plot(theta, curves[name]["after"], "b:", lw=2, label="after: apparent BRDF blended")
         ax.axvline(75, color="grey", lw=0.5)
         ax.set_title(f"{name}: tile-mean value, view (20°, 50°)")
         ax.set_xlabel("θ_light (°), φ_light = 33°; last measured ring 75°")
+        ax.legend(fontsize=8)
+    for ax, name, ref, lab in ((axs[1, 0], "lambert", lam_ref_v, "ρ/π · cos 30° (analytic)"),
+                               (axs[1, 1], "cloth", gt_v, "microgeometry ground truth")):
+        ax.plot(theta_v, ref, "k-", lw=2, label=lab)
+        ax.plot(theta_v, along_view[name], "b:", lw=2, label="decoded: the last view ring's value held")
+        ax.axvline(75, color="grey", lw=0.5)
+        ax.set_ylim(0, 1.3 * max(ref.max(), along_view[name].max()))
+        ax.set_title(f"{name}: tile-mean value, light (30°, 33°)")
+        ax.set_xlabel("θ_view (°), φ_view = 50°; last measured ring 75°")
         ax.legend(fontsize=8)
     fig.tight_layout()
     plot = ROOT / "renders" / "horizon_sweep.png"
@@ -97,13 +118,22 @@ def main():
                      "lam_after": curves["lambert"]["after"][i] / lam_ref[i],
                      "cloth_before": curves["cloth"]["before"][i] / gt[i],
                      "cloth_after": curves["cloth"]["after"][i] / gt[i]})
+    view_rows = []
+    for tv in (75, 80, 85, 88, 89, 89.9):
+        i = int(np.argmin(np.abs(theta_v - tv)))
+        view_rows.append({"theta_view": tv, "lam_view": along_view["lambert"][i] / lam_ref_v[i],
+                          "cloth_view": along_view["cloth"][i] / gt_v[i]})
     text = ("Decoded tile-mean value over its reference, view (20°, 50°), light azimuth 33° "
             f"(Lambert: ρ/π cos θ; cloth {a.res}², {a.spp} spp: its microgeometry ground truth).\n\n"
             + table(rows, [("theta", "θ_light (°)", "g"), ("lam_before", "Lambert, before", ".3f"),
                            ("lam_after", "Lambert, after", ".3f"), ("cloth_before", "cloth, before", ".2f"),
                            ("cloth_after", "cloth, after", ".2f")])
+            + "\n\nViews beyond the last view ring, light (30°, 33°), view azimuth 50°: the decoded tile mean "
+            "(the ring's value held) over its reference:\n\n"
+            + table(view_rows, [("theta_view", "θ_view (°)", "g"), ("lam_view", "Lambert", ".3f"),
+                                ("cloth_view", "cloth", ".2f")])
             + f"\n\nPlot: [renders/{plot.name}](renders/{plot.name})")
-    save("horizon", rows, text)
+    save("horizon", rows + view_rows, text)
 
 
 if __name__ == "__main__":
