@@ -146,12 +146,7 @@ def main():
         texels = a.res * a.res
         uv = texel_centres(a.res)
         rng = np.random.default_rng(5)
-        pooled = {k: [] for k in VARIANTS}             # the bands up to 75° (the measured rings)
-        pooled_ref = []
-        grazing = {k: [] for k in VARIANTS}            # the bands from 60° on, beyond the last ring too
-        grazing_ref = []
-        every = {k: [] for k in VARIANTS}              # every band, 0-85°
-        every_ref = []
+        bands = []                                     # per band: (lo, hi, errors per variant, ground truth)
         for lo, hi in BANDS:
             view, light = pairs_in(rng, lo, hi, a.pairs)
             gt = render_pairs(m, view, light, res=a.res, spp=a.spp, seed=3).astype(np.float64).reshape(a.pairs, -1, 3)
@@ -160,32 +155,25 @@ def main():
                 vq, lq = np.tile(view[i], (texels, 1)), np.tile(light[i], (texels, 1))
                 for k, (which, f) in VARIANTS.items():
                     errs[k].append(decode_raw(raw, vt, lt, uv, vq, lq, filter=f, parallax_height=heights[which]) - gt[i])
+            errs = {k: np.stack(e) for k, e in errs.items()}
+            bands.append((lo, hi, errs, gt))
             row = {"material": m, "band": f"{lo}–{hi}°", "pairs": a.pairs, "height": float(hmap.mean()),
                    "spread": float(hmap.std())}
             for k in VARIANTS:
-                e = np.stack(errs[k])
-                row[f"{k}_texel"], row[f"{k}_mean"] = rel(e, gt)
-                if hi <= 75:
-                    pooled[k].append(e)
-                if lo >= 60:
-                    grazing[k].append(e)
-                every[k].append(e)
-            if hi <= 75:
-                pooled_ref.append(gt)
-            if lo >= 60:
-                grazing_ref.append(gt)
-            every_ref.append(gt)
+                row[f"{k}_texel"], row[f"{k}_mean"] = rel(errs[k], gt)
             rows.append(row)
             print(f"  {m} θ_view {lo}–{hi}°: " + ", ".join(f"{k} {row[k + '_texel']:.1f}/{row[k + '_mean']:.2f}"
                                                         for k in VARIANTS), file=sys.stderr, flush=True)
-        pools = (("all ≤ 75°", pooled, pooled_ref), ("all > 60°", grazing, grazing_ref),
-                 (f"all ≤ {BANDS[-1][1]}°", every, every_ref))
-        for band, errs, refs in pools:
-            row = {"material": m, "band": band, "pairs": a.pairs * len(refs), "height": float(hmap.mean()),
+        pools = (("all ≤ 75°", lambda lo, hi: hi <= 75),             # the measured rings
+                 ("all > 60°", lambda lo, hi: lo >= 60),             # beyond the last ring too
+                 (f"all ≤ {BANDS[-1][1]}°", lambda lo, hi: True))    # every band
+        for band, chosen in pools:
+            part = [b for b in bands if chosen(b[0], b[1])]
+            row = {"material": m, "band": band, "pairs": a.pairs * len(part), "height": float(hmap.mean()),
                    "spread": float(hmap.std())}
-            ref = np.concatenate(refs)
+            ref = np.concatenate([b[3] for b in part])
             for k in VARIANTS:
-                row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate(errs[k]), ref)
+                row[f"{k}_texel"], row[f"{k}_mean"] = rel(np.concatenate([b[2][k] for b in part]), ref)
             rows.append(row)
         default = default_filter(hmap)
         for r in rows[-len(BANDS) - len(pools):]:
