@@ -226,6 +226,7 @@ def _rectified_rays(v, h, w, spp):
 
 
 def _direction(theta, phi):
+    """(3,) float64 unit vector at inclination θ (degrees) and azimuth φ (radians)."""
     t = np.radians(theta)
     return np.array([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)])
 
@@ -296,19 +297,13 @@ def test_primary_rays_that_slip_through_an_edge_are_retried(variant, ubo):
     """About one rectified ray in a million passes between two triangles of the watertight
     mesh; `_primary` retries those a hair's breadth aside. Every ray then hits, each hit lies
     on its ray (within the nudge), and rays that hit at once keep their first hit."""
-    import drjit as dr
     import mitsuba as mi
 
     ss = R.build_scene("embossed", 128)
     h = w = 128
     spp, missed = 16, 0
-    y, x = np.divmod(R.morton_order(h, w), w)
     for v in ubo[::4]:
-        jit = R._stratified(h * w, spp, np.random.default_rng(0))
-        px, py = ((x[:, None] + jit[..., 0]) / w).ravel(), ((y[:, None] + jit[..., 1]) / h).ravel()
-        wv = mi.Vector3f(*(float(c) for c in v))                      # the docstring's ray, in float32
-        t = R.TOP / wv.z
-        org = R._wrap(mi.Point3f(mi.Float(px) + wv.x * t, mi.Float(py) + wv.y * t, R.TOP))
+        org, wv = _rectified_rays(v, h, w, spp)
         first = ss.scene.ray_intersect(mi.Ray3f(org, -wv))
         p0, ok0 = _wrapped_hits(first, first.is_valid())
         o = np.asarray(org.numpy()).reshape(3, -1).T[:, :2]
