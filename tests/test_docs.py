@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+#: the documents a user reads commands from: the README and docs/*.md
+DOCS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
 
 
 def python_blocks(doc: Path) -> list[str]:
@@ -125,7 +127,7 @@ def _relative_links(doc: Path) -> list[str]:
 
 
 def test_every_relative_link_of_the_docs_and_results_resolves():
-    docs = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "benchmarks" / "results").glob("*.md"))]
+    docs = [*DOCS, *sorted((ROOT / "benchmarks" / "results").glob("*.md"))]
     broken = [f"{d.relative_to(ROOT)}: {t}" for d in docs for t in _relative_links(d) if not (d.parent / t).exists()]
     assert sum(len(_relative_links(d)) for d in docs) > 20          # the check sees links at all
     assert not broken
@@ -172,7 +174,7 @@ def benchmark_commands() -> list[list[str]]:
     each as [script, arguments...]."""
     import shlex
     found = set()
-    for doc in (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))):
+    for doc in DOCS:
         for m in re.finditer(r"\.venv/bin/python (benchmarks/\w+\.py[^`|)\n]*)", doc.read_text()):
             found.add(m.group(1).split("#")[0].strip())
     for script in sorted((ROOT / "benchmarks").glob("*.py")):
@@ -216,7 +218,7 @@ def cli_commands() -> list[list[str]]:
     code), comments cut, each as its argument list (``$PWD`` as the repository root)."""
     import shlex
     found = set()
-    for doc in (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))):
+    for doc in DOCS:
         for m in re.finditer(r"\./run\.sh mi-btf ([^`|\n]*)", doc.read_text()):
             cmd = m.group(1).split("  #")[0].split(" #")[0].strip()
             if cmd and "…" not in cmd:
